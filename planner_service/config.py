@@ -1,0 +1,262 @@
+"""Configs for the planner and its two networks, the named presets, and a lossless JSON round trip.
+
+One frozen dataclass per network (`DiTConfig`, `VAEConfig`) and one for the whole planner (`PlannerConfig`),
+which owns the camera layout, image sizes, token counts, normalization constants and the flow schedule.
+`DiTConfig` uses the field names of the official Wan2.2 `config.json`, so that file maps onto it directly.
+Every size is a config value: nothing in the package assumes 3072 channels or 30 layers.
+
+Derived sizes (token grid, latent frames, mosaic width) are properties, never stored, so a config read back
+from JSON can not disagree with itself.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+CAMERAS = ("front_left", "front", "front_right", "rear_right", "rear", "rear_left")
+
+# Wan2.2 VAE per-channel latent statistics (reference/wan22.md section 2.5), channel order 0..47.
+WAN22_LATENTS_MEAN = (
+    -0.2289, -0.0052, -0.1323, -0.2339, -0.2799, 0.0174, 0.1838, 0.1557, -0.1382, 0.0542, 0.2813, 0.0891,
+    0.1570, -0.0098, 0.0375, -0.1825, -0.2246, -0.1207, -0.0698, 0.5109, 0.2665, -0.2108, -0.2158, 0.2502,
+    -0.2055, -0.0322, 0.1109, 0.1567, -0.0729, 0.0899, -0.2799, -0.1230, -0.0313, -0.1649, 0.0117, 0.0723,
+    -0.2839, -0.2083, -0.0520, 0.3748, 0.0152, 0.1957, 0.1433, -0.2944, 0.3573, -0.0548, -0.1681, -0.0667,
+)
+WAN22_LATENTS_STD = (
+    0.4765, 1.0364, 0.4514, 1.1677, 0.5313, 0.4990, 0.4818, 0.5013, 0.8158, 1.0344, 0.5894, 1.0901,
+    0.6885, 0.6165, 0.8454, 0.4978, 0.5759, 0.3523, 0.7135, 0.6804, 0.5833, 1.4146, 0.8986, 0.5659,
+    0.7069, 0.5338, 0.4889, 0.4917, 0.4069, 0.4999, 0.6866, 0.4093, 0.5709, 0.6065, 0.6415, 0.4944,
+    0.5726, 1.2042, 0.5458, 1.6887, 0.3971, 1.0600, 0.3943, 0.5537, 0.5444, 0.4089, 0.7468, 0.7744,
+)
+
+DTYPES = ("float32", "bfloat16", "float16")
+
+
+@dataclass(frozen=True)
+class DiTConfig:
+    """Wan2.2 DiT. Field names follow the official config.json; defaults are TI2V-5B."""
+
+    dim: int = 3072
+    ffn_dim: int = 14336
+    freq_dim: int = 256
+    in_dim: int = 48
+    out_dim: int = 48
+    num_heads: int = 24
+    num_layers: int = 30
+    text_len: int = 512
+    text_dim: int = 4096
+    eps: float = 1e-6
+    patch_size: tuple[int, int, int] = (1, 2, 2)
+    rope_theta: float = 10000.0
+    rope_max_positions: int = 1024
+
+    def __post_init__(self):
+        assert self.dim % self.num_heads == 0, "dim must split evenly into heads"
+        assert self.head_dim % 2 == 0, "RoPE needs an even head_dim"
+
+    @property
+    def head_dim(self) -> int:
+        return self.dim // self.num_heads
+
+    @property
+    def rope_axis_dims(self) -> tuple[int, int, int]:
+        """Real dims per RoPE axis (frame, row, column): 44/42/42 for head_dim 128 (wan22.md 7.2)."""
+        d = self.head_dim
+        return (d - 4 * (d // 6), 2 * (d // 6), 2 * (d // 6))
+
+    @classmethod
+    def from_official(cls, cfg: dict[str, Any]) -> "DiTConfig":
+        """Map an official Wan2.2 config.json onto this config; keys it does not know are ignored.
+
+        The official class never reads patch_size/text_dim/qk_norm from config.json (ignore_for_config),
+        so those keep their TI2V defaults here too.
+        """
+        names = {"dim", "ffn_dim", "freq_dim", "in_dim", "out_dim", "num_heads", "num_layers", "text_len", "eps"}
+        return cls(**{k: cfg[k] for k in names if k in cfg})
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    """Wan2.2 VAE (4x16x16 compression). Defaults are the TI2V-5B VAE."""
+
+    dim: int = 160
+    dec_dim: int = 256
+    z_dim: int = 48
+    dim_mult: tuple[int, ...] = (1, 2, 4, 4)
+    num_res_blocks: int = 2
+    temporal_downsample: tuple[bool, ...] = (False, True, True)
+    latents_mean: tuple[float, ...] = WAN22_LATENTS_MEAN
+    latents_std: tuple[float, ...] = WAN22_LATENTS_STD
+
+    def __post_init__(self):
+        assert len(self.latents_mean) == self.z_dim == len(self.latents_std), "one mean/std per latent channel"
+        assert len(self.temporal_downsample) == len(self.dim_mult) - 1
+
+    @property
+    def spatial_stride(self) -> int:
+        return 2 * 2 ** (len(self.dim_mult) - 1)  # 2x2 patchify, then x2 per down stage
+
+    @property
+    def temporal_stride(self) -> int:
+        return 2 ** sum(self.temporal_downsample)
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """The whole SV-WAM planner: cameras, image sizes, tokens, normalization, schedule, precision."""
+
+    name: str
+    dit: DiTConfig = field(default_factory=DiTConfig)
+    vae: VAEConfig = field(default_factory=VAEConfig)
+    cameras: tuple[str, ...] = CAMERAS
+    # Each view: resize to cover (resize_width, resize_height), then center-crop (view_width, view_height).
+    view_width: int = 448
+    view_height: int = 224
+    resize_width: int = 455
+    resize_height: int = 256
+    history: int = 4  # past frames per camera, oldest first; the last is the current frame
+    state_dim: int = 8  # [c1..c4 one-hot command, vx, vy, ax, ay]
+    action_dim: int = 3  # (dx, dy, dpsi) per action step, ego-relative
+    action_tokens: int = 12
+    action_dt: float = 0.5  # seconds per action token
+    navsim_poses: int = 8  # the first 8 poses form the NAVSIM 4 s trajectory
+    future_frames: int = 12  # future RGB frames the video branch predicts during training
+    state_min: tuple[float, float, float, float] = (-2.0, -0.5, -5.1, -5.4)
+    state_max: tuple[float, float, float, float] = (20.4, 0.5, 3.6, 5.6)
+    action_min: tuple[float, float, float] = (0.0, -0.5, -math.radians(8.0))
+    action_max: tuple[float, float, float] = (8.0, 0.5, math.radians(8.0))
+    flow_shift: float = 5.0
+    num_steps: int = 2
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        stride = self.vae.spatial_stride * self.dit.patch_size[1]
+        assert self.view_height % stride == 0 and self.view_width % stride == 0, (
+            f"view size must be a multiple of {stride} (VAE stride x DiT patch)")
+        assert self.resize_width >= self.view_width and self.resize_height >= self.view_height
+        assert self.history % self.vae.temporal_stride == 0, "reference clip must have 1 + 4k frames"
+        assert self.future_frames % self.vae.temporal_stride == 0
+        assert self.vae.z_dim == self.dit.in_dim == self.dit.out_dim
+        assert self.state_dim == 4 + len(self.state_min) and len(self.state_min) == len(self.state_max)
+        assert self.dtype in DTYPES, f"dtype must be one of {DTYPES}"
+        assert len(set(self.cameras)) == len(self.cameras)
+
+    # -- derived sizes ----------------------------------------------------------------------------
+    @property
+    def mosaic_width(self) -> int:
+        return self.view_width * len(self.cameras)
+
+    @property
+    def clip_frames(self) -> int:
+        """Reference clip [f0, f0, f1, ..., f_{T-1}]: the oldest frame repeated once, 1 + history frames."""
+        return 1 + self.history
+
+    @property
+    def ref_latent_frames(self) -> int:
+        return 1 + self.history // self.vae.temporal_stride
+
+    @property
+    def fut_latent_frames(self) -> int:
+        return self.future_frames // self.vae.temporal_stride
+
+    @property
+    def latent_hw(self) -> tuple[int, int]:
+        s = self.vae.spatial_stride
+        return self.view_height // s, self.mosaic_width // s
+
+    @property
+    def token_hw(self) -> tuple[int, int]:
+        lh, lw = self.latent_hw
+        return lh // self.dit.patch_size[1], lw // self.dit.patch_size[2]
+
+    @property
+    def ref_tokens(self) -> int:
+        th, tw = self.token_hw
+        return self.ref_latent_frames * th * tw
+
+    @property
+    def fut_tokens(self) -> int:
+        th, tw = self.token_hw
+        return self.fut_latent_frames * th * tw
+
+    @property
+    def prefix_tokens(self) -> int:
+        return self.history + self.ref_tokens
+
+    def schedule(self) -> list[float]:
+        """Shifted flow times t_0 = 1 (noise) > ... > t_N = 0 (clean): t = a u / (1 + (a - 1) u), u = 1 - i/N."""
+        a, n = self.flow_shift, self.num_steps
+        return [a * u / (1 + (a - 1) * u) for u in (1 - i / n for i in range(n + 1))]
+
+    # -- JSON round trip ----------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "PlannerConfig":
+        d = dict(d)
+        dit = DiTConfig(**_tuples(DiTConfig, d.pop("dit")))
+        vae = VAEConfig(**_tuples(VAEConfig, d.pop("vae")))
+        return cls(dit=dit, vae=vae, **_tuples(cls, d))
+
+    @classmethod
+    def from_json(cls, s: str) -> "PlannerConfig":
+        return cls.from_dict(json.loads(s))
+
+    def replace(self, **changes) -> "PlannerConfig":
+        return dataclasses.replace(self, **changes)
+
+
+def _tuples(cls, d: dict[str, Any]) -> dict[str, Any]:
+    """JSON has no tuples: turn lists back into tuples for tuple-typed fields; refuse unknown fields."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - names
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
+def _small_vae(dim: int, dec_dim: int) -> VAEConfig:
+    return VAEConfig(dim=dim, dec_dim=dec_dim)
+
+
+PRESETS: dict[str, PlannerConfig] = {
+    # The exact official Wan2.2-TI2V-5B DiT and VAE.
+    "wan2.2-ti2v-5b": PlannerConfig(name="wan2.2-ti2v-5b", dtype="bfloat16"),
+    # A few hundred million DiT parameters at the real view sizes: CPU benchmarks at a meaningful size.
+    "small": PlannerConfig(
+        name="small",
+        dit=DiTConfig(dim=1024, ffn_dim=4096, num_heads=8, num_layers=16),
+        vae=_small_vae(dim=32, dec_dim=64),
+    ),
+    # The embedded default: real 448x224 views and the real pipeline, small enough for a 2-core CPU.
+    "demo": PlannerConfig(
+        name="demo",
+        dit=DiTConfig(dim=256, ffn_dim=1024, num_heads=4, num_layers=4, text_len=64, text_dim=256),
+        vae=_small_vae(dim=8, dec_dim=16),
+    ),
+    # Seconds-fast tests: small views (6 x 64x32 -> 24 video tokens per latent frame).
+    "tiny": PlannerConfig(
+        name="tiny",
+        dit=DiTConfig(dim=64, ffn_dim=128, num_heads=2, num_layers=2, text_len=16, text_dim=32),
+        vae=_small_vae(dim=8, dec_dim=8),
+        view_width=64,
+        view_height=32,
+        resize_width=65,
+        resize_height=37,
+    ),
+}
+
+
+def preset(name: str) -> PlannerConfig:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise KeyError(f"unknown preset {name!r}; known: {sorted(PRESETS)}") from None

@@ -1,0 +1,1 @@
+"""HTTP transport for the planner: FastAPI app, schemas, inference worker, sessions, metrics, settings."""
