@@ -1,0 +1,123 @@
+"""The service's domain errors and the one place that maps them to HTTP answers.
+
+Every error answer is JSON `{"error": {"code": ..., "message": ...}}` (plus `field`/`camera`/`frame` when the
+error is about one input). A traceback goes to the log, never to the client. `reason` is the low-cardinality
+label of `planner_request_failures_total`.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+log = logging.getLogger(__name__)
+
+
+class ServiceError(Exception):
+    status = 500
+    code = "internal"
+    reason = "internal"
+
+    def __init__(self, message: str, *, headers: dict[str, str] | None = None, **detail):
+        super().__init__(message)
+        self.message = message
+        self.headers = headers or {}
+        self.detail = {k: v for k, v in detail.items() if v is not None}  # field / camera / frame
+
+
+class MalformedRequest(ServiceError):
+    """The body could not be read as the declared content type (bad JSON, multipart, base64, image bytes)."""
+
+    status, code, reason = 400, "malformed_request", "invalid_input"
+
+
+class InvalidInput(ServiceError):
+    """Well-formed but invalid: missing/extra fields, out-of-range values, wrong camera set, tiny image."""
+
+    status, code, reason = 422, "invalid_input", "invalid_input"
+
+
+class Unauthorized(ServiceError):
+    status, code, reason = 401, "unauthorized", "unauthorized"
+
+    def __init__(self, message: str = "missing or wrong bearer token"):
+        super().__init__(message, headers={"WWW-Authenticate": "Bearer"})
+
+
+class PayloadTooLarge(ServiceError):
+    status, code, reason = 413, "payload_too_large", "invalid_input"
+
+
+class UnsupportedMediaType(ServiceError):
+    status, code, reason = 415, "unsupported_media_type", "invalid_input"
+
+
+class NotFound(ServiceError):
+    status, code, reason = 404, "not_found", "not_found"
+
+
+class OutOfOrder(ServiceError):
+    """A streaming frame whose timestamp is not after the vehicle's last one."""
+
+    status, code, reason = 409, "out_of_order", "invalid_input"
+
+
+class QueueFull(ServiceError):
+    status, code, reason = 503, "queue_full", "queue_full"
+
+
+class SessionLimit(ServiceError):
+    status, code, reason = 503, "session_limit", "session_limit"
+
+
+class DeadlineExpired(ServiceError):
+    status, code, reason = 503, "deadline", "deadline"
+
+    def __init__(self, message: str = "Request timeout expired"):
+        super().__init__(message)
+
+
+class NotReady(ServiceError):
+    status, code, reason = 503, "not_ready", "not_ready"
+
+
+def error_body(code: str, message: str, **detail) -> dict:
+    return {"error": {"code": code, "message": message, **detail}}
+
+
+def error_response(exc: ServiceError) -> JSONResponse:
+    return JSONResponse(error_body(exc.code, exc.message, **exc.detail), status_code=exc.status,
+                        headers=exc.headers)
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    async def on_service_error(request: Request, exc: ServiceError) -> JSONResponse:
+        request.state.failure_reason = exc.reason
+        if exc.status >= 500 and exc.reason == "internal":
+            log.error("internal error on %s: %s", request.url.path, exc.message)
+        return error_response(exc)
+
+    async def on_validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        request.state.failure_reason = "invalid_input"
+        first = exc.errors()[0]
+        field = ".".join(str(p) for p in first["loc"])
+        return JSONResponse(error_body("invalid_input", f"{field}: {first['msg']}", field=field), status_code=422)
+
+    async def on_http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
+        return JSONResponse(error_body(code, str(exc.detail)), status_code=exc.status_code,
+                            headers=getattr(exc, "headers", None))
+
+    async def on_unexpected(request: Request, exc: Exception) -> JSONResponse:
+        request.state.failure_reason = "internal"
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return JSONResponse(error_body("internal", "internal server error"), status_code=500)
+
+    app.add_exception_handler(ServiceError, on_service_error)
+    app.add_exception_handler(RequestValidationError, on_validation_error)
+    app.add_exception_handler(StarletteHTTPException, on_http_error)
+    app.add_exception_handler(Exception, on_unexpected)

@@ -1,0 +1,73 @@
+"""All Prometheus metrics of the service, in one object with its own registry.
+
+Each app owns a `Metrics` (so tests can run several apps in one process). Names carry the `planner_` prefix,
+durations are seconds with buckets sized for the 500 ms frame budget, labels are low-cardinality: an HTTP
+code, a failure reason, a pipeline stage. Never a vehicle id or request id.
+"""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client.core import GaugeMetricFamily
+
+# Dense below 500 ms (the frame budget), coarse above it so overload is still visible.
+BUDGET_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5,
+                  0.75, 1.0, 2.5, 5.0, 10.0)
+BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64)
+FAILURE_REASONS = ("queue_full", "deadline", "invalid_input", "unauthorized", "internal", "not_ready",
+                   "session_limit", "not_found")
+STAGES = ("vis_enc", "core_gen", "other")
+
+
+class Metrics:
+    def __init__(self):
+        self.registry = r = CollectorRegistry()
+        self.requests = Counter("planner_requests", "API responses by HTTP status code", ["code"], registry=r)
+        self.failures = Counter("planner_request_failures", "failed API requests by reason", ["reason"],
+                                registry=r)
+        for reason in FAILURE_REASONS:  # export every reason at zero, so rate() works from the first scrape
+            self.failures.labels(reason)
+        self.request_duration = Histogram("planner_request_duration_seconds",
+                                          "plan requests: arrival to response", buckets=BUDGET_BUCKETS, registry=r)
+        self.queue_duration = Histogram("planner_queue_duration_seconds", "plan requests: waiting for the worker",
+                                        buckets=BUDGET_BUCKETS, registry=r)
+        self.decode_duration = Histogram("planner_decode_duration_seconds",
+                                         "plan requests: body parse + image decode + resize",
+                                         buckets=BUDGET_BUCKETS, registry=r)
+        self.stage_duration = Histogram("planner_stage_duration_seconds", "model stages per batch", ["stage"],
+                                        buckets=BUDGET_BUCKETS, registry=r)
+        for stage in STAGES:
+            self.stage_duration.labels(stage)
+        self.batch_size = Histogram("planner_batch_size", "plans per worker batch", buckets=BATCH_BUCKETS,
+                                    registry=r)
+        self.inflight = Gauge("planner_inflight_requests", "API requests being handled", registry=r)
+        self.queue_size = Gauge("planner_queue_size", "plans waiting for the worker", registry=r)
+        self.active_sessions = Gauge("planner_active_sessions", "live per-vehicle streaming sessions", registry=r)
+        self.model_info = Gauge("planner_model_info", "the served checkpoint (value 1)",
+                                ["name", "version", "sha256", "trained"], registry=r)
+
+    def set_model(self, name: str, version: str, sha256: str, trained: bool) -> None:
+        self.model_info.clear()
+        self.model_info.labels(name, version, sha256, str(trained).lower()).set(1)
+
+    def watch_cuda(self, device) -> None:
+        """Export the CUDA caching allocator's memory for `device` at every scrape."""
+        self.registry.register(_CudaMemoryCollector(device))
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)
+
+
+class _CudaMemoryCollector:
+    def __init__(self, device):
+        self.device = device
+
+    def collect(self):
+        import torch
+
+        for name, fn, doc in (
+            ("planner_cuda_memory_allocated_bytes", torch.cuda.memory_allocated, "tensor memory in use"),
+            ("planner_cuda_memory_reserved_bytes", torch.cuda.memory_reserved, "memory held by the allocator"),
+            ("planner_cuda_memory_max_allocated_bytes", torch.cuda.max_memory_allocated, "peak tensor memory"),
+        ):
+            yield GaugeMetricFamily(name, doc, value=fn(self.device))

@@ -1,0 +1,129 @@
+"""Request and response models of the HTTP API (pydantic v2; unknown fields are refused everywhere).
+
+Ego state, in the current rear-axle frame (x forward, y left), SI units:
+- `command`: "left" | "straight" | "right" | "unknown", or the 4-value one-hot in that order;
+- `velocity` [vx, vy] m/s and `acceleration` [ax, ay] m/s^2, finite and physically plausible
+  (|component| <= 70 m/s and <= 20 m/s^2). Values outside are refused, never clipped; inside, the model's
+  min-max normalization saturates at its training range as the paper's does.
+Poses: x, y in metres, heading in radians wrapped to (-pi, pi], t in seconds after the current frame.
+Image parts are not part of these models: they travel as multipart parts or base64 strings (see parsing.py).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+COMMANDS = ("left", "straight", "right", "unknown")
+MAX_SPEED = 70.0  # m/s per component (252 km/h)
+MAX_ACCEL = 20.0  # m/s^2 per component (~2 g)
+MAX_SEED = 2**63 - 1
+
+Speed = Annotated[float, Field(ge=-MAX_SPEED, le=MAX_SPEED, allow_inf_nan=False)]
+Accel = Annotated[float, Field(ge=-MAX_ACCEL, le=MAX_ACCEL, allow_inf_nan=False)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class EgoState(_Strict):
+    command: Literal["left", "straight", "right", "unknown"] | list[float]
+    velocity: tuple[Speed, Speed] = Field(description="[vx, vy] in m/s, rear-axle frame")
+    acceleration: tuple[Accel, Accel] = Field(description="[ax, ay] in m/s^2, rear-axle frame")
+
+    @field_validator("command")
+    @classmethod
+    def _one_hot(cls, v):
+        if isinstance(v, list) and (len(v) != 4 or sorted(v) != [0.0, 0.0, 0.0, 1.0]):
+            raise ValueError("a command one-hot has 4 values, one 1 and three 0 (left, straight, right, unknown)")
+        return v
+
+    def vector(self) -> list[float]:
+        """The model's raw 8-vector [c1..c4, vx, vy, ax, ay]."""
+        one_hot = self.command if isinstance(self.command, list) else [
+            float(c == self.command) for c in COMMANDS]
+        return [*one_hot, *self.velocity, *self.acceleration]
+
+
+class _Deadline(_Strict):
+    seed: int | None = Field(None, ge=0, le=MAX_SEED, description="noise seed; random when absent, returned")
+    timeout_ms: float | None = Field(None, gt=0, allow_inf_nan=False,
+                                     description="deadline from arrival; X-Request-Timeout-Ms also works")
+
+
+class PlanRequest(_Deadline):
+    """The JSON part `request` of POST /v1/plan."""
+
+    ego_states: list[EgoState] = Field(description="one per history frame, oldest first (4)")
+
+
+class PlanRequestJSON(PlanRequest):
+    """POST /v1/plan as application/json: the same fields plus base64 images keyed `{camera}_{t}`."""
+
+    images: dict[str, str] = Field(description="base64 JPEG/PNG per `{camera}_{t}`, t = 0 oldest")
+
+
+class VehicleFrame(_Deadline):
+    """The JSON part `request` of POST /v1/vehicles/{vehicle_id}/plan: one time step."""
+
+    timestamp: float = Field(allow_inf_nan=False, description="frame time in seconds, strictly increasing")
+    ego_state: EgoState
+
+
+class VehicleFrameJSON(VehicleFrame):
+    images: dict[str, str] = Field(description="base64 JPEG/PNG per camera name")
+
+
+class Pose(_Strict):
+    t: float = Field(description="seconds after the current frame")
+    x: float
+    y: float
+    heading: float
+
+
+class Timing(_Strict):
+    """Milliseconds. total = arrival to response; the gap to the other parts is HTTP and parsing."""
+
+    decode: float = Field(description="body parse + image decode + resize + mosaic")
+    vis_enc: float = Field(description="reference clip + VAE encode + tokenization (whole batch)")
+    core_gen: float = Field(description="prefix pass + Euler steps (whole batch)")
+    other: float = Field(description="state prep, transfers, SE(2) (whole batch)")
+    queue: float = Field(description="waiting for the inference worker")
+    total: float
+
+
+class ModelInfo(_Strict):
+    name: str
+    version: str
+    sha256: str
+    trained: bool
+
+
+class PlanResponse(_Strict):
+    request_id: str
+    trajectory: list[Pose] = Field(description="12 poses at 0.5 s steps")
+    navsim_trajectory: list[Pose] = Field(description="the first 8 poses: the NAVSIM 4 s trajectory")
+    seed: int
+    timing_ms: Timing
+    model: ModelInfo
+
+
+class VehiclePlanResponse(PlanResponse):
+    vehicle_id: str
+    history_frames: int = Field(description="real frames in the history the plan used")
+    history_padded: bool = Field(description="true when the oldest frame was repeated to fill the history")
+    history_reset: bool = Field(description="true when this frame started the history (new session or gap)")
+
+
+class ErrorDetail(_Strict):
+    code: str
+    message: str
+    field: str | None = None
+    camera: str | None = None
+    frame: int | None = None
+
+
+class ErrorResponse(_Strict):
+    error: ErrorDetail
