@@ -192,6 +192,31 @@ class PlannerConfig:
         a, n = self.flow_shift, self.num_steps
         return [a * u / (1 + (a - 1) * u) for u in (1 - i / n for i in range(n + 1))]
 
+    def dummy_inputs(self, batch: int = 1, seed: int = 0, device="cpu") -> dict[str, Any]:
+        """Random inputs of this config's shapes, for tests, warm-up and benchmarks:
+        model level: state (B, history, state_dim) normalized, z_ref / z_fut (B, z_dim, frames, h, w) latents,
+        a_t (B, action_tokens, action_dim) noisy normalized actions; planner level: mosaics uint8
+        (B, history, view_height, mosaic_width, 3) and raw ego_states (B, history, state_dim) in physical units."""
+        import torch
+
+        g = torch.Generator().manual_seed(seed)
+        lh, lw = self.latent_hw
+        z, b, n = self.vae.z_dim, batch, self.history
+        command = torch.nn.functional.one_hot(torch.randint(0, 4, (b, n), generator=g), 4).float()
+        state = torch.cat([command, torch.rand(b, n, self.state_dim - 4, generator=g) * 2 - 1], dim=-1)
+        lo, hi = torch.tensor(self.state_min), torch.tensor(self.state_max)
+        raw = torch.cat([command, lo + (hi - lo) * torch.rand(b, n, self.state_dim - 4, generator=g)], dim=-1)
+        out = {
+            "state": state,
+            "z_ref": torch.randn(b, z, self.ref_latent_frames, lh, lw, generator=g),
+            "a_t": torch.randn(b, self.action_tokens, self.action_dim, generator=g),
+            "z_fut": torch.randn(b, z, self.fut_latent_frames, lh, lw, generator=g),
+            "ego_states": raw,
+            "mosaics": torch.randint(0, 256, (b, n, self.view_height, self.mosaic_width, 3), generator=g,
+                                     dtype=torch.uint8),
+        }
+        return {k: v.to(device) for k, v in out.items()}
+
     # -- JSON round trip ----------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -1,0 +1,269 @@
+"""Wan2.2 diffusion transformer (the TI2V-5B `WanModel`), with the official state-dict key names.
+
+What it is: patch embedding, text and time embeddings, `num_layers` blocks of modulated self-attention (q/k
+RMSNorm across all heads, interleaved-pair 3D RoPE), affine-LN cross-attention to a `text_len`-row text
+context, modulated GELU FFN, and the modulated video head. `WanDiT.forward_video` is the plain Wan2.2 forward
+on video latents (it is also SV-WAM's future-video branch); the block and embedding pieces are public so the
+SV-WAM action path (`sv_wam.py`) can run masked, prefix-cached and action-only variants on the same weights.
+
+What it does not know: SV-WAM tokens, masks or caches beyond "write this call's K/V into a buffer".
+
+Conventions:
+- timesteps are on Wan's 0..1000 scale (flow time t maps to 1000 t); the sinusoid takes the raw value.
+- the residual stream, time embeddings, modulation, every LayerNorm and the head run in float32, as the
+  official model does; the big Linear layers run in their weight dtype (bf16 for deployment). There is no
+  autocast: each matmul casts its input to its weight's dtype.
+- tokens are (f, h, w) row-major over the patchified grid; shapes use B batch, L tokens, D dim, H heads,
+  Dh head_dim.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from planner_service.config import DiTConfig
+
+
+def linear(layer: nn.Linear, x: Tensor) -> Tensor:
+    """Run a Linear in its weight dtype (bf16 weights get bf16 inputs; fp32 weights fp32 inputs)."""
+    return layer(x.to(layer.weight.dtype))
+
+
+def sinusoidal_embedding(timesteps: Tensor, dim: int) -> Tensor:
+    """Wan's timestep sinusoid: [cos(t w_i), sin(t w_i)], w_i = 10000^(-i/half), computed in float64."""
+    half = dim // 2
+    freqs = torch.pow(10000.0, -torch.arange(half, dtype=torch.float64, device=timesteps.device) / half)
+    angles = timesteps.to(torch.float64)[..., None] * freqs  # (..., half)
+    return torch.cat([torch.cos(angles), torch.sin(angles)], dim=-1).float()
+
+
+def rope_inv_freqs(cfg: DiTConfig) -> list[Tensor]:
+    """Per-axis inverse frequencies (frame, row, column), each with its own base dimension, float64."""
+    return [1.0 / cfg.rope_theta ** (torch.arange(0, d, 2, dtype=torch.float64) / d) for d in cfg.rope_axis_dims]
+
+
+def rope_tables(cfg: DiTConfig, positions: Tensor) -> tuple[Tensor, Tensor]:
+    """cos, sin of shape (L, Dh/2) for integer (f, h, w) positions (L, 3); angles in float64, tables float32.
+
+    Position (0, 0, 0) is the identity rotation, which is how state and action tokens get "no rotation".
+    """
+    assert positions.ndim == 2 and positions.shape[1] == 3
+    assert int(positions.max()) < cfg.rope_max_positions, "RoPE table holds rope_max_positions per axis"
+    pos = positions.to(torch.float64).cpu()
+    angles = torch.cat([pos[:, i, None] * f for i, f in enumerate(rope_inv_freqs(cfg))], dim=1)  # (L, Dh/2)
+    return torch.cos(angles).float(), torch.sin(angles).float()
+
+
+def grid_positions(frames: int, height: int, width: int, first_frame: int = 0) -> Tensor:
+    """(f, h, w) indices of a token grid in row-major order: (frames * height * width, 3)."""
+    f, h, w = torch.meshgrid(
+        torch.arange(first_frame, first_frame + frames), torch.arange(height), torch.arange(width), indexing="ij")
+    return torch.stack([f, h, w], dim=-1).reshape(-1, 3)
+
+
+def apply_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+    """Rotate consecutive pairs (2i, 2i+1) of x (B, L, H, Dh) by the angles behind cos/sin (L, Dh/2); fp32 out."""
+    x0, x1 = x.float().unflatten(-1, (-1, 2)).unbind(-1)  # (B, L, H, Dh/2) each
+    c, s = cos[:, None], sin[:, None]  # (L, 1, Dh/2)
+    return torch.stack([x0 * c - x1 * s, x0 * s + x1 * c], dim=-1).flatten(-2)
+
+
+class RMSNorm(nn.Module):
+    """RMS norm over the last dim (all heads jointly), computed in fp32, cast back, then scaled by weight."""
+
+    def __init__(self, dim: int, eps: float):
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(dim))
+
+    def forward(self, x: Tensor) -> Tensor:
+        xf = x.float()
+        return (xf * torch.rsqrt(xf.pow(2).mean(-1, keepdim=True) + self.eps)).type_as(x) * self.weight
+
+
+class LayerNorm(nn.LayerNorm):
+    """LayerNorm computed in fp32 and cast back to the input dtype (parameters, if any, stay fp32)."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return super().forward(x.float()).type_as(x)
+
+
+class SelfAttention(nn.Module):
+    def __init__(self, cfg: DiTConfig):
+        super().__init__()
+        d = cfg.dim
+        self.num_heads = cfg.num_heads
+        self.q, self.k, self.v, self.o = (nn.Linear(d, d) for _ in range(4))
+        self.norm_q = RMSNorm(d, cfg.eps)
+        self.norm_k = RMSNorm(d, cfg.eps)
+
+    def heads(self, x: Tensor) -> Tensor:
+        return x.unflatten(-1, (self.num_heads, -1))  # (B, L, D) -> (B, L, H, Dh)
+
+    def qkv(self, h: Tensor, rope: tuple[Tensor, Tensor] | None, need_q: bool = True):
+        """q, k, v as (B, H, L, Dh) in the weight dtype; RoPE on q and k when given (None: identity)."""
+        dtype = self.v.weight.dtype
+        k = self.heads(self.norm_k(linear(self.k, h)))
+        q = self.heads(self.norm_q(linear(self.q, h))) if need_q else None
+        v = self.heads(linear(self.v, h))
+        if rope is not None:
+            k = apply_rope(k, *rope)
+            q = apply_rope(q, *rope) if need_q else None
+        q = q.to(dtype).transpose(1, 2) if need_q else None
+        return q, k.to(dtype).transpose(1, 2), v.transpose(1, 2)
+
+    def out(self, y: Tensor) -> Tensor:
+        return linear(self.o, y.transpose(1, 2).flatten(2))  # (B, H, L, Dh) -> (B, L, D)
+
+
+class CrossAttention(SelfAttention):
+    def kv(self, context: Tensor) -> tuple[Tensor, Tensor]:
+        """Text keys/values (B, H, L_txt, Dh): computed once per prompt, then only read."""
+        k = self.heads(self.norm_k(linear(self.k, context))).to(self.v.weight.dtype)
+        v = self.heads(linear(self.v, context))
+        return k.transpose(1, 2), v.transpose(1, 2)
+
+    def forward(self, x: Tensor, kv: tuple[Tensor, Tensor]) -> Tensor:
+        q = self.heads(self.norm_q(linear(self.q, x))).to(self.v.weight.dtype).transpose(1, 2)
+        k, v = kv
+        if k.shape[0] != q.shape[0]:
+            k, v = k.expand(q.shape[0], -1, -1, -1), v.expand(q.shape[0], -1, -1, -1)
+        return self.out(F.scaled_dot_product_attention(q, k, v))
+
+
+class Block(nn.Module):
+    """One Wan block: modulated self-attn, affine-LN cross-attn (no modulation, no gate), modulated FFN."""
+
+    def __init__(self, cfg: DiTConfig):
+        super().__init__()
+        d = cfg.dim
+        self.modulation = nn.Parameter(torch.zeros(1, 6, d))
+        self.norm1 = LayerNorm(d, eps=cfg.eps, elementwise_affine=False)
+        self.self_attn = SelfAttention(cfg)
+        self.norm3 = LayerNorm(d, eps=cfg.eps, elementwise_affine=True)
+        self.cross_attn = CrossAttention(cfg)
+        self.norm2 = LayerNorm(d, eps=cfg.eps, elementwise_affine=False)
+        self.ffn = nn.Sequential(nn.Linear(d, cfg.ffn_dim), nn.GELU(approximate="tanh"), nn.Linear(cfg.ffn_dim, d))
+
+    def forward(
+        self,
+        x: Tensor,
+        e0: Tensor,
+        rope: tuple[Tensor, Tensor] | None,
+        text_kv: tuple[Tensor, Tensor],
+        attn_mask: Tensor | None = None,
+        cache: tuple[Tensor, Tensor, int] | None = None,
+        kv_only: bool = False,
+    ) -> Tensor:
+        """x (B, L, D) fp32; e0 (B, L or 1, 6, D) fp32 time projection; attn_mask (L, L_k) bool, True = may attend.
+
+        cache = (k_buf, v_buf, start), buffers (B, H, T, Dh): this call's K/V are written at [start, start + L)
+        and the queries attend to buffer rows [0, start + L). kv_only stops after that write (the prefix's last
+        layer: nothing reads its outputs).
+        """
+        shift_sa, scale_sa, gate_sa, shift_ff, scale_ff, gate_ff = (self.modulation + e0).unbind(2)  # (B, L, D)
+        h = self.norm1(x) * (1 + scale_sa) + shift_sa
+        q, k, v = self.self_attn.qkv(h, rope, need_q=not kv_only)
+        if cache is not None:
+            k_buf, v_buf, start = cache
+            end = start + k.shape[2]
+            k_buf[:, :, start:end] = k
+            v_buf[:, :, start:end] = v
+            if kv_only:
+                return x
+            k, v = k_buf[:, :, :end], v_buf[:, :, :end]
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)  # (B, H, L, Dh)
+        x = x + gate_sa * self.self_attn.out(y)
+        x = x + self.cross_attn(self.norm3(x), text_kv)
+        h = self.norm2(x) * (1 + scale_ff) + shift_ff
+        return x + gate_ff * linear(self.ffn[2], self.ffn[1](linear(self.ffn[0], h)))
+
+
+class Head(nn.Module):
+    """Modulated non-affine LN + Linear; (shift, scale) = modulation + e, with e the time embedding (not e0)."""
+
+    def __init__(self, dim: int, out_dim: int, eps: float):
+        super().__init__()
+        self.norm = LayerNorm(dim, eps=eps, elementwise_affine=False)
+        self.head = nn.Linear(dim, out_dim)
+        self.modulation = nn.Parameter(torch.zeros(1, 2, dim))
+
+    def forward(self, x: Tensor, e: Tensor) -> Tensor:
+        shift, scale = (self.modulation + e.unsqueeze(2)).unbind(2)  # e (B, L|1, D) -> (B, L|1, D) each
+        return self.head((self.norm(x) * (1 + scale) + shift).to(self.head.weight.dtype)).float()
+
+
+class WanDiT(nn.Module):
+    """The Wan2.2 DiT. `video_head=False` builds the deployed form without `head.*` (the video output)."""
+
+    def __init__(self, cfg: DiTConfig, video_head: bool = True):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.dim
+        self.patch_embedding = nn.Conv3d(cfg.in_dim, d, kernel_size=cfg.patch_size, stride=cfg.patch_size)
+        self.text_embedding = nn.Sequential(nn.Linear(cfg.text_dim, d), nn.GELU(approximate="tanh"), nn.Linear(d, d))
+        self.time_embedding = nn.Sequential(nn.Linear(cfg.freq_dim, d), nn.SiLU(), nn.Linear(d, d))
+        self.time_projection = nn.Sequential(nn.SiLU(), nn.Linear(d, 6 * d))
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.num_layers))
+        out = math.prod(cfg.patch_size) * cfg.out_dim
+        self.head = Head(d, out, cfg.eps) if video_head else None
+
+    # -- embeddings ---------------------------------------------------------------------------------
+    def embed_time(self, timesteps: Tensor) -> tuple[Tensor, Tensor]:
+        """timesteps (...,) on the 0..1000 scale -> e (..., D), e0 (..., 6, D), both fp32."""
+        te = self.time_embedding
+        e = linear(te[2], te[1](linear(te[0], sinusoidal_embedding(timesteps, self.cfg.freq_dim)))).float()
+        e0 = linear(self.time_projection[1], F.silu(e)).float().unflatten(-1, (6, -1))
+        return e, e0
+
+    def embed_text(self, context: Tensor) -> Tensor:
+        """context (B, L_txt <= text_len, text_dim), zero-padded to text_len rows before embedding (as official)."""
+        b, n, _ = context.shape
+        assert n <= self.cfg.text_len, f"text context has {n} rows, the model takes at most {self.cfg.text_len}"
+        context = F.pad(context, (0, 0, 0, self.cfg.text_len - n))
+        te = self.text_embedding
+        return linear(te[2], te[1](linear(te[0], context))).float()  # (B, text_len, D)
+
+    def text_kv(self, context: Tensor) -> list[tuple[Tensor, Tensor]]:
+        """Per-layer cross-attention K/V for a text context; computed once per prompt."""
+        ctx = self.embed_text(context)
+        return [block.cross_attn.kv(ctx) for block in self.blocks]
+
+    def patchify(self, latents: Tensor) -> tuple[Tensor, tuple[int, int, int]]:
+        """latents (B, C, F, H, W) -> tokens (B, L, D) fp32 and the token grid (F, Hp, Wp)."""
+        x = self.patch_embedding(latents.to(self.patch_embedding.weight.dtype))  # (B, D, F, Hp, Wp)
+        grid = tuple(x.shape[2:])
+        return x.flatten(2).transpose(1, 2).float(), grid
+
+    def unpatchify(self, out: Tensor, grid: tuple[int, int, int]) -> Tensor:
+        """out (B, L, pt*ph*pw*C), c fastest -> velocity (B, C, F*pt, Hp*ph, Wp*pw) fp32."""
+        b = out.shape[0]
+        (pt, ph, pw), (f, h, w) = self.cfg.patch_size, grid
+        u = out.view(b, f, h, w, pt, ph, pw, -1)
+        u = u.permute(0, 7, 1, 4, 2, 5, 3, 6)  # (B, C, F, pt, Hp, ph, Wp, pw)
+        return u.reshape(b, -1, f * pt, h * ph, w * pw).float()
+
+    # -- the plain Wan2.2 video forward ---------------------------------------------------------------
+    def forward_video(self, latents: Tensor, timesteps: Tensor, context: Tensor) -> Tensor:
+        """Velocity for video latents (B, C, F, H, W); timesteps (B,) or per-token (B, L), 0..1000 scale;
+        context (B, L_txt, text_dim). Numerically the official Wan2.2 forward."""
+        assert self.head is not None, "this model was built without the video head"
+        x, grid = self.patchify(latents)
+        b, n, _ = x.shape
+        timesteps = timesteps.to(x.device)
+        if timesteps.ndim == 1:
+            timesteps = timesteps[:, None].expand(b, n)
+        assert timesteps.shape == (b, n), f"per-token timesteps must be (B, L) = {(b, n)}"
+        # The time MLP is row-wise: run it once per distinct timestep value and gather.
+        values, inverse = torch.unique(timesteps, return_inverse=True)
+        e, e0 = self.embed_time(values)
+        e, e0 = e[inverse], e0[inverse]  # (B, L, D), (B, L, 6, D)
+        kv = self.text_kv(context)
+        rope = tuple(t.to(x.device) for t in rope_tables(self.cfg, grid_positions(*grid)))
+        for block, block_kv in zip(self.blocks, kv):
+            x = block(x, e0, rope, block_kv)
+        return self.unpatchify(self.head(x, e), grid)

@@ -1,0 +1,329 @@
+"""SV-WAM: the Wan2.2 DiT and VAE plus state/action tokenizers and an action head, with the action-centered mask.
+
+Token sequence (DESIGN.md section 3):
+    training / joint   Y = [S (history), V_ref (ref_tokens), A_t (action_tokens), V_fut_t (fut_tokens)]
+    deployed           Y = [S, V_ref, A_t]
+Mask: S and V_ref attend to S + V_ref only; A attends to S + V_ref + A; V_fut attends to everything. So the prefix
+S + V_ref never depends on the flow time or on A, and the deployed path runs it once per request at t = 0, keeps
+every layer's self-attention K/V (after RMSNorm and RoPE) in a `PrefixCache`, and then each Euler step runs only
+the action tokens against that cache.
+
+Conventions:
+- flow time t in [0, 1], t = 1 is pure noise, t = 0 clean; the DiT sees 1000 t. Prefix tokens always get t = 0.
+- Euler: A <- A + (t_next - t) v(A, t) over `cfg.schedule()` (t = 1, ..., 0), a constant Python list.
+- positions: V_ref on Wan's 3D grid at f = 0 .. ref_latent_frames-1, V_fut continuing at the following frames;
+  S and A get position (0, 0, 0), i.e. no rotation; their order comes from learned `pos` vectors.
+- actions and states here are normalized (geometry.py owns units); inputs of the model are tensors only.
+
+What it does not know: images, JPEGs, SE(2), devices beyond "the device of my parameters".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from planner_service.config import PlannerConfig, preset
+from planner_service.model.dit import LayerNorm, WanDiT, grid_positions, linear, rope_tables
+from planner_service.model.vae import WanVAE
+
+VIDEO_BRANCH_PREFIXES = ("dit.head.", "vae.decoder.", "vae.conv2.")
+
+
+def keep_fp32(key: str) -> bool:
+    """Parameters that stay float32 in a bf16 deployment, as in the official model: time embedding and
+    projection, modulations, norms, heads, and the small SV-WAM additions. Everything else takes the dtype."""
+    if key.startswith("sv."):
+        return True
+    if key.startswith("dit."):
+        k = key[len("dit."):]
+        return (k.startswith(("time_embedding.", "time_projection.", "head."))
+                or "modulation" in k or ".norm" in k)
+    return False
+
+
+class TokenEmbedder(nn.Module):
+    """Linear(in, D) - SiLU - Linear(D, D) per token, plus a learned position vector per slot."""
+
+    def __init__(self, in_dim: int, dim: int, num_tokens: int):
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(in_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+        self.pos = nn.Parameter(torch.zeros(num_tokens, dim))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.mlp(x.float()) + self.pos  # (B, N, in) -> (B, N, D)
+
+
+class ActionHead(nn.Module):
+    """Like Wan's video head: modulated non-affine LN (modulation + the action token's time embedding) + Linear."""
+
+    def __init__(self, dim: int, action_dim: int, eps: float):
+        super().__init__()
+        self.norm = LayerNorm(dim, eps=eps, elementwise_affine=False)
+        self.modulation = nn.Parameter(torch.zeros(1, 2, dim))
+        self.head = nn.Linear(dim, action_dim)
+
+    def forward(self, x: Tensor, e: Tensor) -> Tensor:
+        shift, scale = (self.modulation + e.unsqueeze(2)).unbind(2)  # e (B, 1, D) -> (B, 1, D) each
+        return self.head(self.norm(x) * (1 + scale) + shift)  # (B, A, action_dim)
+
+
+class SVAdditions(nn.Module):
+    """The `sv.*` namespace: tokenizers, action head and the fixed prompt's text-encoder output."""
+
+    def __init__(self, cfg: PlannerConfig):
+        super().__init__()
+        d = cfg.dit.dim
+        self.state_embedder = TokenEmbedder(cfg.state_dim, d, cfg.history)
+        self.action_embedder = TokenEmbedder(cfg.action_dim, d, cfg.action_tokens)
+        self.action_head = ActionHead(d, cfg.action_dim, cfg.dit.eps)
+        # The fixed prompt, already encoded (zero-padded to text_len rows as Wan does); no text encoder at serve time.
+        self.register_buffer("prompt_context", torch.zeros(cfg.dit.text_len, cfg.dit.text_dim))
+
+
+@dataclass
+class PrefixCache:
+    """Self-attention K/V of the prefix for every layer, with room for the action tokens after it.
+
+    k, v: (layers, B, H, prefix_len + action_tokens, Dh). Rows [0, prefix_len) hold the prefix and never change;
+    rows [prefix_len, end) are rewritten by every action step.
+    """
+
+    k: Tensor
+    v: Tensor
+    prefix_len: int
+
+
+class SVWAM(nn.Module):
+    def __init__(self, cfg: PlannerConfig, branches: tuple[str, ...] = ("action", "video")):
+        super().__init__()
+        assert "action" in branches and set(branches) <= {"action", "video"}, f"bad branches {branches}"
+        self.cfg = cfg
+        self.branches = tuple(branches)
+        video = "video" in branches
+        self.dit = WanDiT(cfg.dit, video_head=video)
+        self.vae = WanVAE(cfg.vae, decoder=video)
+        self.sv = SVAdditions(cfg)
+        self._prepared: dict | None = None
+
+    @property
+    def device(self) -> torch.device:
+        return self.sv.action_embedder.pos.device
+
+    @property
+    def compute_dtype(self) -> torch.dtype:
+        return self.dit.blocks[0].self_attn.v.weight.dtype
+
+    # -- set up once --------------------------------------------------------------------------------
+    @torch.no_grad()
+    def prepare(self) -> "SVWAM":
+        """Build what every request only reads: text K/V, time embeddings at t = 0 and the schedule's t,
+        RoPE tables and masks for the token layout. Call after loading weights or moving the model."""
+        cfg, dev = self.cfg, self.device
+        ctx = self.sv.prompt_context[None]  # (1, text_len, text_dim)
+        n_s, n_a = cfg.history, cfg.action_tokens
+        fr, (th, tw) = cfg.ref_latent_frames, cfg.token_hw
+        zeros = lambda n: torch.zeros(n, 3, dtype=torch.long)  # noqa: E731  S and A: no rotation
+        positions = torch.cat([
+            zeros(n_s), grid_positions(fr, th, tw),
+            zeros(n_a), grid_positions(cfg.fut_latent_frames, th, tw, first_frame=fr),
+        ])  # (L_joint, 3) in the joint order [S, V_ref, A, V_fut]
+        cos, sin = (t.to(dev) for t in rope_tables(cfg.dit, positions))
+        self._prepared = {"text_kv": self.dit.text_kv(ctx), "rope": (cos, sin), "time": {}}
+        for t in [0.0, *cfg.schedule()[:-1]]:
+            self._time(t)
+        return self
+
+    def _state(self) -> dict:
+        assert self._prepared is not None, "call model.prepare() after loading the weights"
+        return self._prepared
+
+    def _time(self, t: float | Tensor) -> tuple[Tensor, Tensor]:
+        """(e (B|1, 1, D), e0 (B|1, 1, 6, D)) for flow time t: a float is looked up (and cached once);
+        a tensor (B,) of per-request times is computed."""
+        if isinstance(t, Tensor):
+            e, e0 = self.dit.embed_time(1000.0 * t.to(self.device, torch.float32))
+            return e[:, None], e0[:, None]
+        cache = self._state()["time"]
+        if t not in cache:
+            e, e0 = self.dit.embed_time(torch.tensor([1000.0 * t], device=self.device))
+            cache[t] = (e[:, None], e0[:, None])
+        return cache[t]
+
+    def _rope(self, start: int, end: int) -> tuple[Tensor, Tensor]:
+        cos, sin = self._state()["rope"]
+        return cos[start:end], sin[start:end]
+
+    # -- embeddings: prefix and suffix ----------------------------------------------------------------
+    def embed_prefix(self, state: Tensor, z_ref: Tensor) -> Tensor:
+        """state (B, history, state_dim) normalized, z_ref (B, C, ref_latent_frames, h, w) -> (B, L_prefix, D)."""
+        cfg = self.cfg
+        assert state.shape[1:] == (cfg.history, cfg.state_dim), f"state must be (B, {cfg.history}, {cfg.state_dim})"
+        s = self.sv.state_embedder(state.to(self.device))  # (B, history, D)
+        v, grid = self.dit.patchify(z_ref.to(self.device))  # (B, ref_tokens, D)
+        assert grid == (cfg.ref_latent_frames, *cfg.token_hw), f"z_ref token grid {grid} does not match the config"
+        return torch.cat([s, v], dim=1)
+
+    def embed_suffix(self, a_t: Tensor) -> Tensor:
+        assert a_t.shape[1:] == (self.cfg.action_tokens, self.cfg.action_dim)
+        return self.sv.action_embedder(a_t.to(self.device))  # (B, A, D)
+
+    # -- deployed path: prefix once, then action-only steps against the cache ---------------------------
+    @torch.no_grad()
+    def encode_prefix(self, state: Tensor, z_ref: Tensor) -> PrefixCache:
+        st = self._state()
+        x = self.embed_prefix(state, z_ref)  # (B, Lp, D)
+        b, lp, _ = x.shape
+        d = self.cfg.dit
+        shape = (d.num_layers, b, d.num_heads, lp + self.cfg.action_tokens, d.head_dim)
+        cache = PrefixCache(torch.empty(shape, dtype=self.compute_dtype, device=self.device),
+                            torch.empty(shape, dtype=self.compute_dtype, device=self.device), lp)
+        _, e0 = self._time(0.0)
+        rope = self._rope(0, lp)
+        last = len(self.dit.blocks) - 1
+        for i, (block, kv) in enumerate(zip(self.dit.blocks, st["text_kv"])):
+            x = block(x, e0, rope, kv, cache=(cache.k[i], cache.v[i], 0), kv_only=i == last)
+        return cache
+
+    @torch.no_grad()
+    def action_velocity(self, cache: PrefixCache, a_t: Tensor, t: float | Tensor) -> Tensor:
+        """Action velocity (B, A, action_dim) for noisy normalized actions a_t at flow time t, prefix from cache."""
+        st = self._state()
+        e, e0 = self._time(t)
+        x = self.embed_suffix(a_t)  # (B, A, D); no rotation for action tokens
+        for i, (block, kv) in enumerate(zip(self.dit.blocks, st["text_kv"])):
+            x = block(x, e0, None, kv, cache=(cache.k[i], cache.v[i], cache.prefix_len))
+        return self.sv.action_head(x, e)
+
+    @torch.no_grad()
+    def sample_actions(self, state: Tensor, z_ref: Tensor, noise: Tensor) -> Tensor:
+        """Two-step (cfg.num_steps) Euler from noise (B, A, action_dim) at t = 1 to normalized actions at t = 0."""
+        cache = self.encode_prefix(state, z_ref)
+        a = noise.to(self.device, torch.float32)
+        ts = self.cfg.schedule()
+        for t, t_next in zip(ts[:-1], ts[1:]):
+            a = a + (t_next - t) * self.action_velocity(cache, a, t)
+        return a
+
+    # -- reference forms: uncached action-only, and the joint training form -----------------------------
+    def layout(self, with_video: bool) -> dict[str, slice]:
+        """Slices of the token sequence [S, V_ref, A (, V_fut)]."""
+        cfg = self.cfg
+        lp = cfg.prefix_tokens
+        out = {"state": slice(0, cfg.history), "ref": slice(cfg.history, lp),
+               "action": slice(lp, lp + cfg.action_tokens)}
+        if with_video:
+            out["future"] = slice(lp + cfg.action_tokens, lp + cfg.action_tokens + cfg.fut_tokens)
+        return out
+
+    def attention_mask(self, with_video: bool) -> Tensor:
+        """Action-centered mask (L, L) bool, True = query row may attend key column."""
+        lay = self.layout(with_video)
+        n = (lay["future"] if with_video else lay["action"]).stop
+        lp, act = lay["ref"].stop, lay["action"]
+        mask = torch.ones(n, n, dtype=torch.bool)
+        mask[:lp, lp:] = False  # the prefix sees only itself
+        mask[act, act.stop:] = False  # actions never see future video
+        return mask.to(self.device)
+
+    @torch.no_grad()
+    def joint_velocity(self, state: Tensor, z_ref: Tensor, a_t: Tensor, z_fut: Tensor | None, t: float,
+                       masked: bool = True) -> tuple[Tensor, Tensor | None]:
+        """One forward over [S, V_ref, A_t (, V_fut_t)] at flow time t -> (action velocity, video velocity or None).
+
+        z_fut (B, C, fut_latent_frames, h, w) noisy future latents, or None for the uncached action-only form.
+        masked=False runs full attention (the "w/o mask" variant, where every token sees every token).
+        """
+        st = self._state()
+        with_video = z_fut is not None
+        lay = self.layout(with_video)
+        parts = [self.embed_prefix(state, z_ref), self.embed_suffix(a_t)]
+        if with_video:
+            assert self.dit.head is not None, "the joint form needs the video branch"
+            v_fut, grid = self.dit.patchify(z_fut.to(self.device))
+            assert grid == (self.cfg.fut_latent_frames, *self.cfg.token_hw)
+            parts.append(v_fut)
+        x = torch.cat(parts, dim=1)  # (B, L, D)
+        b, n, _ = x.shape
+        lp = lay["ref"].stop
+        # Per-token modulation: t = 0 for the prefix, t for actions and future video.
+        (e_0, e0_0), (e_t, e0_t) = self._time(0.0), self._time(t)
+        is_prefix = (torch.arange(n, device=self.device) < lp)[None, :, None]  # (1, L, 1)
+        e = torch.where(is_prefix, e_0, e_t)  # (1, L, D)
+        e0 = torch.where(is_prefix[..., None], e0_0, e0_t)  # (1, L, 6, D)
+        mask = self.attention_mask(with_video) if masked else None
+        rope = self._rope(0, n)
+        for block, kv in zip(self.dit.blocks, st["text_kv"]):
+            x = block(x, e0, rope, kv, attn_mask=mask)
+        v_a = self.sv.action_head(x[:, lay["action"]], e_t)
+        if not with_video:
+            return v_a, None
+        out = self.dit.head(x[:, lay["future"]], e[:, lay["future"]])
+        return v_a, self.dit.unpatchify(out, grid)
+
+
+@torch.no_grad()
+def init_weights(model: nn.Module, seed: int = 0, std_scale: float = 1.0) -> nn.Module:
+    """Seeded random weights at a scale that keeps activations O(1): fan-in scaled matrices, small non-zero
+    biases and modulations, norm gains near 1, position vectors O(1). Materializes meta tensors on CPU."""
+    if any(p.is_meta for p in model.parameters()) or any(b.is_meta for b in model.buffers()):
+        model.to_empty(device="cpu")
+    g = torch.Generator().manual_seed(seed)
+    for name, p in sorted(model.named_parameters()):
+        leaf = name.rsplit(".", 1)[-1]
+        if "modulation" in name:
+            vals = torch.randn(p.shape, generator=g) * 0.2
+        elif leaf == "pos":
+            vals = torch.randn(p.shape, generator=g) * 0.5
+        elif leaf in ("gamma",) or (leaf == "weight" and p.ndim == 1):
+            vals = 1 + 0.1 * torch.randn(p.shape, generator=g)
+        elif leaf == "bias":
+            vals = 0.02 * torch.randn(p.shape, generator=g)
+        else:
+            fan_in = p[0].numel() if p.ndim > 1 else p.numel()
+            vals = torch.randn(p.shape, generator=g) * (std_scale / fan_in**0.5)
+        p.copy_(vals)
+    for name, b in model.named_buffers():
+        if name.endswith("prompt_context"):
+            b.copy_(torch.randn(b.shape, generator=g))
+    if isinstance(model, SVWAM):
+        model._prepared = None
+    return model
+
+
+def cast_for_inference(model: SVWAM, dtype: torch.dtype) -> SVWAM:
+    """Cast parameters to dtype except the ones `keep_fp32` names (fp32 modulation/residual, as official)."""
+    for name, p in model.named_parameters():
+        if p.is_floating_point():
+            p.data = p.data.to(torch.float32 if keep_fp32(name) else dtype)
+    model._prepared = None
+    return model
+
+
+@torch.no_grad()
+def check_equivalence(preset_name: str = "tiny", seed: int = 0, t: float = 0.8333333333333334) -> dict:
+    """Prove on random fp32 weights that the cached path, the uncached action-only forward and the masked joint
+    forward give the same action velocities, and that dropping the mask does not (so a broken mask shows)."""
+    cfg = preset(preset_name).replace(dtype="float32")
+    with torch.device("meta"):
+        model = SVWAM(cfg)
+    init_weights(model, seed).eval().prepare()
+    inputs = cfg.dummy_inputs(batch=2, seed=seed)
+    state, z_ref, a_t, z_fut = inputs["state"], inputs["z_ref"], inputs["a_t"], inputs["z_fut"]
+    v_joint, _ = model.joint_velocity(state, z_ref, a_t, z_fut, t)
+    v_action_only, _ = model.joint_velocity(state, z_ref, a_t, None, t)
+    v_cached = model.action_velocity(model.encode_prefix(state, z_ref), a_t, t)
+    v_unmasked, _ = model.joint_velocity(state, z_ref, a_t, z_fut, t, masked=False)
+    diff = lambda a, b: float((a - b).abs().max())  # noqa: E731
+    report = {
+        "preset": preset_name,
+        "max_abs_diff_cached_vs_joint": diff(v_cached, v_joint),
+        "max_abs_diff_action_only_vs_joint": diff(v_action_only, v_joint),
+        "max_abs_diff_unmasked_vs_joint": diff(v_unmasked, v_joint),
+        "tolerance": 1e-5,
+    }
+    report["ok"] = max(report["max_abs_diff_cached_vs_joint"], report["max_abs_diff_action_only_vs_joint"]) <= 1e-5
+    return report
+

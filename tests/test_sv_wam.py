@@ -1,0 +1,149 @@
+"""SV-WAM action path: the mask's consequences, the prefix cache, the sampler, batching and precision."""
+
+import pytest
+import torch
+
+from planner_service.cli import main as cli_main
+from planner_service.config import preset
+from planner_service.model.sv_wam import (
+    SVWAM, VIDEO_BRANCH_PREFIXES, cast_for_inference, check_equivalence, init_weights, keep_fp32)
+
+CFG = preset("tiny")
+T = CFG.schedule()[1]  # a non-trivial flow time (0.8333)
+
+
+def build(seed=0, branches=("action", "video")):
+    with torch.device("meta"):
+        model = SVWAM(CFG, branches)
+    return init_weights(model, seed).eval().prepare()
+
+
+@pytest.fixture(scope="module")
+def model():
+    return build()
+
+
+@pytest.fixture(scope="module")
+def inputs():
+    return CFG.dummy_inputs(batch=3, seed=1)
+
+
+def max_diff(a, b):
+    return float((a - b).abs().max())
+
+
+def test_cached_path_matches_masked_joint_forward(model, inputs):
+    i = inputs
+    v_joint, v_fut = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], T)
+    v_cached = model.action_velocity(model.encode_prefix(i["state"], i["z_ref"]), i["a_t"], T)
+    v_only, _ = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], None, T)
+    assert v_joint.abs().mean() > 0.1  # velocities are O(1), so the tolerance below means something
+    assert max_diff(v_cached, v_joint) <= 1e-5
+    assert max_diff(v_only, v_joint) <= 1e-5
+    assert v_fut.shape == i["z_fut"].shape
+
+
+def test_joint_forward_without_the_mask_does_not_match(model, inputs):
+    i = inputs
+    v_masked, _ = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], T)
+    v_full, _ = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], T, masked=False)
+    assert max_diff(v_full, v_masked) > 1e-2
+
+
+def test_future_video_tokens_change_nothing_in_the_action_output(model, inputs):
+    i = inputs
+    v_a1, v_f1 = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], T)
+    v_a2, v_f2 = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], 5 * torch.randn_like(i["z_fut"]), T)
+    assert max_diff(v_a1, v_a2) <= 1e-6
+    assert max_diff(v_f1, v_f2) > 1e-2  # while the video output does depend on them
+
+
+def test_prefix_depends_on_state_and_reference_but_not_on_actions(model, inputs):
+    i = inputs
+    c1 = model.encode_prefix(i["state"], i["z_ref"])
+    before = c1.k[:, :, :, :c1.prefix_len].clone()
+    model.action_velocity(c1, i["a_t"], T)
+    model.action_velocity(c1, -i["a_t"], 0.3)
+    assert torch.equal(c1.k[:, :, :, :c1.prefix_len], before)  # steps only rewrite the action rows
+    c2 = model.encode_prefix(i["state"], i["z_ref"] + 0.5)
+    assert max_diff(c2.k[:, :, :, :c2.prefix_len], before) > 1e-3
+
+
+def test_batch_of_requests_equals_single_requests(model, inputs):
+    i = inputs
+    batch = model.sample_actions(i["state"], i["z_ref"], i["a_t"])
+    for b in range(3):
+        single = model.sample_actions(i["state"][b:b + 1], i["z_ref"][b:b + 1], i["a_t"][b:b + 1])
+        assert max_diff(single[0], batch[b]) <= 1e-5
+
+
+def test_sampler_is_euler_over_the_shifted_schedule(model, inputs):
+    i = inputs
+    ts = CFG.schedule()
+    assert ts == pytest.approx([1.0, 5 * 0.5 / (1 + 4 * 0.5), 0.0])
+    cache = model.encode_prefix(i["state"], i["z_ref"])
+    a = i["a_t"]
+    for t, t_next in zip(ts[:-1], ts[1:]):
+        v_joint, _ = model.joint_velocity(i["state"], i["z_ref"], a, i["z_fut"], t)
+        a = a + (t_next - t) * v_joint
+    got = model.sample_actions(i["state"], i["z_ref"], i["a_t"])
+    assert max_diff(got, a) <= 1e-5
+    assert torch.equal(got, model.sample_actions(i["state"], i["z_ref"], i["a_t"]))  # deterministic
+    del cache
+
+
+def test_per_request_flow_times_match_the_float_lookup(model, inputs):
+    i = inputs
+    cache = model.encode_prefix(i["state"], i["z_ref"])
+    v_float = model.action_velocity(cache, i["a_t"], T)
+    v_tensor = model.action_velocity(cache, i["a_t"], torch.full((3,), T))
+    assert max_diff(v_float, v_tensor) <= 1e-6
+
+
+def test_deployed_model_has_no_video_branch():
+    with torch.device("meta"):
+        full = SVWAM(CFG).state_dict()
+        deployed = SVWAM(CFG, ("action",)).state_dict()
+    removed = set(full) - set(deployed)
+    assert removed and all(k.startswith(VIDEO_BRANCH_PREFIXES) for k in removed)
+    assert not any(k.startswith(VIDEO_BRANCH_PREFIXES) for k in deployed)
+    assert {k.split(".")[0] for k in deployed} == {"dit", "vae", "sv"}
+    assert {"sv.state_embedder.pos", "sv.action_embedder.pos", "sv.action_head.modulation",
+            "sv.prompt_context"} <= set(deployed)
+
+
+def test_deployed_model_gives_the_same_actions_as_the_full_model(model, inputs):
+    deployed = SVWAM(CFG, ("action",))
+    deployed.load_state_dict({k: v for k, v in model.state_dict().items()
+                              if not k.startswith(VIDEO_BRANCH_PREFIXES)}, strict=True)
+    deployed.eval().prepare()
+    i = inputs
+    assert torch.equal(deployed.sample_actions(i["state"], i["z_ref"], i["a_t"]),
+                       model.sample_actions(i["state"], i["z_ref"], i["a_t"]))
+
+
+def test_bf16_deployment_keeps_modulation_and_heads_fp32_and_stays_close():
+    model = build(seed=2)
+    i = CFG.dummy_inputs(batch=1, seed=2)
+    ref = model.action_velocity(model.encode_prefix(i["state"], i["z_ref"]), i["a_t"], T)
+    cast_for_inference(model, torch.bfloat16).prepare()
+    for name, p in model.named_parameters():
+        assert p.dtype == (torch.float32 if keep_fp32(name) else torch.bfloat16), name
+    assert model.dit.blocks[0].modulation.dtype == torch.float32
+    assert model.dit.blocks[0].ffn[0].weight.dtype == torch.bfloat16
+    cache = model.encode_prefix(i["state"], i["z_ref"])
+    assert cache.k.dtype == torch.bfloat16
+    got = model.action_velocity(cache, i["a_t"], T)
+    assert got.dtype == torch.float32
+    assert max_diff(got, ref) < 0.1 * float(ref.abs().max())
+    v_joint, _ = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], T)
+    assert max_diff(got, v_joint) < 2e-2
+
+
+def test_check_equivalence_command_reports_and_passes(capsys):
+    assert cli_main(["check-equivalence", "--preset", "tiny"]) == 0
+    out = capsys.readouterr().out
+    report = __import__("json").loads(out)
+    assert report["max_abs_diff_cached_vs_joint"] <= 1e-5
+    assert report["max_abs_diff_unmasked_vs_joint"] > 1e-2
+    assert check_equivalence("tiny", seed=5)["ok"]
