@@ -1,0 +1,429 @@
+"""The Wan2.2 VAE (z_dim 48, 4x16x16 compression) under the official state-dict names.
+
+What it is: the causal 3D-conv encoder and decoder of Wan2.2-TI2V-5B (reference/wan22.md sections 2 and 7),
+`WanVAE(cfg).encode(video) -> normalized latents` and `.decode(latents) -> video`. Keys are exactly the
+official ones (`encoder.*`, `conv1.*`, `decoder.*`, `conv2.*`), so an official state dict loads unchanged;
+there are no buffers (the 48 latent mean/std constants come from the config, on the device of the call).
+
+What it does not know: cameras, mosaics, image decoding, the DiT. It takes pixels in [-1, 1] and gives latents.
+
+Conventions:
+- Video is (B, 3, T, H, W) in [-1, 1]; latents are (B, z_dim, 1 + (T-1)/4, H/16, W/16), normalized per
+  channel as (mu - mean) * (1/std), returned in float32 whatever the weight dtype.
+- Causal padding: a k_t = 3 conv sees 2 zero frames before frame 0 and nothing after. Video is encoded in
+  chunks (frame 0 alone, then 4 frames at a time) and decoded one latent frame at a time; a `FeatureCache`
+  carries each causal conv's last 2 input frames from one chunk to the next, so chunked processing equals
+  one causal pass over the whole sequence. The temporal downsample skips its conv on the first chunk and the
+  temporal upsample skips its conv on the first latent frame, as the official model does: that is what makes
+  latent 0 the encoding of frame 0 alone, and decoded frame 0 the decoding of latent 0 alone.
+- Per-frame 2D ops (the spatial resample convs) run as 3D convs with a (1, k, k) kernel on the official 2D
+  weights: the same sums without moving time into the batch axis.
+- Where a causal conv's output frame sees only leading zero frames in some taps (the first chunk), those taps
+  are skipped: the same sum without multiplying zeros, a third of the first frame's conv work.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from planner_service.config import VAEConfig
+
+log = logging.getLogger(__name__)
+
+CACHE_FRAMES = 2  # a k_t = 3 causal conv needs the last 2 input frames of the previous chunk
+PATCH = 2  # the 2x2 space-to-depth before the encoder / after the decoder
+
+
+class FeatureCache(dict):
+    """State carried between the chunks of one encode or decode call, keyed by the module that owns it.
+
+    A causal conv stores its last <= 2 input frames (B, C, <=2, H, W); a temporal downsample stores the last
+    frame after its spatial conv; a temporal upsample stores a marker that the first chunk has passed.
+    A fresh cache per call keeps the model re-entrant.
+    """
+
+
+class CausalConv3d(nn.Conv3d):
+    """Conv3d padded 2*p_t frames in front only (none behind) and p_h/p_w on both sides; optionally chunked.
+
+    Spatial padding is the conv's own; the time padding is applied at run time, replaced by the cached
+    frames of the previous chunk when a cache is given.
+    """
+
+    def __init__(self, cin: int, cout: int, kernel, stride=1, padding=0):
+        kernel = _triple(kernel)
+        padding = _triple(padding)
+        super().__init__(cin, cout, kernel, stride=stride, padding=(0, padding[1], padding[2]))
+        self.time_pad = 2 * padding[0]
+
+    def forward(self, x: torch.Tensor, cache: FeatureCache | None = None) -> torch.Tensor:
+        if self.time_pad == 0:
+            return super().forward(x)
+        prev = cache.get(self) if cache is not None else None
+        if cache is not None:
+            # Keep the last 2 frames this conv has seen, across chunks (a 1-frame chunk keeps [prev[-1], x]).
+            seen = x if prev is None or x.shape[2] >= CACHE_FRAMES else torch.cat([prev, x], 2)
+            cache[self] = seen[:, :, -CACHE_FRAMES:].clone()
+        n_prev = 0 if prev is None else prev.shape[2]
+        n_zero = self.time_pad - n_prev
+        frames = x if prev is None else torch.cat([prev, x], 2)  # (B, C, n_prev + T, H, W)
+        t_out = (n_zero + frames.shape[2] - self.kernel_size[0]) // self.stride[0] + 1
+        if n_zero > 0 and t_out == 1 and self.stride[0] == 1:
+            # The single output frame's first n_zero taps see only zero padding: skip them.
+            w = self.weight[:, :, n_zero:]
+            return F.conv3d(frames, w, self.bias, self.stride, self.padding)
+        if n_zero > 0:
+            b, c, _, h, w = frames.shape
+            frames = torch.cat([frames.new_zeros(b, c, n_zero, h, w), frames], 2)
+        return super().forward(frames)
+
+
+class RMSNorm(nn.Module):
+    """y = x / max(||x||_2 over channels, 1e-12) * sqrt(C) * gamma; optionally followed by SiLU.
+
+    The norm and the division run in float32 whatever the input dtype; the result has the input dtype.
+    gamma is (C, 1, 1, 1) for 5-D input, (C, 1, 1) in the attention block (`images=True`), as the official keys.
+    """
+
+    def __init__(self, dim: int, images: bool = False):
+        super().__init__()
+        self.scale = dim**0.5
+        self.gamma = nn.Parameter(torch.ones(dim, 1, 1) if images else torch.ones(dim, 1, 1, 1))
+
+    def forward(self, x: torch.Tensor, silu: bool = False) -> torch.Tensor:
+        norm = torch.linalg.vector_norm(x, dim=1, keepdim=True, dtype=torch.float32).clamp_min_(1e-12)
+        y = x / norm  # float32 by promotion
+        y.mul_(self.gamma.float() * self.scale)
+        if silu:
+            F.silu(y, inplace=True)
+        return y.to(x.dtype)
+
+
+class ResidualBlock(nn.Module):
+    """out = shortcut(x) + conv(SiLU(norm(conv(SiLU(norm(x)))))); residual.{0,2,3,6} are the official indices."""
+
+    def __init__(self, cin: int, cout: int):
+        super().__init__()
+        self.residual = nn.Sequential(
+            RMSNorm(cin), nn.SiLU(), CausalConv3d(cin, cout, 3, padding=1),
+            RMSNorm(cout), nn.SiLU(), nn.Dropout(0.0), CausalConv3d(cout, cout, 3, padding=1),
+        )
+        self.shortcut = CausalConv3d(cin, cout, 1) if cin != cout else nn.Identity()
+
+    def forward(self, x: torch.Tensor, cache: FeatureCache) -> torch.Tensor:
+        r = self.residual
+        h = r[2](r[0](x, silu=True), cache)
+        h = r[6](r[3](h, silu=True), cache)
+        return h.add_(self.shortcut(x))
+
+
+class AttentionBlock(nn.Module):
+    """Single-head global spatial attention within each frame, scale 1/sqrt(C); adds the block input."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.norm = RMSNorm(dim, images=True)
+        self.to_qkv = nn.Conv2d(dim, 3 * dim, 1)
+        self.proj = nn.Conv2d(dim, dim, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, c, t, h, w = x.shape
+        y = x.transpose(1, 2).reshape(b * t, c, h, w)  # (B*T, C, H, W)
+        qkv = self.to_qkv(self.norm(y)).reshape(b * t, 1, 3 * c, h * w).transpose(-1, -2)  # (B*T, 1, HW, 3C)
+        q, k, v = qkv.chunk(3, dim=-1)  # each (B*T, 1, HW, C)
+        y = F.scaled_dot_product_attention(q, k, v)  # (B*T, 1, HW, C)
+        y = y.squeeze(1).transpose(1, 2).reshape(b * t, c, h, w)
+        y = self.proj(y).reshape(b, t, c, h, w).transpose(1, 2)  # (B, C, T, H, W)
+        return x + y
+
+
+class AvgDown3D(nn.Module):
+    """Parameter-free shortcut: space/time-to-depth by (f_t, f_s, f_s), then average groups of channels.
+
+    Output channel o averages flattened (c, f_t, f_s(h), f_s(w)) entries [o*g, (o+1)*g); time is zero-padded
+    in front to a multiple of f_t (the first 1-frame chunk averages against a zero frame).
+    """
+
+    def __init__(self, cin: int, cout: int, factor_t: int, factor_s: int):
+        super().__init__()
+        self.cout, self.ft, self.fs = cout, factor_t, factor_s
+        self.group = cin * factor_t * factor_s**2 // cout
+        assert self.group * cout == cin * factor_t * factor_s**2
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.group == 1 and self.ft == self.fs == 1:
+            return x
+        pad_t = (-x.shape[2]) % self.ft
+        if pad_t:
+            x = F.pad(x, (0, 0, 0, 0, pad_t, 0))
+        b, c, t, h, w = x.shape
+        ft, fs = self.ft, self.fs
+        x = x.reshape(b, c, t // ft, ft, h // fs, fs, w // fs, fs)
+        x = x.permute(0, 1, 3, 5, 7, 2, 4, 6)  # (B, C, f_t, f_s, f_s, T', H', W')
+        x = x.reshape(b, self.cout, self.group, t // ft, h // fs, w // fs)
+        return x.mean(dim=2)  # (B, C_out, T', H', W')
+
+
+class DupUp3D(nn.Module):
+    """Parameter-free shortcut, the inverse layout of AvgDown3D: repeat each channel r times, depth-to-space/time.
+
+    On the first chunk the first f_t - 1 frames are dropped (one latent frame decodes to one video frame).
+    """
+
+    def __init__(self, cin: int, cout: int, factor_t: int, factor_s: int):
+        super().__init__()
+        self.cout, self.ft, self.fs = cout, factor_t, factor_s
+        self.repeats = cout * factor_t * factor_s**2 // cin
+        assert self.repeats * cin == cout * factor_t * factor_s**2
+
+    def forward(self, x: torch.Tensor, first_chunk: bool) -> torch.Tensor:
+        b, _, t, h, w = x.shape
+        ft, fs = self.ft, self.fs
+        x = x.repeat_interleave(self.repeats, dim=1)
+        x = x.view(b, self.cout, ft, fs, fs, t, h, w)
+        x = x.permute(0, 1, 5, 2, 6, 3, 7, 4)  # (B, C_out, T, f_t, H, f_s, W, f_s)
+        x = x.reshape(b, self.cout, t * ft, h * fs, w * fs)
+        return x[:, :, ft - 1:] if first_chunk and ft > 1 else x
+
+
+class Downsample(nn.Module):
+    """Resample 'downsample2d/3d': per frame pad right/bottom by 1 and Conv2d 3x3 stride 2 (`resample.1`);
+    with `temporal`, then `time_conv` (k_t 3, stride 2, no padding) over [previous chunk's last frame, chunk],
+    skipped on the first chunk."""
+
+    def __init__(self, dim: int, temporal: bool):
+        super().__init__()
+        self.resample = nn.Sequential(nn.ZeroPad2d((0, 1, 0, 1)), nn.Conv2d(dim, dim, 3, stride=2))
+        self.time_conv = CausalConv3d(dim, dim, (3, 1, 1), stride=(2, 1, 1)) if temporal else None
+
+    def forward(self, x: torch.Tensor, cache: FeatureCache) -> torch.Tensor:
+        conv = self.resample[1]
+        x = F.conv3d(F.pad(x, (0, 1, 0, 1)), conv.weight.unsqueeze(2), conv.bias, stride=(1, 2, 2))
+        if self.time_conv is None:
+            return x
+        prev = cache.get(self)
+        cache[self] = x[:, :, -1:].clone()
+        if prev is None:
+            return x  # first chunk: frame count unchanged
+        return self.time_conv(torch.cat([prev, x], 2))  # (B, C, T/2, H, W)
+
+
+class Upsample(nn.Module):
+    """Resample 'upsample2d/3d': with `temporal`, first `time_conv` (C -> 2C, causal k_t 3) and the 2x frame
+    interleave (channels [0:C] -> frame 2t, [C:2C] -> 2t+1), skipped on the first chunk; then per frame
+    nearest-exact x2 and Conv2d 3x3 padding 1 (`resample.1`)."""
+
+    def __init__(self, dim: int, temporal: bool):
+        super().__init__()
+        self.resample = nn.Sequential(nn.Upsample(scale_factor=(2.0, 2.0), mode="nearest-exact"),
+                                      nn.Conv2d(dim, dim, 3, padding=1))
+        self.time_conv = CausalConv3d(dim, 2 * dim, (3, 1, 1), padding=(1, 0, 0)) if temporal else None
+
+    def forward(self, x: torch.Tensor, cache: FeatureCache) -> torch.Tensor:
+        if self.time_conv is not None:
+            if self not in cache:
+                cache[self] = True  # first chunk passed; the time_conv's own cache starts at the next one
+            else:
+                b, c, t, h, w = x.shape
+                x = self.time_conv(x, cache).view(b, 2, c, t, h, w)
+                x = x.permute(0, 2, 3, 1, 4, 5).reshape(b, c, 2 * t, h, w)  # (B, C, 2T, H, W)
+        x = F.interpolate(x, scale_factor=(1.0, 2.0, 2.0), mode="nearest-exact")
+        conv = self.resample[1]
+        return F.conv3d(x, conv.weight.unsqueeze(2), conv.bias, padding=(0, 1, 1))
+
+
+class DownBlock(nn.Module):
+    """Encoder stage: residual blocks (+ Downsample) in `downsamples`, plus the AvgDown3D shortcut of its input."""
+
+    def __init__(self, cin: int, cout: int, num_res_blocks: int, temporal: bool, spatial: bool):
+        super().__init__()
+        blocks: list[nn.Module] = [ResidualBlock(cin if i == 0 else cout, cout) for i in range(num_res_blocks)]
+        if spatial:
+            blocks.append(Downsample(cout, temporal))
+        self.downsamples = nn.Sequential(*blocks)
+        self.avg_shortcut = AvgDown3D(cin, cout, 2 if temporal else 1, 2 if spatial else 1)
+
+    def forward(self, x: torch.Tensor, cache: FeatureCache) -> torch.Tensor:
+        h = x
+        for block in self.downsamples:
+            h = block(h, cache)
+        return h.add_(self.avg_shortcut(x))
+
+
+class UpBlock(nn.Module):
+    """Decoder stage: num_res_blocks + 1 residual blocks (+ Upsample) in `upsamples`; with an Upsample,
+    plus the DupUp3D shortcut of its input (rule 5: the last stage has neither)."""
+
+    def __init__(self, cin: int, cout: int, num_res_blocks: int, temporal: bool, spatial: bool):
+        super().__init__()
+        blocks: list[nn.Module] = [ResidualBlock(cin if i == 0 else cout, cout) for i in range(num_res_blocks + 1)]
+        if spatial:
+            blocks.append(Upsample(cout, temporal))
+        self.upsamples = nn.Sequential(*blocks)
+        self.avg_shortcut = DupUp3D(cin, cout, 2 if temporal else 1, 2) if spatial else None
+
+    def forward(self, x: torch.Tensor, cache: FeatureCache, first_chunk: bool) -> torch.Tensor:
+        h = x
+        for block in self.upsamples:
+            h = block(h, cache)
+        if self.avg_shortcut is None:
+            return h
+        return h.add_(self.avg_shortcut(x, first_chunk))
+
+
+class Encoder(nn.Module):
+    """Patchified video (B, 12, T, H/2, W/2) -> (B, 2*z_dim, T', H/16, W/16), one chunk at a time."""
+
+    def __init__(self, cfg: VAEConfig):
+        super().__init__()
+        dims = [cfg.dim * m for m in (1, *cfg.dim_mult)]  # rule 4: dim * [1, 1, 2, 4, 4]
+        n = len(cfg.dim_mult)
+        self.conv1 = CausalConv3d(3 * PATCH**2, dims[0], 3, padding=1)
+        self.downsamples = nn.Sequential(*[
+            DownBlock(dims[i], dims[i + 1], cfg.num_res_blocks,
+                      temporal=i < len(cfg.temporal_downsample) and cfg.temporal_downsample[i],
+                      spatial=i != n - 1)
+            for i in range(n)
+        ])
+        d = dims[-1]
+        self.middle = nn.Sequential(ResidualBlock(d, d), AttentionBlock(d), ResidualBlock(d, d))
+        self.head = nn.Sequential(RMSNorm(d), nn.SiLU(), CausalConv3d(d, 2 * cfg.z_dim, 3, padding=1))
+
+    def forward(self, x: torch.Tensor, cache: FeatureCache) -> torch.Tensor:
+        x = self.conv1(x, cache)
+        for stage in self.downsamples:
+            x = stage(x, cache)
+        x = self.middle[0](x, cache)
+        x = self.middle[1](x)
+        x = self.middle[2](x, cache)
+        return self.head[2](self.head[0](x, silu=True), cache)
+
+
+class Decoder(nn.Module):
+    """Latents (B, z_dim, T, h, w) -> patchified video (B, 12, T', 8h, 8w), one latent frame at a time."""
+
+    def __init__(self, cfg: VAEConfig):
+        super().__init__()
+        mult = cfg.dim_mult
+        dims = [cfg.dec_dim * m for m in (mult[-1], *mult[::-1])]  # rule 4: dec_dim * [4, 4, 4, 2, 1]
+        temporal = cfg.temporal_downsample[::-1]
+        n = len(mult)
+        self.conv1 = CausalConv3d(cfg.z_dim, dims[0], 3, padding=1)
+        d = dims[0]
+        self.middle = nn.Sequential(ResidualBlock(d, d), AttentionBlock(d), ResidualBlock(d, d))
+        self.upsamples = nn.Sequential(*[
+            UpBlock(dims[i], dims[i + 1], cfg.num_res_blocks,
+                    temporal=i < len(temporal) and temporal[i], spatial=i != n - 1)
+            for i in range(n)
+        ])
+        self.head = nn.Sequential(RMSNorm(dims[-1]), nn.SiLU(), CausalConv3d(dims[-1], 3 * PATCH**2, 3, padding=1))
+
+    def forward(self, x: torch.Tensor, cache: FeatureCache, first_chunk: bool) -> torch.Tensor:
+        x = self.conv1(x, cache)
+        x = self.middle[0](x, cache)
+        x = self.middle[1](x)
+        x = self.middle[2](x, cache)
+        for stage in self.upsamples:
+            x = stage(x, cache, first_chunk)
+        return self.head[2](self.head[0](x, silu=True), cache)
+
+
+def patchify(x: torch.Tensor) -> torch.Tensor:
+    """(B, C, T, H, W) -> (B, 4C, T, H/2, W/2); channel c*4 + w_off*2 + h_off (not pixel_unshuffle's order)."""
+    b, c, t, h, w = x.shape
+    x = x.reshape(b, c, t, h // PATCH, PATCH, w // PATCH, PATCH)  # (B, C, T, H', h_off, W', w_off)
+    x = x.permute(0, 1, 6, 4, 2, 3, 5)  # (B, C, w_off, h_off, T, H', W')
+    return x.reshape(b, c * PATCH**2, t, h // PATCH, w // PATCH)
+
+
+def unpatchify(x: torch.Tensor) -> torch.Tensor:
+    """The exact inverse of `patchify`: (B, 4C, T, H, W) -> (B, C, T, 2H, 2W)."""
+    b, c4, t, h, w = x.shape
+    c = c4 // PATCH**2
+    x = x.reshape(b, c, PATCH, PATCH, t, h, w)  # (B, C, w_off, h_off, T, H, W)
+    x = x.permute(0, 1, 4, 5, 3, 6, 2)  # (B, C, T, H, h_off, W, w_off)
+    return x.reshape(b, c, t, h * PATCH, w * PATCH)
+
+
+class WanVAE(nn.Module):
+    """The Wan2.2 VAE; with `decoder=False` only the encode side (`encoder.*`, `conv1.*`) exists."""
+
+    def __init__(self, cfg: VAEConfig, decoder: bool = True):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = Encoder(cfg)
+        self.conv1 = CausalConv3d(2 * cfg.z_dim, 2 * cfg.z_dim, 1)  # quant conv: [mu, log_var]
+        if decoder:
+            self.conv2 = CausalConv3d(cfg.z_dim, cfg.z_dim, 1)  # post-quant conv
+            self.decoder = Decoder(cfg)
+        self._stats: dict[torch.device, tuple[torch.Tensor, torch.Tensor]] = {}
+        # Activation layout for the convs; torch.channels_last_3d is faster on some CPUs (see benchmarks/vae.py).
+        self.memory_format = torch.contiguous_format
+
+    @property
+    def has_decoder(self) -> bool:
+        return hasattr(self, "decoder")
+
+    def latent_stats(self, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, 1/std), each float32 (1, z_dim, 1, 1, 1) on `device`, made from the config on first use."""
+        device = torch.device(device)
+        if device not in self._stats:
+            mean = torch.tensor(self.cfg.latents_mean, dtype=torch.float32, device=device)
+            inv_std = 1.0 / torch.tensor(self.cfg.latents_std, dtype=torch.float32, device=device)
+            self._stats[device] = (mean.view(1, -1, 1, 1, 1), inv_std.view(1, -1, 1, 1, 1))
+        return self._stats[device]
+
+    @torch.no_grad()
+    def encode(self, video: torch.Tensor) -> torch.Tensor:
+        """video (B, 3, T = 1+4k, H, W) in [-1, 1] -> normalized latents float32 (B, z_dim, 1+k, H/16, W/16)."""
+        self._check_video(video)
+        tau = self.cfg.temporal_stride
+        weight = self.encoder.conv1.weight
+        x = patchify(video.to(weight.dtype)).contiguous(memory_format=self.memory_format)  # (B, 12, T, H/2, W/2)
+        t = x.shape[2]
+        cache = FeatureCache()
+        # Frame 0 alone, then chunks of `tau` frames, all through one cache (wan22.md 2.4).
+        outs = [self.encoder(x[:, :, :1], cache)]
+        outs += [self.encoder(x[:, :, s:s + tau], cache) for s in range(1, t, tau)]
+        out = torch.cat(outs, 2)  # (B, 2*z_dim, 1+k, H/16, W/16)
+        mu = self.conv1(out)[:, :self.cfg.z_dim]
+        mean, inv_std = self.latent_stats(mu.device)
+        z = (mu.float() - mean) * inv_std
+        assert z.shape[2] == 1 + (video.shape[2] - 1) // tau
+        return z.contiguous()
+
+    @torch.no_grad()
+    def decode(self, z: torch.Tensor, clamp: bool = True) -> torch.Tensor:
+        """normalized latents (B, z_dim, T, h, w) -> video float32 (B, 3, 1+4(T-1), 16h, 16w), clamped to [-1, 1]."""
+        if not self.has_decoder:
+            raise RuntimeError("this WanVAE was built without its decoder (decoder=False)")
+        if z.ndim != 5 or z.shape[1] != self.cfg.z_dim:
+            raise ValueError(f"latents must be (B, {self.cfg.z_dim}, T, h, w), got {tuple(z.shape)}")
+        mean, inv_std = self.latent_stats(z.device)
+        weight = self.conv2.weight
+        x = (z.float() / inv_std + mean).to(weight.dtype)  # rule 10: divide by the stored 1/std
+        x = self.conv2(x.contiguous(memory_format=self.memory_format))
+        cache = FeatureCache()
+        outs = [self.decoder(x[:, :, i:i + 1], cache, first_chunk=i == 0) for i in range(x.shape[2])]
+        video = unpatchify(torch.cat(outs, 2)).float()  # (B, 3, 1+4(T-1), H, W)
+        return video.clamp_(-1.0, 1.0) if clamp else video
+
+    def _check_video(self, video: torch.Tensor) -> None:
+        if video.ndim != 5 or video.shape[1] != 3:
+            raise ValueError(f"video must be (B, 3, T, H, W), got {tuple(video.shape)}")
+        t, h, w = video.shape[2:]
+        tau, s = self.cfg.temporal_stride, self.cfg.spatial_stride
+        if (t - 1) % tau != 0:
+            raise ValueError(
+                f"video has {t} frames; the causal VAE needs 1 + {tau}k frames (1, {1 + tau}, {1 + 2 * tau}, ...)")
+        if h % s or w % s:
+            raise ValueError(f"video height and width must be multiples of {s}, got {h}x{w}")
+
+
+def _triple(v: Any) -> tuple[int, int, int]:
+    return tuple(v) if isinstance(v, (tuple, list)) else (v, v, v)
