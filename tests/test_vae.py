@@ -1,0 +1,193 @@
+"""Wan2.2 VAE: official key layout, causal chunked encoding, decode frame counts, patchify order, precision."""
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from planner_service.config import VAEConfig
+from planner_service.model.vae import (AvgDown3D, CausalConv3d, DupUp3D, FeatureCache, WanVAE, patchify,
+                                       unpatchify)
+
+FIXTURE = Path(__file__).parent / "fixtures" / "wan22_vae_keys.json"
+TINY = VAEConfig(dim=8, dec_dim=8)
+DECODE_PREFIXES = ("decoder.", "conv2.")
+
+
+@pytest.fixture(scope="module")
+def vae():
+    torch.manual_seed(0)
+    model = WanVAE(TINY).eval()
+    with torch.no_grad():  # non-trivial gammas, so every norm matters
+        for name, p in model.named_parameters():
+            if name.endswith("gamma"):
+                p.uniform_(0.5, 1.5)
+    return model
+
+
+def _video(t, h=32, w=64, b=1, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(b, 3, t, h, w, generator=g) * 2 - 1
+
+
+def _shapes(module):
+    return {k: list(v.shape) for k, v in module.state_dict().items()}
+
+
+def test_full_config_on_meta_has_exactly_the_official_keys_and_shapes():
+    with torch.device("meta"):
+        model = WanVAE(VAEConfig())
+    expected = json.loads(FIXTURE.read_text())
+    assert len(expected) == 196
+    assert _shapes(model) == expected
+    assert list(model.buffers()) == []
+
+
+def test_encoder_only_drops_exactly_the_decode_side_keys():
+    with torch.device("meta"):
+        full, enc = WanVAE(VAEConfig()), WanVAE(VAEConfig(), decoder=False)
+    decode_side = {k for k in _shapes(full) if k.startswith(DECODE_PREFIXES)}
+    assert decode_side and set(_shapes(enc)) == set(_shapes(full)) - decode_side
+    with pytest.raises(RuntimeError, match="decoder"):
+        enc.decode(torch.zeros(1, 48, 1, 1, 1, device="meta"))
+
+
+def test_meta_build_then_assign_load_encodes_like_the_source_model(vae):
+    with torch.device("meta"):
+        loaded = WanVAE(TINY)
+    loaded.load_state_dict(vae.state_dict(), strict=True, assign=True)
+    loaded = loaded.to("cpu")
+    x = _video(5)
+    assert torch.equal(loaded.encode(x), vae.encode(x))
+
+
+def test_patchify_channel_order_is_c4_plus_wcol2_plus_hrow():
+    x = torch.randn(2, 3, 2, 6, 8)
+    p = patchify(x)
+    assert p.shape == (2, 12, 2, 3, 4)
+    for c in range(3):
+        for w_off in range(2):
+            for h_off in range(2):
+                assert torch.equal(p[:, c * 4 + w_off * 2 + h_off], x[:, c, :, h_off::2, w_off::2])
+    assert torch.equal(unpatchify(p), x)
+
+
+def test_unpatchify_inverts_patchify_both_ways():
+    z = torch.randn(1, 12, 3, 4, 5)
+    assert torch.equal(patchify(unpatchify(z)), z)
+
+
+def test_dupup_is_the_exact_inverse_layout_of_avgdown():
+    x = torch.randn(1, 4, 4, 6, 8)
+    down = AvgDown3D(4, 32, factor_t=2, factor_s=2)  # group 1: pure space/time-to-depth
+    up = DupUp3D(32, 4, factor_t=2, factor_s=2)  # 1 repeat: pure depth-to-space/time
+    assert down(x).shape == (1, 32, 2, 3, 4)
+    assert torch.equal(up(down(x), first_chunk=False), x)
+
+
+def test_avgdown_output_channel_o_averages_channel_o_div_2_at_time_offset_o_mod_2():
+    x = torch.randn(1, 3, 4, 6, 8)
+    y = AvgDown3D(3, 6, factor_t=2, factor_s=2)(x)
+    for o in range(6):
+        ref = F.avg_pool2d(x[0, o // 2, o % 2::2], 2)
+        torch.testing.assert_close(y[0, o], ref)
+
+
+@pytest.mark.parametrize("chunks", [[1, 4, 4], [1, 1, 1, 1, 1, 1, 1, 1, 1], [2, 3, 4], [9]])
+def test_causal_conv_fed_in_chunks_with_cache_equals_one_causal_conv_over_the_sequence(chunks):
+    torch.manual_seed(0)
+    conv = CausalConv3d(4, 5, 3, padding=1)
+    x = torch.randn(1, 4, sum(chunks), 6, 7)
+    # Reference: 2 zero frames in front only, 1 pixel on every spatial side, one conv over all frames.
+    ref = F.conv3d(F.pad(x, (1, 1, 1, 1, 2, 0)), conv.weight, conv.bias)
+    cache, outs, start = FeatureCache(), [], 0
+    for n in chunks:
+        outs.append(conv(x[:, :, start:start + n], cache))
+        start += n
+    torch.testing.assert_close(torch.cat(outs, 2), ref, rtol=1e-5, atol=1e-5)
+
+
+def test_latent_0_equals_encoding_frame_0_alone(vae):
+    x = _video(9)
+    torch.testing.assert_close(vae.encode(x)[:, :, :1], vae.encode(x[:, :, :1]), rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("k", [0, 1])
+def test_changing_frames_after_4k_leaves_latents_0_to_k_unchanged(vae, k):
+    x = _video(9)
+    y = x.clone()
+    y[:, :, 4 * k + 1:] = _video(8 - 4 * k, seed=2)
+    zx, zy = vae.encode(x), vae.encode(y)
+    assert torch.equal(zx[:, :, :k + 1], zy[:, :, :k + 1])
+    assert (zx[:, :, k + 1:] - zy[:, :, k + 1:]).abs().max() > 1e-3
+
+
+def test_chunked_encode_equals_one_pass_over_frames_after_frame_0(vae):
+    """With the cache, frames 1..8 in one encoder call give the same latents as the official 4-frame chunks,
+    and encode() applies conv1, keeps mu and normalizes with the config's 48 constants."""
+    x = _video(9)
+    cache = FeatureCache()
+    p = patchify(x)
+    h = torch.cat([vae.encoder(p[:, :, :1], cache), vae.encoder(p[:, :, 1:], cache)], 2)
+    mu = vae.conv1(h)[:, :TINY.z_dim]
+    mean = torch.tensor(TINY.latents_mean).view(1, -1, 1, 1, 1)
+    std = torch.tensor(TINY.latents_std).view(1, -1, 1, 1, 1)
+    z = vae.encode(x)
+    assert z.shape == (1, 48, 3, 2, 4) and z.dtype == torch.float32
+    torch.testing.assert_close(z, (mu - mean) / std, rtol=1e-5, atol=1e-5)
+
+
+def test_two_encodes_in_a_row_give_the_same_latents(vae):
+    x = _video(5, b=2)
+    assert torch.equal(vae.encode(x), vae.encode(x))
+
+
+@pytest.mark.parametrize("t", [2, 3, 4, 6, 8])
+def test_encode_refuses_a_frame_count_not_1_plus_4k(vae, t):
+    with pytest.raises(ValueError, match=f"{t} frames"):
+        vae.encode(_video(t))
+
+
+@pytest.mark.parametrize("shape", [(1, 3, 5, 24, 64), (1, 3, 5, 32, 40), (1, 4, 5, 32, 64), (3, 5, 32, 64)])
+def test_encode_refuses_bad_sizes_and_channels(vae, shape):
+    with pytest.raises(ValueError):
+        vae.encode(torch.zeros(shape))
+
+
+@pytest.mark.parametrize("t_lat", [1, 2, 3])
+def test_decode_gives_1_plus_4_frames_per_further_latent(vae, t_lat):
+    z = torch.randn(1, 48, t_lat, 2, 4)
+    out = vae.decode(z)
+    assert out.shape == (1, 3, 1 + 4 * (t_lat - 1), 32, 64)
+    assert out.abs().max() <= 1.0
+
+
+def test_decode_clamps_to_unit_range_unless_told_not_to(vae):
+    shifted = WanVAE(TINY).eval()
+    sd = vae.state_dict()
+    sd["decoder.head.2.bias"] = sd["decoder.head.2.bias"] + 3.0  # push the output beyond [-1, 1]
+    shifted.load_state_dict(sd)
+    z = torch.randn(1, 48, 2, 2, 4)
+    raw = shifted.decode(z, clamp=False)
+    assert raw.max() > 1.0
+    assert torch.equal(shifted.decode(z), raw.clamp(-1.0, 1.0))
+
+
+def test_decoded_frames_depend_only_on_earlier_latents(vae):
+    z = torch.randn(1, 48, 3, 2, 4)
+    full = vae.decode(z, clamp=False)
+    torch.testing.assert_close(vae.decode(z[:, :, :1], clamp=False), full[:, :, :1], rtol=0, atol=1e-6)
+    torch.testing.assert_close(vae.decode(z[:, :, :2], clamp=False), full[:, :, :5], rtol=0, atol=1e-6)
+
+
+def test_bf16_encode_is_close_to_fp32(vae):
+    x = _video(5)
+    ref = vae.encode(x)
+    half = WanVAE(TINY).eval()
+    half.load_state_dict(vae.state_dict())
+    out = half.to(torch.bfloat16).encode(x)
+    assert out.dtype == torch.float32
+    err = (out - ref).abs().max() / ref.abs().max()
+    assert err < 0.03, f"bf16 relative max error {err:.4f}"
