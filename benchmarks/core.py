@@ -1,0 +1,178 @@
+"""Core generation benchmark: the KV-cached action path against recomputation and the joint path.
+
+What it measures, per dtype, in one run on one device (seeded random weights; latency does not depend on values):
+- core generation (prefix + `num_steps` Euler steps) of the deployed cached path, against
+  (a) recomputing [S, V_ref, A_t] at every step (no cache) and (b) the masked joint [S, V_ref, A_t, V_fut_t]
+  path (future video denoised alongside; needs the video branch, skipped with --no-joint);
+- the prefix pass's achieved FLOP/s (FLOPs counted as reference/wan22.md section 4 does, for the work the
+  prefix actually does) as a fraction of a matmul peak measured in the same run;
+- one action step's time against its floor: the bytes it must read (block weights except the cached text K/V
+  projections, plus the prefix K/V cache) over a copy bandwidth measured in the same run.
+Warm-up is excluded; the device is synchronized before every clock read. The last line printed is one JSON object.
+
+    python benchmarks/core.py --preset small --dtypes bfloat16,float32
+    python benchmarks/core.py --preset wan2.2-ti2v-5b --dtypes bfloat16 --no-joint --iters 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import (  # noqa: E402
+    device_name, device_slug, matmul_peak_flops, md_table, memory_bandwidth, stats, time_ms, write_results)
+
+from planner_service.config import PlannerConfig, preset  # noqa: E402
+from planner_service.model.sv_wam import SVWAM, cast_for_inference, init_weights  # noqa: E402
+
+log = logging.getLogger("bench.core")
+DTYPES = {"bfloat16": torch.bfloat16, "float32": torch.float32, "float16": torch.float16}
+
+
+def prefix_flops(cfg: PlannerConfig) -> float:
+    """FLOPs of the prefix pass as implemented: full blocks for all but the last layer, K/V only in the last."""
+    d, f, n, lp, lt = cfg.dit.dim, cfg.dit.ffn_dim, cfg.dit.num_layers, cfg.prefix_tokens, cfg.dit.text_len
+    full_layer = lp * 2 * (6 * d * d + 2 * d * f) + 4 * lp * lp * d + 4 * lp * lt * d
+    return (n - 1) * full_layer + lp * 2 * 2 * d * d
+
+
+def step_flops(cfg: PlannerConfig) -> float:
+    d, f, n, a, lt = cfg.dit.dim, cfg.dit.ffn_dim, cfg.dit.num_layers, cfg.action_tokens, cfg.dit.text_len
+    return n * (a * 2 * (6 * d * d + 2 * d * f) + 4 * a * (cfg.prefix_tokens + a) * d + 4 * a * lt * d)
+
+
+def step_bytes(model: SVWAM) -> int:
+    """Bytes one action step must read: every block parameter but the cross-attn K/V projections (their outputs
+    are cached per prompt), the action tokenizer and head, and the prefix K/V cache."""
+    cfg = model.cfg
+    weights = sum(p.numel() * p.element_size() for name, p in model.dit.blocks.named_parameters()
+                  if not name.split(".", 1)[1].startswith(("cross_attn.k.", "cross_attn.v.")))
+    weights += sum(p.numel() * p.element_size() for p in model.sv.action_embedder.parameters())
+    weights += sum(p.numel() * p.element_size() for p in model.sv.action_head.parameters())
+    d = cfg.dit
+    elt = torch.empty((), dtype=model.compute_dtype).element_size()
+    cache = 2 * d.num_layers * (cfg.prefix_tokens + cfg.action_tokens) * d.dim * elt
+    return weights + cache
+
+
+def build(cfg: PlannerConfig, dtype: torch.dtype, device: str, joint: bool, seed: int = 0) -> SVWAM:
+    with torch.device("meta"):
+        model = SVWAM(cfg, ("action", "video") if joint else ("action",))
+    cast_for_inference(model, dtype)  # on meta: materialize straight in the target dtype, never in fp32
+    init_weights(model, seed)
+    return model.to(device).eval().prepare()
+
+
+@torch.no_grad()
+def bench_dtype(cfg: PlannerConfig, dtype_name: str, device: str, joint: bool, warmup: int, iters: int) -> dict:
+    dtype = DTYPES[dtype_name]
+    model = build(cfg, dtype, device, joint)
+    x = cfg.dummy_inputs(batch=1, seed=0, device=device)
+    state, z_ref, noise, z_fut = x["state"], x["z_ref"], x["a_t"], x["z_fut"]
+    ts = cfg.schedule()
+    holder = {}
+
+    def prefix():
+        holder["cache"] = model.encode_prefix(state, z_ref)
+
+    def step():
+        model.action_velocity(holder["cache"], noise, ts[0])
+
+    def cached():
+        model.sample_actions(state, z_ref, noise)
+
+    def recompute():
+        a = noise
+        for t, t_next in zip(ts[:-1], ts[1:]):
+            a = a + (t_next - t) * model.joint_velocity(state, z_ref, a, None, t)[0]
+
+    def joint_path():
+        a, z = noise, z_fut
+        for t, t_next in zip(ts[:-1], ts[1:]):
+            v_a, v_z = model.joint_velocity(state, z_ref, a, z, t)
+            a, z = a + (t_next - t) * v_a, z + (t_next - t) * v_z
+
+    out = {"dtype": dtype_name}
+    out["prefix_ms"] = stats(time_ms(prefix, device, warmup, iters))
+    out["step_ms"] = stats(time_ms(step, device, warmup, max(iters, 5)))
+    out["core_gen_cached_ms"] = stats(time_ms(cached, device, warmup, iters))
+    out["core_gen_recompute_ms"] = stats(time_ms(recompute, device, warmup, iters))
+    if joint:
+        out["core_gen_joint_ms"] = stats(time_ms(joint_path, device, warmup, iters))
+    peak = matmul_peak_flops(device, dtype)
+    bw = memory_bandwidth(device)
+    fl = prefix_flops(cfg)
+    out["prefix_tflop"] = fl / 1e12
+    out["matmul_peak_tflops"] = peak / 1e12
+    out["prefix_achieved_tflops"] = fl / (out["prefix_ms"]["median"] / 1e3) / 1e12
+    out["prefix_fraction_of_peak"] = out["prefix_achieved_tflops"] / out["matmul_peak_tflops"]
+    nbytes = step_bytes(model)
+    out["step_bytes"] = nbytes
+    out["bandwidth_gbs"] = bw / 1e9
+    out["step_floor_ms"] = nbytes / bw * 1e3
+    out["step_over_floor"] = out["step_ms"]["median"] / out["step_floor_ms"]
+    out["step_gflop"] = step_flops(cfg) / 1e9
+    med = lambda k: out[k]["median"]  # noqa: E731
+    out["speedup_cached_vs_recompute"] = med("core_gen_recompute_ms") / med("core_gen_cached_ms")
+    if joint:
+        out["speedup_cached_vs_joint"] = med("core_gen_joint_ms") / med("core_gen_cached_ms")
+    del model, holder
+    return out
+
+
+def markdown(cfg: PlannerConfig, device: str, results: list[dict]) -> str:
+    lines = [f"# Core generation, preset `{cfg.name}` on {device_name(device)}", "",
+             f"Prefix {cfg.prefix_tokens} tokens, {cfg.action_tokens} action tokens, {cfg.num_steps} Euler steps, "
+             "batch 1. Median (std) ms; ratios measured in the same run.", ""]
+    rows = []
+    for r in results:
+        def ms(k):
+            return f"{r[k]['median']:.1f} ({r[k]['std']:.1f})" if k in r else "-"
+        rows.append([r["dtype"], ms("prefix_ms"), ms("step_ms"), ms("core_gen_cached_ms"),
+                     ms("core_gen_recompute_ms"), ms("core_gen_joint_ms"),
+                     f"{r['speedup_cached_vs_recompute']:.2f}x",
+                     f"{r['speedup_cached_vs_joint']:.2f}x" if "speedup_cached_vs_joint" in r else "-"])
+    lines.append(md_table(["dtype", "prefix", "1 step", "core gen cached", "recompute [S,V_ref,A]",
+                           "joint [S,V_ref,A,V_fut]", "cached vs recompute", "cached vs joint"], rows))
+    lines += ["", "Against the hardware, same run:", ""]
+    rows = [[r["dtype"], f"{r['prefix_tflop']:.3f}", f"{r['prefix_achieved_tflops']:.3f}",
+             f"{r['matmul_peak_tflops']:.3f}", f"{r['prefix_fraction_of_peak']:.2f}",
+             f"{r['step_bytes'] / 1e6:.1f}", f"{r['bandwidth_gbs']:.1f}", f"{r['step_floor_ms']:.2f}",
+             f"{r['step_over_floor']:.2f}x"] for r in results]
+    lines.append(md_table(["dtype", "prefix TFLOP", "achieved TFLOP/s", "matmul peak TFLOP/s", "fraction",
+                           "step MB read", "copy GB/s", "step floor ms", "step / floor"], rows))
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--preset", default="small")
+    p.add_argument("--dtypes", default="bfloat16,float32")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--iters", type=int, default=5)
+    p.add_argument("--no-joint", action="store_true", help="skip the joint path (no video branch is built)")
+    p.add_argument("--name", default=None, help="result file name (default core-<device>-<preset>)")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    cfg = preset(args.preset)
+    results = []
+    for name in args.dtypes.split(","):
+        log.info("preset %s dtype %s on %s", cfg.name, name, args.device)
+        results.append(bench_dtype(cfg, name, args.device, not args.no_joint, args.warmup, args.iters))
+        log.info(json.dumps(results[-1]))
+    payload = {"preset": cfg.name, "device": device_name(args.device), "results": results}
+    name = args.name or f"core-{device_slug(args.device)}-{cfg.name}"
+    write_results(name, payload, markdown(cfg, args.device, results))
+    print(json.dumps(payload))
+    return payload
+
+
+if __name__ == "__main__":
+    main()
