@@ -22,9 +22,10 @@ class ServiceError(Exception):
     code = "internal"
     reason = "internal"
 
-    def __init__(self, message: str, *, headers: dict[str, str] | None = None, **detail):
+    def __init__(self, message: str, *, code: str | None = None, headers: dict[str, str] | None = None, **detail):
         super().__init__(message)
         self.message = message
+        self.code = code or self.code
         self.headers = headers or {}
         self.detail = {k: v for k, v in detail.items() if v is not None}  # field / camera / frame
 

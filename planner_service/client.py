@@ -1,0 +1,167 @@
+"""A small Python client for the planning service (httpx + pydantic; numpy/OpenCV only to encode arrays).
+
+    from planner_service.client import PlannerClient, sample_images
+    with PlannerClient("http://127.0.0.1:8000", token=None) as c:
+        r = c.plan(sample_images(), ego_states=[{"command": "straight", "velocity": [8, 0],
+                                                 "acceleration": [0, 0]}] * 4, seed=7)
+        print(r.navsim_trajectory[-1], r.timing_ms.total)
+
+Images are keyed `{camera}_{t}` for `plan` (t = 0 oldest) and by camera for `plan_vehicle`; each value is JPEG
+or PNG bytes, a file path, or an RGB uint8 array (encoded here as JPEG). Answers are the server's own
+response models; an error answer raises `PlannerError` with the server's code and message.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from planner_service.config import CAMERAS
+from planner_service.server.schemas import PlanResponse, VehiclePlanResponse
+
+ImageLike = Any  # bytes | str | Path | numpy uint8 (H, W, 3) RGB
+
+
+class PlannerError(Exception):
+    def __init__(self, status: int, code: str, message: str, detail: dict | None = None, headers=None):
+        super().__init__(f"{status} {code}: {message}")
+        self.status, self.code, self.message = status, code, message
+        self.detail = detail or {}
+        self.headers = dict(headers or {})
+
+
+class PlannerClient:
+    def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None, timeout: float = 10.0):
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self._http = httpx.Client(base_url=base_url, headers=headers, timeout=timeout)
+
+    def __enter__(self) -> "PlannerClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._http.close()
+
+    # -- planning -------------------------------------------------------------------------------------
+    def plan(self, images: Mapping[str, ImageLike], ego_states: Sequence[Mapping], *, seed: int | None = None,
+             timeout_ms: float | None = None, request_id: str | None = None) -> PlanResponse:
+        """POST /v1/plan with the whole history (24 images, 4 ego states oldest first)."""
+        body = _fields(ego_states=[dict(s) for s in ego_states], seed=seed, timeout_ms=timeout_ms)
+        r = self._post("/v1/plan", body, images, request_id)
+        return PlanResponse.model_validate(r)
+
+    def plan_vehicle(self, vehicle_id: str, images: Mapping[str, ImageLike], ego_state: Mapping, timestamp: float,
+                     *, seed: int | None = None, timeout_ms: float | None = None,
+                     request_id: str | None = None) -> VehiclePlanResponse:
+        """POST /v1/vehicles/{id}/plan with the current frame of each camera."""
+        body = _fields(timestamp=timestamp, ego_state=dict(ego_state), seed=seed, timeout_ms=timeout_ms)
+        r = self._post(f"/v1/vehicles/{vehicle_id}/plan", body, images, request_id)
+        return VehiclePlanResponse.model_validate(r)
+
+    def end_session(self, vehicle_id: str) -> bool:
+        """DELETE the vehicle's session; False if the server had none."""
+        r = self._http.delete(f"/v1/vehicles/{vehicle_id}")
+        if r.status_code == 404:
+            return False
+        _raise_for(r)
+        return True
+
+    # -- metadata and health ----------------------------------------------------------------------------
+    def model(self) -> dict:
+        return _json(self._http.get("/v1/model"))
+
+    def live(self) -> bool:
+        return self._http.get("/v2/health/live").status_code == 200
+
+    def ready(self) -> bool:
+        return self._http.get("/v2/health/ready").status_code == 200
+
+    def metrics(self) -> str:
+        r = self._http.get("/metrics")
+        _raise_for(r)
+        return r.text
+
+    def _post(self, path: str, body: dict, images: Mapping[str, ImageLike], request_id: str | None) -> dict:
+        files = [("request", ("request.json", json.dumps(body).encode(), "application/json"))]
+        files += [(key, (f"{key}.jpg", encode_image(img), "application/octet-stream")) for key, img in images.items()]
+        headers = {"X-Request-ID": request_id} if request_id else {}
+        return _json(self._http.post(path, files=files, headers=headers))
+
+
+def _fields(**kw) -> dict:
+    return {k: v for k, v in kw.items() if v is not None}
+
+
+def _raise_for(r: httpx.Response) -> None:
+    if r.status_code < 400:
+        return
+    try:
+        err = r.json()["error"]
+    except (ValueError, KeyError, TypeError):
+        raise PlannerError(r.status_code, "http_error", r.text[:200], headers=r.headers) from None
+    detail = {k: v for k, v in err.items() if k not in ("code", "message")}
+    raise PlannerError(r.status_code, err.get("code", "error"), err.get("message", ""), detail, r.headers)
+
+
+def _json(r: httpx.Response) -> dict:
+    _raise_for(r)
+    return r.json()
+
+
+def encode_image(img: ImageLike, quality: int = 90) -> bytes:
+    """bytes as they are; a path read from disk; an RGB uint8 (H, W, 3) array encoded as JPEG."""
+    if isinstance(img, (bytes, bytearray, memoryview)):
+        return bytes(img)
+    if isinstance(img, (str, Path)):
+        return Path(img).read_bytes()
+    import cv2
+    import numpy as np
+
+    arr = np.asarray(img)
+    if arr.dtype != np.uint8 or arr.ndim != 3 or arr.shape[2] != 3:
+        raise ValueError(f"an image array must be uint8 (H, W, 3) RGB, got {arr.dtype} {arr.shape}")
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(arr[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def sample_images(width: int = 1920, height: int = 1080, history: int = 4, cameras: Sequence[str] = CAMERAS,
+                  seed: int = 0, quality: int = 90, per_frame: bool = True) -> dict[str, bytes]:
+    """Synthetic camera JPEGs of a drawn road scene (sky, road, lane marks moving frame to frame, texture),
+    keyed `{camera}_{t}` (or by camera alone with per_frame=False, one time step). For examples and tests."""
+    import cv2
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    out = {}
+    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+    horizon = height * 0.45
+    sky = np.stack([200 - 80 * yy / horizon, 170 - 40 * yy / horizon, 120 + 0 * yy], -1)  # BGR
+    ground = np.stack([70 + 30 * (yy - horizon) / height] * 3, -1)
+    base = np.where((yy < horizon)[..., None], sky, ground)
+    for ci, cam in enumerate(cameras):
+        scene = base + rng.normal(0, 12, (height, width, 3))  # texture: sensor noise and asphalt grain
+        for t in range(history if per_frame else 1):
+            img = scene.copy()
+            half = (yy - horizon) / (height - horizon) * width * 0.45  # road half-width grows towards the camera
+            road = (yy > horizon) & (np.abs(xx - width / 2) < half)
+            img[road] = img[road] * 0.6 + 20
+            phase = (t * 0.25 + ci * 0.1) % 1.0  # lane dashes move between frames
+            dash = (np.sqrt(np.clip((yy - horizon) / (height - horizon), 0, 1)) * 6 + phase) % 1.0 < 0.5
+            lane = road & (np.abs(xx - width / 2) < 4 + half * 0.02) & dash
+            img[lane] = 235
+            ok, buf = cv2.imencode(".jpg", np.clip(img, 0, 255).astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, quality])
+            out[f"{cam}_{t}" if per_frame else cam] = buf.tobytes()
+    return out
+
+
+def sample_ego_states(history: int = 4, speed: float = 8.0, command: str = "straight") -> list[dict]:
+    """A plausible ego-state history: constant speed straight ahead, oldest first."""
+    return [{"command": command, "velocity": [speed, 0.0], "acceleration": [0.0, 0.0]} for _ in range(history)]

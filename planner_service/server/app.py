@@ -1,0 +1,264 @@
+"""The FastAPI app: `create_app(settings)` and `serve(settings)`; nothing happens at import time.
+
+Start-up happens off the event loop on a loader thread, so liveness answers while a large checkpoint loads:
+load (hash-verified, video branch stripped) -> warm-up plans -> self-check that the cached action path matches
+the masked uncached forward on random inputs -> start the inference worker -> ready. Until then, and from
+SIGTERM on, /v2/health/ready answers 503. Shutdown (uvicorn's graceful shutdown, then the lifespan's end)
+lets in-flight requests finish, drains the worker's queue, then exits.
+
+The service middleware (pure ASGI, so it sees every request, errors included) stamps the arrival time and
+request id, refuses a declared Content-Length over the limit before anything is parsed, counts responses and
+failures, tracks in-flight requests and times the plan routes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import re
+import threading
+import time
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import asynccontextmanager
+from typing import Callable
+
+import torch
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+
+from planner_service import __version__
+from planner_service.server import routes
+from planner_service.server.errors import NotFound, NotReady, PayloadTooLarge, error_body, install_error_handlers
+from planner_service.server.metrics import Metrics
+from planner_service.server.sessions import SessionStore
+from planner_service.server.settings import Settings
+from planner_service.server.worker import InferenceWorker
+
+log = logging.getLogger(__name__)
+
+_REQUEST_ID = re.compile(r"^[\x21-\x7e]{1,128}$")  # printable ASCII, no spaces
+_PLAN_PATH = re.compile(r"^/v1/(plan|vehicles/[^/]+/plan)$")
+
+
+class Runtime:
+    """What one app serves with (app.state.runtime): the planner, its worker, sessions, metrics, status."""
+
+    def __init__(self, settings: Settings, planner_factory: Callable | None = None):
+        self.settings = settings
+        self.metrics = Metrics()
+        self.status = "loading"  # loading -> warming -> ready -> draining; or failed
+        self.planner = None
+        self.worker: InferenceWorker | None = None
+        self.sessions: SessionStore | None = None
+        self.model_info: dict | None = None
+        self.startup: dict = {}
+        self.decode_pool = ThreadPoolExecutor(settings.decode_threads, thread_name_prefix="decode")
+        self.planner_factory = planner_factory or self._load_checkpoint
+        self.on_fatal: Callable[[], None] | None = None  # serve() sets it to stop the process
+
+    @property
+    def ready(self) -> bool:
+        return self.status == "ready"
+
+    def require_serving(self) -> None:
+        if self.worker is None:
+            raise NotReady(f"the planner is not ready ({self.status})",
+                           headers={"Retry-After": str(self.settings.retry_after_s)})
+
+    def require_model(self, name: str) -> None:
+        self.require_serving()
+        if name != self.model_info["name"]:
+            raise NotFound(f"unknown model {name!r}; this server serves {self.model_info['name']!r}")
+
+    def _load_checkpoint(self):
+        from planner_service.checkpoint import default_checkpoint_dir
+        from planner_service.planner import Planner
+
+        path = self.settings.checkpoint or default_checkpoint_dir()
+        log.info("loading checkpoint %s on %s", path, self.settings.device)
+        return Planner.from_checkpoint(path, device=self.settings.device, dtype=self.settings.dtype)
+
+    def load(self) -> None:
+        """Loader thread: load, warm up, self-check, start the worker. Any failure marks the runtime failed."""
+        s = self.settings
+        try:
+            t0 = time.monotonic()
+            planner = self.planner_factory()
+            self.startup["load_s"] = time.monotonic() - t0
+            self.status = "warming"
+            batch_sizes = tuple(sorted({1, s.max_batch_size}))
+            self.startup["warmup_ms"] = planner.warm_up(s.warmup_iters, batch_sizes) if s.warmup_iters else []
+            check = planner.self_check()
+            tol = s.self_check_tolerance * (1 if planner.model.compute_dtype == torch.float32 else 100)
+            self.startup["self_check"] = {**check, "tolerance": tol}
+            if not check["max_rel_diff"] <= tol:
+                raise RuntimeError(f"self-check failed: cached action path differs from the masked forward by "
+                                   f"{check['max_rel_diff']:.3g} (relative) > {tol:g}")
+            info = planner.info
+            self.model_info = {"name": info.name, "version": str(info.version), "sha256": info.sha256,
+                               "trained": bool(info.trained)}
+            self.metrics.set_model(**self.model_info)
+            if planner.device.type == "cuda":
+                self.metrics.watch_cuda(planner.device)
+            self.sessions = SessionStore(planner.cfg.history, s.max_vehicles, s.session_ttl_s, s.session_max_gap_s)
+            self.metrics.active_sessions.set_function(lambda: len(self.sessions))
+            worker = InferenceWorker(planner, max_queue_size=s.max_queue_size, max_batch_size=s.max_batch_size,
+                                     max_queue_delay_ms=s.max_queue_delay_ms, metrics=self.metrics,
+                                     retry_after_s=s.retry_after_s, name=str(planner.device))
+            self.planner = planner
+            worker.start()
+            self.worker = worker
+            if self.status == "warming":
+                self.status = "ready"
+            log.info("ready: %s (load %.1f s, warm-up %s ms, self-check rel diff %.2g)", json.dumps(self.model_info),
+                     self.startup["load_s"], [round(x, 1) for x in self.startup["warmup_ms"]],
+                     check["max_rel_diff"])
+        except Exception:  # noqa: BLE001 - a failed start must be visible on the probes and stop the process
+            log.exception("start-up failed")
+            self.status = "failed"
+            if self.on_fatal is not None:
+                self.on_fatal()
+
+    def begin_drain(self) -> None:
+        """SIGTERM: readiness 503 at once; queued and in-flight work still completes."""
+        if self.status != "failed":
+            self.status = "draining"
+
+    def shutdown(self) -> None:
+        self.begin_drain()
+        if self.worker is not None and not self.worker.stop(self.settings.drain_timeout_s):
+            log.error("inference worker did not drain within %.0f s", self.settings.drain_timeout_s)
+        self.decode_pool.shutdown(wait=True, cancel_futures=True)
+
+    def describe(self) -> dict:
+        self.require_serving()
+        cfg, p, s = self.planner.cfg, self.planner, self.settings
+        return {
+            **self.model_info,
+            "branches": list(p.model.branches),
+            "config": {"preset": cfg.name, "cameras": list(cfg.cameras), "view": [cfg.view_width, cfg.view_height],
+                       "history": cfg.history, "action_tokens": cfg.action_tokens, "action_dt": cfg.action_dt,
+                       "num_steps": cfg.num_steps, "flow_shift": cfg.flow_shift},
+            "device": str(p.device), "dtype": str(p.model.compute_dtype).removeprefix("torch."),
+            "parameters": sum(t.numel() for t in p.model.parameters()),
+            "execution": {"max_batch_size": s.max_batch_size, "max_queue_size": s.max_queue_size,
+                          "max_queue_delay_ms": s.max_queue_delay_ms, "default_timeout_ms": s.default_timeout_ms},
+            "startup": self.startup,
+        }
+
+
+class ServiceMiddleware:
+    def __init__(self, app, runtime: Runtime):
+        self.app, self.rt = app, runtime
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        t_arrival = time.monotonic()
+        path = scope["path"]
+        headers = dict(scope["headers"])
+        m, limit = self.rt.metrics, self.rt.settings.max_body_bytes
+        if path.startswith("/v2/health/"):
+            return await self.app(scope, receive, send)  # probes: not counted, never refused
+        state = scope.setdefault("state", {})
+        state["t_arrival"] = t_arrival
+        rid = headers.get(b"x-request-id", b"").decode("latin-1")
+        status = {}
+
+        async def send_wrapper(message):
+            if message["type"] == "http.response.start":
+                status["code"] = message["status"]
+                message["headers"] = [*message.get("headers", []), (b"x-request-id", state["request_id"].encode())]
+            await send(message)
+
+        m.inflight.inc()
+        try:
+            if rid and not _REQUEST_ID.match(rid):
+                state["request_id"] = uuid.uuid4().hex
+                state["failure_reason"] = "invalid_input"
+                return await _send_error(send_wrapper, 400, "malformed_request",
+                                         "X-Request-ID must be 1-128 printable ASCII characters without spaces",
+                                         field="X-Request-ID")
+            state["request_id"] = rid or uuid.uuid4().hex
+            declared = headers.get(b"content-length")
+            if declared is not None and declared.isdigit() and int(declared) > limit:
+                state["failure_reason"] = "invalid_input"
+                return await _send_error(send_wrapper, 413, PayloadTooLarge.code,
+                                         f"request body of {int(declared)} bytes exceeds the {limit}-byte limit")
+            await self.app(scope, receive, send_wrapper)
+        finally:
+            m.inflight.dec()
+            code = status.get("code", 500)
+            m.requests.labels(str(code)).inc()
+            if code >= 400:
+                m.failures.labels(state.get("failure_reason") or _reason(code)).inc()
+            if _PLAN_PATH.match(path) and scope["method"] == "POST":
+                m.request_duration.observe(time.monotonic() - t_arrival)
+
+
+def _reason(code: int) -> str:
+    return "not_found" if code in (404, 405) else "internal" if code >= 500 else "invalid_input"
+
+
+async def _send_error(send, status: int, code: str, message: str, **detail) -> None:
+    body = json.dumps(error_body(code, message, **detail)).encode()
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                            (b"connection", b"close")]})
+    await send({"type": "http.response.body", "body": body})
+
+
+def create_app(settings: Settings | None = None, planner_factory: Callable | None = None) -> FastAPI:
+    """The service app. `planner_factory()` -> Planner overrides loading `settings.checkpoint`."""
+    settings = settings or Settings()
+    runtime = Runtime(settings, planner_factory)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        threading.Thread(target=runtime.load, name="planner-loader", daemon=True).start()
+        yield
+        await asyncio.to_thread(runtime.shutdown)
+
+    app = FastAPI(title="planner_service", version=__version__, lifespan=lifespan,
+                  description="SV-WAM surround-view driving planner", docs_url=None, redoc_url=None, openapi_url=None)
+    app.state.runtime = runtime
+    install_error_handlers(app)
+    app.include_router(routes.api)
+    app.include_router(routes.probes)
+    app.add_middleware(ServiceMiddleware, runtime=runtime)
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            components = schema.setdefault("components", {}).setdefault("schemas", {})
+            for model in routes.REQUEST_MODELS:
+                js = model.model_json_schema(ref_template="#/components/schemas/{model}")
+                components.update(js.pop("$defs", {}))
+                components[model.__name__] = js
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi
+    return app
+
+
+def serve(settings: Settings) -> int:
+    """Run the service until SIGTERM/SIGINT; the exit code is 1 if start-up failed."""
+    import uvicorn
+
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    app = create_app(settings)
+    runtime = app.state.runtime
+
+    class Server(uvicorn.Server):
+        def handle_exit(self, sig, frame):
+            runtime.begin_drain()  # readiness 503 before uvicorn stops accepting
+            super().handle_exit(sig, frame)
+
+    server = Server(uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level,
+                                   timeout_graceful_shutdown=settings.drain_timeout_s, access_log=False))
+    runtime.on_fatal = lambda: setattr(server, "should_exit", True)
+    server.run()
+    return 1 if runtime.status == "failed" else 0

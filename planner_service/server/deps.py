@@ -1,0 +1,61 @@
+"""FastAPI dependencies: the app's runtime, bearer-token auth, and the request's id and deadline.
+
+Auth compares the whole `Authorization: Bearer <token>` credential in constant time (`hmac.compare_digest`);
+with no token configured every route is open. The health probes never depend on it.
+Deadlines are `time.monotonic()` seconds counted from the request's arrival (set by the service middleware).
+"""
+
+from __future__ import annotations
+
+import hmac
+import math
+
+from fastapi import Request
+
+from planner_service.server.errors import InvalidInput, MalformedRequest, Unauthorized
+
+TIMEOUT_HEADER = "x-request-timeout-ms"
+
+
+def get_runtime(request: Request):
+    return request.app.state.runtime
+
+
+def require_token(request: Request) -> None:
+    token = request.app.state.runtime.settings.api_token
+    if token is None:
+        return
+    scheme, _, credential = request.headers.get("authorization", "").partition(" ")
+    expected = token.get_secret_value().encode()
+    # compare_digest on bytes of any length is constant-time in the secret; the scheme is not secret.
+    if not (hmac.compare_digest(credential.strip().encode(), expected) and scheme.lower() == "bearer"):
+        raise Unauthorized()
+
+
+def request_id(request: Request) -> str:
+    return request.scope["state"]["request_id"]
+
+
+def deadline(request: Request, body_timeout_ms: float | None) -> float:
+    """Monotonic deadline: the stricter of the header and the body field, else the server default."""
+    settings = request.app.state.runtime.settings
+    asked = [t for t in (_header_timeout(request), body_timeout_ms) if t is not None]
+    timeout_ms = min(asked) if asked else settings.default_timeout_ms
+    if timeout_ms > settings.max_timeout_ms:
+        raise InvalidInput(f"timeout {timeout_ms:g} ms is over the server's {settings.max_timeout_ms:g} ms limit",
+                           field="timeout_ms")
+    return request.scope["state"]["t_arrival"] + timeout_ms / 1e3
+
+
+def _header_timeout(request: Request) -> float | None:
+    raw = request.headers.get(TIMEOUT_HEADER)
+    if raw is None:
+        return None
+    try:
+        value = float(raw)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise MalformedRequest(f"header X-Request-Timeout-Ms must be a positive number of milliseconds, got {raw!r}",
+                               field="X-Request-Timeout-Ms")
+    return value

@@ -1,0 +1,122 @@
+"""Request bodies -> a validated request model plus the raw image bytes of each part.
+
+Two body forms carry the same content:
+- `multipart/form-data`: a part `request` holding the JSON request, then one part per image whose name is its
+  key (`{camera}_{t}` for /v1/plan, `{camera}` for streaming);
+- `application/json`: the request fields plus `images: {key: base64}`.
+`read_body` enforces the size limit while the bytes stream in (a chunked body has no Content-Length);
+`split_body` is CPU work and runs on a worker thread, never on the event loop. Errors name the field
+(`request.ego_states.2.velocity.0`, `images.front_3`, part `rear_1`), and nothing a client sent is dropped:
+an unknown part or field is an error.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+
+from pydantic import BaseModel, ValidationError
+from python_multipart.multipart import MultipartParser, parse_options_header
+from starlette.requests import ClientDisconnect, Request
+
+from planner_service.server.errors import InvalidInput, MalformedRequest, PayloadTooLarge, UnsupportedMediaType
+
+JSON_PART = "request"
+
+
+async def read_body(request: Request, limit: int) -> bytes:
+    """The whole body, refusing more than `limit` bytes as they arrive (Content-Length is checked earlier)."""
+    chunks, size = [], 0
+    try:
+        async for chunk in request.stream():
+            size += len(chunk)
+            if size > limit:
+                raise PayloadTooLarge(f"request body exceeds the {limit}-byte limit")
+            chunks.append(chunk)
+    except ClientDisconnect:
+        raise MalformedRequest("the client disconnected before sending the whole body") from None
+    return b"".join(chunks)
+
+
+def split_body(content_type: str, body: bytes, multipart_model: type[BaseModel],
+               json_model: type[BaseModel]) -> tuple[BaseModel, dict[str, bytes]]:
+    """(request model, {image key: bytes}) from a multipart or JSON body."""
+    ctype, options = parse_options_header(content_type)
+    if ctype == b"multipart/form-data":
+        parts = _multipart_parts(body, options.get(b"boundary"))
+        if JSON_PART not in parts:
+            raise InvalidInput(f"multipart body has no '{JSON_PART}' part with the JSON request", field=JSON_PART)
+        req = _validate(multipart_model, parts.pop(JSON_PART), prefix=JSON_PART)
+        return req, parts
+    if ctype == b"application/json":
+        req = _validate(json_model, body, prefix="")
+        images = {}
+        for key, text in req.images.items():
+            try:
+                images[key] = base64.b64decode(text, validate=True)
+            except (binascii.Error, ValueError):
+                raise MalformedRequest(f"images.{key} is not valid base64", field=f"images.{key}") from None
+        return req, images
+    raise UnsupportedMediaType(f"content type must be multipart/form-data or application/json, "
+                               f"got {content_type or 'none'!r}")
+
+
+def _validate(model: type[BaseModel], raw: bytes, prefix: str) -> BaseModel:
+    try:
+        return model.model_validate_json(raw)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        if err["type"] == "json_invalid":
+            raise MalformedRequest(f"{prefix or 'body'} is not valid JSON: {err['msg']}", field=prefix or None) from None
+        field = ".".join(str(p) for p in (prefix, *err["loc"]) if p != "")
+        raise InvalidInput(f"{field}: {err['msg']}", field=field) from None
+
+
+def _multipart_parts(body: bytes, boundary: bytes | None) -> dict[str, bytes]:
+    if not boundary:
+        raise MalformedRequest("multipart content type has no boundary")
+    parts: dict[str, bytes] = {}
+    current: dict = {}
+
+    def on_part_begin():
+        current.clear()
+        current.update(headers={}, field=b"", value=b"", data=[])
+
+    def on_header_field(data, start, end):
+        current["field"] += data[start:end]
+
+    def on_header_value(data, start, end):
+        current["value"] += data[start:end]
+
+    def on_header_end():
+        current["headers"][current["field"].lower()] = current["value"]
+        current["field"], current["value"] = b"", b""
+
+    def on_part_data(data, start, end):
+        current["data"].append(data[start:end])
+
+    def on_part_end():
+        _, opts = parse_options_header(current["headers"].get(b"content-disposition", b""))
+        name = opts.get(b"name")
+        if name is None:
+            raise MalformedRequest("a multipart part has no name in its Content-Disposition")
+        name = name.decode("utf-8", "replace")
+        if name in parts:
+            raise InvalidInput(f"part '{name}' appears more than once", field=name)
+        parts[name] = b"".join(current["data"])
+
+    ended = []
+    parser = MultipartParser(boundary, {
+        "on_end": lambda: ended.append(True), "on_part_begin": on_part_begin, "on_header_field": on_header_field, "on_header_value": on_header_value,
+        "on_header_end": on_header_end, "on_part_data": on_part_data, "on_part_end": on_part_end,
+    })
+    try:
+        parser.write(body)
+        parser.finalize()
+    except (MalformedRequest, InvalidInput):
+        raise
+    except Exception as exc:  # noqa: BLE001 - python-multipart raises several parse error types
+        raise MalformedRequest(f"malformed multipart body: {exc.args[0] if exc.args else exc}") from None
+    if not ended:
+        raise MalformedRequest("multipart body ends before its closing boundary (truncated?)")
+    return parts
