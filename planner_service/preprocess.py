@@ -149,7 +149,8 @@ def _decode_bgr(data: bytes, cfg: PlannerConfig, camera: str | None, frame: int 
     if img is None:
         raise InputError("undecodable", f"{fmt.upper()} data could not be decoded", camera, frame)
     img = _to_bgr8(img, camera, frame)
-    # Shrinking by more than 2x needs area averaging to avoid aliasing; below that bilinear is as good and faster.
+    # Shrinking by more than 2x needs area averaging against aliasing; up to 2x, bilinear still reads every
+    # source pixel and is ~5x faster (after a reduced decode the remaining shrink is under 2x below 16x images).
     shrink = img.shape[1] / nw
     interp = cv2.INTER_AREA if shrink > 2 else cv2.INTER_LINEAR
     if img.shape[:2] != (nh, nw):
@@ -161,7 +162,7 @@ def _decode_bgr(data: bytes, cfg: PlannerConfig, camera: str | None, frame: int 
 def decode_view(data: bytes, cfg: PlannerConfig, camera: str | None = None, frame: int | None = None,
                 fast: bool = True) -> np.ndarray:
     """One camera image -> uint8 (view_height, view_width, 3) RGB. camera/frame only name it in errors."""
-    return np.ascontiguousarray(_decode_bgr(data, cfg, camera, frame, fast)[..., ::-1])
+    return cv2.cvtColor(_decode_bgr(data, cfg, camera, frame, fast), cv2.COLOR_BGR2RGB)
 
 
 # -- a request's images --------------------------------------------------------------------------------------
@@ -184,7 +185,7 @@ def _decode_into(jobs: list[tuple[bytes, str, int | None, np.ndarray]], cfg: Pla
     """Decode each job's bytes into its output slice, in parallel; the first error in job order is raised."""
     def one(job):
         data, camera, frame, out = job
-        out[...] = _decode_bgr(data, cfg, camera, frame, fast)[..., ::-1]  # BGR -> RGB while writing
+        out[...] = cv2.cvtColor(_decode_bgr(data, cfg, camera, frame, fast), cv2.COLOR_BGR2RGB)  # ~15x a numpy flip
 
     futures = [(pool or default_pool()).submit(one, job) for job in jobs]
     try:
