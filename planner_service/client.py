@@ -135,7 +135,8 @@ def encode_image(img: ImageLike, quality: int = 90) -> bytes:
 def sample_images(width: int = 1920, height: int = 1080, history: int = 4, cameras: Sequence[str] = CAMERAS,
                   seed: int = 0, quality: int = 90, per_frame: bool = True) -> dict[str, bytes]:
     """Synthetic camera JPEGs of a drawn road scene (sky, road, lane marks moving frame to frame, texture),
-    keyed `{camera}_{t}` (or by camera alone with per_frame=False, one time step). For examples and tests."""
+    keyed `{camera}_{t}` (or by camera alone with per_frame=False, one time step); full HD at quality 90 is
+    about 250 KB a frame, like a real camera JPEG. For examples, tests and the load benchmark."""
     import cv2
     import numpy as np
 
@@ -147,7 +148,7 @@ def sample_images(width: int = 1920, height: int = 1080, history: int = 4, camer
     ground = np.stack([70 + 30 * (yy - horizon) / height] * 3, -1)
     base = np.where((yy < horizon)[..., None], sky, ground)
     for ci, cam in enumerate(cameras):
-        scene = base + rng.normal(0, 12, (height, width, 3))  # texture: sensor noise and asphalt grain
+        scene = base + rng.normal(0, 4, (height, width, 3))  # texture: sensor noise and asphalt grain
         for t in range(history if per_frame else 1):
             img = scene.copy()
             half = (yy - horizon) / (height - horizon) * width * 0.45  # road half-width grows towards the camera

@@ -96,9 +96,7 @@ class Runtime:
             if not check["max_rel_diff"] <= tol:
                 raise RuntimeError(f"self-check failed: cached action path differs from the masked forward by "
                                    f"{check['max_rel_diff']:.3g} (relative) > {tol:g}")
-            info = planner.info
-            self.model_info = {"name": info.name, "version": str(info.version), "sha256": info.sha256,
-                               "trained": bool(info.trained)}
+            self.model_info = routes.model_info(planner.info)
             self.metrics.set_model(**self.model_info)
             if planner.device.type == "cuda":
                 self.metrics.watch_cuda(planner.device)

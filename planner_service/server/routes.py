@@ -18,7 +18,7 @@ from starlette.concurrency import run_in_threadpool
 from planner_service.preprocess import InputError, decode_camera_set, decode_frames
 from planner_service.server import schemas
 from planner_service.server.deps import deadline, get_runtime, request_id, require_token
-from planner_service.server.errors import DeadlineExpired, InvalidInput, MalformedRequest, NotFound, NotReady
+from planner_service.server.errors import DeadlineExpired, InvalidInput, MalformedRequest, NotFound
 from planner_service.server.parsing import read_body, split_body
 from planner_service.server.worker import Job
 
@@ -177,15 +177,23 @@ async def _run(request: Request, rt, req, mosaics: np.ndarray, ego: np.ndarray, 
     seed = req.seed if req.seed is not None else secrets.randbits(31)
     rt.metrics.decode_duration.observe(decode_ms / 1e3)
     job = Job(mosaics=mosaics, ego_states=ego, seed=seed, deadline=due)
-    if rt.worker is None:
-        raise NotReady("the planner is not loaded yet")
     plan, queue_ms = await asyncio.wrap_future(rt.worker.submit(job))
+    total = (time.monotonic() - request.scope["state"]["t_arrival"]) * 1e3
+    return response_fields(plan, rt.model_info, rid, decode_ms=decode_ms, queue_ms=queue_ms, total_ms=total)
+
+
+def model_info(info) -> dict:
+    """schemas.ModelInfo fields of a checkpoint.CheckpointInfo."""
+    return {"name": info.name, "version": str(info.version), "sha256": info.sha256, "trained": bool(info.trained)}
+
+
+def response_fields(plan, model_info: dict, rid: str, decode_ms: float, queue_ms: float, total_ms: float) -> dict:
+    """The fields every plan response shares (schemas.PlanResponse), from a planner.Plan."""
     pose = lambda t, p: {"t": float(t), "x": float(p[0]), "y": float(p[1]), "heading": float(p[2])}  # noqa: E731
     trajectory = [pose(t, p) for t, p in zip(plan.times, plan.poses)]
     timing = {k: plan.timing_ms[k] for k in ("vis_enc", "core_gen", "other")}
-    total = (time.monotonic() - request.scope["state"]["t_arrival"]) * 1e3
     return {
         "request_id": rid, "trajectory": trajectory, "navsim_trajectory": trajectory[:len(plan.navsim)],
-        "seed": seed, "timing_ms": {"decode": decode_ms, **timing, "queue": queue_ms, "total": total},
-        "model": rt.model_info,
+        "seed": plan.seed, "timing_ms": {"decode": decode_ms, **timing, "queue": queue_ms, "total": total_ms},
+        "model": model_info,
     }

@@ -1,0 +1,116 @@
+"""The inference worker: micro-batching, deadlines (expired work is never computed), queue bound, drain."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from planner_service.config import preset
+from planner_service.model.sv_wam import SVWAM, init_weights
+from planner_service.planner import Planner
+from planner_service.server.errors import DeadlineExpired, NotReady, QueueFull
+from planner_service.server.metrics import Metrics
+from planner_service.server.worker import InferenceWorker, Job
+
+
+class GatedPlanner:
+    """The real planner behind a gate the test opens, recording what it computed."""
+
+    def __init__(self, planner):
+        self.planner, self.gate, self.waiting = planner, threading.Event(), threading.Event()
+        self.gate.set()
+        self.batches: list[list[int]] = []
+
+    def plan(self, mosaics, ego_states, seeds):
+        self.waiting.set()
+        assert self.gate.wait(20)
+        self.waiting.clear()
+        self.batches.append(list(seeds))
+        return self.planner.plan(mosaics, ego_states, seeds)
+
+
+@pytest.fixture(scope="module")
+def planner():
+    cfg = preset("tiny")
+    with torch.device("meta"):
+        model = SVWAM(cfg, branches=("action",))
+    return Planner(init_weights(model, 0), cfg)
+
+
+@pytest.fixture(scope="module")
+def inputs(planner):
+    x = planner.cfg.dummy_inputs(batch=1, seed=1)
+    return x["mosaics"][0].numpy(), x["ego_states"][0].numpy()
+
+
+def job(inputs, seed, deadline_s=30.0):
+    return Job(mosaics=inputs[0], ego_states=inputs[1], seed=seed, deadline=time.monotonic() + deadline_s)
+
+
+def worker(planner, **kw):
+    args = {"max_queue_size": 8, "max_batch_size": 1, "max_queue_delay_ms": 0.0, "metrics": Metrics(), **kw}
+    w = InferenceWorker(planner, **args)
+    w.start()
+    return w
+
+
+def test_jobs_arriving_within_the_queue_delay_run_as_one_batch_equal_to_single_runs(planner, inputs):
+    gated = GatedPlanner(planner)
+    w = worker(gated, max_batch_size=3, max_queue_delay_ms=2000)
+    futures = [w.submit(job(inputs, s)) for s in (5, 6, 7)]
+    plans = [f.result(20)[0] for f in futures]
+    assert gated.batches == [[5, 6, 7]]
+    for s, p in zip((5, 6, 7), plans):
+        single = planner.plan(inputs[0][None], inputs[1][None], [s])[0]
+        np.testing.assert_allclose(p.poses, single.poses, atol=1e-4)
+        assert p.seed == s
+    assert w.stop(10)
+
+
+def test_a_job_whose_deadline_passed_before_compute_is_dropped_never_computed(planner, inputs):
+    gated = GatedPlanner(planner)
+    gated.gate.clear()
+    w = worker(gated)
+    busy = w.submit(job(inputs, 1))
+    assert gated.waiting.wait(10)
+    late = w.submit(job(inputs, 2, deadline_s=0.05))
+    time.sleep(0.1)
+    gated.gate.set()
+    assert busy.result(20)[0].seed == 1
+    with pytest.raises(DeadlineExpired, match="Request timeout expired"):
+        late.result(20)
+    assert gated.batches == [[1]]
+    assert w.stop(10)
+
+
+def test_full_queue_refuses_with_retry_after_and_stop_drains_every_queued_job(planner, inputs):
+    gated = GatedPlanner(planner)
+    gated.gate.clear()
+    w = worker(gated, max_queue_size=2, retry_after_s=3)
+    first = w.submit(job(inputs, 1))
+    assert gated.waiting.wait(10)
+    queued = [w.submit(job(inputs, 2)), w.submit(job(inputs, 3))]
+    with pytest.raises(QueueFull) as e:
+        w.submit(job(inputs, 4))
+    assert e.value.headers == {"Retry-After": "3"} and e.value.status == 503
+    stopper = threading.Thread(target=w.stop, args=(20,))
+    stopper.start()
+    time.sleep(0.05)
+    with pytest.raises(NotReady):
+        w.submit(job(inputs, 5))  # draining: no new work
+    gated.gate.set()
+    stopper.join(20)
+    assert [f.result(0)[0].seed for f in [first, *queued]] == [1, 2, 3]
+    assert gated.batches == [[1], [2], [3]]
+
+
+def test_queue_time_and_batch_metrics_are_recorded(planner, inputs):
+    w = worker(planner)
+    plan, queue_ms = w.submit(job(inputs, 9)).result(20)
+    assert queue_ms >= 0 and plan.timing_ms["total"] > 0
+    text = w.metrics.render().decode()
+    assert "planner_batch_size_count 1.0" in text
+    assert 'planner_stage_duration_seconds_count{stage="core_gen"} 1.0' in text
+    assert w.stop(10)
