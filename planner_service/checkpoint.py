@@ -648,6 +648,7 @@ def default_checkpoint_dir(root: str | os.PathLike | None = None) -> Path:
     path = root / "demo"
     if not (path / MANIFEST_FILE).exists():
         log.info("creating the default (untrained, seed %d) demo checkpoint at %s", DEFAULT_DEMO_SEED, path)
+        root.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=".demo.build-", dir=root))
         try:
             make_demo_checkpoint(tmp / "demo", "demo", seed=DEFAULT_DEMO_SEED)
