@@ -36,10 +36,10 @@ def request_id(request: Request) -> str:
     return request.scope["state"]["request_id"]
 
 
-def deadline(request: Request, body_timeout_ms: float | None) -> float:
+def deadline(request: Request, header_timeout_ms: float | None, body_timeout_ms: float | None) -> float:
     """Monotonic deadline: the stricter of the header and the body field, else the server default."""
     settings = request.app.state.runtime.settings
-    asked = [t for t in (_header_timeout(request), body_timeout_ms) if t is not None]
+    asked = [t for t in (header_timeout_ms, body_timeout_ms) if t is not None]
     timeout_ms = min(asked) if asked else settings.default_timeout_ms
     if timeout_ms > settings.max_timeout_ms:
         raise InvalidInput(f"timeout {timeout_ms:g} ms is over the server's {settings.max_timeout_ms:g} ms limit",
@@ -47,7 +47,8 @@ def deadline(request: Request, body_timeout_ms: float | None) -> float:
     return request.scope["state"]["t_arrival"] + timeout_ms / 1e3
 
 
-def _header_timeout(request: Request) -> float | None:
+def header_timeout_ms(request: Request) -> float | None:
+    """X-Request-Timeout-Ms, checked before the body is read."""
     raw = request.headers.get(TIMEOUT_HEADER)
     if raw is None:
         return None

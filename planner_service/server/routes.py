@@ -17,7 +17,7 @@ from starlette.concurrency import run_in_threadpool
 
 from planner_service.preprocess import InputError, decode_camera_set, decode_frames
 from planner_service.server import schemas
-from planner_service.server.deps import deadline, get_runtime, request_id, require_token
+from planner_service.server.deps import deadline, get_runtime, header_timeout_ms, request_id, require_token
 from planner_service.server.errors import DeadlineExpired, InvalidInput, MalformedRequest, NotFound
 from planner_service.server.parsing import read_body, split_body
 from planner_service.server.worker import Job
@@ -50,7 +50,8 @@ probes = APIRouter()
 
 @api.post("/v1/plan", response_model=schemas.PlanResponse, tags=["plan"],
           openapi_extra=_body_doc(schemas.PlanRequest, schemas.PlanRequestJSON, "`{camera}_{t}` (t = 0 oldest)"))
-async def plan(request: Request, rt=Depends(get_runtime), rid: str = Depends(request_id)):
+async def plan(request: Request, rt=Depends(get_runtime), rid: str = Depends(request_id),
+               timeout_ms: float | None = Depends(header_timeout_ms)):
     """Plan from the full history: 24 images (6 cameras x 4 frames) and 4 ego states."""
     rt.require_serving()
     body = await read_body(request, rt.settings.max_body_bytes)
@@ -58,14 +59,13 @@ async def plan(request: Request, rt=Depends(get_runtime), rid: str = Depends(req
     req, mosaics = await run_in_threadpool(_parse_history, rt, request.headers.get("content-type", ""), body)
     decode_ms = (time.monotonic() - t0) * 1e3
     ego = np.asarray([s.vector() for s in req.ego_states], np.float32)  # (history, 8)
-    out = await _run(request, rt, req, mosaics, ego, decode_ms, rid)
-    return out
+    return await _run(request, rt, req, timeout_ms, mosaics, ego, decode_ms, rid)
 
 
 @api.post("/v1/vehicles/{vehicle_id}/plan", response_model=schemas.VehiclePlanResponse, tags=["plan"],
           openapi_extra=_body_doc(schemas.VehicleFrame, schemas.VehicleFrameJSON, "`{camera}` (the current frame)"))
 async def plan_vehicle(request: Request, vehicle_id: str = VEHICLE_ID, rt=Depends(get_runtime),
-                       rid: str = Depends(request_id)):
+                       rid: str = Depends(request_id), timeout_ms: float | None = Depends(header_timeout_ms)):
     """Streaming at ~2 Hz: the 6 current images, the current ego state and the frame timestamp; the server
     keeps the vehicle's last 4 steps."""
     rt.require_serving()
@@ -74,7 +74,7 @@ async def plan_vehicle(request: Request, vehicle_id: str = VEHICLE_ID, rt=Depend
     req, frame = await run_in_threadpool(_parse_step, rt, request.headers.get("content-type", ""), body)
     decode_ms = (time.monotonic() - t0) * 1e3
     hist = rt.sessions.push(vehicle_id, req.timestamp, frame, np.asarray(req.ego_state.vector(), np.float32))
-    out = await _run(request, rt, req, hist.mosaics, hist.ego_states, decode_ms, rid)
+    out = await _run(request, rt, req, timeout_ms, hist.mosaics, hist.ego_states, decode_ms, rid)
     out.update(vehicle_id=vehicle_id, history_frames=hist.frames, history_padded=hist.padded,
                history_reset=hist.reset)
     return out
@@ -169,9 +169,10 @@ def _image_error(exc: InputError, field):
     return cls(str(exc), code=exc.code, field=field or None, camera=exc.camera, frame=exc.frame)
 
 
-async def _run(request: Request, rt, req, mosaics: np.ndarray, ego: np.ndarray, decode_ms: float, rid: str) -> dict:
+async def _run(request: Request, rt, req, header_timeout: float | None, mosaics: np.ndarray, ego: np.ndarray,
+               decode_ms: float, rid: str) -> dict:
     """Enqueue one plan on the worker, await it, shape the common response fields."""
-    due = deadline(request, req.timeout_ms)
+    due = deadline(request, header_timeout, req.timeout_ms)
     if time.monotonic() >= due:
         raise DeadlineExpired()  # decoding alone used the budget: never queue stale work
     seed = req.seed if req.seed is not None else secrets.randbits(31)
