@@ -499,6 +499,13 @@ def read_state_dict(
     """
     path = Path(path)
     info, layout = _open(path, verify)
+    return _read_tensors(info, layout, branches, device, dtype, check_finite), info
+
+
+def _read_tensors(info: CheckpointInfo, layout: Mapping[str, TensorEntry], branches: Iterable[str],
+                  device: str | torch.device, dtype: str | torch.dtype | None,
+                  check_finite: bool) -> dict[str, torch.Tensor]:
+    path = info.path
     branches = _check_branches(branches, path)
     if not set(branches) <= set(info.branches):
         raise CheckpointError(f"holds branches {list(info.branches)}, asked for {list(branches)}", path)
@@ -518,7 +525,7 @@ def read_state_dict(
         for k, t in sd.items():
             if t.is_floating_point() and not bool(torch.isfinite(t).all()):
                 raise CheckpointError(f"holds NaN or Inf values (as {dtype_name(t.dtype)})", path, layout[k].file, k)
-    return sd, info
+    return sd
 
 
 def _safe_open(file: Path, backend: str):
@@ -545,9 +552,9 @@ def load_checkpoint(
     """
     path = Path(path)
     branches = _check_branches(branches, path)
-    config = read_config(path)
-    dtype = parse_dtype(dtype) or parse_dtype(config["planner"].dtype)
-    sd, info = read_state_dict(path, branches, device, dtype, verify=verify, check_finite=check_finite)
+    info, layout = _open(path, verify)
+    dtype = parse_dtype(dtype) or parse_dtype(info.config.dtype)
+    sd = _read_tensors(info, layout, branches, device, dtype, check_finite)
     with torch.device("meta"):
         model = SVWAM(info.config, branches=branches)
     model.load_state_dict(sd, strict=True, assign=True)
