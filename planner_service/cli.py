@@ -94,6 +94,13 @@ def _inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench(args: argparse.Namespace) -> int:
+    from planner_service.bench import main as bench_main
+
+    bench_main(args.bench_args)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="planner-service", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -134,6 +141,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="one JSON object")
     p.add_argument("--check-finite", action="store_true", help="also read every tensor and refuse NaN/Inf")
     p.set_defaults(handler=_inspect)
+
+    # The bench flags are the harness's own parser (`planner-service bench --help`); they pass through untouched,
+    # which keeps torch out of this parser.
+    p = sub.add_parser("bench", add_help=False, prefix_chars="+",
+                       help="latency of the three inference paths beside the paper's tables (--help for flags)")
+    p.add_argument("bench_args", nargs="*")
+    p.set_defaults(handler=_bench)
 
     return parser
 

@@ -1,0 +1,97 @@
+"""Latency harness: runs all three paths end to end and writes the paper-layout tables; its FLOP formulas and
+action engine are exact. No timing is asserted (speed lives in benchmarks/)."""
+
+import json
+
+import pytest
+import torch
+from torch.nn.attention import SDPBackend, sdpa_kernel
+from torch.utils.flop_counter import FlopCounterMode
+
+from planner_service.bench import (
+    PATHS, STAGES, ActionSampler, build_model, decode_future, joint_step_flops, prefix_flops, step_flops)
+from planner_service.cli import main as cli_main
+from planner_service.config import preset
+
+CFG = preset("tiny")
+
+
+@pytest.fixture(scope="module")
+def model():
+    return build_model(CFG, torch.float32, torch.device("cpu"), ("action", "video"), seed=0)
+
+
+def counted_flops(fn) -> int:
+    # The math SDPA backend is plain matmuls, which the counter sees (the fused CPU kernel it does not).
+    with sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def test_dit_flop_formulas_equal_counted_flops(model):
+    x = CFG.dummy_inputs(batch=2, seed=0)
+    state, z_ref, a_t, z_fut = x["state"], x["z_ref"], x["a_t"], x["z_fut"]
+    cache = model.encode_prefix(state, z_ref)
+    t = CFG.schedule()[1]
+    assert counted_flops(lambda: model.encode_prefix(state, z_ref)) == 2 * prefix_flops(CFG)
+    assert counted_flops(lambda: model.action_velocity(cache, a_t, t)) == 2 * step_flops(CFG)
+    for masked in (True, False):
+        assert counted_flops(lambda: model.joint_velocity(state, z_ref, a_t, z_fut, t, masked=masked)) == (
+            2 * joint_step_flops(CFG))
+
+
+def test_eager_action_sampler_equals_sample_actions(model):
+    x = CFG.dummy_inputs(batch=2, seed=3)
+    sampler = ActionSampler(model)
+    sampler.setup(x["state"], x["z_ref"], x["a_t"])
+    out = sampler(x["state"], x["z_ref"], x["a_t"])
+    assert torch.equal(out, model.sample_actions(x["state"], x["z_ref"], x["a_t"]))
+
+
+def test_cuda_graph_needs_a_cuda_device(model):
+    with pytest.raises(ValueError, match="CUDA"):
+        ActionSampler(model, cuda_graph=True)
+
+
+def test_decode_future_gives_the_future_frames_after_the_reference_clip(model):
+    x = CFG.dummy_inputs(batch=1, seed=0)
+    video = decode_future(model, x["z_ref"], x["z_fut"])
+    assert video.shape == (1, 3, CFG.future_frames, CFG.view_height, CFG.mosaic_width)
+    # Causal decoder: the future frames depend on the reference latents they continue.
+    other = decode_future(model, x["z_ref"] + 1.0, x["z_fut"])
+    assert not torch.allclose(video, other)
+
+
+def test_bench_cli_runs_all_three_paths_and_writes_paper_layout_tables(tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    args = ["bench", "--preset", "tiny", "--device", "cpu", "--dtype", "float32", "--warmup", "0",
+            "--samples", "1", "--out", str(tmp_path), "--plot"]
+    assert cli_main(args) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    result = json.loads((tmp_path / "cpu-tiny.json").read_text())
+    assert printed == result
+    assert set(result["paths"]) == set(PATHS)
+    for key, res in result["paths"].items():
+        stages = res["stages"]
+        assert (stages["vae_dec"] is not None) == (key == "joint")  # decode only on the joint path
+        for stage in (*STAGES, "total"):
+            if stages[stage] is not None:
+                assert stages[stage]["n"] == 1 and stages[stage]["mean"] > 0
+                assert res["floor"][stage]["floor_ms"] >= 0
+        assert stages["total"]["mean"] >= max(stages[s]["mean"] for s in STAGES if stages[s])
+    assert result["ceilings"]["matmul_peak_tflops"] > 0 and result["ceilings"]["bandwidth_gbs"] > 0
+    md = (tmp_path / "cpu-tiny.md").read_text()
+    for row in ("| Ours (w/o mask) |", "| Ours |", "| Ours, paper (H20) | 174.7 | 151.4 | 15.5 | 341.6 ± 2.1",
+                "| Action-only (deployed) |", "| Joint action-video |", "~776", "floor / measured"):
+        assert row in md
+    assert (tmp_path / "cpu-tiny.png").stat().st_size > 0
+
+
+def test_bench_action_only_builds_no_video_branch(tmp_path, capsys):
+    args = ["--preset", "tiny", "--dtype", "float32", "--paths", "action", "--warmup", "0", "--samples", "1",
+            "--out", str(tmp_path), "--name", "only"]
+    from planner_service.bench import main
+
+    result = main(args)
+    assert result["branches"] == ["action"] and set(result["paths"]) == {"action"}
+    assert "| Joint action-video | not run" in (tmp_path / "only.md").read_text()
