@@ -94,6 +94,37 @@ def _inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve(args: argparse.Namespace) -> int:
+    from planner_service.server.app import serve
+    from planner_service.server.settings import Settings
+
+    flags = {k: getattr(args, k) for k in ("checkpoint", "host", "port", "device", "dtype", "max_batch_size",
+                                           "max_queue_size", "max_queue_delay_ms", "default_timeout_ms",
+                                           "log_level")}
+    return serve(Settings(**{k: v for k, v in flags.items() if v is not None}))  # flags over PLANNER_* env
+
+
+def _plan(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from planner_service.checkpoint import CheckpointError, default_checkpoint_dir
+    from planner_service.planner import Planner
+    from planner_service.preprocess import InputError
+    from planner_service.server.offline import plan_offline, read_images
+    from planner_service.server.schemas import PlanRequest
+
+    try:
+        planner = Planner.from_checkpoint(args.checkpoint or default_checkpoint_dir(), args.device, args.dtype)
+        request = PlanRequest.model_validate_json(Path(args.request).read_text()) if args.request else None
+        images = None if args.synthetic else read_images(args.images)
+        planner.warm_up(args.warmup)  # so the printed timings are the steady state, not the first call's
+        response = plan_offline(planner, images, request, seed=args.seed, save_to=args.save_frames)
+    except (CheckpointError, InputError, ValueError, OSError) as e:  # pydantic's ValidationError is a ValueError
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(response.model_dump_json(indent=2))
+    return 0
+
 def _bench(args: argparse.Namespace) -> int:
     from planner_service.bench import main as bench_main
 
@@ -141,6 +172,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="one JSON object")
     p.add_argument("--check-finite", action="store_true", help="also read every tensor and refuse NaN/Inf")
     p.set_defaults(handler=_inspect)
+
+    p = sub.add_parser("serve", help="run the HTTP planning service (settings also from PLANNER_* env vars)")
+    p.add_argument("--checkpoint", default=None, help="checkpoint dir (default: the embedded demo, made on first use)")
+    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1; 0.0.0.0 in a container)")
+    p.add_argument("--port", type=int, default=None, help="default 8000")
+    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1, ... (default cpu)")
+    p.add_argument("--dtype", choices=["float32", "bfloat16", "float16"], default=None, help="default: the config's")
+    p.add_argument("--max-batch-size", type=int, default=None)
+    p.add_argument("--max-queue-size", type=int, default=None)
+    p.add_argument("--max-queue-delay-ms", type=float, default=None)
+    p.add_argument("--default-timeout-ms", type=float, default=None, help="deadline when a request names none")
+    p.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default=None)
+    p.set_defaults(handler=_serve)
+
+    p = sub.add_parser("plan", help="plan once offline and print the response JSON")
+    p.add_argument("--checkpoint", default=None, help="checkpoint dir (default: the embedded demo)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--images", help="folder of the 24 images named {camera}_{t}.jpg|png (t = 0 oldest)")
+    src.add_argument("--synthetic", action="store_true", help="drawn 1920x1080 road-scene JPEGs")
+    p.add_argument("--request", default=None, help="JSON request file (ego_states ...); default: 8 m/s straight")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--dtype", choices=["float32", "bfloat16", "float16"], default=None)
+    p.add_argument("--save-frames", default=None, metavar="DIR", help="also write the images and request.json here")
+    p.add_argument("--warmup", type=int, default=1, help="plans run first, excluded from the printed timings")
+    p.set_defaults(handler=_plan)
 
     # The bench flags are the harness's own parser (`planner-service bench --help`); they pass through untouched,
     # which keeps torch out of this parser.
