@@ -1,0 +1,98 @@
+"""The planner: seeded, batch-independent trajectories, the pipeline's wiring, timings and the start-up self-check."""
+
+import numpy as np
+import pytest
+import torch
+
+from planner_service.checkpoint import make_demo_checkpoint
+from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
+from planner_service.planner import Planner
+from planner_service.preprocess import reference_clip
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ckpt") / "tiny"
+    make_demo_checkpoint(path, preset="tiny", seed=0)
+    return path
+
+
+@pytest.fixture(scope="module")
+def planner(ckpt):
+    return Planner.from_checkpoint(ckpt)
+
+
+@pytest.fixture(scope="module")
+def inputs(planner):
+    x = planner.cfg.dummy_inputs(batch=3, seed=4)
+    return x["mosaics"].numpy(), x["ego_states"].numpy()
+
+
+def test_same_seed_same_trajectory_whatever_the_batch(planner, inputs):
+    mosaics, ego = inputs
+    same = np.repeat(mosaics[:1], 3, 0), np.repeat(ego[:1], 3, 0)
+    batch = planner.plan(*same, [5, 6, 5])
+    single = planner.plan(mosaics[:1], ego[:1], [5])[0]
+    np.testing.assert_allclose(batch[0].poses, batch[2].poses, atol=1e-6)
+    np.testing.assert_allclose(batch[0].poses, single.poses, atol=1e-4)
+    np.testing.assert_array_equal(single.poses, planner.plan(mosaics[:1], ego[:1], [5])[0].poses)
+    assert not np.allclose(batch[0].poses, batch[1].poses)
+
+
+def test_batch_of_requests_equals_each_request_alone(planner, inputs):
+    mosaics, ego = inputs
+    batch = planner.plan(mosaics, ego, [1, 2, 3])
+    for i, p in enumerate(batch):
+        alone = planner.plan(mosaics[i:i + 1], ego[i:i + 1], [i + 1])[0]
+        np.testing.assert_allclose(p.poses, alone.poses, atol=1e-4)
+        assert p.seed == i + 1
+
+
+def test_poses_are_the_se2_integral_of_the_denormalized_sample(planner, inputs):
+    mosaics, ego = inputs
+    cfg, model = planner.cfg, planner.model
+    noise = torch.randn(cfg.action_tokens, 3, generator=torch.Generator().manual_seed(9))[None]
+    z_ref = model.vae.encode(reference_clip(mosaics[:1]))
+    a0 = model.sample_actions(normalize_state(torch.as_tensor(ego[:1]), cfg), z_ref, noise)
+    expected = integrate_se2(denormalize_actions(a0, cfg))[0].numpy()
+    np.testing.assert_allclose(planner.plan(mosaics[:1], ego[:1], [9])[0].poses, expected, atol=1e-5)
+
+
+def test_plan_times_navsim_prefix_and_stage_timings(planner, inputs):
+    p = planner.plan(inputs[0][:1], inputs[1][:1], [0])[0]
+    assert p.poses.shape == (12, 3) and p.navsim.shape == (8, 3)
+    np.testing.assert_array_equal(p.navsim, p.poses[:8])
+    np.testing.assert_allclose(p.times, 0.5 * np.arange(1, 13))
+    t = p.timing_ms
+    assert min(t["vis_enc"], t["core_gen"], t["other"]) > 0
+    assert t["vis_enc"] + t["core_gen"] + t["other"] == pytest.approx(t["total"], rel=1e-6)
+
+
+def test_wrong_input_shapes_are_refused(planner, inputs):
+    with pytest.raises(AssertionError, match="mosaics"):
+        planner.plan(inputs[0][:1, :3], inputs[1][:1], [0])
+    with pytest.raises(AssertionError, match="ego_states"):
+        planner.plan(inputs[0][:1], inputs[1][:1, :, :6], [0])
+
+
+def test_deploy_load_has_no_video_branch_and_passes_the_self_check(planner):
+    assert planner.model.branches == ("action",)
+    assert not any(k.startswith(("dit.head.", "vae.decoder.", "vae.conv2.")) for k in planner.model.state_dict())
+    assert planner.info.trained is False and len(planner.info.sha256) == 64
+    assert planner.self_check()["max_rel_diff"] <= 1e-5
+
+
+def test_self_check_catches_a_cache_that_disagrees_with_the_masked_forward(planner, monkeypatch):
+    real = planner.model.encode_prefix
+    monkeypatch.setattr(planner.model, "encode_prefix", lambda state, z: real(state, z + 0.5))  # stale prefix
+    assert planner.self_check()["max_rel_diff"] > 1e-3
+
+
+def test_bfloat16_planner_plans_and_stays_close_to_float32(ckpt, planner, inputs):
+    bf16 = Planner.from_checkpoint(ckpt, dtype="bfloat16")
+    assert bf16.model.compute_dtype == torch.bfloat16
+    a = bf16.plan(inputs[0][:1], inputs[1][:1], [3])[0].poses
+    b = planner.plan(inputs[0][:1], inputs[1][:1], [3])[0].poses
+    assert np.isfinite(a).all()
+    assert bf16.self_check()["max_rel_diff"] <= 1e-2  # the start-up tolerance for 16-bit weights
+    assert np.abs(a - b).max() < 0.1 * np.abs(b).max()
