@@ -31,13 +31,14 @@ def plan_offline(planner, images: dict[str, bytes] | None = None, request: PlanR
     cfg = planner.cfg
     images = images if images is not None else sample_images(history=cfg.history, cameras=cfg.cameras, seed=seed or 0)
     request = request or PlanRequest(ego_states=sample_ego_states(cfg.history))
-    if save_to is not None:
+    seed = seed if seed is not None else request.seed if request.seed is not None else 0
+    if save_to is not None:  # the request as planned, seed included, so a server answers the same trajectory
         out = Path(save_to)
         out.mkdir(parents=True, exist_ok=True)
         for key, data in images.items():
             (out / f"{key}.jpg").write_bytes(data)
-        (out / "request.json").write_text(request.model_dump_json(exclude_none=True) + "\n")
-    seed = seed if seed is not None else request.seed if request.seed is not None else 0
+        saved = request.model_copy(update={"seed": seed})
+        (out / "request.json").write_text(saved.model_dump_json(exclude_none=True) + "\n")
     t0 = time.perf_counter()
     mosaics = decode_frames(images, cfg)  # (history, H, mosaic_w, 3)
     decode_ms = (time.perf_counter() - t0) * 1e3

@@ -1,0 +1,208 @@
+"""Open-loop load on the planning service: N simulated vehicles at 2 Hz, both endpoints, on this machine.
+
+What it measures: the service started as its own process (`planner-service serve`, the embedded default
+checkpoint unless --checkpoint) on loopback, driven by arrivals at a fixed rate (vehicle v sends at
+t = v / (N * rate) + k / rate whatever the previous answers did: open loop, so queueing shows as latency rather
+than as a slower client). Per endpoint and vehicle count it reports client-observed latency from each request's
+scheduled send time (p50/p90/p99), throughput, the error rate by status, the model's own stages as the server
+reports them, and the server-side time outside the model:
+    outside_model = timing_ms.total - queue - (vis_enc + core_gen + other)
+i.e. HTTP body read + parsing + JPEG decode/resize/mosaic + response shaping, from the request's arrival in
+the app to its response. `client_outside_model` is the same from the client's clock (adds loopback transfer,
+HTTP framing and JSON encoding/decoding).
+
+Requests: /v1/plan with 24 synthetic 1920x1080 JPEGs (quality 90, ~270 KB each) and 4 ego states;
+/v1/vehicles/{id}/plan with the 6 current 1080p JPEGs, one ego state and an increasing timestamp. Bodies are
+built once before the clock starts; each level starts with warm-up requests that are not counted.
+Goals: outside-model p50 <= 80 ms (24-frame /v1/plan), <= 25 ms (6-frame streaming); no errors at the highest
+load the model sustains. Bounded: every level sends exactly N * rate * duration requests.
+
+    flock /tmp/team/bench.lock .venv/bin/python benchmarks/load.py [--vehicles 1 2] [--duration 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import md_table, write_results  # noqa: E402
+from planner_service.client import sample_ego_states, sample_images  # noqa: E402
+from planner_service.config import CAMERAS  # noqa: E402
+
+BOUNDARY = "loadbench0boundary"
+GOALS_MS = {"plan": 80.0, "stream": 25.0}
+
+
+def multipart(request: dict, images: dict[str, bytes]) -> bytes:
+    parts = [(b'Content-Disposition: form-data; name="request"\r\nContent-Type: application/json\r\n\r\n',
+              json.dumps(request).encode())]
+    parts += [(f'Content-Disposition: form-data; name="{k}"; filename="{k}.jpg"\r\n'
+               f"Content-Type: image/jpeg\r\n\r\n".encode(), v) for k, v in images.items()]
+    b = f"--{BOUNDARY}\r\n".encode()
+    return b"".join(b + head + data + b"\r\n" for head, data in parts) + f"--{BOUNDARY}--\r\n".encode()
+
+
+def pct(xs: list[float], q: float) -> float:
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, round(q * (len(xs) - 1)))] if xs else float("nan")
+
+
+async def run_level(url: str, endpoint: str, vehicles: int, rate: float, duration: float, bodies, warmup: int,
+                    level: int) -> dict:
+    headers = {"content-type": f"multipart/form-data; boundary={BOUNDARY}"}
+    limits = httpx.Limits(max_connections=64, max_keepalive_connections=64)
+    results: list[dict] = []
+    async with httpx.AsyncClient(base_url=url, limits=limits, timeout=30) as http:
+        async def send(v: int, k: int, scheduled: float, record: bool):
+            path, body = bodies(endpoint, v, k, level)
+            r = await http.post(path, content=body, headers=headers)
+            done = time.perf_counter()
+            if record:
+                row = {"status": r.status_code, "latency_ms": (done - scheduled) * 1e3}
+                if r.status_code == 200:
+                    row["timing"] = r.json()["timing_ms"]
+                results.append(row)
+
+        for k in range(warmup):  # not counted: the server's first requests at this shape
+            await send(0, -warmup + k, time.perf_counter(), record=False)
+        n = int(round(duration * rate))
+        t0 = time.perf_counter() + 0.05
+        tasks = []
+        for k in range(n):
+            for v in range(vehicles):
+                at = t0 + k / rate + v / (vehicles * rate)
+                await asyncio.sleep(max(0.0, at - time.perf_counter()))
+                tasks.append(asyncio.create_task(send(v, k, at, record=True)))
+        await asyncio.gather(*tasks)
+        wall = time.perf_counter() - t0
+    ok = [r for r in results if r["status"] == 200]
+    t = [r["timing"] for r in ok]
+    model = [x["vis_enc"] + x["core_gen"] + x["other"] for x in t]
+    outside = [x["total"] - x["queue"] - m for x, m in zip(t, model)]
+    client_outside = [r["latency_ms"] - x["queue"] - m for r, x, m in zip(ok, t, model)]
+    codes: dict[str, int] = {}
+    for r in results:
+        codes[str(r["status"])] = codes.get(str(r["status"]), 0) + 1
+    lat = [r["latency_ms"] for r in ok]
+    med = lambda xs: statistics.median(xs) if xs else float("nan")  # noqa: E731
+    return {
+        "endpoint": endpoint, "vehicles": vehicles, "offered_rps": vehicles * rate, "requests": len(results),
+        "throughput_rps": len(ok) / wall, "error_rate": 1 - len(ok) / max(1, len(results)), "codes": codes,
+        "latency_ms": {"p50": pct(lat, 0.5), "p90": pct(lat, 0.9), "p99": pct(lat, 0.99), "max": max(lat, default=0)},
+        "outside_model_ms": {"p50": pct(outside, 0.5), "p90": pct(outside, 0.9), "p99": pct(outside, 0.99)},
+        "client_outside_model_ms_p50": pct(client_outside, 0.5),
+        "stages_ms_p50": {k: med([x[k] for x in t]) for k in ("decode", "vis_enc", "core_gen", "other", "queue")},
+        "model_ms_p50": med(model),
+    }
+
+
+def start_server(args) -> tuple[subprocess.Popen, str]:
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()
+    cmd = [sys.executable, "-m", "planner_service.cli", "serve", "--port", str(port), "--log-level", "warning"]
+    if args.checkpoint:
+        cmd += ["--checkpoint", args.checkpoint]
+    proc = subprocess.Popen(cmd, env={**os.environ, "PLANNER_MAX_QUEUE_SIZE": str(args.queue)})
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            if httpx.get(url + "/v2/health/ready").status_code == 200:
+                return proc, url
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    proc.kill()
+    raise SystemExit("the service did not become ready")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--vehicles", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--rate", type=float, default=2.0, help="requests per second per vehicle")
+    ap.add_argument("--duration", type=float, default=20.0, help="seconds per level")
+    ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--queue", type=int, default=8, help="server max_queue_size")
+    ap.add_argument("--checkpoint", default=None)
+    args = ap.parse_args()
+
+    images = sample_images()  # 24 x 1920x1080, ~270 KB each
+    ego = sample_ego_states()
+    plan_body = multipart({"ego_states": ego}, images)
+    frames = {c: images[f"{c}_3"] for c in CAMERAS}
+    frame_parts = multipart({"timestamp": 0.0, "ego_state": ego[0]}, frames)
+
+    def bodies(endpoint: str, v: int, k: int, level: int):
+        if endpoint == "plan":
+            return "/v1/plan", plan_body
+        req = {"timestamp": 1000.0 * level + 0.5 * k, "ego_state": ego[0]}  # a fresh history per level
+        return f"/v1/vehicles/bench-{level}-{v}/plan", multipart(req, frames)
+
+    proc, url = start_server(args)
+    try:
+        model = httpx.get(url + "/v1/model").json()
+        rows, level = [], 0
+        for endpoint in ("plan", "stream"):
+            for n in args.vehicles:
+                level += 1
+                rows.append(asyncio.run(run_level(url, endpoint, n, args.rate, args.duration, bodies, args.warmup,
+                                                  level)))
+                r = rows[-1]
+                print(f"{endpoint:6s} N={n}: p50 {r['latency_ms']['p50']:.0f} ms, p99 {r['latency_ms']['p99']:.0f} ms, "
+                      f"{r['throughput_rps']:.2f} rps, errors {r['error_rate']:.1%}, "
+                      f"outside-model p50 {r['outside_model_ms']['p50']:.1f} ms", flush=True)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(60)
+
+    body_mb = {"plan": len(plan_body) / 1e6, "stream": len(frame_parts) / 1e6}
+    sustained = {e: max([r["vehicles"] for r in rows if r["endpoint"] == e and r["error_rate"] == 0], default=0)
+                 for e in ("plan", "stream")}
+    lowest = {e: next(r for r in rows if r["endpoint"] == e) for e in ("plan", "stream")}
+    goals = {e: {"goal_ms": GOALS_MS[e], "outside_model_p50_ms": lowest[e]["outside_model_ms"]["p50"],
+                 "met": lowest[e]["outside_model_ms"]["p50"] <= GOALS_MS[e]} for e in GOALS_MS}
+    payload = {"device": "cpu", "cores": os.cpu_count(), "model": {k: model[k] for k in ("name", "sha256", "trained")},
+               "preset": model["config"]["preset"], "dtype": model["dtype"], "rate_hz": args.rate,
+               "duration_s": args.duration, "body_mb": body_mb, "levels": rows,
+               "max_error_free_vehicles": sustained, "goals": goals}
+    header = ["endpoint", "vehicles", "offered rps", "throughput", "errors", "p50 ms", "p90 ms", "p99 ms",
+              "outside-model p50 / p99 ms", "decode p50", "model p50", "queue p50"]
+    table = md_table(header, [[
+        r["endpoint"], r["vehicles"], f"{r['offered_rps']:.1f}", f"{r['throughput_rps']:.2f}",
+        f"{r['error_rate']:.1%} {r['codes']}", f"{r['latency_ms']['p50']:.0f}", f"{r['latency_ms']['p90']:.0f}",
+        f"{r['latency_ms']['p99']:.0f}", f"{r['outside_model_ms']['p50']:.1f} / {r['outside_model_ms']['p99']:.1f}",
+        f"{r['stages_ms_p50']['decode']:.1f}", f"{r['model_ms_p50']:.0f}", f"{r['stages_ms_p50']['queue']:.1f}"]
+        for r in rows])
+    md = (f"# Service load: open loop, {args.rate:g} Hz per vehicle, {args.duration:g} s per level "
+          f"({os.cpu_count()} cores, CPU)\n\n"
+          f"Server: `planner-service serve`, checkpoint `{model['name']}` ({model['config']['preset']}, "
+          f"{model['dtype']}, untrained: {not model['trained']}), default settings. Bodies: /v1/plan "
+          f"{body_mb['plan']:.2f} MB (24 x 1080p JPEG), streaming {body_mb['stream']:.2f} MB (6 x 1080p JPEG).\n"
+          f"Latency from each request's scheduled send time; outside-model = server total - queue - model stages "
+          f"(HTTP body read + parse + decode/resize + response).\n\n{table}\n\n"
+          + "\n".join(f"- {e}: outside-model p50 {g['outside_model_p50_ms']:.1f} ms at the lowest load, goal "
+                      f"<= {g['goal_ms']:.0f} ms: {'met' if g['met'] else 'NOT met'}" for e, g in goals.items())
+          + f"\n- highest error-free load: {sustained['plan']} vehicle(s) on /v1/plan, "
+            f"{sustained['stream']} on streaming\n")
+    write_results("load-cpu", payload, md)
+    print(json.dumps({"goals": goals, "max_error_free_vehicles": sustained,
+                      "levels": [{k: r[k] for k in ("endpoint", "vehicles", "latency_ms", "error_rate",
+                                                    "outside_model_ms")} for r in rows]}))
+
+
+if __name__ == "__main__":
+    main()
