@@ -61,13 +61,14 @@ def test_rope_axis_split_matches_wan():
 
 def test_rope_rotates_interleaved_pairs_by_frame_row_column_angles():
     cfg = preset("wan2.2-ti2v-5b").dit
-    cos, sin = rope_tables(cfg, torch.tensor([[3, 5, 7]]))
+    freqs = rope_tables(cfg, torch.tensor([[3, 5, 7]]))
     fr, hr, wr = rope_inv_freqs(cfg)
     angles = torch.cat([3 * fr, 5 * hr, 7 * wr]).float()
-    assert torch.allclose(cos[0], torch.cos(angles), atol=1e-6) and torch.allclose(sin[0], torch.sin(angles), atol=1e-6)
+    assert torch.allclose(freqs[0].real, torch.cos(angles), atol=1e-6)
+    assert torch.allclose(freqs[0].imag, torch.sin(angles), atol=1e-6)
     x = torch.zeros(1, 1, 1, 128)
     x[..., 0] = 1.0  # the first pair (dims 0, 1) rotates with the frame angle 3 * theta^0 = 3 rad
-    y = apply_rope(x, cos, sin)
+    y = apply_rope(x, freqs)
     assert torch.allclose(y[0, 0, 0, :2], torch.tensor([math.cos(3.0), math.sin(3.0)]), atol=1e-6)
     assert y[0, 0, 0, 2:].abs().max() == 0
 
@@ -76,10 +77,10 @@ def test_rope_is_a_rotation_whose_scores_depend_only_on_relative_position():
     cfg = TINY
     q, k = torch.randn(1, 1, 1, cfg.head_dim), torch.randn(1, 1, 1, cfg.head_dim)
     pos = torch.tensor([[1, 2, 3], [4, 6, 8], [0, 0, 0], [3, 4, 5]])  # pairs with equal offsets (3, 4, 5)
-    cos, sin = rope_tables(cfg, pos)
+    freqs = rope_tables(cfg, pos)
 
     def at(x, i):
-        return apply_rope(x, cos[i:i + 1], sin[i:i + 1])
+        return apply_rope(x, freqs[i:i + 1])
 
     assert torch.allclose(at(q, 0).norm(), q.norm(), atol=1e-5)
     assert torch.equal(at(q, 2), q)  # position (0, 0, 0) is the identity

@@ -34,13 +34,25 @@ def max_diff(a, b):
 
 def test_cached_path_matches_masked_joint_forward(model, inputs):
     i = inputs
-    v_joint, v_fut = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], T)
+    v_joint, v_fut = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], T, masked="tensor")
     v_cached = model.action_velocity(model.encode_prefix(i["state"], i["z_ref"]), i["a_t"], T)
-    v_only, _ = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], None, T)
+    v_only, _ = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], None, T, masked="tensor")
     assert v_joint.abs().mean() > 0.1  # velocities are O(1), so the tolerance below means something
     assert max_diff(v_cached, v_joint) <= 1e-5
     assert max_diff(v_only, v_joint) <= 1e-5
     assert v_fut.shape == i["z_fut"].shape
+
+
+def test_block_causal_key_ranges_equal_the_explicit_mask_tensor(model, inputs):
+    i = inputs
+    mask = model.attention_mask(with_video=True)
+    lp, na = CFG.prefix_tokens, CFG.action_tokens
+    assert mask[:lp, :lp].all() and not mask[:lp, lp:].any()  # prefix sees only itself
+    assert mask[lp:lp + na, :lp + na].all() and not mask[lp:lp + na, lp + na:].any()  # actions: prefix + actions
+    assert mask[lp + na:].all()  # future video sees everything
+    fast_a, fast_v = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], T)
+    ref_a, ref_v = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], T, masked="tensor")
+    assert max_diff(fast_a, ref_a) <= 1e-5 and max_diff(fast_v, ref_v) <= 1e-5
 
 
 def test_joint_forward_without_the_mask_does_not_match(model, inputs):

@@ -46,16 +46,15 @@ def rope_inv_freqs(cfg: DiTConfig) -> list[Tensor]:
     return [1.0 / cfg.rope_theta ** (torch.arange(0, d, 2, dtype=torch.float64) / d) for d in cfg.rope_axis_dims]
 
 
-def rope_tables(cfg: DiTConfig, positions: Tensor) -> tuple[Tensor, Tensor]:
-    """cos, sin of shape (L, Dh/2) for integer (f, h, w) positions (L, 3); angles in float64, tables float32.
-
-    Position (0, 0, 0) is the identity rotation, which is how state and action tokens get "no rotation".
-    """
+def rope_tables(cfg: DiTConfig, positions: Tensor) -> Tensor:
+    """Unit complex rotations e^{i phi} of shape (L, Dh/2) for integer (f, h, w) positions (L, 3): angles in
+    float64, table complex64. Position (0, 0, 0) is the identity, which is how state and action tokens get
+    "no rotation"."""
     assert positions.ndim == 2 and positions.shape[1] == 3
     assert int(positions.max()) < cfg.rope_max_positions, "RoPE table holds rope_max_positions per axis"
     pos = positions.to(torch.float64).cpu()
     angles = torch.cat([pos[:, i, None] * f for i, f in enumerate(rope_inv_freqs(cfg))], dim=1)  # (L, Dh/2)
-    return torch.cos(angles).float(), torch.sin(angles).float()
+    return torch.polar(torch.ones_like(angles), angles).to(torch.complex64)
 
 
 def grid_positions(frames: int, height: int, width: int, first_frame: int = 0) -> Tensor:
@@ -65,11 +64,11 @@ def grid_positions(frames: int, height: int, width: int, first_frame: int = 0) -
     return torch.stack([f, h, w], dim=-1).reshape(-1, 3)
 
 
-def apply_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-    """Rotate consecutive pairs (2i, 2i+1) of x (B, L, H, Dh) by the angles behind cos/sin (L, Dh/2); fp32 out."""
-    x0, x1 = x.float().unflatten(-1, (-1, 2)).unbind(-1)  # (B, L, H, Dh/2) each
-    c, s = cos[:, None], sin[:, None]  # (L, 1, Dh/2)
-    return torch.stack([x0 * c - x1 * s, x0 * s + x1 * c], dim=-1).flatten(-2)
+def apply_rope(x: Tensor, freqs: Tensor) -> Tensor:
+    """Rotate consecutive pairs (2i, 2i+1) of x (B, L, H, Dh) by the complex table freqs (L, Dh/2); fp32 out.
+    One complex multiply: the pair (x0, x1) is the complex number x0 + i x1."""
+    xc = torch.view_as_complex(x.float().unflatten(-1, (-1, 2)))  # (B, L, H, Dh/2)
+    return torch.view_as_real(xc * freqs[:, None]).flatten(-2)
 
 
 class RMSNorm(nn.Module):
@@ -81,8 +80,7 @@ class RMSNorm(nn.Module):
         self.weight = nn.Parameter(torch.ones(dim))
 
     def forward(self, x: Tensor) -> Tensor:
-        xf = x.float()
-        return (xf * torch.rsqrt(xf.pow(2).mean(-1, keepdim=True) + self.eps)).type_as(x) * self.weight
+        return F.rms_norm(x.float(), (x.shape[-1],), eps=self.eps).type_as(x) * self.weight
 
 
 class LayerNorm(nn.LayerNorm):
@@ -104,15 +102,15 @@ class SelfAttention(nn.Module):
     def heads(self, x: Tensor) -> Tensor:
         return x.unflatten(-1, (self.num_heads, -1))  # (B, L, D) -> (B, L, H, Dh)
 
-    def qkv(self, h: Tensor, rope: tuple[Tensor, Tensor] | None, need_q: bool = True):
+    def qkv(self, h: Tensor, rope: Tensor | None, need_q: bool = True):
         """q, k, v as (B, H, L, Dh) in the weight dtype; RoPE on q and k when given (None: identity)."""
         dtype = self.v.weight.dtype
         k = self.heads(self.norm_k(linear(self.k, h)))
         q = self.heads(self.norm_q(linear(self.q, h))) if need_q else None
         v = self.heads(linear(self.v, h))
         if rope is not None:
-            k = apply_rope(k, *rope)
-            q = apply_rope(q, *rope) if need_q else None
+            k = apply_rope(k, rope)
+            q = apply_rope(q, rope) if need_q else None
         q = q.to(dtype).transpose(1, 2) if need_q else None
         return q, k.to(dtype).transpose(1, 2), v.transpose(1, 2)
 
@@ -153,20 +151,25 @@ class Block(nn.Module):
         self,
         x: Tensor,
         e0: Tensor,
-        rope: tuple[Tensor, Tensor] | None,
+        rope: Tensor | None,
         text_kv: tuple[Tensor, Tensor],
         attn_mask: Tensor | None = None,
         cache: tuple[Tensor, Tensor, int] | None = None,
         kv_only: bool = False,
+        key_ends: tuple[tuple[int, int], ...] | None = None,
     ) -> Tensor:
         """x (B, L, D) fp32; e0 (B, L or 1, 6, D) fp32 time projection; attn_mask (L, L_k) bool, True = may attend.
+
+        key_ends = ((q_end, k_end), ...) is a block-causal mask without a mask tensor: the queries up to each
+        q_end (from the previous one) attend keys [0, k_end). It gives the same result as the equivalent
+        attn_mask with unmasked attention kernels.
 
         cache = (k_buf, v_buf, start), buffers (B, H, T, Dh): this call's K/V are written at [start, start + L)
         and the queries attend to buffer rows [0, start + L). kv_only stops after that write (the prefix's last
         layer: nothing reads its outputs).
         """
         shift_sa, scale_sa, gate_sa, shift_ff, scale_ff, gate_ff = (self.modulation + e0).unbind(2)  # (B, L, D)
-        h = self.norm1(x) * (1 + scale_sa) + shift_sa
+        h = torch.addcmul(shift_sa, self.norm1(x), 1 + scale_sa)
         q, k, v = self.self_attn.qkv(h, rope, need_q=not kv_only)
         if cache is not None:
             k_buf, v_buf, start = cache
@@ -176,11 +179,19 @@ class Block(nn.Module):
             if kv_only:
                 return x
             k, v = k_buf[:, :, :end], v_buf[:, :, :end]
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)  # (B, H, L, Dh)
-        x = x + gate_sa * self.self_attn.out(y)
+        if key_ends is None:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)  # (B, H, L, Dh)
+        else:
+            parts, q_start = [], 0
+            for q_end, k_end in key_ends:
+                parts.append(F.scaled_dot_product_attention(
+                    q[:, :, q_start:q_end], k[:, :, :k_end], v[:, :, :k_end]))
+                q_start = q_end
+            y = torch.cat(parts, dim=2)
+        x = torch.addcmul(x, gate_sa, self.self_attn.out(y))
         x = x + self.cross_attn(self.norm3(x), text_kv)
-        h = self.norm2(x) * (1 + scale_ff) + shift_ff
-        return x + gate_ff * linear(self.ffn[2], self.ffn[1](linear(self.ffn[0], h)))
+        h = torch.addcmul(shift_ff, self.norm2(x), 1 + scale_ff)
+        return torch.addcmul(x, gate_ff, linear(self.ffn[2], self.ffn[1](linear(self.ffn[0], h))))
 
 
 class Head(nn.Module):
@@ -194,7 +205,7 @@ class Head(nn.Module):
 
     def forward(self, x: Tensor, e: Tensor) -> Tensor:
         shift, scale = (self.modulation + e.unsqueeze(2)).unbind(2)  # e (B, L|1, D) -> (B, L|1, D) each
-        return self.head((self.norm(x) * (1 + scale) + shift).to(self.head.weight.dtype)).float()
+        return self.head(torch.addcmul(shift, self.norm(x), 1 + scale).to(self.head.weight.dtype)).float()
 
 
 class WanDiT(nn.Module):
@@ -263,7 +274,7 @@ class WanDiT(nn.Module):
         e, e0 = self.embed_time(values)
         e, e0 = e[inverse], e0[inverse]  # (B, L, D), (B, L, 6, D)
         kv = self.text_kv(context)
-        rope = tuple(t.to(x.device) for t in rope_tables(self.cfg, grid_positions(*grid)))
+        rope = rope_tables(self.cfg, grid_positions(*grid)).to(x.device)
         for block, block_kv in zip(self.blocks, kv):
             x = block(x, e0, rope, block_kv)
         return self.unpatchify(self.head(x, e), grid)

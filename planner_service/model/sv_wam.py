@@ -67,7 +67,7 @@ class ActionHead(nn.Module):
 
     def forward(self, x: Tensor, e: Tensor) -> Tensor:
         shift, scale = (self.modulation + e.unsqueeze(2)).unbind(2)  # e (B, 1, D) -> (B, 1, D) each
-        return self.head(self.norm(x) * (1 + scale) + shift)  # (B, A, action_dim)
+        return self.head(torch.addcmul(shift, self.norm(x), 1 + scale))  # (B, A, action_dim)
 
 
 class SVAdditions(nn.Module):
@@ -130,8 +130,8 @@ class SVWAM(nn.Module):
             zeros(n_s), grid_positions(fr, th, tw),
             zeros(n_a), grid_positions(cfg.fut_latent_frames, th, tw, first_frame=fr),
         ])  # (L_joint, 3) in the joint order [S, V_ref, A, V_fut]
-        cos, sin = (t.to(dev) for t in rope_tables(cfg.dit, positions))
-        self._prepared = {"text_kv": self.dit.text_kv(ctx), "rope": (cos, sin), "time": {}}
+        rope = rope_tables(cfg.dit, positions).to(dev)
+        self._prepared = {"text_kv": self.dit.text_kv(ctx), "rope": rope, "time": {}}
         for t in [0.0, *cfg.schedule()[:-1]]:
             self._time(t)
         return self
@@ -152,9 +152,8 @@ class SVWAM(nn.Module):
             cache[t] = (e[:, None], e0[:, None])
         return cache[t]
 
-    def _rope(self, start: int, end: int) -> tuple[Tensor, Tensor]:
-        cos, sin = self._state()["rope"]
-        return cos[start:end], sin[start:end]
+    def _rope(self, start: int, end: int) -> Tensor:
+        return self._state()["rope"][start:end]
 
     # -- embeddings: prefix and suffix ----------------------------------------------------------------
     def embed_prefix(self, state: Tensor, z_ref: Tensor) -> Tensor:
@@ -228,13 +227,22 @@ class SVWAM(nn.Module):
         mask[act, act.stop:] = False  # actions never see future video
         return mask.to(self.device)
 
+    def key_ends(self, with_video: bool) -> tuple[tuple[int, int], ...]:
+        """The action-centered mask as block-causal key ranges: each query block sees a prefix of the keys."""
+        ends = [self.cfg.prefix_tokens, self.cfg.prefix_tokens + self.cfg.action_tokens]
+        if with_video:
+            ends.append(ends[-1] + self.cfg.fut_tokens)
+        return tuple((e, e) for e in ends)
+
     @torch.no_grad()
     def joint_velocity(self, state: Tensor, z_ref: Tensor, a_t: Tensor, z_fut: Tensor | None, t: float,
-                       masked: bool = True) -> tuple[Tensor, Tensor | None]:
+                       masked: bool | str = True) -> tuple[Tensor, Tensor | None]:
         """One forward over [S, V_ref, A_t (, V_fut_t)] at flow time t -> (action velocity, video velocity or None).
 
         z_fut (B, C, fut_latent_frames, h, w) noisy future latents, or None for the uncached action-only form.
-        masked=False runs full attention (the "w/o mask" variant, where every token sees every token).
+        masked=True applies the mask as block-causal key ranges (unmasked kernels, fast); masked="tensor" applies
+        the explicit (L, L) mask tensor (the reference form); masked=False runs full attention (the "w/o mask"
+        variant, where every token sees every token).
         """
         st = self._state()
         with_video = z_fut is not None
@@ -253,10 +261,11 @@ class SVWAM(nn.Module):
         is_prefix = (torch.arange(n, device=self.device) < lp)[None, :, None]  # (1, L, 1)
         e = torch.where(is_prefix, e_0, e_t)  # (1, L, D)
         e0 = torch.where(is_prefix[..., None], e0_0, e0_t)  # (1, L, 6, D)
-        mask = self.attention_mask(with_video) if masked else None
+        mask = self.attention_mask(with_video) if masked == "tensor" else None
+        key_ends = self.key_ends(with_video) if masked is True else None
         rope = self._rope(0, n)
         for block, kv in zip(self.dit.blocks, st["text_kv"]):
-            x = block(x, e0, rope, kv, attn_mask=mask)
+            x = block(x, e0, rope, kv, attn_mask=mask, key_ends=key_ends)
         v_a = self.sv.action_head(x[:, lay["action"]], e_t)
         if not with_video:
             return v_a, None
@@ -312,8 +321,8 @@ def check_equivalence(preset_name: str = "tiny", seed: int = 0, t: float = 0.833
     init_weights(model, seed).eval().prepare()
     inputs = cfg.dummy_inputs(batch=2, seed=seed)
     state, z_ref, a_t, z_fut = inputs["state"], inputs["z_ref"], inputs["a_t"], inputs["z_fut"]
-    v_joint, _ = model.joint_velocity(state, z_ref, a_t, z_fut, t)
-    v_action_only, _ = model.joint_velocity(state, z_ref, a_t, None, t)
+    v_joint, _ = model.joint_velocity(state, z_ref, a_t, z_fut, t, masked="tensor")
+    v_action_only, _ = model.joint_velocity(state, z_ref, a_t, None, t, masked="tensor")
     v_cached = model.action_velocity(model.encode_prefix(state, z_ref), a_t, t)
     v_unmasked, _ = model.joint_velocity(state, z_ref, a_t, z_fut, t, masked=False)
     diff = lambda a, b: float((a - b).abs().max())  # noqa: E731
