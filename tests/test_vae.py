@@ -16,6 +16,15 @@ TINY = VAEConfig(dim=8, dec_dim=8)
 DECODE_PREFIXES = ("decoder.", "conv2.")
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny convs run faster on one thread than on two contended ones (OpenMP barriers on a shared CPU)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def vae():
     torch.manual_seed(0)
@@ -191,3 +200,25 @@ def test_bf16_encode_is_close_to_fp32(vae):
     assert out.dtype == torch.float32
     err = (out - ref).abs().max() / ref.abs().max()
     assert err < 0.03, f"bf16 relative max error {err:.4f}"
+
+
+def test_channels_last_layout_gives_the_same_latents_and_video(vae):
+    x = _video(5)
+    z = vae.encode(x)
+    y = vae.decode(z, clamp=False)
+    try:
+        vae.memory_format = torch.channels_last_3d
+        torch.testing.assert_close(vae.encode(x), z, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(vae.decode(z, clamp=False), y, rtol=1e-5, atol=1e-5)
+    finally:
+        vae.memory_format = None
+
+
+@pytest.mark.slow
+def test_compiled_norms_give_the_same_latents_as_eager():
+    torch.manual_seed(0)
+    model = WanVAE(TINY, decoder=False).eval()
+    x = _video(5)
+    eager = model.encode(x)
+    model.compile_norms()
+    torch.testing.assert_close(model.encode(x), eager, rtol=1e-5, atol=1e-5)

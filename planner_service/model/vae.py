@@ -71,37 +71,46 @@ class CausalConv3d(nn.Conv3d):
             cache[self] = seen[:, :, -CACHE_FRAMES:].clone()
         n_prev = 0 if prev is None else prev.shape[2]
         n_zero = self.time_pad - n_prev
-        frames = x if prev is None else torch.cat([prev, x], 2)  # (B, C, n_prev + T, H, W)
-        t_out = (n_zero + frames.shape[2] - self.kernel_size[0]) // self.stride[0] + 1
+        t_out = (self.time_pad + x.shape[2] - self.kernel_size[0]) // self.stride[0] + 1
         if n_zero > 0 and t_out == 1 and self.stride[0] == 1:
             # The single output frame's first n_zero taps see only zero padding: skip them.
-            w = self.weight[:, :, n_zero:]
-            return F.conv3d(frames, w, self.bias, self.stride, self.padding)
+            frames = x if prev is None else torch.cat([prev, x], 2)
+            return F.conv3d(frames, self.weight[:, :, n_zero:], self.bias, self.stride, self.padding)
+        parts = [x] if prev is None else [prev, x]
         if n_zero > 0:
-            b, c, _, h, w = frames.shape
-            frames = torch.cat([frames.new_zeros(b, c, n_zero, h, w), frames], 2)
-        return super().forward(frames)
+            b, c, _, h, w = x.shape
+            zeros = torch.empty((b, c, n_zero, h, w), dtype=x.dtype, device=x.device, memory_format=_format(x))
+            parts.insert(0, zeros.zero_())
+        return super().forward(torch.cat(parts, 2))  # (B, C, time_pad + T, H, W): one copy
+
+
+def rms_norm(x: torch.Tensor, g: torch.Tensor, silu: bool) -> torch.Tensor:
+    """x / max(||x||_2 over channels, 1e-12) * g, then SiLU if asked; math in float32, result in x's dtype.
+
+    g is the float32 per-channel factor gamma * sqrt(C). A free function, so `WanVAE.compile_norms` can fuse it.
+    """
+    norm = torch.linalg.vector_norm(x, dim=1, keepdim=True, dtype=torch.float32).clamp_min_(1e-12)
+    y = (x / norm).mul_(g)  # float32 by promotion
+    if silu:
+        F.silu(y, inplace=True)
+    return y.to(x.dtype)
 
 
 class RMSNorm(nn.Module):
-    """y = x / max(||x||_2 over channels, 1e-12) * sqrt(C) * gamma; optionally followed by SiLU.
+    """Official RMS_norm: y = x / max(||x||_2 over channels, 1e-12) * sqrt(C) * gamma (no bias); + optional SiLU.
 
-    The norm and the division run in float32 whatever the input dtype; the result has the input dtype.
     gamma is (C, 1, 1, 1) for 5-D input, (C, 1, 1) in the attention block (`images=True`), as the official keys.
+    `impl` is `rms_norm` or its compiled form.
     """
 
     def __init__(self, dim: int, images: bool = False):
         super().__init__()
         self.scale = dim**0.5
         self.gamma = nn.Parameter(torch.ones(dim, 1, 1) if images else torch.ones(dim, 1, 1, 1))
+        self.impl = rms_norm
 
     def forward(self, x: torch.Tensor, silu: bool = False) -> torch.Tensor:
-        norm = torch.linalg.vector_norm(x, dim=1, keepdim=True, dtype=torch.float32).clamp_min_(1e-12)
-        y = x / norm  # float32 by promotion
-        y.mul_(self.gamma.float() * self.scale)
-        if silu:
-            F.silu(y, inplace=True)
-        return y.to(x.dtype)
+        return self.impl(x, self.gamma.float() * self.scale, silu)
 
 
 class ResidualBlock(nn.Module):
@@ -151,13 +160,15 @@ class AvgDown3D(nn.Module):
 
     def __init__(self, cin: int, cout: int, factor_t: int, factor_s: int):
         super().__init__()
-        self.cout, self.ft, self.fs = cout, factor_t, factor_s
+        self.cin, self.cout, self.ft, self.fs = cin, cout, factor_t, factor_s
         self.group = cin * factor_t * factor_s**2 // cout
         assert self.group * cout == cin * factor_t * factor_s**2
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.group == 1 and self.ft == self.fs == 1:
             return x
+        if self.cout == self.cin * self.ft:
+            return self._pooled(x)
         pad_t = (-x.shape[2]) % self.ft
         if pad_t:
             x = F.pad(x, (0, 0, 0, 0, pad_t, 0))
@@ -167,6 +178,25 @@ class AvgDown3D(nn.Module):
         x = x.permute(0, 1, 3, 5, 7, 2, 4, 6)  # (B, C, f_t, f_s, f_s, T', H', W')
         x = x.reshape(b, self.cout, self.group, t // ft, h // fs, w // fs)
         return x.mean(dim=2)  # (B, C_out, T', H', W')
+
+    def _pooled(self, x: torch.Tensor) -> torch.Tensor:
+        """The same numbers when each group is one (channel, time offset)'s f_s x f_s block (all Wan2.2 stages):
+        pool first, then move the time offset into channels (o = c * f_t + t_off), on a 4x smaller tensor."""
+        ft, fs = self.ft, self.fs
+        if fs > 1:
+            b, c, t, h, w = x.shape
+            # Per frame as 2-D: avg_pool2d keeps channels-last and has bf16 kernels (avg_pool3d on CPU has neither).
+            x = F.avg_pool2d(x.transpose(1, 2).reshape(b * t, c, h, w), fs)  # (B*T, C, H', W')
+            x = x.reshape(b, t, c, h // fs, w // fs).transpose(1, 2)  # (B, C, T, H', W')
+        if ft == 1:
+            return x
+        pad_t = (-x.shape[2]) % ft
+        if pad_t:
+            x = F.pad(x, (0, 0, 0, 0, pad_t, 0))
+        b, c, t, h, w = x.shape
+        out = torch.empty((b, c * ft, t // ft, h, w), dtype=x.dtype, device=x.device, memory_format=_format(x))
+        out.view(b, c, ft, t // ft, h, w).copy_(x.view(b, c, t // ft, ft, h, w).transpose(2, 3))
+        return out  # (B, C * f_t, T', H', W')
 
 
 class DupUp3D(nn.Module):
@@ -230,8 +260,9 @@ class Upsample(nn.Module):
                 cache[self] = True  # first chunk passed; the time_conv's own cache starts at the next one
             else:
                 b, c, t, h, w = x.shape
-                x = self.time_conv(x, cache).view(b, 2, c, t, h, w)
-                x = x.permute(0, 2, 3, 1, 4, 5).reshape(b, c, 2 * t, h, w)  # (B, C, 2T, H, W)
+                y = self.time_conv(x, cache)  # (B, 2C, T, H, W)
+                x = torch.empty((b, c, 2 * t, h, w), dtype=y.dtype, device=y.device, memory_format=_format(y))
+                x[:, :, 0::2], x[:, :, 1::2] = y[:, :c], y[:, c:]  # (B, C, 2T, H, W)
         x = F.interpolate(x, scale_factor=(1.0, 2.0, 2.0), mode="nearest-exact")
         conv = self.resample[1]
         return F.conv3d(x, conv.weight.unsqueeze(2), conv.bias, padding=(0, 1, 1))
@@ -362,8 +393,22 @@ class WanVAE(nn.Module):
             self.conv2 = CausalConv3d(cfg.z_dim, cfg.z_dim, 1)  # post-quant conv
             self.decoder = Decoder(cfg)
         self._stats: dict[torch.device, tuple[torch.Tensor, torch.Tensor]] = {}
-        # Activation layout for the convs; torch.channels_last_3d is faster on some CPUs (see benchmarks/vae.py).
-        self.memory_format = torch.contiguous_format
+        # Activation layout; None picks channels_last_3d for 16-bit weights (oneDNN/cuDNN bf16 convs want NDHWC:
+        # ~3x faster on an AMX CPU) and contiguous for float32 (channels-last fp32 was slower there).
+        self.memory_format: torch.memory_format | None = None
+
+    def compile_norms(self) -> None:
+        """Fuse every RMS_norm (+ SiLU) into one kernel with torch.compile (dynamic shapes; needs a C++ compiler
+        on CPU, triton on CUDA). Eager is the default; the first calls after this compile (seconds each)."""
+        fused = torch.compile(rms_norm, dynamic=True)
+        for m in self.modules():
+            if isinstance(m, RMSNorm):
+                m.impl = fused
+
+    def activation_format(self, dtype: torch.dtype) -> torch.memory_format:
+        if self.memory_format is not None:
+            return self.memory_format
+        return torch.contiguous_format if dtype == torch.float32 else torch.channels_last_3d
 
     @property
     def has_decoder(self) -> bool:
@@ -384,7 +429,8 @@ class WanVAE(nn.Module):
         self._check_video(video)
         tau = self.cfg.temporal_stride
         weight = self.encoder.conv1.weight
-        x = patchify(video.to(weight.dtype)).contiguous(memory_format=self.memory_format)  # (B, 12, T, H/2, W/2)
+        x = patchify(video.to(weight.dtype))  # (B, 12, T, H/2, W/2)
+        x = x.contiguous(memory_format=self.activation_format(weight.dtype))
         t = x.shape[2]
         cache = FeatureCache()
         # Frame 0 alone, then chunks of `tau` frames, all through one cache (wan22.md 2.4).
@@ -407,7 +453,7 @@ class WanVAE(nn.Module):
         mean, inv_std = self.latent_stats(z.device)
         weight = self.conv2.weight
         x = (z.float() / inv_std + mean).to(weight.dtype)  # rule 10: divide by the stored 1/std
-        x = self.conv2(x.contiguous(memory_format=self.memory_format))
+        x = self.conv2(x.contiguous(memory_format=self.activation_format(weight.dtype)))
         cache = FeatureCache()
         outs = [self.decoder(x[:, :, i:i + 1], cache, first_chunk=i == 0) for i in range(x.shape[2])]
         video = unpatchify(torch.cat(outs, 2)).float()  # (B, 3, 1+4(T-1), H, W)
@@ -423,6 +469,13 @@ class WanVAE(nn.Module):
                 f"video has {t} frames; the causal VAE needs 1 + {tau}k frames (1, {1 + tau}, {1 + 2 * tau}, ...)")
         if h % s or w % s:
             raise ValueError(f"video height and width must be multiples of {s}, got {h}x{w}")
+
+
+def _format(x: torch.Tensor) -> torch.memory_format:
+    """The layout of a 5-D activation, so that ops which rebuild a tensor keep it."""
+    if x.is_contiguous():
+        return torch.contiguous_format
+    return torch.channels_last_3d if x.is_contiguous(memory_format=torch.channels_last_3d) else torch.contiguous_format
 
 
 def _triple(v: Any) -> tuple[int, int, int]:
