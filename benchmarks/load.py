@@ -11,6 +11,10 @@ i.e. HTTP body read + parsing + JPEG decode/resize/mosaic + response shaping, fr
 the app to its response. `client_outside_model` is the same from the client's clock (adds loopback transfer,
 HTTP framing and JSON encoding/decoding).
 
+First, per endpoint, a few requests one at a time (closed loop, nothing overlaps) give the service time and the
+outside-model time alone; the goals are judged on these. If the model cannot serve one vehicle at 2 Hz, the
+open-loop levels start with one vehicle at 80% of the rate it sustains, so the error-free point is measured.
+
 Requests: /v1/plan with 24 synthetic 1920x1080 JPEGs (quality 90, ~270 KB each) and 4 ego states;
 /v1/vehicles/{id}/plan with the 6 current 1080p JPEGs, one ego state and an increasing timestamp. Bodies are
 built once before the clock starts; each level starts with warm-up requests that are not counted.
@@ -98,13 +102,37 @@ async def run_level(url: str, endpoint: str, vehicles: int, rate: float, duratio
     lat = [r["latency_ms"] for r in ok]
     med = lambda xs: statistics.median(xs) if xs else float("nan")  # noqa: E731
     return {
-        "endpoint": endpoint, "vehicles": vehicles, "offered_rps": vehicles * rate, "requests": len(results),
+        "endpoint": endpoint, "vehicles": vehicles, "rate_hz": rate, "offered_rps": vehicles * rate, "requests": len(results),
         "throughput_rps": len(ok) / wall, "error_rate": 1 - len(ok) / max(1, len(results)), "codes": codes,
         "latency_ms": {"p50": pct(lat, 0.5), "p90": pct(lat, 0.9), "p99": pct(lat, 0.99), "max": max(lat, default=0)},
         "outside_model_ms": {"p50": pct(outside, 0.5), "p90": pct(outside, 0.9), "p99": pct(outside, 0.99)},
         "client_outside_model_ms_p50": pct(client_outside, 0.5),
         "stages_ms_p50": {k: med([x[k] for x in t]) for k in ("decode", "vis_enc", "core_gen", "other", "queue")},
         "model_ms_p50": med(model),
+    }
+
+
+def probe(url: str, endpoint: str, bodies, n: int) -> dict:
+    """Closed loop, one request at a time (nothing overlaps): the service time and the isolated outside-model time."""
+    headers = {"content-type": f"multipart/form-data; boundary={BOUNDARY}"}
+    rows = []
+    with httpx.Client(base_url=url, timeout=60) as http:
+        for k in range(n + 2):  # the first two are warm-up
+            path, body = bodies(endpoint, 0, k, 0)
+            t0 = time.perf_counter()
+            r = http.post(path, content=body, headers=headers)
+            ms = (time.perf_counter() - t0) * 1e3
+            r.raise_for_status()
+            if k >= 2:
+                rows.append((ms, r.json()["timing_ms"]))
+    model = [t["vis_enc"] + t["core_gen"] + t["other"] for _, t in rows]
+    return {
+        "endpoint": endpoint, "requests": n,
+        "latency_ms_p50": statistics.median(ms for ms, _ in rows),
+        "model_ms_p50": statistics.median(model),
+        "decode_ms_p50": statistics.median(t["decode"] for _, t in rows),
+        "outside_model_ms_p50": statistics.median(t["total"] - t["queue"] - m for (_, t), m in zip(rows, model)),
+        "client_outside_model_ms_p50": statistics.median(ms - t["queue"] - m for (ms, t), m in zip(rows, model)),
     }
 
 
@@ -136,6 +164,7 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=2.0, help="requests per second per vehicle")
     ap.add_argument("--duration", type=float, default=20.0, help="seconds per level")
     ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--probe", type=int, default=5, help="sequential requests measuring the service time")
     ap.add_argument("--queue", type=int, default=8, help="server max_queue_size")
     ap.add_argument("--checkpoint", default=None)
     args = ap.parse_args()
@@ -155,14 +184,23 @@ def main() -> None:
     proc, url = start_server(args)
     try:
         model = httpx.get(url + "/v1/model").json()
-        rows, level = [], 0
+        rows, probes, level = [], {}, 0
         for endpoint in ("plan", "stream"):
-            for n in args.vehicles:
+            probes[endpoint] = p = probe(url, endpoint, bodies, args.probe)
+            print(f"{endpoint:6s} alone: {p['latency_ms_p50']:.0f} ms, model {p['model_ms_p50']:.0f} ms, "
+                  f"outside-model {p['outside_model_ms_p50']:.1f} ms", flush=True)
+            # Open-loop levels at 2 Hz per vehicle; if the model cannot serve even one vehicle at 2 Hz, also the
+            # highest rate it sustains (80% of one plan at a time) so the error-free point is measured too.
+            levels = [(n, args.rate) for n in args.vehicles]
+            capacity_hz = 1e3 / (p["model_ms_p50"] + p["decode_ms_p50"])
+            if capacity_hz < args.rate:
+                levels.insert(0, (1, round(0.8 * capacity_hz, 3)))
+            for n, rate in levels:
                 level += 1
-                rows.append(asyncio.run(run_level(url, endpoint, n, args.rate, args.duration, bodies, args.warmup,
+                rows.append(asyncio.run(run_level(url, endpoint, n, rate, args.duration, bodies, args.warmup,
                                                   level)))
                 r = rows[-1]
-                print(f"{endpoint:6s} N={n}: p50 {r['latency_ms']['p50']:.0f} ms, p99 {r['latency_ms']['p99']:.0f} ms, "
+                print(f"{endpoint:6s} N={n} at {rate:g} Hz: p50 {r['latency_ms']['p50']:.0f} ms, p99 {r['latency_ms']['p99']:.0f} ms, "
                       f"{r['throughput_rps']:.2f} rps, errors {r['error_rate']:.1%}, "
                       f"outside-model p50 {r['outside_model_ms']['p50']:.1f} ms", flush=True)
     finally:
@@ -170,19 +208,24 @@ def main() -> None:
         proc.wait(60)
 
     body_mb = {"plan": len(plan_body) / 1e6, "stream": len(frame_parts) / 1e6}
-    sustained = {e: max([r["vehicles"] for r in rows if r["endpoint"] == e and r["error_rate"] == 0], default=0)
+    sustained = {e: max([r["offered_rps"] for r in rows if r["endpoint"] == e and r["error_rate"] == 0], default=0)
                  for e in ("plan", "stream")}
     lowest = {e: next(r for r in rows if r["endpoint"] == e) for e in ("plan", "stream")}
-    goals = {e: {"goal_ms": GOALS_MS[e], "outside_model_p50_ms": lowest[e]["outside_model_ms"]["p50"],
-                 "met": lowest[e]["outside_model_ms"]["p50"] <= GOALS_MS[e]} for e in GOALS_MS}
+    goals = {e: {"goal_ms": GOALS_MS[e], "outside_model_p50_ms_alone": probes[e]["outside_model_ms_p50"],
+                 "outside_model_p50_ms_lowest_load": lowest[e]["outside_model_ms"]["p50"],
+                 "met": probes[e]["outside_model_ms_p50"] <= GOALS_MS[e]} for e in GOALS_MS}
     payload = {"device": "cpu", "cores": os.cpu_count(), "model": {k: model[k] for k in ("name", "sha256", "trained")},
                "preset": model["config"]["preset"], "dtype": model["dtype"], "rate_hz": args.rate,
-               "duration_s": args.duration, "body_mb": body_mb, "levels": rows,
-               "max_error_free_vehicles": sustained, "goals": goals}
-    header = ["endpoint", "vehicles", "offered rps", "throughput", "errors", "p50 ms", "p90 ms", "p99 ms",
+               "duration_s": args.duration, "body_mb": body_mb, "alone": probes, "levels": rows,
+               "max_error_free_rps": sustained, "goals": goals}
+    alone = md_table(["endpoint", "latency p50 ms", "model p50 ms", "decode p50 ms", "outside-model p50 ms",
+                      "client-side outside-model p50 ms"], [[
+        e, f"{p['latency_ms_p50']:.0f}", f"{p['model_ms_p50']:.0f}", f"{p['decode_ms_p50']:.1f}",
+        f"{p['outside_model_ms_p50']:.1f}", f"{p['client_outside_model_ms_p50']:.1f}"] for e, p in probes.items()])
+    header = ["endpoint", "vehicles x Hz", "offered rps", "throughput", "errors", "p50 ms", "p90 ms", "p99 ms",
               "outside-model p50 / p99 ms", "decode p50", "model p50", "queue p50"]
     table = md_table(header, [[
-        r["endpoint"], r["vehicles"], f"{r['offered_rps']:.1f}", f"{r['throughput_rps']:.2f}",
+        r["endpoint"], f"{r['vehicles']} x {r['rate_hz']:g}", f"{r['offered_rps']:.2f}", f"{r['throughput_rps']:.2f}",
         f"{r['error_rate']:.1%} {r['codes']}", f"{r['latency_ms']['p50']:.0f}", f"{r['latency_ms']['p90']:.0f}",
         f"{r['latency_ms']['p99']:.0f}", f"{r['outside_model_ms']['p50']:.1f} / {r['outside_model_ms']['p99']:.1f}",
         f"{r['stages_ms_p50']['decode']:.1f}", f"{r['model_ms_p50']:.0f}", f"{r['stages_ms_p50']['queue']:.1f}"]
@@ -193,13 +236,15 @@ def main() -> None:
           f"{model['dtype']}, untrained: {not model['trained']}), default settings. Bodies: /v1/plan "
           f"{body_mb['plan']:.2f} MB (24 x 1080p JPEG), streaming {body_mb['stream']:.2f} MB (6 x 1080p JPEG).\n"
           f"Latency from each request's scheduled send time; outside-model = server total - queue - model stages "
-          f"(HTTP body read + parse + decode/resize + response).\n\n{table}\n\n"
-          + "\n".join(f"- {e}: outside-model p50 {g['outside_model_p50_ms']:.1f} ms at the lowest load, goal "
+          f"(HTTP body read + parse + decode/resize + response).\n\n"
+          f"One request at a time ({args.probe} after 2 warm-up):\n\n{alone}\n\nOpen loop:\n\n{table}\n\n"
+          + "\n".join(f"- {e}: outside-model p50 {g['outside_model_p50_ms_alone']:.1f} ms alone, "
+                      f"{g['outside_model_p50_ms_lowest_load']:.1f} ms at the lowest open-loop load; goal "
                       f"<= {g['goal_ms']:.0f} ms: {'met' if g['met'] else 'NOT met'}" for e, g in goals.items())
-          + f"\n- highest error-free load: {sustained['plan']} vehicle(s) on /v1/plan, "
-            f"{sustained['stream']} on streaming\n")
+          + f"\n- highest error-free offered load: {sustained['plan']:g} req/s on /v1/plan, "
+            f"{sustained['stream']:g} req/s streaming\n")
     write_results("load-cpu", payload, md)
-    print(json.dumps({"goals": goals, "max_error_free_vehicles": sustained,
+    print(json.dumps({"goals": goals, "max_error_free_rps": sustained, "alone": probes,
                       "levels": [{k: r[k] for k in ("endpoint", "vehicles", "latency_ms", "error_rate",
                                                     "outside_model_ms")} for r in rows]}))
 

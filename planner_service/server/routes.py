@@ -152,7 +152,8 @@ def _parse_history(rt, content_type: str, body: bytes):
     try:
         return req, decode_frames(images, cfg, fast=rt.settings.fast_decode, pool=rt.decode_pool)
     except InputError as exc:
-        raise _image_error(exc, exc.camera and exc.frame is not None and f"{exc.camera}_{exc.frame}") from None
+        key = f"{exc.camera}_{exc.frame}" if exc.camera and exc.frame is not None else None
+        raise _image_error(exc, key) from None
 
 
 def _parse_step(rt, content_type: str, body: bytes):
@@ -164,9 +165,10 @@ def _parse_step(rt, content_type: str, body: bytes):
         raise _image_error(exc, exc.camera) from None
 
 
-def _image_error(exc: InputError, field):
+def _image_error(exc: InputError, field: str | None):
+    """preprocess.InputError -> 400/422 keeping its code, naming the image part, camera and frame."""
     cls = MalformedRequest if exc.code in _MALFORMED_IMAGE else InvalidInput
-    return cls(str(exc), code=exc.code, field=field or None, camera=exc.camera, frame=exc.frame)
+    return cls(str(exc), code=exc.code, field=field, camera=exc.camera, frame=exc.frame)
 
 
 async def _run(request: Request, rt, req, header_timeout: float | None, mosaics: np.ndarray, ego: np.ndarray,
@@ -188,7 +190,7 @@ def model_info(info) -> dict:
     return {"name": info.name, "version": str(info.version), "sha256": info.sha256, "trained": bool(info.trained)}
 
 
-def response_fields(plan, model_info: dict, rid: str, decode_ms: float, queue_ms: float, total_ms: float) -> dict:
+def response_fields(plan, model: dict, rid: str, decode_ms: float, queue_ms: float, total_ms: float) -> dict:
     """The fields every plan response shares (schemas.PlanResponse), from a planner.Plan."""
     pose = lambda t, p: {"t": float(t), "x": float(p[0]), "y": float(p[1]), "heading": float(p[2])}  # noqa: E731
     trajectory = [pose(t, p) for t, p in zip(plan.times, plan.poses)]
@@ -196,5 +198,5 @@ def response_fields(plan, model_info: dict, rid: str, decode_ms: float, queue_ms
     return {
         "request_id": rid, "trajectory": trajectory, "navsim_trajectory": trajectory[:len(plan.navsim)],
         "seed": plan.seed, "timing_ms": {"decode": decode_ms, **timing, "queue": queue_ms, "total": total_ms},
-        "model": model_info,
+        "model": model,
     }
