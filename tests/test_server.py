@@ -151,14 +151,22 @@ def test_base64_json_body_plans_exactly_like_multipart(served, client, images):
     np.testing.assert_array_equal(got, poses(ref))
 
 
-def test_plan_planner_equals_the_offline_planner_on_the_same_inputs(client, images, ckpt):
-    from planner_service.preprocess import decode_frames
+def test_offline_plan_command_prints_what_the_server_answers(client, images, ckpt, tmp_path, capsys):
+    from planner_service.cli import main
 
-    r = client.plan(images, EGO, seed=8)
-    planner = Planner.from_checkpoint(ckpt)
-    ego = np.array([[[0, 1, 0, 0, 8, 0, 0, 0]] * 4], np.float32)
-    offline = planner.plan(decode_frames(images, planner.cfg)[None], ego, [8])[0]
-    np.testing.assert_allclose(poses(r), offline.poses, atol=1e-5)
+    for key, data in images.items():
+        (tmp_path / f"{key}.jpg").write_bytes(data)
+    (tmp_path / "request.json").write_text(json.dumps({"ego_states": EGO, "seed": 8}))
+    assert main(["plan", "--checkpoint", str(ckpt), "--images", str(tmp_path), "--request",
+                 str(tmp_path / "request.json"), "--warmup", "0"]) == 0
+    offline = json.loads(capsys.readouterr().out)
+    online = client.plan(images, EGO, seed=8)
+    assert offline["seed"] == 8 and offline["model"] == online.model.model_dump()
+    got = np.array([[p["x"], p["y"], p["heading"]] for p in offline["trajectory"]])
+    np.testing.assert_allclose(got, poses(online), atol=1e-5)
+    (tmp_path / "front_0.jpg").unlink()
+    assert main(["plan", "--checkpoint", str(ckpt), "--images", str(tmp_path), "--warmup", "0"]) == 1
+    assert "front_0" in capsys.readouterr().err
 
 
 def test_streaming_pads_then_fills_the_history_and_equals_the_full_plan(client, images):
