@@ -20,6 +20,9 @@ Conventions:
   weights: the same sums without moving time into the batch axis.
 - Where a causal conv's output frame sees only leading zero frames in some taps (the first chunk), those taps
   are skipped: the same sum without multiplying zeros, a third of the first frame's conv work.
+- Speed (benchmarks/vae.py): 16-bit weights run with channels_last_3d activations end to end; each RMS_norm +
+  SiLU writes the next conv's input with its cached frames already in front (no separate cat); the last chunk
+  does not refill the cache; `compile_norms()` fuses the norms into single kernels with torch.compile.
 """
 
 from __future__ import annotations
@@ -44,15 +47,19 @@ class FeatureCache(dict):
 
     A causal conv stores its last <= 2 input frames (B, C, <=2, H, W); a temporal downsample stores the last
     frame after its spatial conv; a temporal upsample stores a marker that the first chunk has passed.
+    Set `final` before the last chunk: layers still read the cache but no longer copy frames into it.
     A fresh cache per call keeps the model re-entrant.
     """
+
+    final: bool = False
 
 
 class CausalConv3d(nn.Conv3d):
     """Conv3d padded 2*p_t frames in front only (none behind) and p_h/p_w on both sides; optionally chunked.
 
-    Spatial padding is the conv's own; the time padding is applied at run time, replaced by the cached
-    frames of the previous chunk when a cache is given.
+    Spatial padding is the conv's own; the time padding is applied at run time, its frames replaced by the
+    cached frames of the previous chunk when a cache is given. With `norm`, the conv's input is
+    SiLU(norm(x)), computed in the same pass that prepends the cached and zero frames.
     """
 
     def __init__(self, cin: int, cout: int, kernel, stride=1, padding=0):
@@ -60,40 +67,43 @@ class CausalConv3d(nn.Conv3d):
         padding = _triple(padding)
         super().__init__(cin, cout, kernel, stride=stride, padding=(0, padding[1], padding[2]))
         self.time_pad = 2 * padding[0]
+        assert self.time_pad == 0 or (self.stride[0] == 1 and self.time_pad == self.kernel_size[0] - 1)
 
-    def forward(self, x: torch.Tensor, cache: FeatureCache | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, cache: FeatureCache | None = None, norm: RMSNorm | None = None) -> torch.Tensor:
         if self.time_pad == 0:
-            return super().forward(x)
+            return super().forward(x if norm is None else norm(x, silu=True))
         prev = cache.get(self) if cache is not None else None
-        if cache is not None:
-            # Keep the last 2 frames this conv has seen, across chunks (a 1-frame chunk keeps [prev[-1], x]).
-            seen = x if prev is None or x.shape[2] >= CACHE_FRAMES else torch.cat([prev, x], 2)
-            cache[self] = seen[:, :, -CACHE_FRAMES:].clone()
-        n_prev = 0 if prev is None else prev.shape[2]
-        n_zero = self.time_pad - n_prev
-        t_out = (self.time_pad + x.shape[2] - self.kernel_size[0]) // self.stride[0] + 1
-        if n_zero > 0 and t_out == 1 and self.stride[0] == 1:
-            # The single output frame's first n_zero taps see only zero padding: skip them.
-            frames = x if prev is None else torch.cat([prev, x], 2)
-            return F.conv3d(frames, self.weight[:, :, n_zero:], self.bias, self.stride, self.padding)
-        parts = [x] if prev is None else [prev, x]
-        if n_zero > 0:
+        n_zero = self.time_pad - (0 if prev is None else prev.shape[2])
+        # A single output frame's first n_zero taps see only zero padding: skip those taps instead of the zeros.
+        skip = n_zero if x.shape[2] == 1 else 0
+        prefix = [] if prev is None else [prev]
+        if n_zero > skip:
             b, c, _, h, w = x.shape
-            zeros = torch.empty((b, c, n_zero, h, w), dtype=x.dtype, device=x.device, memory_format=_format(x))
-            parts.insert(0, zeros.zero_())
-        return super().forward(torch.cat(parts, 2))  # (B, C, time_pad + T, H, W): one copy
+            zeros = torch.empty((b, c, n_zero - skip, h, w), dtype=x.dtype, device=x.device, memory_format=_format(x))
+            prefix.insert(0, zeros.zero_())
+        prefix = torch.cat(prefix, 2) if len(prefix) > 1 else (prefix[0] if prefix else None)
+        if norm is not None:
+            frames = norm(x, silu=True, prefix=prefix)
+        else:
+            frames = x if prefix is None else torch.cat([prefix, x], 2)  # (B, C, pad + T, H, W)
+        if cache is not None and not cache.final:
+            cache[self] = frames[:, :, -CACHE_FRAMES:].clone()  # the last 2 input frames seen so far
+        weight = self.weight if skip == 0 else self.weight[:, :, skip:]
+        return F.conv3d(frames, weight, self.bias, self.stride, self.padding)
 
 
-def rms_norm(x: torch.Tensor, g: torch.Tensor, silu: bool) -> torch.Tensor:
+def rms_norm(x: torch.Tensor, g: torch.Tensor, silu: bool, prefix: torch.Tensor | None = None) -> torch.Tensor:
     """x / max(||x||_2 over channels, 1e-12) * g, then SiLU if asked; math in float32, result in x's dtype.
 
-    g is the float32 per-channel factor gamma * sqrt(C). A free function, so `WanVAE.compile_norms` can fuse it.
+    g is the float32 per-channel factor gamma * sqrt(C). `prefix` (B, C, p, H, W) is prepended in time
+    (a causal conv's cached frames). A free function, so `WanVAE.compile_norms` can fuse it into one kernel.
     """
     norm = torch.linalg.vector_norm(x, dim=1, keepdim=True, dtype=torch.float32).clamp_min_(1e-12)
     y = (x / norm).mul_(g)  # float32 by promotion
     if silu:
         F.silu(y, inplace=True)
-    return y.to(x.dtype)
+    y = y.to(x.dtype)
+    return y if prefix is None else torch.cat([prefix, y], 2)
 
 
 class RMSNorm(nn.Module):
@@ -109,8 +119,8 @@ class RMSNorm(nn.Module):
         self.gamma = nn.Parameter(torch.ones(dim, 1, 1) if images else torch.ones(dim, 1, 1, 1))
         self.impl = rms_norm
 
-    def forward(self, x: torch.Tensor, silu: bool = False) -> torch.Tensor:
-        return self.impl(x, self.gamma.float() * self.scale, silu)
+    def forward(self, x: torch.Tensor, silu: bool = False, prefix: torch.Tensor | None = None) -> torch.Tensor:
+        return self.impl(x, self.gamma.float() * self.scale, silu, prefix)
 
 
 class ResidualBlock(nn.Module):
@@ -125,9 +135,9 @@ class ResidualBlock(nn.Module):
         self.shortcut = CausalConv3d(cin, cout, 1) if cin != cout else nn.Identity()
 
     def forward(self, x: torch.Tensor, cache: FeatureCache) -> torch.Tensor:
-        r = self.residual
-        h = r[2](r[0](x, silu=True), cache)
-        h = r[6](r[3](h, silu=True), cache)
+        r = self.residual  # [norm, SiLU, conv, norm, SiLU, dropout (inference: identity), conv]
+        h = r[2](x, cache, norm=r[0])
+        h = r[6](h, cache, norm=r[3])
         return h.add_(self.shortcut(x))
 
 
@@ -237,7 +247,8 @@ class Downsample(nn.Module):
         if self.time_conv is None:
             return x
         prev = cache.get(self)
-        cache[self] = x[:, :, -1:].clone()
+        if not cache.final:
+            cache[self] = x[:, :, -1:].clone()
         if prev is None:
             return x  # first chunk: frame count unchanged
         return self.time_conv(torch.cat([prev, x], 2))  # (B, C, T/2, H, W)
@@ -332,7 +343,7 @@ class Encoder(nn.Module):
         x = self.middle[0](x, cache)
         x = self.middle[1](x)
         x = self.middle[2](x, cache)
-        return self.head[2](self.head[0](x, silu=True), cache)
+        return self.head[2](x, cache, norm=self.head[0])
 
 
 class Decoder(nn.Module):
@@ -361,7 +372,7 @@ class Decoder(nn.Module):
         x = self.middle[2](x, cache)
         for stage in self.upsamples:
             x = stage(x, cache, first_chunk)
-        return self.head[2](self.head[0](x, silu=True), cache)
+        return self.head[2](x, cache, norm=self.head[0])
 
 
 def patchify(x: torch.Tensor) -> torch.Tensor:
@@ -400,6 +411,7 @@ class WanVAE(nn.Module):
     def compile_norms(self) -> None:
         """Fuse every RMS_norm (+ SiLU) into one kernel with torch.compile (dynamic shapes; needs a C++ compiler
         on CPU, triton on CUDA). Eager is the default; the first calls after this compile (seconds each)."""
+        log.info("compiling the VAE's RMS_norm kernels (first calls take seconds)")
         fused = torch.compile(rms_norm, dynamic=True)
         for m in self.modules():
             if isinstance(m, RMSNorm):
@@ -434,8 +446,12 @@ class WanVAE(nn.Module):
         t = x.shape[2]
         cache = FeatureCache()
         # Frame 0 alone, then chunks of `tau` frames, all through one cache (wan22.md 2.4).
+        starts = list(range(1, t, tau))
+        cache.final = not starts
         outs = [self.encoder(x[:, :, :1], cache)]
-        outs += [self.encoder(x[:, :, s:s + tau], cache) for s in range(1, t, tau)]
+        for s in starts:
+            cache.final = s == starts[-1]
+            outs.append(self.encoder(x[:, :, s:s + tau], cache))
         out = torch.cat(outs, 2)  # (B, 2*z_dim, 1+k, H/16, W/16)
         mu = self.conv1(out)[:, :self.cfg.z_dim]
         mean, inv_std = self.latent_stats(mu.device)
@@ -455,7 +471,10 @@ class WanVAE(nn.Module):
         x = (z.float() / inv_std + mean).to(weight.dtype)  # rule 10: divide by the stored 1/std
         x = self.conv2(x.contiguous(memory_format=self.activation_format(weight.dtype)))
         cache = FeatureCache()
-        outs = [self.decoder(x[:, :, i:i + 1], cache, first_chunk=i == 0) for i in range(x.shape[2])]
+        outs = []
+        for i in range(x.shape[2]):
+            cache.final = i == x.shape[2] - 1
+            outs.append(self.decoder(x[:, :, i:i + 1], cache, first_chunk=i == 0))
         video = unpatchify(torch.cat(outs, 2)).float()  # (B, 3, 1+4(T-1), H, W)
         return video.clamp_(-1.0, 1.0) if clamp else video
 
