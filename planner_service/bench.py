@@ -206,13 +206,16 @@ def step_flops(cfg: PlannerConfig) -> float:
             + a * 2 * d * cfg.action_dim)
 
 
-def joint_step_flops(cfg: PlannerConfig) -> float:
-    """One joint forward over [S, V_ref, A, V_fut] (masked or not: a dense mask computes every score)."""
-    d, a, lf = cfg.dit.dim, cfg.action_tokens, cfg.fut_tokens
-    n = cfg.prefix_tokens + a + lf
+def joint_step_flops(cfg: PlannerConfig, masked: bool = True) -> float:
+    """One joint forward over [S, V_ref, A, V_fut]. Masked, the mask runs as block-causal key ranges (prefix
+    queries score prefix keys, actions prefix + actions, future video all keys); unmasked, every pair is scored."""
+    d, lp, a, lf = cfg.dit.dim, cfg.prefix_tokens, cfg.action_tokens, cfg.fut_tokens
+    n = lp + a + lf
+    pairs = lp * lp + a * (lp + a) + lf * n if masked else n * n
+    layer = _layer_flops(cfg, n, 0) + 4 * pairs * d
     video_out = math.prod(cfg.dit.patch_size) * cfg.dit.out_dim
     return (_mlp_flops(cfg.history, cfg.state_dim, d) + _patch_flops(cfg, cfg.ref_tokens + lf)
-            + _mlp_flops(a, cfg.action_dim, d) + cfg.dit.num_layers * _layer_flops(cfg, n, n)
+            + _mlp_flops(a, cfg.action_dim, d) + cfg.dit.num_layers * layer
             + a * 2 * d * cfg.action_dim + lf * 2 * d * video_out)
 
 
@@ -285,7 +288,7 @@ def stage_work(model: SVWAM, path: str, batch: int) -> dict[str, list[tuple[floa
         work["core_gen"] = [(b * prefix_flops(cfg), prefix_bytes(model, b))] + [
             (b * step_flops(cfg), step_bytes(model, b))] * n
     else:
-        work["core_gen"] = [(b * joint_step_flops(cfg), joint_step_bytes(model))] * n
+        work["core_gen"] = [(b * joint_step_flops(cfg, masked=path == "joint"), joint_step_bytes(model))] * n
     if path == "joint":
         dec = getattr(model.vae, "decoder", None)
         frames = cfg.ref_latent_frames + cfg.fut_latent_frames
@@ -310,7 +313,8 @@ def floors(work: dict[str, list[tuple[float, float]]], measured: dict[str, dict]
                       "achieved_tflops": flops / (mean / 1e3) / 1e12 if mean and flops > 0 else None}
     total = sum(v["floor_ms"] for v in out.values())
     mean = measured["total"]["mean"]
-    out["total"] = {"gflop": sum(v["gflop"] for v in out.values()), "weight_mb": sum(v["weight_mb"] for v in out.values()),
+    out["total"] = {"gflop": sum(v["gflop"] for v in out.values()),
+                    "weight_mb": sum(v["weight_mb"] for v in out.values()),
                     "floor_ms": total, "fraction_of_limit": total / mean}
     return out
 
@@ -542,6 +546,10 @@ def table_h800(paths: dict[str, dict]) -> str:
     return md_table(["Inference path", "Input Enc.", "Core Gen.", "VAE Dec.", "Other", "Total (ms)", "Speedup"], rows)
 
 
+def _part(floor: dict, key: str) -> str:
+    return f"{floor[key]:.2f}" if key in floor else ""  # the total row has no compute/read split
+
+
 def table_floor(paths: dict[str, dict]) -> str:
     rows = []
     for key, res in paths.items():
@@ -550,9 +558,8 @@ def table_floor(paths: dict[str, dict]) -> str:
             if f is None or s is None:
                 continue
             frac = f["fraction_of_limit"]
-            part = lambda k: f"{f[k]:.2f}" if k in f else ""  # noqa: E731  (the total row has no split)
             rows.append([key, stage, _ms(s["mean"]), f"{f['gflop']:.1f}", f"{f['weight_mb']:.0f}",
-                         part("compute_floor_ms"), part("bandwidth_floor_ms"),
+                         _part(f, "compute_floor_ms"), _part(f, "bandwidth_floor_ms"),
                          f"{f['floor_ms']:.2f}", "-" if frac is None else f"{frac:.1%}",
                          f"{f['achieved_tflops']:.2f}" if f.get("achieved_tflops") else "-"])
     return md_table(["path", "stage", "measured ms", "GFLOP", "MB read", "compute floor ms", "read floor ms",
@@ -578,9 +585,26 @@ def markdown(result: dict) -> str:
         "Floor of a stage = sum over its parts (VAE, prefix, each step) of max(FLOPs / peak, bytes / bandwidth); "
         "bytes are weights read (and the K/V cache), activations not counted; VAE FLOPs counted on meta.", "",
         table_floor(r["paths"]), "",
-        f"Set-up (excluded from the timings): {', '.join(f'{k} {v:.1f} s' for k, v in r['setup_s'].items())}.",
+        f"Set-up (excluded from the timings): {', '.join(f'{k} {v:.1f} s' for k, v in r['setup_s'].items())}. "
+        f"Code: commit {str(r['source']['commit'])[:10]}, uncommitted {r['source']['uncommitted'] or 'none'}.",
     ]
+    engines = {k: v for k, v in r["paths"].items() if k.startswith("action")}
+    if len(engines) > 1 or r["engine_max_abs_diff"]:
+        lines += ["", "## Action-path engines (same model, same run)", "", table_engines(r)]
     return "\n".join(lines)
+
+
+def table_engines(r: dict) -> str:
+    rows = []
+    for key, res in r["paths"].items():
+        if not key.startswith("action"):
+            continue
+        engine = key[len("action["):-1] if "[" in key else _engine_name(r["compile"], r["cuda_graph"])
+        s = res["stages"]
+        diff = r["engine_max_abs_diff"].get(engine)
+        rows.append([engine, f"{r['setup_s'][f'engine {engine}']:.1f}", _total(s["core_gen"]), _total(s["total"]),
+                     "-" if diff is None else f"{diff:.2e}"])
+    return md_table(["engine", "set-up s", "Core Gen. ms", "Total ms", "max abs diff vs eager"], rows)
 
 
 def plot(result: dict, path: Path) -> Path:
@@ -631,6 +655,9 @@ def parser() -> argparse.ArgumentParser:
                    help="torch.compile the prefix pass and the action step")
     p.add_argument("--cuda-graph", action=argparse.BooleanOptionalAction, default=False,
                    help="capture the action path's core generation (prefix + steps) as one CUDA graph")
+    p.add_argument("--engines", default=None,
+                   help="also time the action path with these engines on the same model, comma list of "
+                        "eager, compile, graph, compile+graph (rows action[<engine>])")
     p.add_argument("--vae-channels-last", action=argparse.BooleanOptionalAction, default=False,
                    help="run the VAE convs in channels_last_3d")
     p.add_argument("--seed", type=int, default=0)
@@ -640,10 +667,40 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _source_version() -> dict[str, Any]:
+    """The commit the package was run from and its uncommitted files, so a figure can be traced to code."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        git = lambda *a: subprocess.run(["git", *a], cwd=root, capture_output=True, text=True,  # noqa: E731
+                                        timeout=10, check=True).stdout
+        dirty = [line[3:] for line in git("status", "--porcelain", "--", "planner_service").splitlines()]
+        return {"commit": git("rev-parse", "HEAD").strip(), "uncommitted": dirty}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "uncommitted": None}
+
+
 def _default_dtype(device: torch.device) -> str:
     if device.type == "cuda" and not torch.cuda.is_bf16_supported():
         return "float32"
     return "bfloat16"
+
+
+ENGINES = {"eager": (False, False), "compile": (True, False), "graph": (False, True), "compile+graph": (True, True)}
+
+
+def _engine_name(compile: bool, cuda_graph: bool) -> str:
+    return {v: k for k, v in ENGINES.items()}[(compile, cuda_graph)]
+
+
+def _time_and_count(pipes: Pipelines, model: SVWAM, path: str, key: str, args: argparse.Namespace) -> dict:
+    log.info("timing %s: %d warm-up, %d samples", key, args.warmup, args.samples)
+    t0 = time.perf_counter()
+    stages = time_path(getattr(pipes, path), model.device, args.warmup, args.samples)
+    log.info("%s: %s (%.1f s)", key, json.dumps({k: round(v["mean"], 2) for k, v in stages.items() if v}),
+             time.perf_counter() - t0)
+    return {"stages": stages, "work": stage_work(model, path, args.batch)}
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -652,6 +709,11 @@ def run(args: argparse.Namespace) -> dict:
     unknown = set(paths) - set(PATHS)
     if unknown:
         raise SystemExit(f"--paths: unknown {sorted(unknown)}; known: {list(PATHS)}")
+    extra = [e for e in (args.engines or "").split(",") if e]
+    if set(extra) - set(ENGINES):
+        raise SystemExit(f"--engines: unknown {sorted(set(extra) - set(ENGINES))}; known: {list(ENGINES)}")
+    if device.type != "cuda" and (args.cuda_graph or any("graph" in e for e in extra)):
+        raise SystemExit("CUDA graphs need a CUDA device")
     dtype_name = args.dtype or _default_dtype(device)
     dtype = DTYPES[dtype_name]
     branches = ("action", "video") if set(paths) & {"joint", "nomask"} else ("action",)
@@ -680,23 +742,29 @@ def run(args: argparse.Namespace) -> dict:
     setup["build"] = time.perf_counter() - t0
     log.info("built %s (%s, %s) on %s in %.1f s", cfg.name, dtype_name, "+".join(branches), device, setup["build"])
 
-    sampler = ActionSampler(model, compile=args.compile, cuda_graph=args.cuda_graph)
-    pipes = Pipelines(model, sampler, args.batch)
-    if "action" in paths:
+    pipes = Pipelines(model, ActionSampler(model), args.batch)
+    primary = _engine_name(args.compile, args.cuda_graph)
+    engines = [primary, *[e for e in extra if e != primary]] if "action" in paths else []
+    results: dict[str, dict] = {}
+    checks: dict[str, float] = {}
+    for engine in engines:  # the action path once per engine, on the same model
+        key = "action" if engine == primary else f"action[{engine}]"
         t0 = time.perf_counter()
+        pipes.sampler = sampler = ActionSampler(model, *ENGINES[engine])
         x = cfg.dummy_inputs(batch=args.batch, seed=0, device=device)
         sampler.setup(x["state"], x["z_ref"], x["a_t"])
         sync(device)
-        setup["action_engine"] = time.perf_counter() - t0
-
-    results: dict[str, dict] = {}
+        setup[f"engine {engine}"] = time.perf_counter() - t0
+        if engine != "eager":  # a wrapped engine must compute what the model computes
+            with torch.inference_mode():
+                got = sampler(x["state"], x["z_ref"], x["a_t"]).float()
+                want = model.sample_actions(x["state"], x["z_ref"], x["a_t"]).float()
+            checks[engine] = float((got - want).abs().max())
+            log.info("engine %s vs eager sample_actions: max abs diff %.3g", engine, checks[engine])
+        results[key] = _time_and_count(pipes, model, "action", key, args)
     for key in paths:
-        log.info("timing path %s: %d warm-up, %d samples", key, args.warmup, args.samples)
-        t0 = time.perf_counter()
-        stages = time_path(getattr(pipes, key), device, args.warmup, args.samples)
-        log.info("%s: %s (%.1f s)", key, json.dumps({k: round(v["mean"], 2) for k, v in stages.items() if v}),
-                 time.perf_counter() - t0)
-        results[key] = {"stages": stages, "work": stage_work(model, key, args.batch)}
+        if key != "action":
+            results[key] = _time_and_count(pipes, model, key, key, args)
     peak, bw = matmul_peak_flops(device, dtype), memory_bandwidth(device)
     for res in results.values():
         res["floor"] = floors(res.pop("work"), res["stages"], peak, bw)
@@ -708,11 +776,12 @@ def run(args: argparse.Namespace) -> dict:
         "weights": weights, "branches": list(branches), "torch": torch.__version__,
         "date": time.strftime("%Y-%m-%d %H:%M:%S"), "decode": DECODE_CHOICE,
         "ceilings": {"matmul_peak_tflops": peak / 1e12, "bandwidth_gbs": bw / 1e9},
-        "setup_s": setup, "paths": results, "paper": PAPER,
+        "setup_s": setup, "engine_max_abs_diff": checks, "source": _source_version(), "paths": results,
+        "paper": PAPER,
     }
     a = results.get("action")
     if a:
-        result["ratios"] = {f"{k}_total_over_action": v["stages"]["total"]["mean"] / a["stages"]["total"]["mean"]
+        result["ratios"] = {f"{k} total / action total": v["stages"]["total"]["mean"] / a["stages"]["total"]["mean"]
                             for k, v in results.items() if k != "action"}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

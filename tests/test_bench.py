@@ -36,8 +36,8 @@ def test_dit_flop_formulas_equal_counted_flops(model):
     assert counted_flops(lambda: model.encode_prefix(state, z_ref)) == 2 * prefix_flops(CFG)
     assert counted_flops(lambda: model.action_velocity(cache, a_t, t)) == 2 * step_flops(CFG)
     for masked in (True, False):
-        assert counted_flops(lambda: model.joint_velocity(state, z_ref, a_t, z_fut, t, masked=masked)) == (
-            2 * joint_step_flops(CFG))
+        joint = lambda m=masked: model.joint_velocity(state, z_ref, a_t, z_fut, t, masked=m)  # noqa: E731
+        assert counted_flops(joint) == 2 * joint_step_flops(CFG, masked=masked)
 
 
 def test_eager_action_sampler_equals_sample_actions(model):
