@@ -573,7 +573,9 @@ def markdown(result: dict) -> str:
         f"# Latency, preset `{r['preset']}` on {r['device']}", "",
         f"{r['dtype']}, batch {r['batch']}, {r['steps']} Euler steps, {r['warmup']} warm-up and {r['samples']} "
         f"timed runs per path, compile {'on' if r['compile'] else 'off'}, CUDA graph "
-        f"{'on' if r['cuda_graph'] else 'off'}; {r['weights']}. Stage means in ms; total mean ± std. "
+        f"{'on' if r['cuda_graph'] else 'off'}, VAE layout {r['vae_layout']}"
+        f"{' with compiled norms' if r['vae_compile_norms'] else ''}; {r['weights']}. "
+        "Stage means in ms; total mean ± std. "
         "Paper rows from DESIGN.md section 6.", "",
         "## Trajectory latency (the paper's H20 table layout; future-video decoding excluded)", "",
         table_h20(r["paths"]), "",
@@ -658,8 +660,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--engines", default=None,
                    help="also time the action path with these engines on the same model, comma list of "
                         "eager, compile, graph, compile+graph (rows action[<engine>])")
-    p.add_argument("--vae-channels-last", action=argparse.BooleanOptionalAction, default=False,
-                   help="run the VAE convs in channels_last_3d")
+    p.add_argument("--vae-layout", default="auto", choices=["auto", "contiguous", "channels_last_3d"],
+                   help="VAE activation layout (auto: the VAE's own choice for the weight dtype)")
+    p.add_argument("--vae-compile-norms", action="store_true", help="fuse the VAE's RMS_norm + SiLU (torch.compile)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="benchmarks/results", help="results folder")
     p.add_argument("--name", default=None, help="result file stem (default <device>-<preset>)")
@@ -687,6 +690,7 @@ def _default_dtype(device: torch.device) -> str:
     return "bfloat16"
 
 
+VAE_LAYOUTS = {"contiguous": torch.contiguous_format, "channels_last_3d": torch.channels_last_3d}
 ENGINES = {"eager": (False, False), "compile": (True, False), "graph": (False, True), "compile+graph": (True, True)}
 
 
@@ -734,11 +738,10 @@ def run(args: argparse.Namespace) -> dict:
         model.cfg = model.cfg.replace(num_steps=args.steps)
         model.prepare()
     cfg = model.cfg
-    if args.vae_channels_last:
-        model.vae.memory_format = torch.channels_last_3d
-        for p in model.vae.parameters():
-            if p.ndim == 5:
-                p.data = p.data.contiguous(memory_format=torch.channels_last_3d)
+    if args.vae_layout != "auto":
+        model.vae.memory_format = VAE_LAYOUTS[args.vae_layout]
+    if args.vae_compile_norms:
+        model.vae.compile_norms()
     setup["build"] = time.perf_counter() - t0
     log.info("built %s (%s, %s) on %s in %.1f s", cfg.name, dtype_name, "+".join(branches), device, setup["build"])
 
@@ -772,7 +775,8 @@ def run(args: argparse.Namespace) -> dict:
     result = {
         "preset": cfg.name, "device": device_name(device), "device_slug": device_slug(device), "dtype": dtype_name,
         "batch": args.batch, "warmup": args.warmup, "samples": args.samples, "steps": cfg_steps(cfg),
-        "compile": args.compile, "cuda_graph": args.cuda_graph, "vae_channels_last": args.vae_channels_last,
+        "compile": args.compile, "cuda_graph": args.cuda_graph, "vae_layout": args.vae_layout,
+        "vae_compile_norms": args.vae_compile_norms,
         "weights": weights, "branches": list(branches), "torch": torch.__version__,
         "date": time.strftime("%Y-%m-%d %H:%M:%S"), "decode": DECODE_CHOICE,
         "ceilings": {"matmul_peak_tflops": peak / 1e12, "bandwidth_gbs": bw / 1e9},
