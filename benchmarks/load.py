@@ -21,7 +21,7 @@ built once before the clock starts; each level starts with warm-up requests that
 Goals: outside-model p50 <= 80 ms (24-frame /v1/plan), <= 25 ms (6-frame streaming); no errors at the highest
 load the model sustains. Bounded: every level sends exactly N * rate * duration requests.
 
-    flock /tmp/team/bench.lock .venv/bin/python benchmarks/load.py [--vehicles 1 2] [--duration 20]
+    flock /tmp/team/bench.lock .venv/bin/python benchmarks/load.py [--vehicles 1 2] [--duration 20] [--dtype bfloat16]
 """
 
 from __future__ import annotations
@@ -142,8 +142,9 @@ def start_server(args) -> tuple[subprocess.Popen, str]:
     port = sock.getsockname()[1]
     sock.close()
     cmd = [sys.executable, "-m", "planner_service.cli", "serve", "--port", str(port), "--log-level", "warning"]
-    if args.checkpoint:
-        cmd += ["--checkpoint", args.checkpoint]
+    for flag in ("checkpoint", "dtype"):
+        if getattr(args, flag):
+            cmd += [f"--{flag}", getattr(args, flag)]
     proc = subprocess.Popen(cmd, env={**os.environ, "PLANNER_MAX_QUEUE_SIZE": str(args.queue)})
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 300
@@ -166,7 +167,8 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--probe", type=int, default=5, help="sequential requests measuring the service time")
     ap.add_argument("--queue", type=int, default=8, help="server max_queue_size")
-    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--checkpoint", default=None, help="default: the embedded demo checkpoint")
+    ap.add_argument("--dtype", default=None, choices=["float32", "bfloat16"], help="serve flag; default the config's")
     args = ap.parse_args()
 
     images = sample_images()  # 24 x 1920x1080, ~270 KB each

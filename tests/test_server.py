@@ -441,7 +441,7 @@ def test_full_queue_answers_503_with_retry_after(gated, images):
     assert 'planner_request_failures_total{reason="queue_full"} 1.0' in gated.rt.metrics.render().decode()
 
 
-def test_expired_deadline_is_503_and_never_computed(gated, images):
+def test_expired_deadline_is_503_at_the_deadline_and_never_computed(gated, images):
     gated.load_gate.set()
     gated.wait_ready()
     planner = gated.box["planner"]
@@ -451,12 +451,13 @@ def test_expired_deadline_is_503_and_never_computed(gated, images):
         assert planner.waiting.wait(10)
         late = pool.submit(post, gated, "/v1/plan", files=multipart({"ego_states": EGO, "seed": 2}, images),
                            headers={"X-Request-Timeout-Ms": "150"})
-        time.sleep(0.4)
+        r = late.result(timeout=10)  # answered while the worker is still busy with the first request
+        assert not planner.gate.is_set()
         planner.gate.set()
         assert running.result().status_code == 200
-        r = late.result()
     assert r.status_code == 503 and r.json()["error"] == {"code": "deadline", "message": "Request timeout expired"}
-    assert 2 not in planner.seeds
+    time.sleep(0.2)  # the worker has popped and skipped the cancelled job by now
+    assert 2 not in planner.seeds and gated.rt.worker.queued == 0
 
 
 def test_sigterm_drains_queued_and_in_flight_work_then_exits(ckpt, images, tmp_path):

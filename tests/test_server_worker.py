@@ -85,6 +85,19 @@ def test_a_job_whose_deadline_passed_before_compute_is_dropped_never_computed(pl
     assert w.stop(10)
 
 
+def test_a_cancelled_job_is_skipped(planner, inputs):
+    gated = GatedPlanner(planner)
+    gated.gate.clear()
+    w = worker(gated)
+    busy = w.submit(job(inputs, 1))
+    assert gated.waiting.wait(10)
+    gone = w.submit(job(inputs, 2))
+    assert gone.cancel()
+    gated.gate.set()
+    busy.result(20)
+    assert w.stop(10) and gated.batches == [[1]]
+
+
 def test_full_queue_refuses_with_retry_after_and_stop_drains_every_queued_job(planner, inputs):
     gated = GatedPlanner(planner)
     gated.gate.clear()

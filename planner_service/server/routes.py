@@ -171,7 +171,7 @@ def _image_error(exc: InputError, field: str | None):
     return cls(str(exc), code=exc.code, field=field, camera=exc.camera, frame=exc.frame)
 
 
-async def _run(request: Request, rt, req, header_timeout: float | None, mosaics: np.ndarray, ego: np.ndarray,
+async def _run(request: Request, rt, req, header_timeout: float | None, mosaics, ego: np.ndarray,
                decode_ms: float, rid: str) -> dict:
     """Enqueue one plan on the worker, await it, shape the common response fields."""
     due = deadline(request, header_timeout, req.timeout_ms)
@@ -180,7 +180,13 @@ async def _run(request: Request, rt, req, header_timeout: float | None, mosaics:
     seed = req.seed if req.seed is not None else secrets.randbits(31)
     rt.metrics.decode_duration.observe(decode_ms / 1e3)
     job = Job(mosaics=mosaics, ego_states=ego, seed=seed, deadline=due)
-    plan, queue_ms = await asyncio.wrap_future(rt.worker.submit(job))
+    future = rt.worker.submit(job)
+    try:
+        plan, queue_ms = await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(future)), due - time.monotonic())
+    except TimeoutError:
+        if future.cancel():  # still queued: the worker will skip it, so answer now rather than when it is popped
+            raise DeadlineExpired() from None
+        plan, queue_ms = await asyncio.wrap_future(future)  # already computing: its answer is moments away
     total = (time.monotonic() - request.scope["state"]["t_arrival"]) * 1e3
     return response_fields(plan, rt.model_info, rid, decode_ms=decode_ms, queue_ms=queue_ms, total_ms=total)
 

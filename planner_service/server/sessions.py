@@ -31,7 +31,7 @@ class _Session:
 
 @dataclass
 class History:
-    mosaics: np.ndarray  # (history, view_h, mosaic_w, 3) uint8, oldest first
+    mosaics: list[np.ndarray]  # history frames (view_h, mosaic_w, 3) uint8, oldest first; the worker stacks them
     ego_states: np.ndarray  # (history, 8) float32
     frames: int  # real steps in the history (1..history); the rest repeat the oldest
     reset: bool = False  # this step started the history afresh (new session or a timestamp gap)
@@ -75,7 +75,7 @@ class SessionStore:
             self._sessions.move_to_end(vehicle_id)
             steps = list(s.steps)
         pad = [steps[0]] * (self.history - len(steps))
-        return History(mosaics=np.stack([m for _, m, _ in pad + steps]),
+        return History(mosaics=[m for _, m, _ in pad + steps],
                        ego_states=np.stack([e for _, _, e in pad + steps]).astype(np.float32),
                        frames=len(steps), reset=reset)
 

@@ -4,7 +4,8 @@ The event loop only enqueues a `Job` and awaits its future; torch runs on this t
 serialized on the device. The worker takes the first queued job, then up to `max_batch_size - 1` more that
 arrive within `max_queue_delay_ms` (0: only what is already waiting), and runs them as one batch. A job whose
 deadline has passed when its batch starts is dropped, never computed stale, and fails with
-`DeadlineExpired`. A job whose future was cancelled (client gone) is skipped. `stop()` drains: it refuses new
+`DeadlineExpired`. A job whose future was cancelled is skipped: the route cancels a job still queued when its
+deadline passes, so the client hears 503 at its deadline rather than when the job reaches the front. `stop()` drains: it refuses new
 jobs, finishes every queued one, then joins the thread.
 
 Clocks: `time.monotonic()` seconds for deadlines and queue time.
@@ -17,6 +18,7 @@ import queue
 import threading
 import time
 from concurrent.futures import Future
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -30,7 +32,7 @@ _STOP = object()
 
 @dataclass
 class Job:
-    mosaics: np.ndarray  # (history, view_h, mosaic_w, 3) uint8, oldest first
+    mosaics: np.ndarray | Sequence[np.ndarray]  # (history, view_h, mosaic_w, 3) uint8, or history such frames
     ego_states: np.ndarray  # (history, 8) float32, raw units
     seed: int
     deadline: float  # time.monotonic() after which the job is not worth computing
@@ -126,7 +128,7 @@ class InferenceWorker:
         if not live:
             return
         try:
-            plans = self.planner.plan(np.stack([j.mosaics for j in live]), np.stack([j.ego_states for j in live]),
+            plans = self.planner.plan(_batch([j.mosaics for j in live]), np.stack([j.ego_states for j in live]),
                                       [j.seed for j in live])
         except Exception as exc:  # noqa: BLE001 - every waiting request must get an answer
             log.exception("batch of %d plans failed", len(live))
@@ -143,3 +145,15 @@ class InferenceWorker:
             if m is not None:
                 m.queue_duration.observe(queue_ms / 1e3)
             job.future.set_result((plan, queue_ms))
+
+
+def _batch(items: list) -> np.ndarray:
+    """(B, history, ...) from B arrays or frame sequences, copying each frame once (a lone array: no copy)."""
+    if len(items) == 1 and isinstance(items[0], np.ndarray):
+        return items[0][None]
+    first = items[0][0]
+    out = np.empty((len(items), len(items[0]), *first.shape), first.dtype)  # (B, history, H, W, 3)
+    for i, frames in enumerate(items):
+        for t, frame in enumerate(frames):
+            out[i, t] = frame
+    return out
