@@ -11,7 +11,8 @@ in one run, for the real view sizes (preset "demo": 455x256 resize, 448x224 crop
   same through simplejpeg (libjpeg-turbo with its fast-DCT/upsampling options) where it is installed;
 - the pixel difference of the fast path against the naive path (mean and max abs, 8-bit units);
 - `reference_clip` for one request's mosaics (uint8 -> [-1, 1] float clip) on the CPU.
-Each variant reports median ms for all 24 images, ms per image and compressed MB/s; warm-up is excluded.
+Each variant reports median ms for all 24 images, ms per image and compressed MB/s; warm-up is excluded and the
+variants are sampled round robin.
 The last line printed is one JSON object.
 
     python benchmarks/preprocess.py [--iters 15]
@@ -128,9 +129,17 @@ def main(argv=None) -> dict:
     except ImportError:
         log.info("simplejpeg not installed: its variants are skipped")
 
+    # Round robin: one sample of every variant per round, so load from other work on a shared machine falls
+    # on all variants alike and the ratios stay fair.
+    for fn in variants.values():
+        time_ms(fn, "cpu", warmup=2, iters=0)
+    samples = {name: [] for name in variants}
+    for _ in range(args.iters):
+        for name, fn in variants.items():
+            samples[name] += time_ms(fn, "cpu", warmup=0, iters=1)
     results = {}
-    for name, fn in variants.items():
-        s = stats(time_ms(fn, "cpu", warmup=2, iters=args.iters))
+    for name, ms in samples.items():
+        s = stats(ms)
         results[name] = {**s, "ms_per_image": s["median"] / len(images), "mb_per_s": total_mb / (s["median"] / 1e3)}
         log.info("%-66s %7.1f ms  (%.2f ms/image, %.0f MB/s)", name, s["median"], results[name]["ms_per_image"],
                  results[name]["mb_per_s"])
@@ -144,6 +153,8 @@ def main(argv=None) -> dict:
     clip_ms = stats(time_ms(lambda: reference_clip(mosaics), "cpu", warmup=2, iters=args.iters))
 
     fast = results[fast_name]
+    floor = results["floor: OpenCV reduced decode only, threads"]["median"]
+    alternatives = {n: floor / r["median"] for n, r in results.items() if n.startswith("simplejpeg")}
     payload = {
         "device": device_name("cpu"), "cores": cores, "opencv": cv2.__version__, "preset": cfg.name,
         "images": len(images), "image_size": [1920, 1080], "jpeg_quality": 90,
@@ -151,6 +162,7 @@ def main(argv=None) -> dict:
         "total_mb": float(total_mb), "variants": results,
         "fast_vs_full_abs_diff": {"mean": float(diff.mean()), "max": int(diff.max()),
                                   "p99": float(np.percentile(diff, 99))},
+        "alternative_decoder_speed_vs_opencv": alternatives,
         "reference_clip_ms": clip_ms, "reference_clip_shape": list(reference_clip(mosaics).shape),
         "goals": {"speedup_vs_naive": fast["speedup_vs_naive"], "speedup_goal": 2.5,
                   "fast_ms": fast["median"], "fast_ms_goal": 60.0,
@@ -164,14 +176,17 @@ def main(argv=None) -> dict:
         f"Inputs: 24 drawn road scenes, 1920x1080, JPEG quality 90, {sizes.min():.0f}-{sizes.max():.0f} KB "
         f"(mean {sizes.mean():.0f} KB, {total_mb:.2f} MB in all). Output: 4 mosaics of "
         f"{cfg.view_height}x{cfg.mosaic_width} (resize {cfg.resize_width}x{cfg.resize_height}, crop "
-        f"{cfg.view_width}x{cfg.view_height}). Median of {args.iters} runs after warm-up.",
+        f"{cfg.view_width}x{cfg.view_height}). Median of {args.iters} rounds (variants sampled round robin), "
+        "warm-up excluded.",
         "",
         md_table(["variant", "ms for 24 (median ± std)", "ms / image", "compressed MB/s", "vs naive"], rows),
         "",
         f"Fast path against naive: mean abs diff {diff.mean():.3f}, p99 {np.percentile(diff, 99):.0f}, "
-        f"max {diff.max()} (8-bit units).",
+        f"max {diff.max()} (8-bit units). Naive shrinks 1920x1080 by 4.2x with INTER_AREA; the fast path decodes at "
+        "1/4 scale (480x270, libjpeg DCT scaling) and shrinks the last 1.05x bilinearly: the difference is both.",
         f"Goal (fast path >= 2.5x naive and <= 60 ms): {'met' if payload['goals']['met'] else 'NOT met'} "
         f"({fast['speedup_vs_naive']:.2f}x, {fast['median']:.1f} ms).",
+        *[f"{n}: {x:.3f}x the speed of OpenCV's reduced decode." for n, x in alternatives.items()],
         f"reference_clip of one request {tuple(mosaics.shape)} -> {tuple(payload['reference_clip_shape'])}: "
         f"{clip_ms['median']:.1f} ms on the CPU.",
     ])
