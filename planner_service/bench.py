@@ -745,33 +745,8 @@ def run(args: argparse.Namespace) -> dict:
     setup["build"] = time.perf_counter() - t0
     log.info("built %s (%s, %s) on %s in %.1f s", cfg.name, dtype_name, "+".join(branches), device, setup["build"])
 
-    pipes = Pipelines(model, ActionSampler(model), args.batch)
-    primary = _engine_name(args.compile, args.cuda_graph)
-    engines = [primary, *[e for e in extra if e != primary]] if "action" in paths else []
-    results: dict[str, dict] = {}
-    checks: dict[str, float] = {}
-    for engine in engines:  # the action path once per engine, on the same model
-        key = "action" if engine == primary else f"action[{engine}]"
-        t0 = time.perf_counter()
-        pipes.sampler = sampler = ActionSampler(model, *ENGINES[engine])
-        x = cfg.dummy_inputs(batch=args.batch, seed=0, device=device)
-        sampler.setup(x["state"], x["z_ref"], x["a_t"])
-        sync(device)
-        setup[f"engine {engine}"] = time.perf_counter() - t0
-        if engine != "eager":  # a wrapped engine must compute what the model computes
-            with torch.inference_mode():
-                got = sampler(x["state"], x["z_ref"], x["a_t"]).float()
-                want = model.sample_actions(x["state"], x["z_ref"], x["a_t"]).float()
-            checks[engine] = float((got - want).abs().max())
-            log.info("engine %s vs eager sample_actions: max abs diff %.3g", engine, checks[engine])
-        results[key] = _time_and_count(pipes, model, "action", key, args)
-    for key in paths:
-        if key != "action":
-            results[key] = _time_and_count(pipes, model, key, key, args)
-    peak, bw = matmul_peak_flops(device, dtype), memory_bandwidth(device)
-    for res in results.values():
-        res["floor"] = floors(res.pop("work"), res["stages"], peak, bw)
-
+    peak, bw = matmul_peak_flops(device, dtype), memory_bandwidth(device)  # the ceilings, same run and device
+    log.info("matmul peak %.2f TFLOP/s (%s), copy bandwidth %.1f GB/s", peak / 1e12, dtype_name, bw / 1e9)
     result = {
         "preset": cfg.name, "device": device_name(device), "device_slug": device_slug(device), "dtype": dtype_name,
         "batch": args.batch, "warmup": args.warmup, "samples": args.samples, "steps": cfg_steps(cfg),
@@ -780,22 +755,65 @@ def run(args: argparse.Namespace) -> dict:
         "weights": weights, "branches": list(branches), "torch": torch.__version__,
         "date": time.strftime("%Y-%m-%d %H:%M:%S"), "decode": DECODE_CHOICE,
         "ceilings": {"matmul_peak_tflops": peak / 1e12, "bandwidth_gbs": bw / 1e9},
-        "setup_s": setup, "engine_max_abs_diff": checks, "source": _source_version(), "paths": results,
-        "paper": PAPER,
+        "setup_s": setup, "engine_max_abs_diff": {}, "engine_errors": {}, "source": _source_version(),
+        "paths": {}, "paper": PAPER,
     }
-    a = results.get("action")
+    pipes = Pipelines(model, ActionSampler(model), args.batch)
+    primary = _engine_name(args.compile, args.cuda_graph)
+    # The main engine's action path and the other paths first, then the extra engines: the tables are written
+    # after every path, so a run cut short (a time limit, an engine that fails to compile) keeps what it measured.
+    order = [("action", primary)] if "action" in paths else []
+    order += [(key, None) for key in paths if key != "action"]
+    order += [("action", e) for e in extra if e != primary and "action" in paths]
+    for path, engine in order:
+        key = path if engine in (None, primary) else f"action[{engine}]"
+        if engine is not None:
+            try:
+                pipes.sampler = _engine(model, engine, args.batch, result)
+            except Exception as e:  # noqa: BLE001  an extra engine's failure must not lose the other figures
+                if engine == primary:
+                    raise
+                log.exception("engine %s failed; skipped", engine)
+                result["engine_errors"][engine] = repr(e)
+                continue
+        res = _time_and_count(pipes, model, path, key, args)
+        res["floor"] = floors(res.pop("work"), res["stages"], peak, bw)
+        result["paths"][key] = res
+        _write(result, args, device)
+    return result
+
+
+def _engine(model: SVWAM, engine: str, batch: int, result: dict) -> ActionSampler:
+    """Build, compile/capture and check one action engine; its set-up time and max abs diff go into result."""
+    t0 = time.perf_counter()
+    sampler = ActionSampler(model, *ENGINES[engine])
+    x = model.cfg.dummy_inputs(batch=batch, seed=0, device=model.device)
+    sampler.setup(x["state"], x["z_ref"], x["a_t"])
+    sync(model.device)
+    result["setup_s"][f"engine {engine}"] = time.perf_counter() - t0
+    if engine != "eager":  # a wrapped engine must compute what the model computes
+        with torch.inference_mode():
+            got = sampler(x["state"], x["z_ref"], x["a_t"]).float()
+            want = model.sample_actions(x["state"], x["z_ref"], x["a_t"]).float()
+        result["engine_max_abs_diff"][engine] = diff = float((got - want).abs().max())
+        log.info("engine %s vs eager sample_actions: max abs diff %.3g", engine, diff)
+    return sampler
+
+
+def _write(result: dict, args: argparse.Namespace, device: torch.device) -> None:
+    paths = result["paths"]
+    a = paths.get("action")
     if a:
         result["ratios"] = {f"{k} total / action total": v["stages"]["total"]["mean"] / a["stages"]["total"]["mean"]
-                            for k, v in results.items() if k != "action"}
+                            for k, v in paths.items() if k != "action"}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    name = args.name or f"{device_slug(device)}-{cfg.name}"
+    name = args.name or f"{device_slug(device)}-{result['preset']}"
     (out / f"{name}.json").write_text(json.dumps(result, indent=2) + "\n")
     (out / f"{name}.md").write_text(markdown(result) + "\n")
     if args.plot:
         plot(result, out / f"{name}.png")
     log.info("wrote %s", out / f"{name}.json")
-    return result
 
 
 def main(argv: list[str] | None = None) -> dict:
