@@ -9,7 +9,8 @@ before every clock read:
 - vis_enc: reference clip build (uint8 -> device -> [-1, 1]) + VAE encode; the patch embedding of the latents
   runs inside the prefix pass and is counted in core_gen;
 - core_gen: prefix pass + the Euler steps;
-- other: state normalization, noise, transfers, action denormalization and SE(2);
+- other: packing the requests into one batch, state normalization, noise, transfers, action denormalization
+  and SE(2);
 - total: the three together (preprocessed input to trajectory; JPEG decode and HTTP are the server's).
 
 It owns devices, dtypes, numpy <-> torch and timing; the model stays pure tensors. It knows nothing of HTTP.
@@ -68,15 +69,17 @@ class Planner:
         return time.perf_counter()
 
     @torch.inference_mode()
-    def plan(self, mosaics: np.ndarray, ego_states: np.ndarray, seeds: list[int]) -> list[Plan]:
-        """mosaics uint8 (B, history, view_h, mosaic_w, 3), ego_states (B, history, 8) raw units -> B plans."""
+    def plan(self, mosaics, ego_states: np.ndarray, seeds: list[int]) -> list[Plan]:
+        """mosaics uint8 (B, history, view_h, mosaic_w, 3) -- or B requests, each an array (history, ...) or a
+        sequence of history frames (view_h, mosaic_w, 3) -- and ego_states (B, history, 8) raw units -> B plans."""
         cfg, dev = self.cfg, self.device
         b = len(seeds)
+        t0 = self._clock()
+        mosaics = pack(mosaics)  # (B, T, H, W, 3); the paper counts packing in "other"
         assert mosaics.shape == (b, cfg.history, cfg.view_height, cfg.mosaic_width, 3) and mosaics.dtype == np.uint8, (
             f"mosaics must be uint8 ({b}, {cfg.history}, {cfg.view_height}, {cfg.mosaic_width}, 3), "
             f"got {mosaics.dtype} {mosaics.shape}")
         assert ego_states.shape == (b, cfg.history, cfg.state_dim), f"ego_states must be ({b}, {cfg.history}, 8)"
-        t0 = self._clock()
         state = normalize_state(torch.as_tensor(ego_states, dtype=torch.float32), cfg).to(dev)  # (B, T, 8)
         noise = torch.stack([
             torch.randn(cfg.action_tokens, cfg.action_dim, generator=torch.Generator().manual_seed(s))
@@ -84,8 +87,10 @@ class Planner:
         t1 = self._clock()
         clip = reference_clip(mosaics, device=dev)  # (B, 3, 1 + T, H, W) in [-1, 1]
         z_ref = self.model.vae.encode(clip)  # (B, z_dim, ref_latent_frames, h, w)
+        del clip  # free the large buffers inside the stage that made them, so their cost is counted there
         t2 = self._clock()
         a0 = self.model.sample_actions(state, z_ref, noise)  # (B, A, 3) normalized
+        del z_ref
         t3 = self._clock()
         poses = integrate_se2(denormalize_actions(a0.float().cpu(), cfg)).numpy()  # (B, A, 3)
         t4 = self._clock()
@@ -117,3 +122,18 @@ class Planner:
         diff = float((cached - masked).abs().max())
         scale = float(masked.abs().max())
         return {"max_abs_diff": diff, "max_rel_diff": diff / max(scale, 1e-12), "velocity_scale": scale}
+
+
+def pack(mosaics) -> np.ndarray:
+    """(B, history, H, W, 3) from an array as it is, or from B arrays / frame sequences with one copy per frame
+    (a single request's array is only viewed)."""
+    if isinstance(mosaics, np.ndarray):
+        return mosaics
+    if len(mosaics) == 1 and isinstance(mosaics[0], np.ndarray):
+        return mosaics[0][None]
+    first = mosaics[0][0]
+    out = np.empty((len(mosaics), len(mosaics[0]), *first.shape), first.dtype)  # (B, history, H, W, 3)
+    for i, frames in enumerate(mosaics):
+        for t, frame in enumerate(frames):
+            out[i, t] = frame
+    return out

@@ -48,6 +48,16 @@ def test_batch_of_requests_equals_each_request_alone(planner, inputs):
         assert p.seed == i + 1
 
 
+def test_requests_given_as_frame_sequences_plan_exactly_like_the_stacked_array(planner, inputs):
+    mosaics, ego = inputs
+    stacked = planner.plan(mosaics[:2], ego[:2], [1, 2])
+    as_frames = planner.plan([list(mosaics[0]), [m.copy() for m in mosaics[1]]], ego[:2], [1, 2])
+    alone = planner.plan([mosaics[0]], ego[:1], [1])
+    for a, b in zip(stacked, as_frames):
+        np.testing.assert_array_equal(a.poses, b.poses)
+    np.testing.assert_allclose(alone[0].poses, stacked[0].poses, atol=1e-4)
+
+
 def test_poses_are_the_se2_integral_of_the_denormalized_sample(planner, inputs):
     mosaics, ego = inputs
     cfg, model = planner.cfg, planner.model

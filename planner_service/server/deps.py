@@ -3,6 +3,8 @@
 Auth compares the whole `Authorization: Bearer <token>` credential in constant time (`hmac.compare_digest`);
 with no token configured every route is open. The health probes never depend on it.
 Deadlines are `time.monotonic()` seconds counted from the request's arrival (set by the service middleware).
+The dependencies are `async def` because they only read headers: FastAPI would run plain `def` ones on a
+thread, a hop each, on every request.
 """
 
 from __future__ import annotations
@@ -17,11 +19,11 @@ from planner_service.server.errors import InvalidInput, MalformedRequest, Unauth
 TIMEOUT_HEADER = "x-request-timeout-ms"
 
 
-def get_runtime(request: Request):
+async def get_runtime(request: Request):
     return request.app.state.runtime
 
 
-def require_token(request: Request) -> None:
+async def require_token(request: Request) -> None:
     token = request.app.state.runtime.settings.api_token
     if token is None:
         return
@@ -32,7 +34,7 @@ def require_token(request: Request) -> None:
         raise Unauthorized()
 
 
-def request_id(request: Request) -> str:
+async def request_id(request: Request) -> str:
     return request.scope["state"]["request_id"]
 
 
@@ -47,7 +49,7 @@ def deadline(request: Request, header_timeout_ms: float | None, body_timeout_ms:
     return request.scope["state"]["t_arrival"] + timeout_ms / 1e3
 
 
-def header_timeout_ms(request: Request) -> float | None:
+async def header_timeout_ms(request: Request) -> float | None:
     """X-Request-Timeout-Ms, checked before the body is read."""
     raw = request.headers.get(TIMEOUT_HEADER)
     if raw is None:

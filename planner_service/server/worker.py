@@ -128,7 +128,7 @@ class InferenceWorker:
         if not live:
             return
         try:
-            plans = self.planner.plan(_batch([j.mosaics for j in live]), np.stack([j.ego_states for j in live]),
+            plans = self.planner.plan([j.mosaics for j in live], np.stack([j.ego_states for j in live]),
                                       [j.seed for j in live])
         except Exception as exc:  # noqa: BLE001 - every waiting request must get an answer
             log.exception("batch of %d plans failed", len(live))
@@ -146,14 +146,3 @@ class InferenceWorker:
                 m.queue_duration.observe(queue_ms / 1e3)
             job.future.set_result((plan, queue_ms))
 
-
-def _batch(items: list) -> np.ndarray:
-    """(B, history, ...) from B arrays or frame sequences, copying each frame once (a lone array: no copy)."""
-    if len(items) == 1 and isinstance(items[0], np.ndarray):
-        return items[0][None]
-    first = items[0][0]
-    out = np.empty((len(items), len(items[0]), *first.shape), first.dtype)  # (B, history, H, W, 3)
-    for i, frames in enumerate(items):
-        for t, frame in enumerate(frames):
-            out[i, t] = frame
-    return out
