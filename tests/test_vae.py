@@ -118,6 +118,25 @@ def test_causal_conv_fed_in_chunks_with_cache_equals_one_causal_conv_over_the_se
     torch.testing.assert_close(torch.cat(outs, 2), ref, rtol=1e-5, atol=1e-5)
 
 
+def test_causal_conv_as_a_sum_over_time_taps_equals_the_3d_conv():
+    torch.manual_seed(0)
+    conv = CausalConv3d(6, 5, 3, padding=1)
+    frames = torch.randn(1, 6, 5, 4, 7)
+    ref = F.conv3d(frames, conv.weight, conv.bias, padding=(0, 1, 1))
+    torch.testing.assert_close(conv._tap_sum(frames, conv.weight), ref, rtol=1e-5, atol=1e-5)
+
+
+def test_wide_bf16_causal_conv_on_cpu_matches_float32_reference():
+    torch.manual_seed(0)
+    conv = CausalConv3d(512, 4, 3, padding=1)  # wide enough to take the per-tap path in bf16 on CPU
+    x = torch.randn(1, 512, 5, 3, 4)
+    ref = F.conv3d(F.pad(x, (1, 1, 1, 1, 2, 0)), conv.weight, conv.bias)
+    cache = FeatureCache()
+    half = conv.to(torch.bfloat16)
+    out = torch.cat([half(x[:, :, :1].bfloat16(), cache), half(x[:, :, 1:].bfloat16(), cache)], 2).float()
+    assert (out - ref).abs().max() / ref.abs().max() < 0.02
+
+
 def test_latent_0_equals_encoding_frame_0_alone(vae):
     x = _video(9)
     torch.testing.assert_close(vae.encode(x)[:, :, :1], vae.encode(x[:, :, :1]), rtol=0, atol=1e-6)

@@ -39,6 +39,9 @@ from planner_service.config import VAEConfig
 log = logging.getLogger(__name__)
 
 CACHE_FRAMES = 2  # a k_t = 3 causal conv needs the last 2 input frames of the previous chunk
+# oneDNN's 16-bit 3x3x3 conv kernels run at ~0.2 TFLOP/s with >= 512 input channels on 28x336 frames (the
+# encoder's last stages, the decoder), ~8x below one (1, 3, 3) conv per time tap; narrower layers are fine.
+SPLIT_TAPS_CHANNELS = 512
 PATCH = 2  # the 2x2 space-to-depth before the encoder / after the decoder
 
 
@@ -89,7 +92,18 @@ class CausalConv3d(nn.Conv3d):
         if cache is not None and not cache.final:
             cache[self] = frames[:, :, -CACHE_FRAMES:].clone()  # the last 2 input frames seen so far
         weight = self.weight if skip == 0 else self.weight[:, :, skip:]
+        if weight.shape[2] > 1 and weight.shape[1] >= SPLIT_TAPS_CHANNELS and _split_taps(frames):
+            return self._tap_sum(frames, weight)
         return F.conv3d(frames, weight, self.bias, self.stride, self.padding)
+
+    def _tap_sum(self, frames: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        """The same conv as a float32 sum of one (1, k, k) conv per time tap, over shifted frame windows."""
+        kt = weight.shape[2]
+        t_out = frames.shape[2] - kt + 1
+        out = F.conv3d(frames[:, :, :t_out], weight[:, :, :1], self.bias, padding=self.padding).float()
+        for k in range(1, kt):
+            out += F.conv3d(frames[:, :, k:k + t_out], weight[:, :, k:k + 1], None, padding=self.padding)
+        return out.to(frames.dtype)  # (B, C_out, T_out, H, W)
 
 
 def rms_norm(x: torch.Tensor, g: torch.Tensor, silu: bool, prefix: torch.Tensor | None = None) -> torch.Tensor:
@@ -488,6 +502,11 @@ class WanVAE(nn.Module):
                 f"video has {t} frames; the causal VAE needs 1 + {tau}k frames (1, {1 + tau}, {1 + 2 * tau}, ...)")
         if h % s or w % s:
             raise ValueError(f"video height and width must be multiples of {s}, got {h}x{w}")
+
+
+def _split_taps(x: torch.Tensor) -> bool:
+    """Whether a causal conv on x runs as one (1, k, k) conv per time tap: 16-bit on CPU (see SPLIT_TAPS_CHANNELS)."""
+    return x.device.type == "cpu" and x.dtype in (torch.bfloat16, torch.float16)
 
 
 def _format(x: torch.Tensor) -> torch.memory_format:
