@@ -663,6 +663,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--vae-layout", default="auto", choices=["auto", "contiguous", "channels_last_3d"],
                    help="VAE activation layout (auto: the VAE's own choice for the weight dtype)")
     p.add_argument("--vae-compile-norms", action="store_true", help="fuse the VAE's RMS_norm + SiLU (torch.compile)")
+    p.add_argument("--peak-n", type=int, default=None, help="matmul size of the peak measurement (default 8192 GPU, "
+                   "2048 CPU)")
+    p.add_argument("--bandwidth-mb", type=int, default=None, help="copy size of the bandwidth measurement")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="benchmarks/results", help="results folder")
     p.add_argument("--name", default=None, help="result file stem (default <device>-<preset>)")
@@ -745,7 +748,8 @@ def run(args: argparse.Namespace) -> dict:
     setup["build"] = time.perf_counter() - t0
     log.info("built %s (%s, %s) on %s in %.1f s", cfg.name, dtype_name, "+".join(branches), device, setup["build"])
 
-    peak, bw = matmul_peak_flops(device, dtype), memory_bandwidth(device)  # the ceilings, same run and device
+    peak = matmul_peak_flops(device, dtype, n=args.peak_n)  # the ceilings, same run and device
+    bw = memory_bandwidth(device, mbytes=args.bandwidth_mb)
     log.info("matmul peak %.2f TFLOP/s (%s), copy bandwidth %.1f GB/s", peak / 1e12, dtype_name, bw / 1e9)
     result = {
         "preset": cfg.name, "device": device_name(device), "device_slug": device_slug(device), "dtype": dtype_name,

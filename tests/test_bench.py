@@ -9,11 +9,14 @@ from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
 from planner_service.bench import (
-    PATHS, STAGES, ActionSampler, build_model, decode_future, joint_step_flops, prefix_flops, step_flops)
+    PATHS, STAGES, ActionSampler, StageClock, build_model, decode_future, joint_step_flops, prefix_flops, step_flops)
+from planner_service.bench import main as bench_main
+from planner_service.checkpoint import make_demo_checkpoint
 from planner_service.cli import main as cli_main
 from planner_service.config import preset
 
 CFG = preset("tiny")
+SMALL_CEILINGS = ["--peak-n", "256", "--bandwidth-mb", "16"]  # the ceilings' sizes matter for figures, not here
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +68,7 @@ def test_decode_future_gives_the_future_frames_after_the_reference_clip(model):
 def test_bench_cli_runs_all_three_paths_and_writes_paper_layout_tables(tmp_path, capsys):
     pytest.importorskip("matplotlib")
     args = ["bench", "--preset", "tiny", "--device", "cpu", "--dtype", "float32", "--warmup", "0",
-            "--samples", "1", "--out", str(tmp_path), "--plot"]
+            "--samples", "1", "--out", str(tmp_path), "--plot", *SMALL_CEILINGS]
     assert cli_main(args) == 0
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     result = json.loads((tmp_path / "cpu-tiny.json").read_text())
@@ -89,9 +92,27 @@ def test_bench_cli_runs_all_three_paths_and_writes_paper_layout_tables(tmp_path,
 
 def test_bench_action_only_builds_no_video_branch(tmp_path, capsys):
     args = ["--preset", "tiny", "--dtype", "float32", "--paths", "action", "--warmup", "0", "--samples", "1",
-            "--out", str(tmp_path), "--name", "only"]
-    from planner_service.bench import main
-
-    result = main(args)
+            "--out", str(tmp_path), "--name", "only", *SMALL_CEILINGS]
+    result = bench_main(args)
     assert result["branches"] == ["action"] and set(result["paths"]) == {"action"}
     assert "| Joint action-video | not run" in (tmp_path / "only.md").read_text()
+
+
+def test_stage_clock_adds_up_recurring_stages_and_total_spans_every_mark():
+    clock = StageClock(torch.device("cpu"))
+    clock.start()
+    for stage in ("other", "vis_enc", "core_gen", "other"):
+        torch.randn(256, 256) @ torch.randn(256, 256)
+        clock.mark(stage)
+    out = clock.read()
+    assert set(out) == {"other", "vis_enc", "core_gen", "total"}
+    assert out["total"] == pytest.approx(out["other"] + out["vis_enc"] + out["core_gen"])
+
+
+def test_bench_times_a_checkpoint_it_loads(tmp_path):
+    make_demo_checkpoint(tmp_path / "ckpt", preset="tiny")
+    result = bench_main(["--checkpoint", str(tmp_path / "ckpt"), "--dtype", "float32", "--paths", "action,nomask",
+                         "--warmup", "0", "--samples", "1", "--out", str(tmp_path), "--name", "ckpt",
+                         *SMALL_CEILINGS])
+    assert result["preset"] == "tiny" and result["weights"].startswith("checkpoint ")
+    assert set(result["paths"]) == {"action", "nomask"}
