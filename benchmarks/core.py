@@ -4,8 +4,8 @@ What it measures, per dtype, in one run on one device (seeded random weights; la
 - core generation (prefix + `num_steps` Euler steps) of the deployed cached path, against
   (a) recomputing [S, V_ref, A_t] at every step (no cache) and (b) the masked joint [S, V_ref, A_t, V_fut_t]
   path (future video denoised alongside; needs the video branch, skipped with --no-joint);
-- the prefix pass's achieved FLOP/s (FLOPs counted as reference/wan22.md section 4 does, for the work the
-  prefix actually does) as a fraction of a matmul peak measured in the same run;
+- the prefix pass's achieved FLOP/s (`planner_service.bench.prefix_flops`: reference/wan22.md section 4's count
+  for the work the prefix actually does) as a fraction of a matmul peak measured in the same run;
 - one action step's time against its floor: the bytes it must read (block weights except the cached text K/V
   projections, plus the prefix K/V cache) over a copy bandwidth measured in the same run.
 Warm-up is excluded; the device is synchronized before every clock read. The last line printed is one JSON object.
@@ -28,37 +28,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import (  # noqa: E402
     device_name, device_slug, matmul_peak_flops, md_table, memory_bandwidth, stats, time_ms, write_results)
 
+from planner_service.bench import prefix_flops, step_bytes, step_flops  # noqa: E402
 from planner_service.config import PlannerConfig, preset  # noqa: E402
 from planner_service.model.sv_wam import SVWAM, cast_for_inference, init_weights  # noqa: E402
 
 log = logging.getLogger("bench.core")
 DTYPES = {"bfloat16": torch.bfloat16, "float32": torch.float32, "float16": torch.float16}
-
-
-def prefix_flops(cfg: PlannerConfig) -> float:
-    """FLOPs of the prefix pass as implemented: full blocks for all but the last layer, K/V only in the last."""
-    d, f, n, lp, lt = cfg.dit.dim, cfg.dit.ffn_dim, cfg.dit.num_layers, cfg.prefix_tokens, cfg.dit.text_len
-    full_layer = lp * 2 * (6 * d * d + 2 * d * f) + 4 * lp * lp * d + 4 * lp * lt * d
-    return (n - 1) * full_layer + lp * 2 * 2 * d * d
-
-
-def step_flops(cfg: PlannerConfig) -> float:
-    d, f, n, a, lt = cfg.dit.dim, cfg.dit.ffn_dim, cfg.dit.num_layers, cfg.action_tokens, cfg.dit.text_len
-    return n * (a * 2 * (6 * d * d + 2 * d * f) + 4 * a * (cfg.prefix_tokens + a) * d + 4 * a * lt * d)
-
-
-def step_bytes(model: SVWAM) -> int:
-    """Bytes one action step must read: every block parameter but the cross-attn K/V projections (their outputs
-    are cached per prompt), the action tokenizer and head, and the prefix K/V cache."""
-    cfg = model.cfg
-    weights = sum(p.numel() * p.element_size() for name, p in model.dit.blocks.named_parameters()
-                  if not name.split(".", 1)[1].startswith(("cross_attn.k.", "cross_attn.v.")))
-    weights += sum(p.numel() * p.element_size() for p in model.sv.action_embedder.parameters())
-    weights += sum(p.numel() * p.element_size() for p in model.sv.action_head.parameters())
-    d = cfg.dit
-    elt = torch.empty((), dtype=model.compute_dtype).element_size()
-    cache = 2 * d.num_layers * (cfg.prefix_tokens + cfg.action_tokens) * d.dim * elt
-    return weights + cache
 
 
 def build(cfg: PlannerConfig, dtype: torch.dtype, device: str, joint: bool, seed: int = 0) -> SVWAM:
