@@ -15,7 +15,9 @@ float32 on CPU takes about a minute per encode, so its variants warm up on frame
 the 4-frame chunk shapes are first seen in the timed runs) and take --fp32-iters samples.
 
 Run: `flock /tmp/team/bench.lock .venv/bin/python -m benchmarks.vae` (CPU) or `... --device cuda` (GPU).
-The last printed line is one JSON object; results go to benchmarks/results/vae-<device>.{json,md}.
+The last printed line is one JSON object; results go to benchmarks/results/vae-<device>.{json,md}. A section
+of the markdown that starts with "## Optimization history" (before/after numbers of code changes, from
+separate runs) is kept when the file is rewritten.
 """
 
 from __future__ import annotations
@@ -24,11 +26,12 @@ import argparse
 import json
 import logging
 import time
+from pathlib import Path
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from benchmarks.common import device_name, device_slug, matmul_peak_flops, md_table, stats, sync, time_ms, write_results
+from benchmarks.common import RESULTS, device_name, device_slug, matmul_peak_flops, md_table, stats, sync, time_ms, write_results
 from planner_service.config import VAEConfig
 from planner_service.model.vae import RMSNorm, WanVAE, rms_norm
 
@@ -38,6 +41,7 @@ log = logging.getLogger("benchmarks.vae")
 OFFICIAL_FIRST_FRAME_FLOPS, OFFICIAL_CHUNK_FLOPS, OFFICIAL_PIXELS = 2.810e12, 8.422e12, 224 * 2688
 LAYOUTS = {"cf": torch.contiguous_format, "cl": torch.channels_last_3d}
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
+HISTORY = "## Optimization history"
 
 
 def official_encode_flops(frames: int, height: int, width: int) -> float:
@@ -46,6 +50,12 @@ def official_encode_flops(frames: int, height: int, width: int) -> float:
         return 11.232e12
     chunks = (frames - 1) // 4
     return (OFFICIAL_FIRST_FRAME_FLOPS + chunks * OFFICIAL_CHUNK_FLOPS) * height * width / OFFICIAL_PIXELS
+
+
+def kept_history(path: Path) -> str:
+    """The hand-kept '## Optimization history' section of an earlier results markdown, if any."""
+    text = path.read_text() if path.exists() else ""
+    return "\n\n" + text[text.index(HISTORY):].rstrip() if HISTORY in text else ""
 
 
 def counted_flops(fn) -> float:
@@ -175,7 +185,8 @@ def main(argv: list[str] | None = None) -> dict:
                f"(executed {dec_flops / 1e12:.3f} T):", "",
                md_table(["variant", "median ms", "min ms", "n", "executed TFLOP/s", "of peak"], dec_rows)]
 
-    write_results(args.name or f"vae-{device_slug(device)}", payload, "\n".join(md))
+    name = args.name or f"vae-{device_slug(device)}"
+    write_results(name, payload, "\n".join(md) + kept_history(RESULTS / f"{name}.md"))
     print(json.dumps(payload))
     return payload
 
