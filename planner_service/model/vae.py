@@ -419,7 +419,7 @@ class WanVAE(nn.Module):
             self.decoder = Decoder(cfg)
         self._stats: dict[torch.device, tuple[torch.Tensor, torch.Tensor]] = {}
         # Activation layout; None picks channels_last_3d for 16-bit weights (oneDNN/cuDNN bf16 convs want NDHWC:
-        # ~3x faster on an AMX CPU) and contiguous for float32 (channels-last fp32 was slower there).
+        # 1.6x the contiguous encode on an AMX CPU) and contiguous for float32 (no gain measured there).
         self.memory_format: torch.memory_format | None = None
 
     def compile_norms(self) -> None:
