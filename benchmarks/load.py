@@ -58,15 +58,29 @@ def multipart(request: dict, images: dict[str, bytes]) -> bytes:
     return b"".join(b + head + data + b"\r\n" for head, data in parts) + f"--{BOUNDARY}--\r\n".encode()
 
 
+def cpu_seconds(pids: list[int]) -> tuple[float, float]:
+    """(busy CPU seconds of the whole machine, CPU seconds of `pids`) from /proc: their difference over a level is
+    other people's work on this shared machine, which would distort the figures."""
+    tick = os.sysconf("SC_CLK_TCK")
+    fields = open("/proc/stat").readline().split()[1:]
+    busy = sum(int(x) for i, x in enumerate(fields) if i not in (3, 4)) / tick  # all but idle, iowait
+    mine = 0.0
+    for pid in pids:
+        stat = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+        mine += (int(stat[11]) + int(stat[12])) / tick  # utime + stime (all threads)
+    return busy, mine
+
+
 def pct(xs: list[float], q: float) -> float:
     xs = sorted(xs)
     return xs[min(len(xs) - 1, round(q * (len(xs) - 1)))] if xs else float("nan")
 
 
 async def run_level(url: str, endpoint: str, vehicles: int, rate: float, duration: float, bodies, warmup: int,
-                    level: int) -> dict:
+                    level: int, pids: list[int]) -> dict:
     headers = {"content-type": f"multipart/form-data; boundary={BOUNDARY}"}
     limits = httpx.Limits(max_connections=64, max_keepalive_connections=64)
+    cpu_before = cpu_seconds(pids)
     results: list[dict] = []
     async with httpx.AsyncClient(base_url=url, limits=limits, timeout=30) as http:
         async def send(v: int, k: int, scheduled: float, record: bool):
@@ -74,7 +88,8 @@ async def run_level(url: str, endpoint: str, vehicles: int, rate: float, duratio
             r = await http.post(path, content=body, headers=headers)
             done = time.perf_counter()
             if record:
-                row = {"status": r.status_code, "latency_ms": (done - scheduled) * 1e3}
+                status = r.status_code if r.status_code == 200 else f"{r.status_code} {r.json()['error']['code']}"
+                row = {"status": status, "latency_ms": (done - scheduled) * 1e3, "at_s": scheduled - t0}
                 if r.status_code == 200:
                     row["timing"] = r.json()["timing_ms"]
                 results.append(row)
@@ -91,7 +106,8 @@ async def run_level(url: str, endpoint: str, vehicles: int, rate: float, duratio
                 tasks.append(asyncio.create_task(send(v, k, at, record=True)))
         await asyncio.gather(*tasks)
         wall = time.perf_counter() - t0
-    ok = [r for r in results if r["status"] == 200]
+    (busy0, mine0), (busy1, mine1) = cpu_before, cpu_seconds(pids)
+    ok = [r for r in results if r["status"] == 200]  # errors are "503 deadline", "503 queue_full", ...
     t = [r["timing"] for r in ok]
     model = [x["vis_enc"] + x["core_gen"] + x["other"] for x in t]
     outside = [x["total"] - x["queue"] - m for x, m in zip(t, model)]
@@ -109,13 +125,17 @@ async def run_level(url: str, endpoint: str, vehicles: int, rate: float, duratio
         "client_outside_model_ms_p50": pct(client_outside, 0.5),
         "stages_ms_p50": {k: med([x[k] for x in t]) for k in ("decode", "vis_enc", "core_gen", "other", "queue")},
         "model_ms_p50": med(model),
+        # The machine is shared: cores' worth of CPU that other processes used during the level (0 = quiet).
+        "other_cpu_cores": max(0.0, (busy1 - busy0) - (mine1 - mine0)) / wall,
+        "samples": [{k: r[k] for k in ("at_s", "status", "latency_ms")} for r in sorted(results, key=lambda r: r["at_s"])],
     }
 
 
-def probe(url: str, endpoint: str, bodies, n: int) -> dict:
+def probe(url: str, endpoint: str, bodies, n: int, pids: list[int]) -> dict:
     """Closed loop, one request at a time (nothing overlaps): the service time and the isolated outside-model time."""
     headers = {"content-type": f"multipart/form-data; boundary={BOUNDARY}"}
     rows = []
+    cpu0, t0 = cpu_seconds(pids), time.perf_counter()
     with httpx.Client(base_url=url, timeout=60) as http:
         for k in range(n + 2):  # the first two are warm-up
             path, body = bodies(endpoint, 0, k, 0)
@@ -126,8 +146,10 @@ def probe(url: str, endpoint: str, bodies, n: int) -> dict:
             if k >= 2:
                 rows.append((ms, r.json()["timing_ms"]))
     model = [t["vis_enc"] + t["core_gen"] + t["other"] for _, t in rows]
+    (busy0, mine0), (busy1, mine1) = cpu0, cpu_seconds(pids)
     return {
         "endpoint": endpoint, "requests": n,
+        "other_cpu_cores": max(0.0, (busy1 - busy0) - (mine1 - mine0)) / (time.perf_counter() - t0),
         "latency_ms_p50": statistics.median(ms for ms, _ in rows),
         "model_ms_p50": statistics.median(model),
         "decode_ms_p50": statistics.median(t["decode"] for _, t in rows),
@@ -184,13 +206,15 @@ def main() -> None:
         return f"/v1/vehicles/bench-{level}-{v}/plan", multipart(req, frames)
 
     proc, url = start_server(args)
+    pids = [proc.pid, os.getpid()]
     try:
         model = httpx.get(url + "/v1/model").json()
         rows, probes, level = [], {}, 0
         for endpoint in ("plan", "stream"):
-            probes[endpoint] = p = probe(url, endpoint, bodies, args.probe)
+            probes[endpoint] = p = probe(url, endpoint, bodies, args.probe, pids)
             print(f"{endpoint:6s} alone: {p['latency_ms_p50']:.0f} ms, model {p['model_ms_p50']:.0f} ms, "
-                  f"outside-model {p['outside_model_ms_p50']:.1f} ms", flush=True)
+                  f"outside-model {p['outside_model_ms_p50']:.1f} ms, other CPU {p['other_cpu_cores']:.2f} cores",
+                  flush=True)
             # Open-loop levels at 2 Hz per vehicle; if the model cannot serve even one vehicle at 2 Hz, also the
             # highest rate it sustains (80% of one plan at a time) so the error-free point is measured too.
             levels = [(n, args.rate) for n in args.vehicles]
@@ -200,11 +224,12 @@ def main() -> None:
             for n, rate in levels:
                 level += 1
                 rows.append(asyncio.run(run_level(url, endpoint, n, rate, args.duration, bodies, args.warmup,
-                                                  level)))
+                                                  level, pids)))
                 r = rows[-1]
                 print(f"{endpoint:6s} N={n} at {rate:g} Hz: p50 {r['latency_ms']['p50']:.0f} ms, p99 {r['latency_ms']['p99']:.0f} ms, "
                       f"{r['throughput_rps']:.2f} rps, errors {r['error_rate']:.1%}, "
-                      f"outside-model p50 {r['outside_model_ms']['p50']:.1f} ms", flush=True)
+                      f"outside-model p50 {r['outside_model_ms']['p50']:.1f} ms, other CPU {r['other_cpu_cores']:.2f} cores",
+                      flush=True)
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(60)
@@ -221,24 +246,28 @@ def main() -> None:
                "duration_s": args.duration, "body_mb": body_mb, "alone": probes, "levels": rows,
                "max_error_free_rps": sustained, "goals": goals}
     alone = md_table(["endpoint", "latency p50 ms", "model p50 ms", "decode p50 ms", "outside-model p50 ms",
-                      "client-side outside-model p50 ms"], [[
+                      "client-side outside-model p50 ms", "other CPU (cores)"], [[
         e, f"{p['latency_ms_p50']:.0f}", f"{p['model_ms_p50']:.0f}", f"{p['decode_ms_p50']:.1f}",
-        f"{p['outside_model_ms_p50']:.1f}", f"{p['client_outside_model_ms_p50']:.1f}"] for e, p in probes.items()])
+        f"{p['outside_model_ms_p50']:.1f}", f"{p['client_outside_model_ms_p50']:.1f}", f"{p['other_cpu_cores']:.2f}"]
+        for e, p in probes.items()])
     header = ["endpoint", "vehicles x Hz", "offered rps", "throughput", "errors", "p50 ms", "p90 ms", "p99 ms",
-              "outside-model p50 / p99 ms", "decode p50", "model p50", "queue p50"]
+              "outside-model p50 / p99 ms", "decode p50", "model p50", "queue p50", "other CPU (cores)"]
     table = md_table(header, [[
         r["endpoint"], f"{r['vehicles']} x {r['rate_hz']:g}", f"{r['offered_rps']:.2f}", f"{r['throughput_rps']:.2f}",
         f"{r['error_rate']:.1%} {r['codes']}", f"{r['latency_ms']['p50']:.0f}", f"{r['latency_ms']['p90']:.0f}",
         f"{r['latency_ms']['p99']:.0f}", f"{r['outside_model_ms']['p50']:.1f} / {r['outside_model_ms']['p99']:.1f}",
-        f"{r['stages_ms_p50']['decode']:.1f}", f"{r['model_ms_p50']:.0f}", f"{r['stages_ms_p50']['queue']:.1f}"]
+        f"{r['stages_ms_p50']['decode']:.1f}", f"{r['model_ms_p50']:.0f}", f"{r['stages_ms_p50']['queue']:.1f}",
+        f"{r['other_cpu_cores']:.2f}"]
         for r in rows])
     md = (f"# Service load: open loop, {args.rate:g} Hz per vehicle, {args.duration:g} s per level "
           f"({os.cpu_count()} cores, CPU)\n\n"
           f"Server: `planner-service serve`, checkpoint `{model['name']}` ({model['config']['preset']}, "
-          f"{model['dtype']}, untrained: {not model['trained']}), default settings. Bodies: /v1/plan "
+          f"{model['dtype']}, untrained: {not model['trained']}), default settings"
+          f"{' but --dtype ' + args.dtype if args.dtype else ''}. Bodies: /v1/plan "
           f"{body_mb['plan']:.2f} MB (24 x 1080p JPEG), streaming {body_mb['stream']:.2f} MB (6 x 1080p JPEG).\n"
           f"Latency from each request's scheduled send time; outside-model = server total - queue - model stages "
-          f"(HTTP body read + parse + decode/resize + response).\n\n"
+          f"(HTTP body read + parse + decode/resize + response). Other CPU: cores' worth of CPU that other "
+          f"processes used meanwhile (this machine is shared; well above 0 means the row is contended).\n\n"
           f"One request at a time ({args.probe} after 2 warm-up):\n\n{alone}\n\nOpen loop:\n\n{table}\n\n"
           + "\n".join(f"- {e}: outside-model p50 {g['outside_model_p50_ms_alone']:.1f} ms alone, "
                       f"{g['outside_model_p50_ms_lowest_load']:.1f} ms at the lowest open-loop load; goal "
