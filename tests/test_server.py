@@ -420,6 +420,29 @@ def test_ready_only_after_load_warm_up_and_self_check_and_503_while_draining(gat
         assert c.plan(images, EGO, seed=1).seed == 1  # accepted work still completes while draining
 
 
+def test_a_checkpoint_that_fails_verification_leaves_the_server_unready_and_not_live(ckpt, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(ckpt, bad)
+    with open(bad / "model.safetensors", "r+b") as f:  # one flipped byte: the manifest hash no longer matches
+        f.seek(-1, 2)
+        last = f.read(1)
+        f.seek(-1, 2)
+        f.write(bytes([last[0] ^ 1]))
+    s = Served(create_app(Settings(checkpoint=bad, warmup_iters=0)))
+    try:
+        deadline = time.monotonic() + 30
+        while s.rt.status != "failed":
+            assert time.monotonic() < deadline, s.rt.status
+            time.sleep(0.02)
+        assert httpx.get(s.url + "/v2/health/live").status_code == 503
+        assert httpx.get(s.url + "/v2/health/ready").status_code == 503
+        assert post(s, "/v1/plan", json={}).json()["error"]["code"] == "not_ready"
+    finally:
+        s.stop()
+
+
 def test_full_queue_answers_503_with_retry_after(gated, images):
     gated.load_gate.set()
     gated.wait_ready()
