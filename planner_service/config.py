@@ -261,11 +261,14 @@ PRESETS: dict[str, PlannerConfig] = {
         dit=DiTConfig(dim=1024, ffn_dim=4096, num_heads=8, num_layers=16),
         vae=_small_vae(dim=32, dec_dim=64),
     ),
-    # The embedded default: real 448x224 views and the real pipeline, small enough for a 2-core CPU.
+    # The embedded default: real 448x224 views and the real pipeline, small enough that one plan takes
+    # about 220 ms on a 2-core CPU in bf16 (AMX); one residual block per VAE stage keeps the full-resolution
+    # encoder stages cheap.
     "demo": PlannerConfig(
         name="demo",
         dit=DiTConfig(dim=256, ffn_dim=1024, num_heads=4, num_layers=4, text_len=64, text_dim=256),
-        vae=_small_vae(dim=8, dec_dim=16),
+        vae=VAEConfig(dim=8, dec_dim=16, num_res_blocks=1),
+        dtype="bfloat16",
     ),
     # Seconds-fast tests: small views (6 x 64x32 -> 24 video tokens per latent frame).
     "tiny": PlannerConfig(

@@ -117,7 +117,7 @@ class Planner:
         t = self.cfg.schedule()[0]
         state, z_ref, a_t = x["state"], x["z_ref"], x["a_t"]
         cached = self.model.action_velocity(self.model.encode_prefix(state, z_ref), a_t, t).float()
-        masked, _ = self.model.joint_velocity(state, z_ref, a_t, None, t)
+        masked, _ = self.model.joint_velocity(state, z_ref, a_t, None, t, masked="tensor")  # explicit mask
         masked = masked.float()
         diff = float((cached - masked).abs().max())
         scale = float(masked.abs().max())
