@@ -28,26 +28,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import (  # noqa: E402
     device_name, device_slug, matmul_peak_flops, md_table, memory_bandwidth, stats, time_ms, write_results)
 
-from planner_service.bench import prefix_flops, step_bytes, step_flops  # noqa: E402
+from planner_service.bench import build_model, prefix_flops, step_bytes, step_flops  # noqa: E402
 from planner_service.config import PlannerConfig, preset  # noqa: E402
-from planner_service.model.sv_wam import SVWAM, cast_for_inference, init_weights  # noqa: E402
 
 log = logging.getLogger("bench.core")
 DTYPES = {"bfloat16": torch.bfloat16, "float32": torch.float32, "float16": torch.float16}
 
 
-def build(cfg: PlannerConfig, dtype: torch.dtype, device: str, joint: bool, seed: int = 0) -> SVWAM:
-    with torch.device("meta"):
-        model = SVWAM(cfg, ("action", "video") if joint else ("action",))
-    cast_for_inference(model, dtype)  # on meta: materialize straight in the target dtype, never in fp32
-    init_weights(model, seed)
-    return model.to(device).eval().prepare()
-
-
 @torch.no_grad()
 def bench_dtype(cfg: PlannerConfig, dtype_name: str, device: str, joint: bool, warmup: int, iters: int) -> dict:
     dtype = DTYPES[dtype_name]
-    model = build(cfg, dtype, device, joint)
+    model = build_model(cfg, dtype, torch.device(device), ("action", "video") if joint else ("action",))
     x = cfg.dummy_inputs(batch=1, seed=0, device=device)
     state, z_ref, noise, z_fut = x["state"], x["z_ref"], x["a_t"], x["z_fut"]
     ts = cfg.schedule()
@@ -97,7 +88,6 @@ def bench_dtype(cfg: PlannerConfig, dtype_name: str, device: str, joint: bool, w
     out["speedup_cached_vs_recompute"] = med("core_gen_recompute_ms") / med("core_gen_cached_ms")
     if joint:
         out["speedup_cached_vs_joint"] = med("core_gen_joint_ms") / med("core_gen_cached_ms")
-    del model, holder
     return out
 
 

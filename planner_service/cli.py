@@ -49,6 +49,10 @@ def _import_wan(args: argparse.Namespace) -> int:
                           seed=args.seed, dtype=args.dtype, shard_bytes=_mb(args.shard_mb))
     except CheckpointError as e:
         return _checkpoint_error(e)
+    return _wrote(info)
+
+
+def _wrote(info) -> int:
     print(f"wrote {info.path}: {info.parameters:,d} parameters, {info.bytes:,d} bytes, {info.weights_dtype}, "
           f"branches {list(info.branches)}, trained {str(info.trained).lower()}, sha256 {info.sha256}")
     return 0
@@ -62,9 +66,7 @@ def _make_demo(args: argparse.Namespace) -> int:
                                     dtype=args.dtype)
     except CheckpointError as e:
         return _checkpoint_error(e)
-    print(f"wrote {info.path}: {info.parameters:,d} parameters, {info.bytes:,d} bytes, {info.weights_dtype}, "
-          f"branches {list(info.branches)}, trained false, sha256 {info.sha256}")
-    return 0
+    return _wrote(info)
 
 
 def _inspect(args: argparse.Namespace) -> int:

@@ -4,17 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from planner_service.checkpoint import make_demo_checkpoint
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
 from planner_service.planner import Planner
 from planner_service.preprocess import reference_clip
-
-
-@pytest.fixture(scope="module")
-def ckpt(tmp_path_factory):
-    path = tmp_path_factory.mktemp("ckpt") / "tiny"
-    make_demo_checkpoint(path, preset="tiny", seed=0)
-    return path
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,6 @@ import pytest
 import uvicorn
 from pydantic import SecretStr
 
-from planner_service.checkpoint import make_demo_checkpoint
 from planner_service.client import PlannerClient, PlannerError, sample_ego_states, sample_images
 from planner_service.config import CAMERAS
 from planner_service.planner import Planner
@@ -70,13 +69,6 @@ class GatedPlanner:
         self.waiting.clear()
         self.seeds += seeds
         return self.planner.plan(mosaics, ego_states, seeds)
-
-
-@pytest.fixture(scope="module")
-def ckpt(tmp_path_factory):
-    path = tmp_path_factory.mktemp("ckpt") / "tiny"
-    make_demo_checkpoint(path, preset="tiny", seed=0)
-    return path
 
 
 @pytest.fixture(scope="module")

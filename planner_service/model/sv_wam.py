@@ -26,7 +26,7 @@ import torch
 from torch import Tensor, nn
 
 from planner_service.config import PlannerConfig, preset
-from planner_service.model.dit import LayerNorm, WanDiT, grid_positions, linear, rope_tables
+from planner_service.model.dit import LayerNorm, WanDiT, grid_positions, rope_tables
 from planner_service.model.vae import WanVAE
 
 VIDEO_BRANCH_PREFIXES = ("dit.head.", "vae.decoder.", "vae.conv2.")
