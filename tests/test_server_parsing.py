@@ -61,6 +61,13 @@ def test_invalid_json_is_malformed_and_invalid_fields_are_named():
     assert e.value.detail["field"] == "request.colour"
 
 
+def test_every_problem_is_named_at_once():
+    with pytest.raises(InvalidInput) as e:
+        split("application/json", json.dumps({"bogus": 1, "images": {}}).encode())
+    message = str(e.value.message)
+    assert "ego_states" in message and "bogus" in message
+
+
 def test_bad_base64_names_the_image():
     body = json.dumps({"ego_states": [EGO] * 4, "images": {"front_2": "***"}}).encode()
     with pytest.raises(MalformedRequest) as e:

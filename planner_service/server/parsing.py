@@ -68,8 +68,12 @@ def _validate(model: type[BaseModel], raw: bytes, prefix: str) -> BaseModel:
         err = exc.errors()[0]
         if err["type"] == "json_invalid":
             raise MalformedRequest(f"{prefix or 'body'} is not valid JSON: {err['msg']}", field=prefix or None) from None
-        field = ".".join(str(p) for p in (prefix, *err["loc"]) if p != "")
-        raise InvalidInput(f"{field}: {err['msg']}", field=field) from None
+        def where(e) -> str:
+            return ".".join(str(p) for p in (prefix, *e["loc"]) if p != "")
+
+        # Every problem at once (a missing field and an unknown one), the first one's field as `field`.
+        message = "; ".join(f"{where(e)}: {e['msg']}" for e in exc.errors())
+        raise InvalidInput(message, field=where(err)) from None
 
 
 def _multipart_parts(body: bytes, boundary: bytes | None) -> dict[str, bytes]:
