@@ -21,7 +21,7 @@ built once before the clock starts; each level starts with warm-up requests that
 Goals: outside-model p50 <= 80 ms (24-frame /v1/plan), <= 25 ms (6-frame streaming); no errors at the highest
 load the model sustains. Bounded: every level sends exactly N * rate * duration requests.
 
-    flock /tmp/team/bench.lock .venv/bin/python benchmarks/load.py [--vehicles 1 2] [--duration 20] [--dtype bfloat16]
+    .venv/bin/python benchmarks/load.py [--vehicles 1 2] [--duration 20] [--dtype bfloat16]
 """
 
 from __future__ import annotations

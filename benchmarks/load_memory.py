@@ -12,7 +12,7 @@ memory-mapped weights are counted as resident. `model.prepare()` (text K/V, RoPE
 Goal: peak <= bare + 1.25 x loaded weights' bytes, i.e. overhead ratio (peak - bare) / weights <= 1.25.
 Load wall time is reported too (one cold-ish run each; files were just written, so the page cache is warm).
 
-Run: flock /tmp/team/bench.lock .venv/bin/python benchmarks/load_memory.py
+Run: .venv/bin/python benchmarks/load_memory.py
 """
 
 from __future__ import annotations

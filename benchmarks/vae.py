@@ -14,7 +14,7 @@ encoder's FLOPs per pixel: the full width takes ~30+ s per call there), the full
 float32 on CPU takes about a minute per encode, so its variants warm up on frame 0 alone (every layer runs,
 the 4-frame chunk shapes are first seen in the timed runs) and take --fp32-iters samples.
 
-Run: `flock /tmp/team/bench.lock .venv/bin/python -m benchmarks.vae` (CPU) or `... --device cuda` (GPU).
+Run: `.venv/bin/python -m benchmarks.vae` (CPU) or `... --device cuda` (GPU).
 The last printed line is one JSON object; results go to benchmarks/results/vae-<device>.{json,md}. A section
 of the markdown that starts with "## Optimization history" (before/after numbers of code changes, from
 separate runs) is kept when the file is rewritten.
