@@ -1,5 +1,7 @@
 """SV-WAM action path: the mask's consequences, the prefix cache, the sampler, batching and precision."""
 
+import json
+
 import pytest
 import torch
 
@@ -93,7 +95,6 @@ def test_sampler_is_euler_over_the_shifted_schedule(model, inputs):
     i = inputs
     ts = CFG.schedule()
     assert ts == pytest.approx([1.0, 5 * 0.5 / (1 + 4 * 0.5), 0.0])
-    cache = model.encode_prefix(i["state"], i["z_ref"])
     a = i["a_t"]
     for t, t_next in zip(ts[:-1], ts[1:]):
         v_joint, _ = model.joint_velocity(i["state"], i["z_ref"], a, i["z_fut"], t)
@@ -101,7 +102,6 @@ def test_sampler_is_euler_over_the_shifted_schedule(model, inputs):
     got = model.sample_actions(i["state"], i["z_ref"], i["a_t"])
     assert max_diff(got, a) <= 1e-5
     assert torch.equal(got, model.sample_actions(i["state"], i["z_ref"], i["a_t"]))  # deterministic
-    del cache
 
 
 def test_per_request_flow_times_match_the_float_lookup(model, inputs):
@@ -155,7 +155,7 @@ def test_bf16_deployment_keeps_modulation_and_heads_fp32_and_stays_close():
 def test_check_equivalence_command_reports_and_passes(capsys):
     assert cli_main(["check-equivalence", "--preset", "tiny"]) == 0
     out = capsys.readouterr().out
-    report = __import__("json").loads(out)
+    report = json.loads(out)
     assert report["max_abs_diff_cached_vs_joint"] <= 1e-5
     assert report["max_abs_diff_unmasked_vs_joint"] > 1e-2
     assert check_equivalence("tiny", seed=5)["ok"]
