@@ -23,6 +23,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -34,6 +35,14 @@ from planner_service.preprocess import reference_clip
 log = logging.getLogger(__name__)
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+
+
+class PlanAborted(Exception):
+    """`Planner.plan` stopped before `stage` because its `abort(stage)` callback said nobody waits any more."""
+
+    def __init__(self, stage: str):
+        super().__init__(f"plan aborted before {stage}")
+        self.stage = stage
 
 
 @dataclass
@@ -69,9 +78,18 @@ class Planner:
         return time.perf_counter()
 
     @torch.inference_mode()
-    def plan(self, mosaics, ego_states: np.ndarray, seeds: list[int]) -> list[Plan]:
+    def plan(self, mosaics, ego_states: np.ndarray, seeds: list[int],
+             abort: Callable[[str], bool] | None = None) -> list[Plan]:
         """mosaics uint8 (B, history, view_h, mosaic_w, 3) -- or B requests, each an array (history, ...) or a
-        sequence of history frames (view_h, mosaic_w, 3) -- and ego_states (B, history, 8) raw units -> B plans."""
+        sequence of history frames (view_h, mosaic_w, 3) -- and ego_states (B, history, 8) raw units -> B plans.
+
+        abort(stage) is asked before each stage ("vis_enc", "prefix", then "step" before every Euler step); when
+        it answers True the remaining work is dropped and `PlanAborted(stage)` raised (the worker's deadline and
+        cancellation check)."""
+        def check(stage: str) -> None:
+            if abort is not None and abort(stage):
+                raise PlanAborted(stage)
+
         cfg, dev = self.cfg, self.device
         b = len(seeds)
         t0 = self._clock()
@@ -85,12 +103,20 @@ class Planner:
             torch.randn(cfg.action_tokens, cfg.action_dim, generator=torch.Generator().manual_seed(s))
             for s in seeds]).to(dev)  # (B, A, 3)
         t1 = self._clock()
+        check("vis_enc")
         clip = reference_clip(mosaics, device=dev)  # (B, 3, 1 + T, H, W) in [-1, 1]
         z_ref = self.model.vae.encode(clip)  # (B, z_dim, ref_latent_frames, h, w)
         del clip  # free the large buffers inside the stage that made them, so their cost is counted there
         t2 = self._clock()
-        a0 = self.model.sample_actions(state, z_ref, noise)  # (B, A, 3) normalized
+        check("prefix")
+        cache = self.model.encode_prefix(state, z_ref)
         del z_ref
+        a0 = noise.float()  # (B, A, 3) normalized, t = 1
+        ts = cfg.schedule()
+        for t, t_next in zip(ts[:-1], ts[1:]):
+            check("step")
+            a0 = a0 + (t_next - t) * self.model.action_velocity(cache, a0, t)
+        del cache
         t3 = self._clock()
         poses = integrate_se2(denormalize_actions(a0.float().cpu(), cfg)).numpy()  # (B, A, 3)
         t4 = self._clock()

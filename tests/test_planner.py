@@ -98,3 +98,22 @@ def test_bfloat16_planner_plans_and_stays_close_to_float32(ckpt, planner, inputs
     assert np.isfinite(a).all()
     assert bf16.self_check()["max_rel_diff"] <= 1e-2  # the start-up tolerance for 16-bit weights
     assert np.abs(a - b).max() < 0.1 * np.abs(b).max()
+
+
+@pytest.mark.parametrize("stop_at, asked", [("vis_enc", ["vis_enc"]), ("prefix", ["vis_enc", "prefix"]),
+                                             ("step", ["vis_enc", "prefix", "step"])])
+def test_abort_is_asked_before_every_stage_and_stops_the_plan_there(planner, inputs, stop_at, asked):
+    from planner_service.planner import PlanAborted
+
+    seen = []
+
+    def abort(stage):
+        seen.append(stage)
+        return stage == stop_at
+
+    with pytest.raises(PlanAborted) as err:
+        planner.plan(inputs[0][:1], inputs[1][:1], [0], abort=abort)
+    assert err.value.stage == stop_at and seen == asked
+    seen.clear()
+    planner.plan(inputs[0][:1], inputs[1][:1], [0], abort=lambda s: seen.append(s) and False)
+    assert seen == ["vis_enc", "prefix"] + ["step"] * planner.cfg.num_steps
