@@ -113,7 +113,7 @@ def _plan(args: argparse.Namespace) -> int:
     from planner_service.planner import Planner
     from planner_service.preprocess import InputError
     from planner_service.server.offline import plan_offline, read_images
-    from planner_service.server.schemas import PlanRequest
+    from planner_service.schemas import PlanRequest
 
     try:
         planner = Planner.from_checkpoint(args.checkpoint or default_checkpoint_dir(), args.device, args.dtype)

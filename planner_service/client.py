@@ -21,7 +21,7 @@ from typing import Any
 import httpx
 
 from planner_service.config import CAMERAS
-from planner_service.server.schemas import PlanResponse, VehiclePlanResponse
+from planner_service.schemas import PlanResponse, VehiclePlanResponse
 
 ImageLike = Any  # bytes | str | Path | numpy uint8 (H, W, 3) RGB
 

@@ -7,7 +7,7 @@ import pytest
 from planner_service.client import encode_image, sample_ego_states, sample_images
 from planner_service.config import CAMERAS, preset
 from planner_service.preprocess import decode_frames
-from planner_service.server.schemas import PlanRequest
+from planner_service.schemas import PlanRequest
 
 
 def test_an_rgb_array_is_encoded_as_a_jpeg_that_decodes_back_in_rgb_order():

@@ -6,7 +6,7 @@ import json
 import httpx
 import pytest
 
-from planner_service.server import schemas
+from planner_service import schemas
 from planner_service.server.errors import InvalidInput, MalformedRequest, UnsupportedMediaType
 from planner_service.server.parsing import split_body
 

@@ -16,7 +16,7 @@ import numpy as np
 from planner_service.client import sample_ego_states, sample_images
 from planner_service.preprocess import decode_frames
 from planner_service.server.routes import model_info, response_fields
-from planner_service.server.schemas import PlanRequest, PlanResponse
+from planner_service.schemas import PlanRequest, PlanResponse
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 

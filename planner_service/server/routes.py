@@ -16,7 +16,7 @@ from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from planner_service.preprocess import InputError, decode_camera_set, decode_frames
-from planner_service.server import schemas
+from planner_service import schemas
 from planner_service.server.deps import deadline, get_runtime, header_timeout_ms, request_id, require_token
 from planner_service.server.errors import DeadlineExpired, InvalidInput, MalformedRequest, NotFound
 from planner_service.server.parsing import read_body, split_body

@@ -6,7 +6,7 @@ Ego state, in the current rear-axle frame (x forward, y left), SI units:
   (|component| <= 70 m/s and <= 20 m/s^2). Values outside are refused, never clipped; inside, the model's
   min-max normalization saturates at its training range as the paper's does.
 Poses: x, y in metres, heading in radians wrapped to (-pi, pi], t in seconds after the current frame.
-Image parts are not part of these models: they travel as multipart parts or base64 strings (see parsing.py).
+Image parts are not part of these models: they travel as multipart parts or base64 strings (see server/parsing.py). Shared by the server and the client; it imports neither.
 """
 
 from __future__ import annotations
