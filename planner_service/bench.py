@@ -456,7 +456,7 @@ class Pipelines:
         clock.mark("vis_enc")
         ts = self.cfg.schedule()
         for t, t_next in zip(ts[:-1], ts[1:]):
-            v_a, v_z = self.model.joint_velocity(state, z_ref, a, z, t, masked=masked)
+            v_a, v_z = self.model.joint_velocity(state, z_ref, a, z, t, mask="ranges" if masked else "none")
             a, z = a + (t_next - t) * v_a, z + (t_next - t) * v_z
         clock.mark("core_gen")
         poses = self._trajectory(a)

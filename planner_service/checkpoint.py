@@ -41,7 +41,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 from torch import nn
 
-from planner_service.config import PlannerConfig
+from planner_service.config import DTYPE_NAMES, PlannerConfig, torch_dtype
 from planner_service.config import preset as preset_config
 from planner_service.model.sv_wam import SVWAM, VIDEO_BRANCH_PREFIXES, init_weights, keep_fp32
 
@@ -56,10 +56,6 @@ BRANCHES = ("action", "video")
 DEFAULT_DEMO_SEED = 0
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 
-_DTYPES = {
-    "float32": torch.float32, "fp32": torch.float32, "bfloat16": torch.bfloat16, "bf16": torch.bfloat16,
-    "float16": torch.float16, "fp16": torch.float16,
-}
 _ST_DTYPES = {
     "F64": torch.float64, "F32": torch.float32, "BF16": torch.bfloat16, "F16": torch.float16,
     "I64": torch.int64, "I32": torch.int32, "I16": torch.int16, "I8": torch.int8, "U8": torch.uint8,
@@ -129,15 +125,12 @@ class CheckpointInfo:
 
 
 def parse_dtype(dtype: str | torch.dtype | None) -> torch.dtype | None:
-    if dtype is None or isinstance(dtype, torch.dtype):
-        return dtype
-    try:
-        return _DTYPES[dtype]
-    except KeyError:
-        raise ValueError(f"unknown dtype {dtype!r}; use one of {sorted(_DTYPES)}") from None
+    """torch dtype of a name of either spelling (config.dtype_name); None stays None; ConfigError if unknown."""
+    return None if dtype is None else torch_dtype(dtype)
 
 
 def dtype_name(dtype: torch.dtype) -> str:
+    """torch's name of any dtype ("bfloat16", "int64"), for messages and config.json."""
     return str(dtype).removeprefix("torch.")
 
 
@@ -300,9 +293,9 @@ def read_config(path: str | os.PathLike) -> dict[str, Any]:
         raise CheckpointError(f"missing fields {missing}", path, CONFIG_FILE)
     try:
         cfg = PlannerConfig.from_dict(raw["planner"])
-    except (TypeError, ValueError, AssertionError, KeyError, AttributeError) as e:
+    except (TypeError, ValueError, KeyError, AttributeError) as e:  # ConfigError is a ValueError
         raise CheckpointError(f"invalid planner config ({type(e).__name__}: {e})", path, CONFIG_FILE) from None
-    if raw["weights_dtype"] not in ("float32", "bfloat16", "float16"):
+    if raw["weights_dtype"] not in DTYPE_NAMES:
         raise CheckpointError(f"unknown weights_dtype {raw['weights_dtype']!r}", path, CONFIG_FILE)
     if not isinstance(raw["trained"], bool):
         raise CheckpointError("'trained' must be true or false", path, CONFIG_FILE)
@@ -316,10 +309,11 @@ def check_manifest(path: str | os.PathLike, verify_hashes: bool = True) -> dict[
     try:
         manifest = json.loads((path / MANIFEST_FILE).read_text())
         files = manifest["files"]
-        assert isinstance(files, dict)
+        if not isinstance(files, dict):
+            raise TypeError("files is not an object")
     except FileNotFoundError:
         raise CheckpointError("missing", path, MANIFEST_FILE) from None
-    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, AssertionError):
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError):
         raise CheckpointError("not a valid manifest (expected {'files': {name: {sha256, size}}})",
                               path, MANIFEST_FILE) from None
     present = {p.name for p in path.iterdir() if p.is_file() and p.name != MANIFEST_FILE}
@@ -420,7 +414,7 @@ def check_tensors(layout: Mapping[str, TensorEntry], cfg: PlannerConfig, branche
     for key in layout.keys() - expected.keys():
         raise CheckpointError(f"unexpected tensor: not part of the model for branches {list(branches)}",
                               path, layout[key].file, key)
-    wdt = _DTYPES[weights_dtype]
+    wdt = torch_dtype(weights_dtype)
     for key, want in expected.items():
         got = layout[key]
         if got.shape != want.shape:

@@ -1,4 +1,13 @@
-"""Configs for the planner and its two networks, the named presets, and a lossless JSON round trip.
+"""Configs for the planner and its two networks, the named presets, a lossless JSON round trip, and the
+project's one vocabulary.
+
+The vocabulary (names every other module reads from here, never retypes): dtype names (`DTYPE_NAMES`; the
+short spellings bf16/fp16/fp32 are accepted at the edges by `dtype_name`, one spelling inside), the planner's
+stage names (`STAGES`), engine modes (`ENGINES`), CLI command names (`COMMANDS`), the Wan time scale
+(`WAN_TIME_SCALE`: the DiT's timestep input is 1000 t) and the tolerances (`EQUIVALENCE_TOLERANCE` for the
+float32 proof that the cached path equals the masked joint forward, `SELF_CHECK_TOLERANCE` and
+`self_check_tolerance()` for the start-up check). Invalid configuration raises `ConfigError` (a ValueError),
+never an assert, so validation holds under `python -O` too.
 
 One frozen dataclass per network (`DiTConfig`, `VAEConfig`) and one for the whole planner (`PlannerConfig`),
 which owns the camera layout, image sizes, token counts, normalization constants and the flow schedule.
@@ -33,7 +42,59 @@ WAN22_LATENTS_STD = (
     0.5726, 1.2042, 0.5458, 1.6887, 0.3971, 1.0600, 0.3943, 0.5537, 0.5444, 0.4089, 0.7468, 0.7744,
 )
 
-DTYPES = ("float32", "bfloat16", "float16")
+# -- the vocabulary ------------------------------------------------------------------------------------
+
+DTYPE_NAMES = ("float32", "bfloat16", "float16")  # the one internal spelling (torch's)
+DTYPE_ALIASES = {"fp32": "float32", "bf16": "bfloat16", "fp16": "float16"}  # accepted at the edges
+STAGES = ("vis_enc", "core_gen", "other")  # the planner's stages (DESIGN.md section 6); "total" is their sum
+ABORT_POINTS = ("vis_enc", "prefix", "step")  # where Planner.plan asks abort(stage)
+ENGINES = ("eager", "compile", "cuda-graph")  # how the engine runs core generation
+COMMANDS = ("serve", "plan", "strip", "import-wan", "make-demo", "inspect", "bench", "check-equivalence")
+WAN_TIME_SCALE = 1000.0  # flow time t in [0, 1] -> the DiT's timestep input WAN_TIME_SCALE * t
+EQUIVALENCE_TOLERANCE = 1e-5  # float32 max abs diff: cached path == action-only == masked joint forward
+SELF_CHECK_TOLERANCE = 1e-4  # start-up self-check, relative, float32 weights
+HALF_PRECISION_FACTOR = 100  # ... times this for 16-bit weights
+
+
+class ConfigError(ValueError):
+    """A configuration, setting or input shape that the planner can not run with; the message names it."""
+
+
+def dtype_name(name: str) -> str:
+    """The internal dtype name for either spelling ("bf16" or "bfloat16" -> "bfloat16"); ConfigError otherwise."""
+    name = str(name).removeprefix("torch.")
+    name = DTYPE_ALIASES.get(name, name)
+    if name not in DTYPE_NAMES:
+        raise ConfigError(f"unknown dtype {name!r}; use one of {list(DTYPE_NAMES)} (or {list(DTYPE_ALIASES)})")
+    return name
+
+
+def torch_dtype(name):
+    """torch.dtype for a dtype name of either spelling (or a torch.dtype, returned as it is)."""
+    import torch
+
+    if isinstance(name, torch.dtype):
+        return name
+    return getattr(torch, dtype_name(name))
+
+
+def self_check_tolerance(dtype, base: float = SELF_CHECK_TOLERANCE) -> float:
+    """Relative tolerance of the start-up self-check for weights of `dtype`: base for float32, base x 100 for
+    16-bit weights (their rounding, not a broken cache, sets the floor)."""
+    return base * (1 if dtype_name(dtype) == "float32" else HALF_PRECISION_FACTOR)
+
+
+def require(ok: bool, message: str) -> None:
+    """Raise ConfigError(message) unless ok: the explicit check that replaces validation asserts."""
+    if not ok:
+        raise ConfigError(message)
+
+
+def engine_name(name: str) -> str:
+    if name not in ENGINES:
+        raise ConfigError(f"unknown engine {name!r}; use one of {list(ENGINES)}")
+    return name
+
 
 
 @dataclass(frozen=True)
@@ -55,8 +116,8 @@ class DiTConfig:
     rope_max_positions: int = 1024
 
     def __post_init__(self):
-        assert self.dim % self.num_heads == 0, "dim must split evenly into heads"
-        assert self.head_dim % 2 == 0, "RoPE needs an even head_dim"
+        require(self.dim % self.num_heads == 0, f"DiT dim {self.dim} must split evenly into {self.num_heads} heads")
+        require(self.head_dim % 2 == 0, f"RoPE needs an even head_dim, got {self.head_dim}")
 
     @property
     def head_dim(self) -> int:
@@ -93,8 +154,11 @@ class VAEConfig:
     latents_std: tuple[float, ...] = WAN22_LATENTS_STD
 
     def __post_init__(self):
-        assert len(self.latents_mean) == self.z_dim == len(self.latents_std), "one mean/std per latent channel"
-        assert len(self.temporal_downsample) == len(self.dim_mult) - 1
+        require(len(self.latents_mean) == self.z_dim == len(self.latents_std),
+                f"VAE needs one latent mean/std per channel: z_dim {self.z_dim}, {len(self.latents_mean)} means, "
+                f"{len(self.latents_std)} stds")
+        require(len(self.temporal_downsample) == len(self.dim_mult) - 1,
+                f"VAE temporal_downsample needs {len(self.dim_mult) - 1} entries (one per down stage)")
 
     @property
     def spatial_stride(self) -> int:
@@ -135,15 +199,23 @@ class PlannerConfig:
 
     def __post_init__(self):
         stride = self.vae.spatial_stride * self.dit.patch_size[1]
-        assert self.view_height % stride == 0 and self.view_width % stride == 0, (
-            f"view size must be a multiple of {stride} (VAE stride x DiT patch)")
-        assert self.resize_width >= self.view_width and self.resize_height >= self.view_height
-        assert self.history % self.vae.temporal_stride == 0, "reference clip must have 1 + 4k frames"
-        assert self.future_frames % self.vae.temporal_stride == 0
-        assert self.vae.z_dim == self.dit.in_dim == self.dit.out_dim
-        assert self.state_dim == 4 + len(self.state_min) and len(self.state_min) == len(self.state_max)
-        assert self.dtype in DTYPES, f"dtype must be one of {DTYPES}"
-        assert len(set(self.cameras)) == len(self.cameras)
+        require(self.view_height % stride == 0 and self.view_width % stride == 0,
+                f"view size {self.view_width}x{self.view_height} must be a multiple of {stride} "
+                "(VAE stride x DiT patch)")
+        require(self.resize_width >= self.view_width and self.resize_height >= self.view_height,
+                "the resize must cover the view crop")
+        require(self.history % self.vae.temporal_stride == 0,
+                f"history {self.history} must be a multiple of {self.vae.temporal_stride}: the reference clip "
+                "has 1 + 4k frames")
+        require(self.future_frames % self.vae.temporal_stride == 0,
+                f"future_frames must be a multiple of {self.vae.temporal_stride}")
+        require(self.vae.z_dim == self.dit.in_dim == self.dit.out_dim,
+                "VAE z_dim, DiT in_dim and out_dim must be equal")
+        require(self.state_dim == 4 + len(self.state_min) and len(self.state_min) == len(self.state_max),
+                "state_dim must be 4 command values + one min/max per continuous state")
+        require(self.dtype in DTYPE_NAMES, f"dtype must be one of {list(DTYPE_NAMES)}, got {self.dtype!r}")
+        require(len(set(self.cameras)) == len(self.cameras), "camera names must be unique")
+        require(self.num_steps >= 1, "num_steps must be at least 1")
 
     # -- derived sizes ----------------------------------------------------------------------------
     @property
@@ -244,7 +316,7 @@ def _tuples(cls, d: dict[str, Any]) -> dict[str, Any]:
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(d) - names
     if unknown:
-        raise ValueError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
+        raise ConfigError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
     return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
 
 
@@ -287,4 +359,4 @@ def preset(name: str) -> PlannerConfig:
     try:
         return PRESETS[name]
     except KeyError:
-        raise KeyError(f"unknown preset {name!r}; known: {sorted(PRESETS)}") from None
+        raise ConfigError(f"unknown preset {name!r}; known: {sorted(PRESETS)}") from None

@@ -1,17 +1,23 @@
-"""The planner: uint8 mosaics + raw ego states in, SE(2) trajectories out, timed per stage.
+"""The planner: uint8 mosaics + raw ego states in, SE(2) trajectories out, timed per stage; its own model card.
 
-`Planner.plan` runs one batch: reference clip -> VAE encode -> state normalization -> `model.sample_actions`
-(prefix pass + Euler steps) -> denormalize -> SE(2) accumulation. Each request's noise [12, 3] comes from its
-own seeded CPU `torch.Generator`, so a seed gives the same trajectory whatever batch it rides in.
+`Planner.plan` runs one batch: reference clip -> VAE encode -> state normalization -> the engine's core
+generation (`planner_service.engine`: prefix pass into the preallocated K/V cache + Euler steps) -> denormalize
+-> SE(2) accumulation. Each request's noise [12, 3] comes from its own seeded CPU `torch.Generator`
+(`engine.action_noise`), so a seed gives the same trajectory whatever batch it rides in.
 
-Timings use the paper's vocabulary (DESIGN.md section 6), milliseconds per batch, with the device synchronized
-before every clock read:
+Timings use the paper's vocabulary (DESIGN.md section 6, `config.STAGES`), milliseconds per batch, on the
+project's one stage clock (`planner_service.clock.StageClock`: CUDA events on a GPU, read after one
+synchronize at the end):
 - vis_enc: reference clip build (uint8 -> device -> [-1, 1]) + VAE encode; the patch embedding of the latents
   runs inside the prefix pass and is counted in core_gen;
-- core_gen: prefix pass + the Euler steps;
+- core_gen: prefix pass + the Euler steps (the engine);
 - other: packing the requests into one batch, state normalization, noise, transfers, action denormalization
   and SE(2);
 - total: the three together (preprocessed input to trajectory; JPEG decode and HTTP are the server's).
+
+The planner describes itself for the service: `card()` (name, version, sha256, trained, config summary,
+device, dtype, branches, parameters, engine) and `self_check(tolerance)` (cached path vs the explicit mask
+tensor; a non-eager engine's trajectories vs the eager reference sampler).
 
 It owns devices, dtypes, numpy <-> torch and timing; the model stays pure tensors. It knows nothing of HTTP.
 Poses: (x, y, heading) in the current rear-axle frame, metres and radians; times in seconds after now.
@@ -19,8 +25,8 @@ Poses: (x, y, heading) in the current rear-axle frame, metres and radians; times
 
 from __future__ import annotations
 
+import hashlib
 import logging
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -28,13 +34,15 @@ from typing import Callable
 import numpy as np
 import torch
 
-from planner_service.config import PlannerConfig
+from planner_service.clock import StageClock
+from planner_service.config import SELF_CHECK_TOLERANCE, ConfigError, PlannerConfig, self_check_tolerance
+from planner_service.engine import Engine, action_noise
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
 from planner_service.preprocess import reference_clip
 
 log = logging.getLogger(__name__)
 
-DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+IN_MEMORY_VERSION = "0"
 
 
 class PlanAborted(Exception):
@@ -55,27 +63,28 @@ class Plan:
 
 
 class Planner:
-    def __init__(self, model, cfg: PlannerConfig, info=None):
+    def __init__(self, model, cfg: PlannerConfig, info=None, *, engine: str = "eager", max_batch_size: int = 1):
+        """model: a prepared-or-not SVWAM (any branches); info: checkpoint.CheckpointInfo, or None for a model
+        built in memory (its card then names it after the preset, with a digest of its weights)."""
         self.model = model.eval()
         self.cfg = cfg
-        self.info = info  # checkpoint.CheckpointInfo, or None for a model built in memory
+        self.info = info
         self.device = model.device
         self.times = (np.arange(1, cfg.action_tokens + 1) * cfg.action_dt).astype(np.float32)  # (A,)
         model.prepare()
+        self.engine = Engine(model, max_batch_size=max_batch_size, mode=engine)
+        self._card: dict | None = None
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str = "cpu", dtype: str | None = None) -> "Planner":
-        """Load (hash-verified, video branch stripped) onto `device` in `dtype` (None: the checkpoint's)."""
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu", dtype: str | None = None, *,
+                        engine: str = "eager", max_batch_size: int = 1) -> "Planner":
+        """Load (hash-verified, video branch stripped) onto `device` in `dtype` (None: the checkpoint's; either
+        spelling), with the engine `engine` preallocated for `max_batch_size` requests."""
         from planner_service.checkpoint import load_checkpoint
 
         model, info = load_checkpoint(path, device=device, dtype=dtype, branches=("action",), verify=True,
                                       prepare=False)  # __init__ prepares
-        return cls(model, model.cfg, info)
-
-    def _clock(self) -> float:
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        return time.perf_counter()
+        return cls(model, model.cfg, info, engine=engine, max_batch_size=max_batch_size)
 
     @torch.inference_mode()
     def plan(self, mosaics, ego_states: np.ndarray, seeds: list[int],
@@ -83,71 +92,123 @@ class Planner:
         """mosaics uint8 (B, history, view_h, mosaic_w, 3) -- or B requests, each an array (history, ...) or a
         sequence of history frames (view_h, mosaic_w, 3) -- and ego_states (B, history, 8) raw units -> B plans.
 
-        abort(stage) is asked before each stage ("vis_enc", "prefix", then "step" before every Euler step); when
-        it answers True the remaining work is dropped and `PlanAborted(stage)` raised (the worker's deadline and
-        cancellation check)."""
+        abort(stage) is asked before each stage ("vis_enc", "prefix", then "step" before every Euler step; once
+        before the captured unit in engine "cuda-graph"); when it answers True the remaining work is dropped and
+        `PlanAborted(stage)` raised (the worker's deadline and cancellation check)."""
         def check(stage: str) -> None:
             if abort is not None and abort(stage):
                 raise PlanAborted(stage)
 
         cfg, dev = self.cfg, self.device
         b = len(seeds)
-        t0 = self._clock()
+        clock = StageClock(dev)
+        clock.start()
         mosaics = pack(mosaics)  # (B, T, H, W, 3); the paper counts packing in "other"
-        assert mosaics.shape == (b, cfg.history, cfg.view_height, cfg.mosaic_width, 3) and mosaics.dtype == np.uint8, (
-            f"mosaics must be uint8 ({b}, {cfg.history}, {cfg.view_height}, {cfg.mosaic_width}, 3), "
-            f"got {mosaics.dtype} {mosaics.shape}")
-        assert ego_states.shape == (b, cfg.history, cfg.state_dim), f"ego_states must be ({b}, {cfg.history}, 8)"
+        want = (b, cfg.history, cfg.view_height, cfg.mosaic_width, 3)
+        if mosaics.shape != want or mosaics.dtype != np.uint8:
+            raise ConfigError(f"mosaics must be uint8 {want}, got {mosaics.dtype} {mosaics.shape}")
+        if np.shape(ego_states) != (b, cfg.history, cfg.state_dim):
+            raise ConfigError(f"ego_states must be ({b}, {cfg.history}, {cfg.state_dim}), got {np.shape(ego_states)}")
         state = normalize_state(torch.as_tensor(ego_states, dtype=torch.float32), cfg).to(dev)  # (B, T, 8)
-        noise = torch.stack([
-            torch.randn(cfg.action_tokens, cfg.action_dim, generator=torch.Generator().manual_seed(s))
-            for s in seeds]).to(dev)  # (B, A, 3)
-        t1 = self._clock()
+        noise = action_noise(cfg, seeds, dev)  # (B, A, 3) at t = 1
+        clock.mark("other")
         check("vis_enc")
         clip = reference_clip(mosaics, device=dev)  # (B, 3, 1 + T, H, W) in [-1, 1]
         z_ref = self.model.vae.encode(clip)  # (B, z_dim, ref_latent_frames, h, w)
         del clip  # free the large buffers inside the stage that made them, so their cost is counted there
-        t2 = self._clock()
-        check("prefix")
-        cache = self.model.encode_prefix(state, z_ref)
+        clock.mark("vis_enc")
+        a0 = self.engine.generate(state, z_ref, noise, check)  # (B, A, 3) normalized, t = 0
         del z_ref
-        a0 = noise.float()  # (B, A, 3) normalized, t = 1
-        ts = cfg.schedule()
-        for t, t_next in zip(ts[:-1], ts[1:]):
-            check("step")
-            a0 = a0 + (t_next - t) * self.model.action_velocity(cache, a0, t)
-        del cache
-        t3 = self._clock()
+        clock.mark("core_gen")
         poses = integrate_se2(denormalize_actions(a0.float().cpu(), cfg)).numpy()  # (B, A, 3)
-        t4 = self._clock()
-        ms = lambda a, z: (z - a) * 1e3  # noqa: E731
-        timing = {"vis_enc": ms(t1, t2), "core_gen": ms(t2, t3), "other": ms(t0, t1) + ms(t3, t4), "total": ms(t0, t4)}
+        clock.mark("other")
+        timing = clock.read()
         return [Plan(poses=poses[i], times=self.times, navsim=poses[i, :cfg.navsim_poses], seed=s, timing_ms=timing)
                 for i, s in enumerate(seeds)]
 
     def warm_up(self, iters: int = 2, batch_sizes: tuple[int, ...] = (1,)) -> list[float]:
-        """Run full plans on random inputs (allocator, kernel selection, lazy caches); returns each total ms."""
+        """Compile or capture every engine graph size, then run full plans on random inputs (allocator, kernel
+        selection, lazy caches); returns each plan's total ms."""
+        self.engine.warm_up()
         out = []
         for b in batch_sizes:
             x = self.cfg.dummy_inputs(batch=b, seed=0)
-            for i in range(iters):
+            for _ in range(iters):
                 plans = self.plan(x["mosaics"].numpy(), x["ego_states"].numpy(), list(range(b)))
                 out.append(plans[0].timing_ms["total"])
         return out
 
+    # -- self-description ------------------------------------------------------------------------------------
+    @property
+    def dtype_name(self) -> str:
+        return str(self.model.compute_dtype).removeprefix("torch.")
+
+    def card(self) -> dict:
+        """The model card the service reports: identity (name, version, sha256, trained), config summary, device,
+        dtype, branches, parameters, engine. A model built in memory is named after its preset, version "0",
+        sha256 a digest of its weights, trained false."""
+        if self._card is None:
+            cfg, info = self.cfg, self.info
+            if info is not None:
+                ident = {"name": info.name, "version": str(info.version), "sha256": info.sha256,
+                         "trained": bool(info.trained)}
+            else:
+                ident = {"name": f"sv-wam-{cfg.name}-in-memory", "version": IN_MEMORY_VERSION,
+                         "sha256": weights_digest(self.model), "trained": False}
+            self._card = {
+                **ident,
+                "preset": cfg.name,
+                "config": {"preset": cfg.name, "cameras": list(cfg.cameras), "view": [cfg.view_width, cfg.view_height],
+                           "history": cfg.history, "action_tokens": cfg.action_tokens, "action_dt": cfg.action_dt,
+                           "num_steps": cfg.num_steps, "flow_shift": cfg.flow_shift},
+                "device": str(self.device), "dtype": self.dtype_name, "branches": list(self.model.branches),
+                "parameters": sum(t.numel() for t in self.model.parameters()),
+                "engine": self.engine.mode, "max_batch_size": self.engine.max_batch_size,
+            }
+        return dict(self._card)
+
     @torch.inference_mode()
-    def self_check(self, seed: int = 0) -> dict:
-        """Cached action path vs the uncached masked forward over [S, V_ref, A_t] on random inputs, on the
-        loaded weights and device: max abs and relative difference of the action velocities at the first step."""
-        x = self.cfg.dummy_inputs(batch=1, seed=seed, device=self.device)
-        t = self.cfg.schedule()[0]
+    def self_check(self, tolerance: float = SELF_CHECK_TOLERANCE, seed: int = 0) -> dict:
+        """The start-up check, on the loaded weights and device, random inputs:
+        1. the engine's cached action path vs the uncached forward over [S, V_ref, A_t] with the explicit mask
+           tensor: relative max difference of the action velocities at the first step;
+        2. for a non-eager engine, its trajectories (normalized actions at t = 0, a full batch) vs the eager
+           reference sampler `model.sample_actions`.
+        `tolerance` is the float32 base (x100 for 16-bit weights, `config.self_check_tolerance`); `ok` when every
+        relative difference is within it. max_rel_diff is the largest of them."""
+        tol = self_check_tolerance(self.dtype_name, tolerance)
+        model, cfg = self.model, self.cfg
+        x = cfg.dummy_inputs(batch=1, seed=seed, device=self.device)
+        t = cfg.schedule()[0]
         state, z_ref, a_t = x["state"], x["z_ref"], x["a_t"]
-        cached = self.model.action_velocity(self.model.encode_prefix(state, z_ref), a_t, t).float()
-        masked, _ = self.model.joint_velocity(state, z_ref, a_t, None, t, masked="tensor")  # explicit mask
-        masked = masked.float()
-        diff = float((cached - masked).abs().max())
-        scale = float(masked.abs().max())
-        return {"max_abs_diff": diff, "max_rel_diff": diff / max(scale, 1e-12), "velocity_scale": scale}
+        cached = self.engine.prefix_velocity(state, z_ref, a_t, t).float()
+        masked = model.joint_velocity(state, z_ref, a_t, None, t, mask="tensor")[0].float()  # explicit mask
+        out = {"engine": self.engine.mode, "tolerance": tol, **_diff(cached, masked, "velocity_scale")}
+        if self.engine.mode != "eager":
+            b = self.engine.max_batch_size
+            y = cfg.dummy_inputs(batch=b, seed=seed + 1, device=self.device)
+            got = self.engine.generate(y["state"], y["z_ref"], y["a_t"]).float()
+            want = model.sample_actions(y["state"], y["z_ref"], y["a_t"]).float()
+            out["engine_vs_eager"] = _diff(got, want, "action_scale")
+            out["max_rel_diff"] = max(out["max_rel_diff"], out["engine_vs_eager"]["max_rel_diff"])
+        out["ok"] = out["max_rel_diff"] <= tol
+        return out
+
+
+def _diff(got: torch.Tensor, want: torch.Tensor, scale_name: str) -> dict:
+    diff = float((got - want).abs().max())
+    scale = float(want.abs().max())
+    return {"max_abs_diff": diff, "max_rel_diff": diff / max(scale, 1e-12), scale_name: scale}
+
+
+def weights_digest(model: torch.nn.Module) -> str:
+    """SHA-256 over the names, dtypes, shapes and bytes of every parameter and buffer (an in-memory model's id)."""
+    h = hashlib.sha256()
+    for name, t in sorted({**dict(model.named_parameters()), **dict(model.named_buffers())}.items()):
+        t = t.detach().contiguous().cpu()
+        h.update(f"{name}:{t.dtype}:{tuple(t.shape)};".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
 
 
 def pack(mosaics) -> np.ndarray:

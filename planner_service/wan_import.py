@@ -31,7 +31,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 
 from planner_service.checkpoint import BRANCHES, CheckpointError, CheckpointInfo, save_checkpoint
-from planner_service.config import DiTConfig, VAEConfig, preset
+from planner_service.config import ConfigError, DiTConfig, VAEConfig, preset
 from planner_service.model.sv_wam import SVWAM, init_weights
 
 log = logging.getLogger(__name__)
@@ -142,7 +142,7 @@ def read_dit(folder: str | os.PathLike, base: DiTConfig) -> tuple[dict[str, torc
         layout = "official"
     try:
         cfg = dataclasses.replace(base, **{k: v for k, v in fields.items() if v is not None})
-    except (AssertionError, TypeError) as e:
+    except (ConfigError, TypeError) as e:
         raise CheckpointError(f"DiT config does not describe a valid model ({e})", folder, "config.json") from None
     return tensors, cfg, layout
 
@@ -162,7 +162,7 @@ def read_vae(path: str | os.PathLike, base: VAEConfig) -> tuple[dict[str, torch.
         fields = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items() if v is not None}
         try:
             cfg = dataclasses.replace(base, **fields)
-        except (AssertionError, TypeError) as e:
+        except (ConfigError, TypeError) as e:
             raise CheckpointError(f"VAE config does not describe a valid model ({e})", path, "config.json") from None
     elif path.suffix == ".safetensors":
         tensors = _read_safetensors(path)
@@ -236,7 +236,7 @@ def import_wan(
     vae_sd, vae_cfg, vae_layout = read_vae(vae, base.vae)
     try:
         cfg = base.replace(dit=dit_cfg, vae=vae_cfg)
-    except AssertionError as e:
+    except ConfigError as e:
         raise CheckpointError(f"the release's DiT/VAE configs do not fit preset {preset_name!r} ({e})", out) from None
     with torch.device("meta"):
         model = SVWAM(cfg, branches=BRANCHES)

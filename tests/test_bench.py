@@ -39,7 +39,7 @@ def test_dit_flop_formulas_equal_counted_flops(model):
     assert counted_flops(lambda: model.encode_prefix(state, z_ref)) == 2 * prefix_flops(CFG)
     assert counted_flops(lambda: model.action_velocity(cache, a_t, t)) == 2 * step_flops(CFG)
     for masked in (True, False):
-        joint = lambda m=masked: model.joint_velocity(state, z_ref, a_t, z_fut, t, masked=m)  # noqa: E731
+        joint = lambda m=masked: model.joint_velocity(state, z_ref, a_t, z_fut, t, mask="ranges" if m else "none")  # noqa: E731,E501
         assert counted_flops(joint) == 2 * joint_step_flops(CFG, masked=masked)
 
 

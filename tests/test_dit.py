@@ -9,7 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from planner_service.config import DiTConfig, preset
+from planner_service.config import ConfigError, DiTConfig, preset
 from planner_service.model.dit import (
     WanDiT, apply_rope, grid_positions, rope_inv_freqs, rope_tables, sinusoidal_embedding)
 from planner_service.model.sv_wam import init_weights
@@ -191,7 +191,7 @@ def test_padded_text_rows_are_attended_like_official():
     short = model.forward_video(lat, torch.tensor([300.0]), ctx)
     padded = model.forward_video(lat, torch.tensor([300.0]), F.pad(ctx, (0, 0, 0, TINY.text_len - 4)))
     assert torch.equal(short, padded)
-    with pytest.raises(AssertionError):
+    with pytest.raises(ConfigError, match="text context"):
         model.forward_video(lat, torch.tensor([300.0]), torch.randn(1, TINY.text_len + 1, TINY.text_dim))
 
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from planner_service.config import ConfigError
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
 from planner_service.planner import Planner
 from planner_service.preprocess import reference_clip
@@ -11,7 +12,7 @@ from planner_service.preprocess import reference_clip
 
 @pytest.fixture(scope="module")
 def planner(ckpt):
-    return Planner.from_checkpoint(ckpt)
+    return Planner.from_checkpoint(ckpt, max_batch_size=4)
 
 
 @pytest.fixture(scope="module")
@@ -71,9 +72,9 @@ def test_plan_times_navsim_prefix_and_stage_timings(planner, inputs):
 
 
 def test_wrong_input_shapes_are_refused(planner, inputs):
-    with pytest.raises(AssertionError, match="mosaics"):
+    with pytest.raises(ConfigError, match="mosaics"):
         planner.plan(inputs[0][:1, :3], inputs[1][:1], [0])
-    with pytest.raises(AssertionError, match="ego_states"):
+    with pytest.raises(ConfigError, match="ego_states"):
         planner.plan(inputs[0][:1], inputs[1][:1, :, :6], [0])
 
 
@@ -81,13 +82,15 @@ def test_deploy_load_has_no_video_branch_and_passes_the_self_check(planner):
     assert planner.model.branches == ("action",)
     assert not any(k.startswith(("dit.head.", "vae.decoder.", "vae.conv2.")) for k in planner.model.state_dict())
     assert planner.info.trained is False and len(planner.info.sha256) == 64
-    assert planner.self_check()["max_rel_diff"] <= 1e-5
+    report = planner.self_check()
+    assert report["max_rel_diff"] <= 1e-5 and report["ok"] and report["tolerance"] == 1e-4
 
 
 def test_self_check_catches_a_cache_that_disagrees_with_the_masked_forward(planner, monkeypatch):
     real = planner.model.encode_prefix
-    monkeypatch.setattr(planner.model, "encode_prefix", lambda state, z: real(state, z + 0.5))  # stale prefix
-    assert planner.self_check()["max_rel_diff"] > 1e-3
+    monkeypatch.setattr(planner.model, "encode_prefix", lambda state, z, cache=None: real(state, z + 0.5, cache))
+    report = planner.self_check()  # a stale prefix in the cache
+    assert report["max_rel_diff"] > 1e-3 and not report["ok"]
 
 
 def test_bfloat16_planner_plans_and_stays_close_to_float32(ckpt, planner, inputs):
@@ -96,7 +99,8 @@ def test_bfloat16_planner_plans_and_stays_close_to_float32(ckpt, planner, inputs
     a = bf16.plan(inputs[0][:1], inputs[1][:1], [3])[0].poses
     b = planner.plan(inputs[0][:1], inputs[1][:1], [3])[0].poses
     assert np.isfinite(a).all()
-    assert bf16.self_check()["max_rel_diff"] <= 1e-2  # the start-up tolerance for 16-bit weights
+    report = bf16.self_check()
+    assert report["tolerance"] == pytest.approx(1e-2) and report["ok"]  # the start-up tolerance for 16-bit weights
     assert np.abs(a - b).max() < 0.1 * np.abs(b).max()
 
 
@@ -117,3 +121,28 @@ def test_abort_is_asked_before_every_stage_and_stops_the_plan_there(planner, inp
     seen.clear()
     planner.plan(inputs[0][:1], inputs[1][:1], [0], abort=lambda s: seen.append(s) and False)
     assert seen == ["vis_enc", "prefix"] + ["step"] * planner.cfg.num_steps
+
+
+def test_a_model_built_in_memory_plans_and_describes_itself(ckpt):
+    from planner_service.checkpoint import load_checkpoint
+    from planner_service.responses import model_info
+
+    model, _ = load_checkpoint(ckpt, branches=("action",))
+    p = Planner(model, model.cfg)  # no checkpoint info
+    x = p.cfg.dummy_inputs(batch=1, seed=0)
+    assert np.isfinite(p.plan(x["mosaics"].numpy(), x["ego_states"].numpy(), [0])[0].poses).all()
+    card = p.card()
+    assert card["name"] == "sv-wam-tiny-in-memory" and card["trained"] is False and len(card["sha256"]) == 64
+    assert card["dtype"] == "float32" and card["engine"] == "eager" and card["branches"] == ["action"]
+    assert card["parameters"] == sum(t.numel() for t in model.parameters())
+    assert model_info(card) == {k: card[k] for k in ("name", "version", "sha256", "trained")}
+    assert p.self_check()["ok"]
+    with torch.no_grad():
+        model.sv.action_head.head.bias.add_(1.0)
+    assert Planner(model, model.cfg).card()["sha256"] != card["sha256"]  # the digest follows the weights
+
+
+def test_card_of_a_checkpoint_names_the_checkpoint(planner):
+    card = planner.card()
+    assert (card["name"], card["sha256"], card["trained"]) == (planner.info.name, planner.info.sha256, False)
+    assert card["max_batch_size"] == 4 and card["preset"] == "tiny" and card["device"] == "cpu"

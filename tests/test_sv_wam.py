@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from planner_service.cli import main as cli_main
-from planner_service.config import preset
+from planner_service.config import ConfigError, preset
 from planner_service.model.sv_wam import (
-    SVWAM, VIDEO_BRANCH_PREFIXES, cast_for_inference, check_equivalence, init_weights, keep_fp32)
+    SVWAM, VIDEO_BRANCH_PREFIXES, PrefixCache, cast_for_inference, check_equivalence, euler, init_weights, keep_fp32)
 
 CFG = preset("tiny")
 T = CFG.schedule()[1]  # a non-trivial flow time (0.8333)
@@ -36,9 +36,9 @@ def max_diff(a, b):
 
 def test_cached_path_matches_masked_joint_forward(model, inputs):
     i = inputs
-    v_joint, v_fut = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], T, masked="tensor")
+    v_joint, v_fut = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], T, mask="tensor")
     v_cached = model.action_velocity(model.encode_prefix(i["state"], i["z_ref"]), i["a_t"], T)
-    v_only, _ = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], None, T, masked="tensor")
+    v_only, _ = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], None, T, mask="tensor")
     assert v_joint.abs().mean() > 0.1  # velocities are O(1), so the tolerance below means something
     assert max_diff(v_cached, v_joint) <= 1e-5
     assert max_diff(v_only, v_joint) <= 1e-5
@@ -53,14 +53,14 @@ def test_block_causal_key_ranges_equal_the_explicit_mask_tensor(model, inputs):
     assert mask[lp:lp + na, :lp + na].all() and not mask[lp:lp + na, lp + na:].any()  # actions: prefix + actions
     assert mask[lp + na:].all()  # future video sees everything
     fast_a, fast_v = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], T)
-    ref_a, ref_v = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], T, masked="tensor")
+    ref_a, ref_v = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], T, mask="tensor")
     assert max_diff(fast_a, ref_a) <= 1e-5 and max_diff(fast_v, ref_v) <= 1e-5
 
 
 def test_joint_forward_without_the_mask_does_not_match(model, inputs):
     i = inputs
     v_masked, _ = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], T)
-    v_full, _ = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], T, masked=False)
+    v_full, _ = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], T, mask="none")
     assert max_diff(v_full, v_masked) > 1e-2
 
 
@@ -91,17 +91,40 @@ def test_batch_of_requests_equals_single_requests(model, inputs):
         assert max_diff(single[0], batch[b]) <= 1e-5
 
 
+def test_euler_steps_over_the_schedule_for_tensors_and_tuples():
+    ts = [1.0, 0.75, 0.25, 0.0]
+    x0 = torch.tensor([2.0, -1.0])
+    # v(x, t) = x t: each step multiplies by (1 + (t_next - t) t), in schedule order
+    expected = x0 * (1 - 0.25 * 1.0) * (1 - 0.5 * 0.75) * (1 - 0.25 * 0.25)
+    assert torch.allclose(euler(lambda x, t: x * t, x0, ts), expected)
+    seen = []
+    a, z = euler(lambda x, t: (x[0] * t, -x[1]), (x0, x0), ts, before_step=lambda: seen.append(1))
+    assert torch.allclose(a, expected) and torch.allclose(z, x0 * (1 + 0.25) * (1 + 0.5) * (1 + 0.25))
+    assert len(seen) == len(ts) - 1
+
+
 def test_sampler_is_euler_over_the_shifted_schedule(model, inputs):
     i = inputs
     ts = CFG.schedule()
     assert ts == pytest.approx([1.0, 5 * 0.5 / (1 + 4 * 0.5), 0.0])
-    a = i["a_t"]
-    for t, t_next in zip(ts[:-1], ts[1:]):
-        v_joint, _ = model.joint_velocity(i["state"], i["z_ref"], a, i["z_fut"], t)
-        a = a + (t_next - t) * v_joint
+    a = i["a_t"]  # two steps written out: Euler on the masked joint forward's action velocity
+    a = a + (ts[1] - ts[0]) * model.joint_velocity(i["state"], i["z_ref"], a, i["z_fut"], ts[0])[0]
+    a = a + (ts[2] - ts[1]) * model.joint_velocity(i["state"], i["z_ref"], a, i["z_fut"], ts[1])[0]
     got = model.sample_actions(i["state"], i["z_ref"], i["a_t"])
     assert max_diff(got, a) <= 1e-5
     assert torch.equal(got, model.sample_actions(i["state"], i["z_ref"], i["a_t"]))  # deterministic
+
+
+def test_prefix_into_a_larger_preallocated_cache_equals_a_fresh_cache(model, inputs):
+    i = inputs
+    big = PrefixCache.allocate(CFG, 5, torch.float32, "cpu")
+    fresh = model.encode_prefix(i["state"], i["z_ref"])
+    view = model.encode_prefix(i["state"], i["z_ref"], cache=big)
+    assert view.k.data_ptr() == big.k.data_ptr() and view.batch == 3
+    assert torch.equal(view.k[:, :, :, :view.prefix_len], fresh.k[:, :, :, :fresh.prefix_len])
+    assert torch.equal(model.action_velocity(view, i["a_t"], T), model.action_velocity(fresh, i["a_t"], T))
+    with pytest.raises(ConfigError, match="exceeds"):
+        big.view(6)
 
 
 def test_per_request_flow_times_match_the_float_lookup(model, inputs):

@@ -6,7 +6,9 @@ context, modulated GELU FFN, and the modulated video head. `WanDiT.forward_video
 on video latents (it is also SV-WAM's future-video branch); the block and embedding pieces are public so the
 SV-WAM action path (`sv_wam.py`) can run masked, prefix-cached and action-only variants on the same weights.
 
-What it does not know: SV-WAM tokens, masks or caches beyond "write this call's K/V into a buffer".
+What it does not know: SV-WAM tokens, masks or caches beyond "write this call's K/V into a buffer". All
+self-attention goes through the one `attention` function (key ranges, an explicit mask, or none; optional
+cache buffers).
 
 Conventions:
 - timesteps are on Wan's 0..1000 scale (flow time t maps to 1000 t); the sinusoid takes the raw value.
@@ -25,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from planner_service.config import DiTConfig
+from planner_service.config import DiTConfig, require
 
 
 def linear(layer: nn.Linear, x: Tensor) -> Tensor:
@@ -50,8 +52,9 @@ def rope_tables(cfg: DiTConfig, positions: Tensor) -> Tensor:
     """Unit complex rotations e^{i phi} of shape (L, Dh/2) for integer (f, h, w) positions (L, 3): angles in
     float64, table complex64. Position (0, 0, 0) is the identity, which is how state and action tokens get
     "no rotation"."""
-    assert positions.ndim == 2 and positions.shape[1] == 3
-    assert int(positions.max()) < cfg.rope_max_positions, "RoPE table holds rope_max_positions per axis"
+    require(positions.ndim == 2 and positions.shape[1] == 3, f"positions must be (L, 3), got {tuple(positions.shape)}")
+    require(int(positions.max()) < cfg.rope_max_positions,
+            f"RoPE table holds {cfg.rope_max_positions} positions per axis, got {int(positions.max())}")
     pos = positions.to(torch.float64).cpu()
     angles = torch.cat([pos[:, i, None] * f for i, f in enumerate(rope_inv_freqs(cfg))], dim=1)  # (L, Dh/2)
     return torch.polar(torch.ones_like(angles), angles).to(torch.complex64)
@@ -130,7 +133,37 @@ class CrossAttention(SelfAttention):
         k, v = kv
         if k.shape[0] != q.shape[0]:
             k, v = k.expand(q.shape[0], -1, -1, -1), v.expand(q.shape[0], -1, -1, -1)
-        return self.out(F.scaled_dot_product_attention(q, k, v))
+        return self.out(attention(q, k, v))
+
+
+def attention(q: Tensor | None, k: Tensor, v: Tensor, *, key_ends: tuple[tuple[int, int], ...] | None = None,
+              mask: Tensor | None = None, cache: tuple[Tensor, Tensor, int] | None = None) -> Tensor | None:
+    """The one self-attention of the model: query rows q (B, H, Lq, Dh) against keys/values (B, H, Lk, Dh).
+
+    Which keys each query row sees, one of:
+    - key_ends = ((q_end, k_end), ...), block-causal key ranges: the query rows from the previous q_end up to
+      q_end attend keys [0, k_end) (unmasked kernels; the fast form of the action-centered mask);
+    - mask (Lq, Lk) bool, True = may attend: the explicit mask tensor (the reference form that proves the mask);
+    - neither: every query sees every key.
+    cache = (k_buf, v_buf, start), buffers (B, H, T, Dh): this call's k, v are written at rows [start, start + Lk)
+    and the queries attend buffer rows [0, start + Lk) (all cached rows before them, then their own). With
+    q None the call only writes the cache and returns None (the prefix's last layer: nothing reads its output).
+    """
+    if cache is not None:
+        k_buf, v_buf, start = cache
+        end = start + k.shape[2]
+        k_buf[:, :, start:end] = k
+        v_buf[:, :, start:end] = v
+        if q is None:
+            return None
+        k, v = k_buf[:, :, :end], v_buf[:, :, :end]
+    if key_ends is None:
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, H, Lq, Dh)
+    parts, q_start = [], 0
+    for q_end, k_end in key_ends:
+        parts.append(F.scaled_dot_product_attention(q[:, :, q_start:q_end], k[:, :, :k_end], v[:, :, :k_end]))
+        q_start = q_end
+    return torch.cat(parts, dim=2)
 
 
 class Block(nn.Module):
@@ -153,41 +186,20 @@ class Block(nn.Module):
         e0: Tensor,
         rope: Tensor | None,
         text_kv: tuple[Tensor, Tensor],
-        attn_mask: Tensor | None = None,
+        *,
+        key_ends: tuple[tuple[int, int], ...] | None = None,
+        mask: Tensor | None = None,
         cache: tuple[Tensor, Tensor, int] | None = None,
         kv_only: bool = False,
-        key_ends: tuple[tuple[int, int], ...] | None = None,
     ) -> Tensor:
-        """x (B, L, D) fp32; e0 (B, L or 1, 6, D) fp32 time projection; attn_mask (L, L_k) bool, True = may attend.
-
-        key_ends = ((q_end, k_end), ...) is a block-causal mask without a mask tensor: the queries up to each
-        q_end (from the previous one) attend keys [0, k_end). It gives the same result as the equivalent
-        attn_mask with unmasked attention kernels.
-
-        cache = (k_buf, v_buf, start), buffers (B, H, T, Dh): this call's K/V are written at [start, start + L)
-        and the queries attend to buffer rows [0, start + L). kv_only stops after that write (the prefix's last
-        layer: nothing reads its outputs).
-        """
+        """x (B, L, D) fp32; e0 (B, L or 1, 6, D) fp32 time projection; key_ends / mask / cache as `attention`
+        takes them. kv_only stops after the cache write (the prefix's last layer) and returns x unchanged."""
         shift_sa, scale_sa, gate_sa, shift_ff, scale_ff, gate_ff = (self.modulation + e0).unbind(2)  # (B, L, D)
         h = torch.addcmul(shift_sa, self.norm1(x), 1 + scale_sa)
         q, k, v = self.self_attn.qkv(h, rope, need_q=not kv_only)
-        if cache is not None:
-            k_buf, v_buf, start = cache
-            end = start + k.shape[2]
-            k_buf[:, :, start:end] = k
-            v_buf[:, :, start:end] = v
-            if kv_only:
-                return x
-            k, v = k_buf[:, :, :end], v_buf[:, :, :end]
-        if key_ends is None:
-            y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)  # (B, H, L, Dh)
-        else:
-            parts, q_start = [], 0
-            for q_end, k_end in key_ends:
-                parts.append(F.scaled_dot_product_attention(
-                    q[:, :, q_start:q_end], k[:, :, :k_end], v[:, :, :k_end]))
-                q_start = q_end
-            y = torch.cat(parts, dim=2)
+        y = attention(q, k, v, key_ends=key_ends, mask=mask, cache=cache)  # (B, H, L, Dh)
+        if y is None:
+            return x
         x = torch.addcmul(x, gate_sa, self.self_attn.out(y))
         x = x + self.cross_attn(self.norm3(x), text_kv)
         h = torch.addcmul(shift_ff, self.norm2(x), 1 + scale_ff)
@@ -234,7 +246,7 @@ class WanDiT(nn.Module):
     def embed_text(self, context: Tensor) -> Tensor:
         """context (B, L_txt <= text_len, text_dim), zero-padded to text_len rows before embedding (as official)."""
         b, n, _ = context.shape
-        assert n <= self.cfg.text_len, f"text context has {n} rows, the model takes at most {self.cfg.text_len}"
+        require(n <= self.cfg.text_len, f"text context has {n} rows, the model takes at most {self.cfg.text_len}")
         context = F.pad(context, (0, 0, 0, self.cfg.text_len - n))
         te = self.text_embedding
         return linear(te[2], te[1](linear(te[0], context))).float()  # (B, text_len, D)
@@ -262,13 +274,13 @@ class WanDiT(nn.Module):
     def forward_video(self, latents: Tensor, timesteps: Tensor, context: Tensor) -> Tensor:
         """Velocity for video latents (B, C, F, H, W); timesteps (B,) or per-token (B, L), 0..1000 scale;
         context (B, L_txt, text_dim). Numerically the official Wan2.2 forward."""
-        assert self.head is not None, "this model was built without the video head"
+        require(self.head is not None, "this model was built without the video head")
         x, grid = self.patchify(latents)
         b, n, _ = x.shape
         timesteps = timesteps.to(x.device)
         if timesteps.ndim == 1:
             timesteps = timesteps[:, None].expand(b, n)
-        assert timesteps.shape == (b, n), f"per-token timesteps must be (B, L) = {(b, n)}"
+        require(timesteps.shape == (b, n), f"per-token timesteps must be (B, L) = {(b, n)}")
         # The time MLP is row-wise: run it once per distinct timestep value and gather.
         values, inverse = torch.unique(timesteps, return_inverse=True)
         e, e0 = self.embed_time(values)

@@ -10,26 +10,46 @@ the action tokens against that cache.
 
 Conventions:
 - flow time t in [0, 1], t = 1 is pure noise, t = 0 clean; the DiT sees 1000 t. Prefix tokens always get t = 0.
-- Euler: A <- A + (t_next - t) v(A, t) over `cfg.schedule()` (t = 1, ..., 0), a constant Python list.
+- Euler: A <- A + (t_next - t) v(A, t) over `cfg.schedule()` (t = 1, ..., 0), a constant Python list. `euler` is
+  the project's one sampler loop: the reference `sample_actions`, the engine (`planner_service.engine`), the
+  joint paths of the benchmark and the tests all run it.
 - positions: V_ref on Wan's 3D grid at f = 0 .. ref_latent_frames-1, V_fut continuing at the following frames;
   S and A get position (0, 0, 0), i.e. no rotation; their order comes from learned `pos` vectors.
 - actions and states here are normalized (geometry.py owns units); inputs of the model are tensors only.
 
-What it does not know: images, JPEGs, SE(2), devices beyond "the device of my parameters".
+What it does not know: images, JPEGs, SE(2), devices beyond "the device of my parameters", how the engine
+compiles or captures the prefix and the step (it only passes them a preallocated `PrefixCache`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable, Sequence, TypeVar
 
 import torch
 from torch import Tensor, nn
 
-from planner_service.config import PlannerConfig, preset
+from planner_service.config import EQUIVALENCE_TOLERANCE, WAN_TIME_SCALE, ConfigError, PlannerConfig, preset, require
 from planner_service.model.dit import LayerNorm, WanDiT, grid_positions, rope_tables
 from planner_service.model.vae import WanVAE
 
 VIDEO_BRANCH_PREFIXES = ("dit.head.", "vae.decoder.", "vae.conv2.")
+MASK_FORMS = ("ranges", "tensor", "none")  # joint forward: key ranges (fast), explicit mask tensor, no mask
+X = TypeVar("X", Tensor, tuple)
+
+
+def euler(velocity: Callable[[X, float], X], x: X, schedule: Sequence[float],
+          before_step: Callable[[], None] | None = None) -> X:
+    """The sampler loop: x <- x + (t_next - t) velocity(x, t) over consecutive flow times of `schedule` (a
+    constant list from t = 1, noise, to t = 0, clean). x is a tensor, or a tuple of tensors denoised together
+    (actions and future latents) with velocity returning a tuple alike. `before_step()` runs before each step
+    (the planner's abort check); nothing else happens between steps, so the loop can be compiled or captured."""
+    for t, t_next in zip(schedule[:-1], schedule[1:]):
+        if before_step is not None:
+            before_step()
+        v = velocity(x, t)
+        x = tuple(xi + (t_next - t) * vi for xi, vi in zip(x, v)) if isinstance(x, tuple) else x + (t_next - t) * v
+    return x
 
 
 def keep_fp32(key: str) -> bool:
@@ -88,18 +108,40 @@ class PrefixCache:
     """Self-attention K/V of the prefix for every layer, with room for the action tokens after it.
 
     k, v: (layers, B, H, prefix_len + action_tokens, Dh). Rows [0, prefix_len) hold the prefix and never change;
-    rows [prefix_len, end) are rewritten by every action step.
+    rows [prefix_len, end) are rewritten by every action step. The engine allocates one for its largest batch
+    once (`allocate`) and plans smaller batches in its leading rows (`view`), so serving allocates no cache.
     """
 
     k: Tensor
     v: Tensor
     prefix_len: int
 
+    @classmethod
+    def allocate(cls, cfg: PlannerConfig, batch: int, dtype: torch.dtype, device) -> "PrefixCache":
+        d = cfg.dit
+        shape = (d.num_layers, batch, d.num_heads, cfg.prefix_tokens + cfg.action_tokens, d.head_dim)
+        return cls(torch.zeros(shape, dtype=dtype, device=device), torch.zeros(shape, dtype=dtype, device=device),
+                   cfg.prefix_tokens)
+
+    @property
+    def batch(self) -> int:
+        return self.k.shape[1]
+
+    def view(self, batch: int) -> "PrefixCache":
+        """The first `batch` requests' rows (a view: same storage)."""
+        require(batch <= self.batch, f"batch {batch} exceeds the cache's {self.batch} rows")
+        return PrefixCache(self.k[:, :batch], self.v[:, :batch], self.prefix_len)
+
+    def layer(self, i: int, start: int) -> tuple[Tensor, Tensor, int]:
+        """(k_buf, v_buf, start) of layer i as `dit.attention` takes it: (B, H, T, Dh) each."""
+        return self.k[i], self.v[i], start
+
 
 class SVWAM(nn.Module):
     def __init__(self, cfg: PlannerConfig, branches: tuple[str, ...] = ("action", "video")):
         super().__init__()
-        assert "action" in branches and set(branches) <= {"action", "video"}, f"bad branches {branches}"
+        require("action" in branches and set(branches) <= {"action", "video"},
+                f"branches must be ('action',) or ('action', 'video'), got {branches}")
         self.cfg = cfg
         self.branches = tuple(branches)
         video = "video" in branches
@@ -137,18 +179,19 @@ class SVWAM(nn.Module):
         return self
 
     def _state(self) -> dict:
-        assert self._prepared is not None, "call model.prepare() after loading the weights"
+        if self._prepared is None:
+            raise RuntimeError("call model.prepare() after loading the weights")
         return self._prepared
 
     def _time(self, t: float | Tensor) -> tuple[Tensor, Tensor]:
         """(e (B|1, 1, D), e0 (B|1, 1, 6, D)) for flow time t: a float is looked up (and cached once);
         a tensor (B,) of per-request times is computed."""
         if isinstance(t, Tensor):
-            e, e0 = self.dit.embed_time(1000.0 * t.to(self.device, torch.float32))
+            e, e0 = self.dit.embed_time(WAN_TIME_SCALE * t.to(self.device, torch.float32))
             return e[:, None], e0[:, None]
         cache = self._state()["time"]
         if t not in cache:
-            e, e0 = self.dit.embed_time(torch.tensor([1000.0 * t], device=self.device))
+            e, e0 = self.dit.embed_time(torch.tensor([WAN_TIME_SCALE * t], device=self.device))
             cache[t] = (e[:, None], e0[:, None])
         return cache[t]
 
@@ -159,31 +202,36 @@ class SVWAM(nn.Module):
     def embed_prefix(self, state: Tensor, z_ref: Tensor) -> Tensor:
         """state (B, history, state_dim) normalized, z_ref (B, C, ref_latent_frames, h, w) -> (B, L_prefix, D)."""
         cfg = self.cfg
-        assert state.shape[1:] == (cfg.history, cfg.state_dim), f"state must be (B, {cfg.history}, {cfg.state_dim})"
+        require(tuple(state.shape[1:]) == (cfg.history, cfg.state_dim),
+                f"state must be (B, {cfg.history}, {cfg.state_dim}), got {tuple(state.shape)}")
         s = self.sv.state_embedder(state.to(self.device))  # (B, history, D)
         v, grid = self.dit.patchify(z_ref.to(self.device))  # (B, ref_tokens, D)
-        assert grid == (cfg.ref_latent_frames, *cfg.token_hw), f"z_ref token grid {grid} does not match the config"
+        require(grid == (cfg.ref_latent_frames, *cfg.token_hw), f"z_ref token grid {grid} does not match the config")
         return torch.cat([s, v], dim=1)
 
     def embed_suffix(self, a_t: Tensor) -> Tensor:
-        assert a_t.shape[1:] == (self.cfg.action_tokens, self.cfg.action_dim)
+        require(tuple(a_t.shape[1:]) == (self.cfg.action_tokens, self.cfg.action_dim),
+                f"actions must be (B, {self.cfg.action_tokens}, {self.cfg.action_dim}), got {tuple(a_t.shape)}")
         return self.sv.action_embedder(a_t.to(self.device))  # (B, A, D)
 
     # -- deployed path: prefix once, then action-only steps against the cache ---------------------------
     @torch.no_grad()
-    def encode_prefix(self, state: Tensor, z_ref: Tensor) -> PrefixCache:
+    def encode_prefix(self, state: Tensor, z_ref: Tensor, cache: PrefixCache | None = None) -> PrefixCache:
+        """Prefix pass at t = 0: every layer's self-attention K/V of [S, V_ref] written into `cache` (the
+        engine's preallocated one, B rows or more) or into a fresh one (the reference path); returns the cache
+        view of this batch's rows."""
         st = self._state()
         x = self.embed_prefix(state, z_ref)  # (B, Lp, D)
         b, lp, _ = x.shape
-        d = self.cfg.dit
-        shape = (d.num_layers, b, d.num_heads, lp + self.cfg.action_tokens, d.head_dim)
-        cache = PrefixCache(torch.empty(shape, dtype=self.compute_dtype, device=self.device),
-                            torch.empty(shape, dtype=self.compute_dtype, device=self.device), lp)
+        if cache is None:
+            cache = PrefixCache.allocate(self.cfg, b, self.compute_dtype, self.device)
+        cache = cache.view(b)
+        require(cache.prefix_len == lp, f"cache holds a {cache.prefix_len}-token prefix, the input {lp}")
         _, e0 = self._time(0.0)
         rope = self._rope(0, lp)
         last = len(self.dit.blocks) - 1
         for i, (block, kv) in enumerate(zip(self.dit.blocks, st["text_kv"])):
-            x = block(x, e0, rope, kv, cache=(cache.k[i], cache.v[i], 0), kv_only=i == last)
+            x = block(x, e0, rope, kv, cache=cache.layer(i, 0), kv_only=i == last)
         return cache
 
     @torch.no_grad()
@@ -193,18 +241,16 @@ class SVWAM(nn.Module):
         e, e0 = self._time(t)
         x = self.embed_suffix(a_t)  # (B, A, D); no rotation for action tokens
         for i, (block, kv) in enumerate(zip(self.dit.blocks, st["text_kv"])):
-            x = block(x, e0, None, kv, cache=(cache.k[i], cache.v[i], cache.prefix_len))
+            x = block(x, e0, None, kv, cache=cache.layer(i, cache.prefix_len))
         return self.sv.action_head(x, e)
 
     @torch.no_grad()
     def sample_actions(self, state: Tensor, z_ref: Tensor, noise: Tensor) -> Tensor:
-        """Two-step (cfg.num_steps) Euler from noise (B, A, action_dim) at t = 1 to normalized actions at t = 0."""
+        """The reference sampler: prefix into a fresh cache, then `euler` from noise (B, A, action_dim) at t = 1
+        to normalized actions at t = 0. The engine runs the same two calls on its preallocated cache."""
         cache = self.encode_prefix(state, z_ref)
-        a = noise.to(self.device, torch.float32)
-        ts = self.cfg.schedule()
-        for t, t_next in zip(ts[:-1], ts[1:]):
-            a = a + (t_next - t) * self.action_velocity(cache, a, t)
-        return a
+        return euler(lambda a, t: self.action_velocity(cache, a, t), noise.to(self.device, torch.float32),
+                     self.cfg.schedule())
 
     # -- reference forms: uncached action-only, and the joint training form -----------------------------
     def layout(self, with_video: bool) -> dict[str, slice]:
@@ -236,22 +282,25 @@ class SVWAM(nn.Module):
 
     @torch.no_grad()
     def joint_velocity(self, state: Tensor, z_ref: Tensor, a_t: Tensor, z_fut: Tensor | None, t: float,
-                       masked: bool | str = True) -> tuple[Tensor, Tensor | None]:
+                       mask: str = "ranges") -> tuple[Tensor, Tensor | None]:
         """One forward over [S, V_ref, A_t (, V_fut_t)] at flow time t -> (action velocity, video velocity or None).
 
         z_fut (B, C, fut_latent_frames, h, w) noisy future latents, or None for the uncached action-only form.
-        masked=True applies the mask as block-causal key ranges (unmasked kernels, fast); masked="tensor" applies
-        the explicit (L, L) mask tensor (the reference form); masked=False runs full attention (the "w/o mask"
-        variant, where every token sees every token).
+        mask="ranges" applies the action-centered mask as block-causal key ranges (unmasked kernels, fast);
+        "tensor" applies the explicit (L, L) mask tensor (the reference form); "none" runs full attention (the
+        "w/o mask" variant, where every token sees every token).
         """
+        if mask not in MASK_FORMS:
+            raise ConfigError(f"mask must be one of {MASK_FORMS}, got {mask!r}")
         st = self._state()
         with_video = z_fut is not None
         lay = self.layout(with_video)
         parts = [self.embed_prefix(state, z_ref), self.embed_suffix(a_t)]
         if with_video:
-            assert self.dit.head is not None, "the joint form needs the video branch"
+            require(self.dit.head is not None, "the joint form needs the video branch")
             v_fut, grid = self.dit.patchify(z_fut.to(self.device))
-            assert grid == (self.cfg.fut_latent_frames, *self.cfg.token_hw)
+            require(grid == (self.cfg.fut_latent_frames, *self.cfg.token_hw),
+                    f"z_fut token grid {grid} does not match the config")
             parts.append(v_fut)
         x = torch.cat(parts, dim=1)  # (B, L, D)
         b, n, _ = x.shape
@@ -261,11 +310,11 @@ class SVWAM(nn.Module):
         is_prefix = (torch.arange(n, device=self.device) < lp)[None, :, None]  # (1, L, 1)
         e = torch.where(is_prefix, e_0, e_t)  # (1, L, D)
         e0 = torch.where(is_prefix[..., None], e0_0, e0_t)  # (1, L, 6, D)
-        mask = self.attention_mask(with_video) if masked == "tensor" else None
-        key_ends = self.key_ends(with_video) if masked is True else None
+        mask_tensor = self.attention_mask(with_video) if mask == "tensor" else None
+        key_ends = self.key_ends(with_video) if mask == "ranges" else None
         rope = self._rope(0, n)
         for block, kv in zip(self.dit.blocks, st["text_kv"]):
-            x = block(x, e0, rope, kv, attn_mask=mask, key_ends=key_ends)
+            x = block(x, e0, rope, kv, mask=mask_tensor, key_ends=key_ends)
         v_a = self.sv.action_head(x[:, lay["action"]], e_t)
         if not with_video:
             return v_a, None
@@ -321,18 +370,19 @@ def check_equivalence(preset_name: str = "tiny", seed: int = 0, t: float = 0.833
     init_weights(model, seed).eval().prepare()
     inputs = cfg.dummy_inputs(batch=2, seed=seed)
     state, z_ref, a_t, z_fut = inputs["state"], inputs["z_ref"], inputs["a_t"], inputs["z_fut"]
-    v_joint, _ = model.joint_velocity(state, z_ref, a_t, z_fut, t, masked="tensor")
-    v_action_only, _ = model.joint_velocity(state, z_ref, a_t, None, t, masked="tensor")
+    v_joint, _ = model.joint_velocity(state, z_ref, a_t, z_fut, t, mask="tensor")
+    v_action_only, _ = model.joint_velocity(state, z_ref, a_t, None, t, mask="tensor")
     v_cached = model.action_velocity(model.encode_prefix(state, z_ref), a_t, t)
-    v_unmasked, _ = model.joint_velocity(state, z_ref, a_t, z_fut, t, masked=False)
+    v_unmasked, _ = model.joint_velocity(state, z_ref, a_t, z_fut, t, mask="none")
     diff = lambda a, b: float((a - b).abs().max())  # noqa: E731
     report = {
         "preset": preset_name,
         "max_abs_diff_cached_vs_joint": diff(v_cached, v_joint),
         "max_abs_diff_action_only_vs_joint": diff(v_action_only, v_joint),
         "max_abs_diff_unmasked_vs_joint": diff(v_unmasked, v_joint),
-        "tolerance": 1e-5,
+        "tolerance": EQUIVALENCE_TOLERANCE,
     }
-    report["ok"] = max(report["max_abs_diff_cached_vs_joint"], report["max_abs_diff_action_only_vs_joint"]) <= 1e-5
+    worst = max(report["max_abs_diff_cached_vs_joint"], report["max_abs_diff_action_only_vs_joint"])
+    report["ok"] = worst <= EQUIVALENCE_TOLERANCE
     return report
 

@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from planner_service.config import VAEConfig
+from planner_service.config import VAEConfig, require
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +70,8 @@ class CausalConv3d(nn.Conv3d):
         padding = _triple(padding)
         super().__init__(cin, cout, kernel, stride=stride, padding=(0, padding[1], padding[2]))
         self.time_pad = 2 * padding[0]
-        assert self.time_pad == 0 or (self.stride[0] == 1 and self.time_pad == self.kernel_size[0] - 1)
+        require(self.time_pad == 0 or (self.stride[0] == 1 and self.time_pad == self.kernel_size[0] - 1),
+                "a causal conv pads kernel - 1 frames in front at stride 1")
 
     def forward(self, x: torch.Tensor, cache: FeatureCache | None = None, norm: RMSNorm | None = None) -> torch.Tensor:
         if self.time_pad == 0:
@@ -186,7 +187,7 @@ class AvgDown3D(nn.Module):
         super().__init__()
         self.cin, self.cout, self.ft, self.fs = cin, cout, factor_t, factor_s
         self.group = cin * factor_t * factor_s**2 // cout
-        assert self.group * cout == cin * factor_t * factor_s**2
+        require(self.group * cout == cin * factor_t * factor_s**2, "avg-down channels must split into groups")
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.group == 1 and self.ft == self.fs == 1:
@@ -233,7 +234,7 @@ class DupUp3D(nn.Module):
         super().__init__()
         self.cout, self.ft, self.fs = cout, factor_t, factor_s
         self.repeats = cout * factor_t * factor_s**2 // cin
-        assert self.repeats * cin == cout * factor_t * factor_s**2
+        require(self.repeats * cin == cout * factor_t * factor_s**2, "dup-up channels must split into repeats")
 
     def forward(self, x: torch.Tensor, first_chunk: bool) -> torch.Tensor:
         b, _, t, h, w = x.shape
@@ -470,7 +471,7 @@ class WanVAE(nn.Module):
         mu = self.conv1(out)[:, :self.cfg.z_dim]
         mean, inv_std = self.latent_stats(mu.device)
         z = (mu.float() - mean) * inv_std
-        assert z.shape[2] == 1 + (video.shape[2] - 1) // tau
+        require(z.shape[2] == 1 + (video.shape[2] - 1) // tau, f"a clip of 1 + {tau}k frames gives 1 + k latents")
         return z.contiguous()
 
     @torch.no_grad()

@@ -1,0 +1,121 @@
+"""The engine: the reference sampler's arithmetic on a cache allocated once, smaller batches in its rows, larger
+ones in chunks, no cache allocation per plan, compile == eager, cuda-graph refused without CUDA."""
+
+import numpy as np
+import pytest
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+
+from planner_service.config import ConfigError, preset
+from planner_service.engine import Engine, action_noise, graph_sizes
+from planner_service.model.sv_wam import SVWAM, init_weights
+from planner_service.planner import Planner
+
+CFG = preset("tiny")
+
+
+@pytest.fixture(scope="module")
+def model():
+    with torch.device("meta"):
+        m = SVWAM(CFG, ("action",))
+    return init_weights(m, seed=1).eval().prepare()
+
+
+class Allocations(TorchDispatchMode):
+    """Shapes of the tensors aten ops return in new storage (views and in-place results are not allocations)."""
+
+    def __init__(self):
+        super().__init__()
+        self.shapes = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        flat = [*args, *(kwargs or {}).values()]
+        inputs = {a.untyped_storage().data_ptr() for a in flat if isinstance(a, torch.Tensor)}
+        for t in out if isinstance(out, (tuple, list)) else [out]:
+            if isinstance(t, torch.Tensor) and t.untyped_storage().data_ptr() not in inputs:
+                self.shapes.append(tuple(t.shape))
+        return out
+
+
+def test_eager_engine_equals_the_reference_sampler_in_a_larger_cache(model):
+    x = CFG.dummy_inputs(batch=2, seed=3)
+    engine = Engine(model, max_batch_size=4)
+    got = engine.generate(x["state"], x["z_ref"], x["a_t"])
+    assert got.shape == (2, CFG.action_tokens, CFG.action_dim)
+    assert torch.equal(got, model.sample_actions(x["state"], x["z_ref"], x["a_t"]))
+
+
+def test_a_batch_above_max_batch_size_runs_in_chunks_with_the_same_result(model):
+    x = CFG.dummy_inputs(batch=5, seed=4)
+    chunked = Engine(model, max_batch_size=2).generate(x["state"], x["z_ref"], x["a_t"])
+    whole = Engine(model, max_batch_size=5).generate(x["state"], x["z_ref"], x["a_t"])
+    assert chunked.shape == whole.shape and float((chunked - whole).abs().max()) <= 1e-5
+
+
+def test_plans_after_warm_up_allocate_no_cache_tensor(ckpt):
+    planner = Planner.from_checkpoint(ckpt, max_batch_size=3)
+    planner.warm_up(1, (1, 3))
+    cache = planner.engine.cache
+    layout = tuple(cache.k.shape)  # (layers, B_max, H, Lp + A, Dh)
+    ptrs = (cache.k.data_ptr(), cache.v.data_ptr())
+    x = planner.cfg.dummy_inputs(batch=3, seed=0)
+    mosaics, ego = x["mosaics"].numpy(), x["ego_states"].numpy()
+    with Allocations() as seen:
+        for b in (1, 3, 2, 1):
+            planner.plan(mosaics[:b], ego[:b], list(range(b)))
+    cache_like = [s for s in seen.shapes if len(s) == 5 and s[0] == layout[0] and s[2:] == layout[2:]]
+    assert seen.shapes and not cache_like  # no (layers, b, H, T, Dh) tensor was made by any plan
+    assert planner.engine.cache is cache and (cache.k.data_ptr(), cache.v.data_ptr()) == ptrs
+    # The check can fail: the reference sampler allocates a fresh cache per call.
+    with Allocations() as ref:
+        planner.model.sample_actions(x["state"][:1], x["z_ref"][:1], x["a_t"][:1])
+    assert any(len(s) == 5 and s[2:] == layout[2:] for s in ref.shapes)
+
+
+def test_the_cache_holds_the_last_plans_prefix_in_its_leading_rows(model):
+    x = CFG.dummy_inputs(batch=2, seed=5)
+    engine = Engine(model, max_batch_size=3)
+    engine.generate(x["state"], x["z_ref"], x["a_t"])
+    ref = model.encode_prefix(x["state"], x["z_ref"])
+    lp = ref.prefix_len
+    assert torch.equal(engine.cache.k[:, :2, :, :lp], ref.k[:, :, :, :lp])
+
+
+def test_same_seed_same_noise_whatever_the_batch():
+    a = action_noise(CFG, [7, 8, 7])
+    assert torch.equal(a[0], a[2]) and not torch.equal(a[0], a[1])
+    assert torch.equal(a[1], action_noise(CFG, [8])[0])
+
+
+def test_graph_sizes_cover_every_batch_up_to_the_maximum():
+    assert graph_sizes(1) == (1,)
+    assert graph_sizes(6) == (1, 2, 4, 6)
+    assert graph_sizes(8) == (1, 2, 4, 8)
+
+
+def test_cuda_graph_engine_is_refused_clearly_without_cuda(model):
+    with pytest.raises(ConfigError, match="cuda-graph.*CUDA device"):
+        Engine(model, mode="cuda-graph")
+    with pytest.raises(ConfigError, match="unknown engine"):
+        Engine(model, mode="graph")
+    with pytest.raises(ConfigError, match="max_batch_size"):
+        Engine(model, max_batch_size=0)
+
+
+@pytest.mark.slow
+def test_compiled_engine_serves_trajectories_equal_to_eager(ckpt):
+    eager = Planner.from_checkpoint(ckpt, max_batch_size=2)
+    compiled = Planner.from_checkpoint(ckpt, engine="compile", max_batch_size=2)
+    compiled.warm_up(1, (1, 2))
+    report = compiled.self_check()
+    assert report["ok"] and report["engine"] == "compile"
+    assert report["engine_vs_eager"]["max_rel_diff"] <= report["tolerance"]
+    x = compiled.cfg.dummy_inputs(batch=2, seed=2)
+    mosaics, ego = x["mosaics"].numpy(), x["ego_states"].numpy()
+    for b in (1, 2):
+        for p, q in zip(compiled.plan(mosaics[:b], ego[:b], [3, 4][:b]), eager.plan(mosaics[:b], ego[:b], [3, 4][:b])):
+            np.testing.assert_allclose(p.poses, q.poses, atol=1e-4)
+    seen = []
+    compiled.plan(mosaics[:1], ego[:1], [0], abort=lambda s: seen.append(s) and False)
+    assert seen == ["vis_enc", "prefix"] + ["step"] * compiled.cfg.num_steps  # the steps stay separate calls
