@@ -1,77 +1,45 @@
-"""Shared pieces of the benchmarks: device clocks, hardware ceilings measured in the same run, result files.
+"""Shared pieces of the benchmarks: the planner's stage clock, hardware ceilings measured in the same run, result files.
 
 A benchmark compares its stages against ceilings it measures itself (a bf16/fp32 matmul peak, a memory
 bandwidth), because these machines are shared and noisy: ratios measured in one run are what we report.
-The device names, ceilings and statistics are the latency harness's own (`planner_service.bench`), so
-every benchmark holds its stages against the same measurements. Results go to
-`benchmarks/results/<name>.json` and `<name>.md`; the last line a benchmark prints is one JSON object.
+The clock, device names, ceilings and statistics are the latency harness's own (`planner_service.bench.clock`,
+whose stage clock is the planner's), so every benchmark times the way the service does. Results go to
+`benchmarks/results/<name>.json` and `<name>.md` only when asked (`--save`, or `--out DIR`: `add_output_flags`);
+the last line a benchmark prints is one JSON object.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import torch
 
-from planner_service import bench
+from planner_service.bench.clock import (  # noqa: F401  (re-exported for the benchmark scripts)
+    StageClock, device_name, device_slug, matmul_peak_flops, memory_bandwidth, stats, sync, time_ms)
+from planner_service.bench.report import md_table  # noqa: F401
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def _device(device: torch.device | str) -> torch.device:
-    return torch.device(device)
+def add_output_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--save", action="store_true", help=f"write the results to {RESULTS}")
+    p.add_argument("--out", default=None, help="write the results to this folder instead")
 
 
-def device_name(device: torch.device | str) -> str:
-    return bench.device_name(_device(device))
-
-
-def device_slug(device: torch.device | str) -> str:
-    """Short file-name form: 'cpu', 'h100', 'h200', ..."""
-    return bench.device_slug(_device(device))
-
-
-def sync(device: torch.device | str) -> None:
-    bench.sync(_device(device))
-
-
-def time_ms(fn: Callable[[], Any], device: torch.device | str, warmup: int = 2, iters: int = 5) -> list[float]:
-    """Wall-clock milliseconds of fn() per call, device synchronized before each clock read."""
-    for _ in range(warmup):
-        fn()
-    sync(device)
-    out = []
-    for _ in range(iters):
-        t0 = time.perf_counter()
-        fn()
-        sync(device)
-        out.append((time.perf_counter() - t0) * 1e3)
-    return out
-
-
-stats = bench.stats
-md_table = bench.md_table
-
-
-def matmul_peak_flops(device: torch.device | str, dtype: torch.dtype, n: int | None = None, iters: int = 5) -> float:
-    """Best achieved FLOP/s of a square matmul: the ceiling each compute-bound stage is held against."""
-    return bench.matmul_peak_flops(_device(device), dtype, n, iters)
-
-
-def memory_bandwidth(device: torch.device | str, mbytes: int | None = None, iters: int = 5) -> float:
-    """Best achieved bytes/s of a large device copy (read + write counted): the floor of weight-bound stages."""
-    return bench.memory_bandwidth(_device(device), mbytes, iters)
-
-
-def write_results(name: str, payload: dict[str, Any], markdown: str) -> Path:
-    """Write results/<name>.json and results/<name>.md; return the JSON path."""
-    RESULTS.mkdir(parents=True, exist_ok=True)
+def write_results(name: str, payload: dict[str, Any], markdown: str, args: argparse.Namespace | None = None,
+                  ) -> Path | None:
+    """Write <folder>/<name>.json and .md when args asks for it (--save: results/, --out DIR), else nothing and
+    return None. Without args the caller has decided: results/."""
+    if args is not None and not (getattr(args, "save", False) or getattr(args, "out", None)):
+        return None
+    folder = Path(args.out) if getattr(args, "out", None) else RESULTS
+    folder.mkdir(parents=True, exist_ok=True)
     payload = {"name": name, "torch": torch.__version__, "date": time.strftime("%Y-%m-%d %H:%M:%S"), **payload}
-    path = RESULTS / f"{name}.json"
+    path = folder / f"{name}.json"
     path.write_text(json.dumps(payload, indent=2) + "\n")
-    (RESULTS / f"{name}.md").write_text(markdown.rstrip() + "\n")
+    (folder / f"{name}.md").write_text(markdown.rstrip() + "\n")
     return path
-

@@ -1,17 +1,19 @@
 """Core generation benchmark: the KV-cached action path against recomputation and the joint path.
 
 What it measures, per dtype, in one run on one device (seeded random weights; latency does not depend on values):
-- core generation (prefix + `num_steps` Euler steps) of the deployed cached path, against
+- core generation (prefix + `num_steps` Euler steps) of the deployed cached path, the engine the service runs
+  (`planner_service.engine.Engine`, `--engine`; its preallocated K/V cache), against
   (a) recomputing [S, V_ref, A_t] at every step (no cache) and (b) the masked joint [S, V_ref, A_t, V_fut_t]
   path (future video denoised alongside; needs the video branch, skipped with --no-joint);
-- the prefix pass's achieved FLOP/s (`planner_service.bench.prefix_flops`: reference/wan22.md section 4's count
+- the prefix pass's achieved FLOP/s (`planner_service.bench.work.prefix_flops`: reference/wan22.md section 4's count
   for the work the prefix actually does) as a fraction of a matmul peak measured in the same run;
 - one action step's time against its floor: the bytes it must read (block weights except the cached text K/V
   projections, plus the prefix K/V cache) over a copy bandwidth measured in the same run.
-Warm-up is excluded; the device is synchronized before every clock read. The last line printed is one JSON object.
+Warm-up (and compilation) is excluded; times are read on the planner's stage clock. The last line printed is
+one JSON object; results are written with --save (or --out DIR).
 
     python benchmarks/core.py --preset small --dtypes bfloat16,float32
-    python benchmarks/core.py --preset wan2.2-ti2v-5b --dtypes bfloat16 --no-joint --iters 2
+    python benchmarks/core.py --preset wan2.2-ti2v-5b --dtypes bfloat16 --no-joint --iters 2 --save
 """
 
 from __future__ import annotations
@@ -26,52 +28,52 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import (  # noqa: E402
-    device_name, device_slug, matmul_peak_flops, md_table, memory_bandwidth, stats, time_ms, write_results)
+    add_output_flags, device_name, device_slug, matmul_peak_flops, md_table, memory_bandwidth, stats, time_ms,
+    write_results)
 
-from planner_service.bench import build_model, prefix_flops, step_bytes, step_flops  # noqa: E402
-from planner_service.config import PlannerConfig, preset  # noqa: E402
+from planner_service.bench.paths import build_model  # noqa: E402
+from planner_service.bench.work import prefix_flops, step_bytes, step_flops  # noqa: E402
+from planner_service.config import ENGINES, PlannerConfig, dtype_name, preset, torch_dtype  # noqa: E402
+from planner_service.engine import Engine  # noqa: E402
+from planner_service.model.sv_wam import euler  # noqa: E402
 
 log = logging.getLogger("bench.core")
-DTYPES = {"bfloat16": torch.bfloat16, "float32": torch.float32, "float16": torch.float16}
 
 
-@torch.no_grad()
-def bench_dtype(cfg: PlannerConfig, dtype_name: str, device: str, joint: bool, warmup: int, iters: int) -> dict:
-    dtype = DTYPES[dtype_name]
-    model = build_model(cfg, dtype, torch.device(device), ("action", "video") if joint else ("action",))
+@torch.inference_mode()
+def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup: int, iters: int,
+                engine_mode: str = "eager") -> dict:
+    name = dtype_name(name)
+    model = build_model(cfg, torch_dtype(name), torch.device(device), ("action", "video") if joint else ("action",))
     x = cfg.dummy_inputs(batch=1, seed=0, device=device)
     state, z_ref, noise, z_fut = x["state"], x["z_ref"], x["a_t"], x["z_fut"]
     ts = cfg.schedule()
-    holder = {}
+    engine = Engine(model, max_batch_size=1, mode=engine_mode)
+    engine.warm_up()
 
     def prefix():
-        holder["cache"] = model.encode_prefix(state, z_ref)
+        engine.prefix(state, z_ref, engine.cache)
 
     def step():
-        model.action_velocity(holder["cache"], noise, ts[0])
+        engine.velocity(engine.cache.view(1), noise, ts[0])
 
     def cached():
-        model.sample_actions(state, z_ref, noise)
+        engine.generate(state, z_ref, noise)
 
     def recompute():
-        a = noise
-        for t, t_next in zip(ts[:-1], ts[1:]):
-            a = a + (t_next - t) * model.joint_velocity(state, z_ref, a, None, t)[0]
+        euler(lambda a, t: model.joint_velocity(state, z_ref, a, None, t)[0], noise, ts)
 
     def joint_path():
-        a, z = noise, z_fut
-        for t, t_next in zip(ts[:-1], ts[1:]):
-            v_a, v_z = model.joint_velocity(state, z_ref, a, z, t)
-            a, z = a + (t_next - t) * v_a, z + (t_next - t) * v_z
+        euler(lambda az, t: model.joint_velocity(state, z_ref, az[0], az[1], t), (noise, z_fut), ts)
 
-    out = {"dtype": dtype_name}
+    out = {"dtype": name, "engine": engine_mode}
     out["prefix_ms"] = stats(time_ms(prefix, device, warmup, iters))
     out["step_ms"] = stats(time_ms(step, device, warmup, max(iters, 5)))
     out["core_gen_cached_ms"] = stats(time_ms(cached, device, warmup, iters))
     out["core_gen_recompute_ms"] = stats(time_ms(recompute, device, warmup, iters))
     if joint:
         out["core_gen_joint_ms"] = stats(time_ms(joint_path, device, warmup, iters))
-    peak = matmul_peak_flops(device, dtype)
+    peak = matmul_peak_flops(device, torch_dtype(name))
     bw = memory_bandwidth(device)
     fl = prefix_flops(cfg)
     out["prefix_tflop"] = fl / 1e12
@@ -123,6 +125,8 @@ def main(argv=None) -> dict:
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--iters", type=int, default=5)
     p.add_argument("--no-joint", action="store_true", help="skip the joint path (no video branch is built)")
+    p.add_argument("--engine", default="eager", choices=ENGINES, help="engine of the cached path")
+    add_output_flags(p)
     p.add_argument("--name", default=None, help="result file name (default core-<device>-<preset>)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -130,11 +134,13 @@ def main(argv=None) -> dict:
     results = []
     for name in args.dtypes.split(","):
         log.info("preset %s dtype %s on %s", cfg.name, name, args.device)
-        results.append(bench_dtype(cfg, name, args.device, not args.no_joint, args.warmup, args.iters))
+        results.append(bench_dtype(cfg, name, args.device, not args.no_joint, args.warmup, args.iters, args.engine))
         log.info(json.dumps(results[-1]))
     payload = {"preset": cfg.name, "device": device_name(args.device), "results": results}
     name = args.name or f"core-{device_slug(args.device)}-{cfg.name}"
-    write_results(name, payload, markdown(cfg, args.device, results))
+    md = markdown(cfg, args.device, results)
+    write_results(name, payload, md, args)
+    print(md)
     print(json.dumps(payload))
     return payload
 

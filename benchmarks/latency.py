@@ -2,16 +2,17 @@
 beside the paper's tables and the hardware floor measured in the same run.
 
 The harness is `planner_service.bench` (so the installed `planner-service bench` runs it from anywhere); see its
-docstring for what is measured and how. Results go to benchmarks/results/<device>-<preset>.{json,md}; the last
-line printed is one JSON object.
+docstring for what is measured and how. The action-only path is `Planner.plan` with the service's engine
+(`--engine eager|compile|cuda-graph`). Results go to benchmarks/results/<device>-<preset>.{json,md} with
+`--save` (or to `--out DIR`); the last line printed is one JSON object.
 
     python benchmarks/latency.py --preset small --warmup 1 --samples 5
-    python benchmarks/latency.py --preset wan2.2-ti2v-5b --paths action --warmup 1 --samples 3
+    python benchmarks/latency.py --preset wan2.2-ti2v-5b --paths action --warmup 1 --samples 3 --save
 """
 
-from pathlib import Path
+import sys
 
 from planner_service.bench import main
 
 if __name__ == "__main__":
-    main(["--out", str(Path(__file__).resolve().parent / "results"), *__import__("sys").argv[1:]])
+    main(sys.argv[1:])

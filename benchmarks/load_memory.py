@@ -28,7 +28,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.common import md_table, write_results  # noqa: E402
+from benchmarks.common import add_output_flags, md_table, write_results  # noqa: E402
 
 CHILD = r"""
 import json, resource, sys, time
@@ -77,6 +77,7 @@ def main() -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="small")
     parser.add_argument("--shard-mb", type=int, default=128)
+    add_output_flags(parser)
     args = parser.parse_args()
 
     import torch
@@ -119,7 +120,7 @@ def main() -> dict:
         md_table(["case", "shards", "weights MiB", "bare MiB", "peak MiB", "ratio", "peak after prepare MiB",
                   "load s"], rows),
     ])
-    write_results("load-memory-cpu", payload, md)
+    write_results("load-memory-cpu", payload, md, args)
     return payload
 
 

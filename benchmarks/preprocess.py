@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import device_name, md_table, stats, time_ms, write_results  # noqa: E402
+from common import add_output_flags, device_name, md_table, stats, time_ms, write_results  # noqa: E402
 
 from planner_service.config import preset  # noqa: E402
 from planner_service.preprocess import decode_frames, default_pool, reference_clip  # noqa: E402
@@ -96,6 +96,7 @@ def make_images(cfg) -> dict[str, bytes]:
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--iters", type=int, default=15)
+    add_output_flags(parser)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     cfg = preset("demo")
@@ -190,7 +191,7 @@ def main(argv=None) -> dict:
         f"reference_clip of one request {tuple(mosaics.shape)} -> {tuple(payload['reference_clip_shape'])}: "
         f"{clip_ms['median']:.1f} ms on the CPU.",
     ])
-    write_results("preprocess-cpu", payload, md)
+    write_results("preprocess-cpu", payload, md, args)
     print(json.dumps(payload))
     return payload
 

@@ -15,7 +15,7 @@ float32 on CPU takes about a minute per encode, so its variants warm up on frame
 the 4-frame chunk shapes are first seen in the timed runs) and take --fp32-iters samples.
 
 Run: `.venv/bin/python -m benchmarks.vae` (CPU) or `... --device cuda` (GPU).
-The last printed line is one JSON object; results go to benchmarks/results/vae-<device>.{json,md}. A section
+The last printed line is one JSON object; with --save (or --out DIR) results go to benchmarks/results/vae-<device>.{json,md}. A section
 of the markdown that starts with "## Optimization history" (before/after numbers of code changes, from
 separate runs) is kept when the file is rewritten.
 """
@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from benchmarks.common import RESULTS, device_name, device_slug, matmul_peak_flops, md_table, stats, sync, time_ms, write_results
+from benchmarks.common import RESULTS, add_output_flags, device_name, device_slug, matmul_peak_flops, md_table, stats, sync, time_ms, write_results
 from planner_service.config import VAEConfig
 from planner_service.model.vae import RMSNorm, WanVAE, rms_norm
 
@@ -114,6 +114,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--decode-variants", default=None, help="default: the fastest encode variant")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--name", default=None, help="results file stem (default vae-<device>)")
+    add_output_flags(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     device = args.device
@@ -186,7 +187,7 @@ def main(argv: list[str] | None = None) -> dict:
                md_table(["variant", "median ms", "min ms", "n", "executed TFLOP/s", "of peak"], dec_rows)]
 
     name = args.name or f"vae-{device_slug(device)}"
-    write_results(name, payload, "\n".join(md) + kept_history(RESULTS / f"{name}.md"))
+    write_results(name, payload, "\n".join(md) + kept_history(RESULTS / f"{name}.md"), args)
     print(json.dumps(payload))
     return payload
 

@@ -1,7 +1,8 @@
 """`planner-service` command line: serve | plan | strip | import-wan | make-demo | inspect | bench | check-equivalence.
 
 Each subcommand parses its flags here and calls into the module that owns the work; heavy imports happen
-inside the handlers so `planner-service --help` stays fast.
+inside the handlers so `planner-service --help` stays fast. Command, dtype and engine names are the
+vocabulary's (`planner_service.config`); dtype flags take either spelling (bf16 or bfloat16).
 """
 
 from __future__ import annotations
@@ -9,6 +10,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+
+from planner_service.config import COMMANDS, DTYPE_ALIASES, DTYPE_NAMES, ENGINES
+
+DTYPE_CHOICES = [*DTYPE_NAMES, *DTYPE_ALIASES]
 
 
 def _check_equivalence(args: argparse.Namespace) -> int:
@@ -102,21 +107,30 @@ def _serve(args: argparse.Namespace) -> int:
 
     flags = {k: getattr(args, k) for k in ("checkpoint", "host", "port", "device", "dtype", "max_batch_size",
                                            "max_queue_size", "max_queue_delay_ms", "default_timeout_ms",
-                                           "log_level")}
+                                           "log_level", "engine")}
+    if flags["dtype"] is not None:
+        flags["dtype"] = _dtype(flags["dtype"])
     return serve(Settings(**{k: v for k, v in flags.items() if v is not None}))  # flags over PLANNER_* env
+
+
+def _dtype(name: str | None) -> str | None:
+    from planner_service.config import dtype_name
+
+    return None if name is None else dtype_name(name)
 
 
 def _plan(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from planner_service.checkpoint import CheckpointError, default_checkpoint_dir
+    from planner_service.offline import plan_offline, read_images
     from planner_service.planner import Planner
     from planner_service.preprocess import InputError
-    from planner_service.server.offline import plan_offline, read_images
     from planner_service.schemas import PlanRequest
 
     try:
-        planner = Planner.from_checkpoint(args.checkpoint or default_checkpoint_dir(), args.device, args.dtype)
+        planner = Planner.from_checkpoint(args.checkpoint or default_checkpoint_dir(), args.device,
+                                          _dtype(args.dtype), engine=args.engine)
         request = PlanRequest.model_validate_json(Path(args.request).read_text()) if args.request else None
         images = None if args.synthetic else read_images(args.images)
         planner.warm_up(args.warmup)  # so the printed timings are the steady state, not the first call's
@@ -127,8 +141,9 @@ def _plan(args: argparse.Namespace) -> int:
     print(response.model_dump_json(indent=2))
     return 0
 
+
 def _bench(args: argparse.Namespace) -> int:
-    from planner_service.bench import main as bench_main
+    from planner_service.bench.cli import main as bench_main
 
     bench_main(args.bench_args)
     return 0
@@ -146,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("strip", help="write the deploy form of a checkpoint: without the video branch")
     p.add_argument("src", metavar="IN")
     p.add_argument("dst", metavar="OUT")
-    p.add_argument("--dtype", choices=["bf16", "fp16", "fp32"], default=None, help="cast (default: keep)")
+    p.add_argument("--dtype", choices=DTYPE_CHOICES, default=None, help="cast (default: keep)")
     p.add_argument("--shard-mb", type=int, default=None, help="shard size (default: as the input)")
     p.set_defaults(handler=_strip)
 
@@ -156,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prompt-context", default=None, help="text-encoder output [L, text_dim] (default: zeros)")
     p.add_argument("--preset", default="wan2.2-ti2v-5b", help="planner config (cameras, sizes, schedule)")
     p.add_argument("--seed", type=int, default=0, help="seed of the fresh sv.* tensors")
-    p.add_argument("--dtype", choices=["bf16", "fp16", "fp32"], default=None, help="cast (default: keep)")
+    p.add_argument("--dtype", choices=DTYPE_CHOICES, default=None, help="cast (default: keep)")
     p.add_argument("--shard-mb", type=int, default=4096)
     p.add_argument("out", metavar="OUT")
     p.set_defaults(handler=_import_wan)
@@ -164,7 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("make-demo", help="write a seeded random (untrained) checkpoint with both branches")
     p.add_argument("--preset", default="demo")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--dtype", choices=["bf16", "fp16", "fp32"], default=None)
+    p.add_argument("--dtype", choices=DTYPE_CHOICES, default=None)
     p.add_argument("--shard-mb", type=int, default=None)
     p.add_argument("out", metavar="OUT")
     p.set_defaults(handler=_make_demo)
@@ -180,7 +195,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default=None, help="bind address (default 127.0.0.1; 0.0.0.0 in a container)")
     p.add_argument("--port", type=int, default=None, help="default 8000")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1, ... (default cpu)")
-    p.add_argument("--dtype", choices=["float32", "bfloat16", "float16"], default=None, help="default: the config's")
+    p.add_argument("--dtype", choices=DTYPE_CHOICES, default=None, help="default: the config's")
+    p.add_argument("--engine", choices=ENGINES, default=None, help="core generation engine (default eager)")
     p.add_argument("--max-batch-size", type=int, default=None)
     p.add_argument("--max-queue-size", type=int, default=None)
     p.add_argument("--max-queue-delay-ms", type=float, default=None)
@@ -196,7 +212,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--request", default=None, help="JSON request file (ego_states ...); default: 8 m/s straight")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--dtype", choices=["float32", "bfloat16", "float16"], default=None)
+    p.add_argument("--dtype", choices=DTYPE_CHOICES, default=None)
+    p.add_argument("--engine", choices=ENGINES, default="eager", help="core generation engine")
     p.add_argument("--save-frames", default=None, metavar="DIR", help="also write the images and request.json here")
     p.add_argument("--warmup", type=int, default=1, help="plans run first, excluded from the printed timings")
     p.set_defaults(handler=_plan)
@@ -208,6 +225,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("bench_args", nargs="*")
     p.set_defaults(handler=_bench)
 
+    if set(sub.choices) != set(COMMANDS):
+        raise RuntimeError(f"the CLI's commands {sorted(sub.choices)} differ from config.COMMANDS")
     return parser
 
 

@@ -100,7 +100,7 @@ class Engine:
             self.generate(self.state[:size].clone(), self.z_ref[:size].clone(), self.noise[:size].clone())
 
     # -- the two callables and the one loop -------------------------------------------------------------------
-    def _prefix(self, state: Tensor, z_ref: Tensor, cache: PrefixCache) -> PrefixCache:
+    def prefix(self, state: Tensor, z_ref: Tensor, cache: PrefixCache) -> PrefixCache:
         fn = self._compiled[0] if self._compiled else self.model.encode_prefix
         return fn(state, z_ref, cache)
 
@@ -112,7 +112,7 @@ class Engine:
         """Prefix + Euler steps on the first `size` rows of the buffers -> (size, A, 3) float32."""
         if check is not None:
             check("prefix")
-        cache = self._prefix(self.state[:size], self.z_ref[:size], self.cache)
+        cache = self.prefix(self.state[:size], self.z_ref[:size], self.cache)
         step = None if check is None else (lambda: check("step"))
         return euler(lambda a, t: self.velocity(cache, a, t), self.noise[:size], self.schedule, before_step=step)
 
@@ -123,7 +123,7 @@ class Engine:
         cached side; in mode "cuda-graph" the eager callables, the graph holding the whole unit)."""
         b = state.shape[0]
         self._load(state, z_ref, a_t)
-        cache = self._prefix(self.state[:b], self.z_ref[:b], self.cache)
+        cache = self.prefix(self.state[:b], self.z_ref[:b], self.cache)
         return self.velocity(cache, self.noise[:b], t)
 
     @torch.inference_mode()

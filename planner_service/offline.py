@@ -2,7 +2,8 @@
 
 It reads 24 image files named `{camera}_{t}.jpg|png` from a folder (or draws synthetic ones), takes the
 request JSON (or an 8 m/s straight-ahead history), plans once and returns the response model. Optionally it
-writes the images and `request.json` it used, so the same input can be posted with curl.
+writes the images and `request.json` it used, so the same input can be posted with curl. The answer is shaped
+by `planner_service.responses`, as the server's is; nothing here imports the server.
 """
 
 from __future__ import annotations
@@ -13,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from planner_service.client import sample_ego_states, sample_images
 from planner_service.preprocess import decode_frames
-from planner_service.server.routes import model_info, response_fields
+from planner_service.responses import model_info, response_fields
+from planner_service.samples import sample_ego_states, sample_images
 from planner_service.schemas import PlanRequest, PlanResponse
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -45,5 +46,5 @@ def plan_offline(planner, images: dict[str, bytes] | None = None, request: PlanR
     ego = np.asarray([[s.vector() for s in request.ego_states]], np.float32)  # (1, history, 8)
     plan = planner.plan(mosaics[None], ego, [seed])[0]
     total = (time.perf_counter() - t0) * 1e3
-    fields = response_fields(plan, model_info(planner.info), uuid.uuid4().hex, decode_ms, 0.0, total)
+    fields = response_fields(plan, model_info(planner.card()), uuid.uuid4().hex, decode_ms, 0.0, total)
     return PlanResponse.model_validate(fields)

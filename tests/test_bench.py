@@ -1,5 +1,6 @@
-"""Latency harness: runs all three paths end to end and writes the paper-layout tables; its FLOP formulas and
-action engine are exact. No timing is asserted (speed lives in benchmarks/)."""
+"""Latency harness: runs all three paths end to end and writes the paper-layout tables (only when asked); its
+FLOP formulas are exact and its action path is the planner's. No timing is asserted (speed lives in
+benchmarks/)."""
 
 import json
 
@@ -8,12 +9,16 @@ import torch
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
-from planner_service.bench import (
-    PATHS, STAGES, ActionSampler, StageClock, build_model, decode_future, joint_step_flops, prefix_flops, step_flops)
 from planner_service.bench import main as bench_main
+from planner_service.bench.paths import Pipelines, build_model, decode_future
+from planner_service.bench.report import PATHS, STAGES
+from planner_service.bench.work import joint_step_flops, prefix_flops, step_flops
 from planner_service.checkpoint import make_demo_checkpoint
 from planner_service.cli import main as cli_main
+from planner_service.config import ConfigError
+from planner_service.clock import StageClock
 from planner_service.config import preset
+from planner_service.planner import Planner
 
 CFG = preset("tiny")
 SMALL_CEILINGS = ["--peak-n", "256", "--bandwidth-mb", "16"]  # the ceilings' sizes matter for figures, not here
@@ -39,21 +44,47 @@ def test_dit_flop_formulas_equal_counted_flops(model):
     assert counted_flops(lambda: model.encode_prefix(state, z_ref)) == 2 * prefix_flops(CFG)
     assert counted_flops(lambda: model.action_velocity(cache, a_t, t)) == 2 * step_flops(CFG)
     for masked in (True, False):
-        joint = lambda m=masked: model.joint_velocity(state, z_ref, a_t, z_fut, t, mask="ranges" if m else "none")  # noqa: E731,E501
+        joint = lambda m=masked: model.joint_velocity(  # noqa: E731
+            state, z_ref, a_t, z_fut, t, mask="ranges" if m else "none")
         assert counted_flops(joint) == 2 * joint_step_flops(CFG, masked=masked)
 
 
-def test_eager_action_sampler_equals_sample_actions(model):
-    x = CFG.dummy_inputs(batch=2, seed=3)
-    sampler = ActionSampler(model)
-    sampler.setup(x["state"], x["z_ref"], x["a_t"])
-    out = sampler(x["state"], x["z_ref"], x["a_t"])
-    assert torch.equal(out, model.sample_actions(x["state"], x["z_ref"], x["a_t"]))
+def test_the_action_path_is_the_planners_plan_with_its_own_stage_timings(model):
+    planner = Planner(model, CFG, max_batch_size=2)
+    pipes = Pipelines(planner, batch=2)
+    stages = pipes.action()
+    served = planner.plan(pipes.mosaics, pipes.ego_states, pipes.seeds)
+    assert set(stages) == {"vis_enc", "core_gen", "other", "total"}
+    for timed, again in zip(pipes.outputs["action"], served):
+        assert torch.equal(torch.as_tensor(timed.poses), torch.as_tensor(again.poses))
 
 
-def test_cuda_graph_needs_a_cuda_device(model):
-    with pytest.raises(ValueError, match="CUDA"):
-        ActionSampler(model, cuda_graph=True)
+def test_joint_path_actions_equal_the_deployed_path(model):
+    """Same seeds, same noise, same normalization: the masked joint path's trajectory is the deployed one."""
+    pipes = Pipelines(Planner(model, CFG, max_batch_size=2), batch=2)
+    pipes.action()
+    pipes.joint()
+    joint_poses = pipes.outputs["joint"][0]
+    deployed = torch.stack([torch.as_tensor(p.poses) for p in pipes.outputs["action"]])
+    assert float((joint_poses - deployed).abs().max()) <= 1e-4
+    pipes.nomask()
+    assert float((pipes.outputs["nomask"][0] - deployed).abs().max()) > 1e-3  # the mask matters
+
+
+def test_cuda_graph_engine_is_refused_without_a_cuda_device(tmp_path):
+    with pytest.raises(ConfigError, match="cuda-graph"):
+        bench_main(["--preset", "tiny", "--dtype", "fp32", "--paths", "action", "--engine", "cuda-graph",
+                    "--warmup", "0", "--samples", "1", *SMALL_CEILINGS])
+
+
+def test_results_are_written_only_when_asked(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    args = ["--preset", "tiny", "--dtype", "float32", "--paths", "action", "--warmup", "0", "--samples", "1",
+            *SMALL_CEILINGS]
+    result = bench_main(args)
+    assert set(result["paths"]) == {"action"} and not list(tmp_path.rglob("*.json"))
+    bench_main([*args, "--out", str(tmp_path / "out"), "--name", "x"])
+    assert (tmp_path / "out" / "x.json").exists() and (tmp_path / "out" / "x.md").exists()
 
 
 def test_decode_future_gives_the_future_frames_after_the_reference_clip(model):
@@ -65,8 +96,8 @@ def test_decode_future_gives_the_future_frames_after_the_reference_clip(model):
     assert not torch.allclose(video, other)
 
 
+@pytest.mark.slow
 def test_bench_cli_runs_all_three_paths_and_writes_paper_layout_tables(tmp_path, capsys):
-    pytest.importorskip("matplotlib")
     args = ["bench", "--preset", "tiny", "--device", "cpu", "--dtype", "float32", "--warmup", "0",
             "--samples", "1", "--out", str(tmp_path), "--plot", *SMALL_CEILINGS]
     assert cli_main(args) == 0
@@ -109,10 +140,14 @@ def test_stage_clock_adds_up_recurring_stages_and_total_spans_every_mark():
     assert out["total"] == pytest.approx(out["other"] + out["vis_enc"] + out["core_gen"])
 
 
-def test_bench_times_a_checkpoint_it_loads(tmp_path):
+@pytest.mark.slow
+def test_bench_times_a_checkpoint_it_loads_with_the_compiled_engine_beside_eager(tmp_path):
     make_demo_checkpoint(tmp_path / "ckpt", preset="tiny")
     result = bench_main(["--checkpoint", str(tmp_path / "ckpt"), "--dtype", "float32", "--paths", "action,nomask",
-                         "--warmup", "0", "--samples", "1", "--out", str(tmp_path), "--name", "ckpt",
-                         *SMALL_CEILINGS])
+                         "--engines", "compile", "--warmup", "0", "--samples", "1", "--out", str(tmp_path),
+                         "--name", "ckpt", *SMALL_CEILINGS])
     assert result["preset"] == "tiny" and result["weights"].startswith("checkpoint ")
-    assert set(result["paths"]) == {"action", "nomask"}
+    assert set(result["paths"]) == {"action", "nomask", "action[compile]"}
+    assert result["engine_check"]["compile"]["ok"] and result["setup_s"]["engine compile"] > 0
+    assert result["engine_check"]["compile"]["engine_vs_eager"]["max_rel_diff"] <= 1e-4
+    assert "| compile |" in (tmp_path / "ckpt.md").read_text()

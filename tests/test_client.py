@@ -1,4 +1,14 @@
-"""The client's local parts: image encoding and the synthetic camera frames used by examples and benchmarks."""
+"""The client's local parts: image encoding, the synthetic camera frames used by examples and benchmarks, and a
+client that needs nothing of the server and nothing outside the base install."""
+
+import ast
+import json
+import re
+import subprocess
+import sys
+import tomllib
+from importlib.metadata import packages_distributions
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -49,3 +59,64 @@ def test_full_hd_sample_frames_are_camera_sized_jpegs():
 
 def test_sample_ego_states_are_a_valid_request():
     assert len(PlanRequest(ego_states=sample_ego_states()).ego_states) == 4
+
+
+def _imported_by(module: str) -> set[str]:
+    code = f"import sys, {module}; print(' '.join(sorted(sys.modules)))"
+    return set(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split())
+
+
+def test_the_client_imports_nothing_of_the_server():
+    modules = _imported_by("planner_service.client")
+    assert "planner_service.client" in modules
+    assert not {m for m in modules if m == "planner_service.server" or m.startswith("planner_service.server.")}
+    assert "torch" not in modules  # a light client: no model code either
+
+
+def _direct_imports(module: str, seen: set[str] | None = None) -> set[str]:
+    """Top-level names a package module imports (also inside functions), following its planner_service imports."""
+    seen = set() if seen is None else seen
+    if module in seen:
+        return set()
+    seen.add(module)
+    root = Path(__file__).resolve().parents[1]
+    path = root / (module.replace(".", "/") + ".py")
+    if not path.exists():
+        path = root / module.replace(".", "/") / "__init__.py"
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+            [node.module] if isinstance(node, ast.ImportFrom) and node.module and not node.level else [])
+        for name in names:
+            if name.startswith("planner_service."):
+                out |= _direct_imports(name, seen)
+            else:
+                out.add(name.split(".")[0])
+    return out
+
+
+def test_everything_the_client_imports_is_a_base_dependency():
+    """What a plain `pip install planner-service` provides is enough: every third-party package the client's code
+    imports (its own and the package modules it uses) is a distribution in [project] dependencies."""
+    project = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]
+    base = {re.split(r"[<>=!~\[ ;]", d, maxsplit=1)[0].lower().replace("_", "-") for d in project["dependencies"]}
+    dists = packages_distributions()
+    tops = _direct_imports("planner_service.client") - set(sys.stdlib_module_names) - {"planner_service"}
+    assert {"httpx", "pydantic", "numpy", "cv2"} <= tops
+    needed = {d.lower().replace("_", "-") for top in tops for d in dists.get(top, [top])}
+    assert needed <= base, f"not in the base install: {sorted(needed - base)}"
+
+
+def test_offline_plan_answers_the_response_model_of_an_in_memory_planner(ckpt, tmp_path):
+    from planner_service.checkpoint import load_checkpoint
+    from planner_service.offline import plan_offline
+    from planner_service.planner import Planner
+    from planner_service.schemas import PlanResponse
+
+    model, _ = load_checkpoint(ckpt, branches=("action",))
+    planner = Planner(model, model.cfg)
+    images = sample_images(130, 74, cameras=planner.cfg.cameras)
+    r = plan_offline(planner, images, seed=3, save_to=tmp_path)
+    assert isinstance(r, PlanResponse) and r.seed == 3 and r.model.name == planner.card()["name"]
+    assert len(r.trajectory) == 12 and len(r.navsim_trajectory) == 8
+    assert json.loads((tmp_path / "request.json").read_text())["seed"] == 3

@@ -1,0 +1,210 @@
+"""`planner-service bench` (and `benchmarks/latency.py`): build or load the model, measure the ceilings, time the
+paths, print the paper-layout tables and, with `--save` or `--out DIR`, write them.
+
+The action path is a `Planner` (the service's class) with the engine `--engine`; `--engines` adds rows for
+other engines on the same model, each first checked against the eager reference sampler (the planner's
+start-up self-check) with its set-up (compile or capture) time reported apart. Tables are written after every
+path, so a run cut short keeps what it measured. The last line printed is one JSON object.
+
+    planner-service bench --preset small --warmup 1 --samples 5
+    planner-service bench --checkpoint weights/demo --paths action --save     # the served demo, as served
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from planner_service.bench.clock import device_name, device_slug, matmul_peak_flops, memory_bandwidth
+from planner_service.bench.paths import Pipelines, build_model, time_path
+from planner_service.bench.report import DECODE_CHOICE, PAPER, PATHS, markdown, plot
+from planner_service.bench.work import cfg_steps, floors, stage_work
+from planner_service.config import DTYPE_ALIASES, DTYPE_NAMES, ENGINES, ConfigError, dtype_name, preset, torch_dtype
+from planner_service.planner import Planner
+
+log = logging.getLogger(__name__)
+
+RESULTS = Path(__file__).resolve().parents[2] / "benchmarks" / "results"  # where --save writes
+VAE_LAYOUTS = {"contiguous": torch.contiguous_format, "channels_last_3d": torch.channels_last_3d}
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="planner-service bench", description="Latency of the paper's three inference "
+                                "paths, stage by stage, beside the paper's tables and the hardware floor.")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--preset", default="wan2.2-ti2v-5b", help="config preset with seeded random weights")
+    src.add_argument("--checkpoint", default=None, help="checkpoint directory instead of random weights")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--dtype", default=None, choices=[*DTYPE_NAMES, *DTYPE_ALIASES],
+                   help="default bfloat16 where the device supports it, else float32 (a checkpoint: its own)")
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--warmup", type=int, default=5)
+    p.add_argument("--samples", type=int, default=30)
+    p.add_argument("--steps", type=int, default=2, help="Euler steps (the config's num_steps)")
+    p.add_argument("--paths", default="action,joint,nomask", help="comma list of action, joint, nomask")
+    p.add_argument("--engine", default="eager", choices=ENGINES, help="the action path's engine")
+    p.add_argument("--engines", default=None,
+                   help=f"also time the action path with these engines on the same model, comma list of {ENGINES} "
+                        "(rows action[<engine>])")
+    p.add_argument("--vae-layout", default="auto", choices=["auto", "contiguous", "channels_last_3d"],
+                   help="VAE activation layout (auto: the VAE's own choice for the weight dtype)")
+    p.add_argument("--vae-compile-norms", action="store_true", help="fuse the VAE's RMS_norm + SiLU (torch.compile)")
+    p.add_argument("--peak-n", type=int, default=None, help="matmul size of the peak measurement (default 8192 GPU, "
+                   "2048 CPU)")
+    p.add_argument("--bandwidth-mb", type=int, default=None, help="copy size of the bandwidth measurement")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--save", action="store_true", help=f"write the results to {RESULTS}")
+    p.add_argument("--out", default=None, help="write the results to this folder instead")
+    p.add_argument("--name", default=None, help="result file stem (default <device>-<preset>)")
+    p.add_argument("--plot", action="store_true", help="also write <name>.png (needs matplotlib, the dev extra)")
+    return p
+
+
+def _source_version() -> dict[str, Any]:
+    """The commit the package was run from and its uncommitted files, so a figure can be traced to code."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        git = lambda *a: subprocess.run(["git", *a], cwd=root, capture_output=True, text=True,  # noqa: E731
+                                        timeout=10, check=True).stdout
+        dirty = [line[3:] for line in git("status", "--porcelain", "--", "planner_service").splitlines()]
+        return {"commit": git("rev-parse", "HEAD").strip(), "uncommitted": dirty}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "uncommitted": None}
+
+
+def _default_dtype(device: torch.device) -> str:
+    if device.type == "cuda" and not torch.cuda.is_bf16_supported():
+        return "float32"
+    return "bfloat16"
+
+
+def _planner(model, engine: str, batch: int, info, result: dict) -> Planner:
+    """A Planner with `engine` on the shared model, warmed (compiled/captured) and self-checked; its set-up time
+    and self-check go into result."""
+    t0 = time.perf_counter()
+    planner = Planner(model, model.cfg, info, engine=engine, max_batch_size=batch)
+    planner.engine.warm_up()
+    result["setup_s"][f"engine {engine}"] = time.perf_counter() - t0
+    check = planner.self_check()
+    result["engine_check"][engine] = check
+    log.info("engine %s: set-up %.1f s, self-check %s", engine, result["setup_s"][f"engine {engine}"],
+             json.dumps({k: v for k, v in check.items() if k in ("max_rel_diff", "tolerance", "ok")}))
+    if not check["ok"]:
+        raise ConfigError(f"engine {engine} fails the self-check: {check}")
+    return planner
+
+
+def run(args: argparse.Namespace) -> dict:
+    device = torch.device(args.device)
+    paths = [p for p in args.paths.split(",") if p]
+    unknown = set(paths) - set(PATHS)
+    if unknown:
+        raise SystemExit(f"--paths: unknown {sorted(unknown)}; known: {list(PATHS)}")
+    extra = [e for e in (args.engines or "").split(",") if e]
+    if set(extra) - set(ENGINES):
+        raise SystemExit(f"--engines: unknown {sorted(set(extra) - set(ENGINES))}; known: {list(ENGINES)}")
+    if args.plot and not (args.save or args.out):
+        raise SystemExit("--plot writes a file: add --save or --out DIR")
+    branches = ("action", "video") if set(paths) & {"joint", "nomask"} else ("action",)
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = True  # fixed shapes: let cuDNN pick the fastest conv algorithms
+    setup: dict[str, float] = {}
+    t0 = time.perf_counter()
+    info = None
+    if args.checkpoint:
+        from planner_service.checkpoint import load_checkpoint
+
+        model, info = load_checkpoint(args.checkpoint, device=device, dtype=args.dtype, branches=branches,
+                                      verify=True)
+        weights = f"checkpoint {info.name} ({info.sha256[:12]})"
+    else:
+        dtype = dtype_name(args.dtype or _default_dtype(device))
+        model = build_model(preset(args.preset), torch_dtype(dtype), device, branches, args.seed)
+        weights = f"seeded random weights (seed {args.seed})"
+    if args.steps != model.cfg.num_steps:
+        model.cfg = model.cfg.replace(num_steps=args.steps)
+        model.prepare()
+    cfg = model.cfg
+    dtype = str(model.compute_dtype).removeprefix("torch.")
+    if args.vae_layout != "auto":
+        model.vae.memory_format = VAE_LAYOUTS[args.vae_layout]
+    if args.vae_compile_norms:
+        model.vae.compile_norms()
+    setup["build"] = time.perf_counter() - t0
+    log.info("built %s (%s, %s) on %s in %.1f s", cfg.name, dtype, "+".join(branches), device, setup["build"])
+
+    peak = matmul_peak_flops(device, model.compute_dtype, n=args.peak_n)  # the ceilings, same run and device
+    bw = memory_bandwidth(device, mbytes=args.bandwidth_mb)
+    log.info("matmul peak %.2f TFLOP/s (%s), copy bandwidth %.1f GB/s", peak / 1e12, dtype, bw / 1e9)
+    result = {
+        "preset": cfg.name, "device": device_name(device), "device_slug": device_slug(device), "dtype": dtype,
+        "batch": args.batch, "warmup": args.warmup, "samples": args.samples, "steps": cfg_steps(cfg),
+        "engine": args.engine, "vae_layout": args.vae_layout, "vae_compile_norms": args.vae_compile_norms,
+        "weights": weights, "branches": list(branches), "torch": torch.__version__,
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"), "decode": DECODE_CHOICE,
+        "ceilings": {"matmul_peak_tflops": peak / 1e12, "bandwidth_gbs": bw / 1e9},
+        "setup_s": setup, "engine_check": {}, "engine_errors": {}, "source": _source_version(),
+        "paths": {}, "paper": PAPER,
+    }
+    pipes = Pipelines(_planner(model, args.engine, args.batch, info, result), args.batch)
+    # The main engine's action path and the other paths first, then the extra engines: the tables are written
+    # after every path, so a run cut short (a time limit, an engine that fails to compile) keeps what it measured.
+    order = [("action", args.engine)] if "action" in paths else []
+    order += [(key, None) for key in paths if key != "action"]
+    order += [("action", e) for e in extra if e != args.engine and "action" in paths]
+    for path, engine in order:
+        key = path if engine in (None, args.engine) else f"action[{engine}]"
+        if engine not in (None, args.engine):
+            try:
+                pipes.planner = _planner(model, engine, args.batch, info, result)
+            except Exception as e:  # noqa: BLE001  an extra engine's failure must not lose the other figures
+                log.exception("engine %s failed; skipped", engine)
+                result["engine_errors"][engine] = repr(e)
+                continue
+        log.info("timing %s: %d warm-up, %d samples", key, args.warmup, args.samples)
+        t1 = time.perf_counter()
+        stages = time_path(getattr(pipes, path), args.warmup, args.samples)
+        log.info("%s: %s (%.1f s)", key, json.dumps({k: round(v["mean"], 2) for k, v in stages.items() if v}),
+                 time.perf_counter() - t1)
+        result["paths"][key] = {"stages": stages, "floor": floors(stage_work(model, path, args.batch), stages,
+                                                                  peak, bw)}
+        _ratios(result)
+        _write(result, args, device)
+    return result
+
+
+def _ratios(result: dict) -> None:
+    paths = result["paths"]
+    a = paths.get("action")
+    if a:
+        result["ratios"] = {f"{k} total / action total": v["stages"]["total"]["mean"] / a["stages"]["total"]["mean"]
+                            for k, v in paths.items() if k != "action"}
+
+
+def _write(result: dict, args: argparse.Namespace, device: torch.device) -> None:
+    """Write <name>.json / .md (/ .png) only when asked: --out DIR, or --save (benchmarks/results)."""
+    if not (args.save or args.out):
+        return
+    out = Path(args.out) if args.out else RESULTS
+    out.mkdir(parents=True, exist_ok=True)
+    name = args.name or f"{device_slug(device)}-{result['preset']}"
+    (out / f"{name}.json").write_text(json.dumps(result, indent=2) + "\n")
+    (out / f"{name}.md").write_text(markdown(result) + "\n")
+    if args.plot:
+        plot(result, out / f"{name}.png")
+    log.info("wrote %s", out / f"{name}.json")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    result = run(parser().parse_args(argv))
+    print(markdown(result))
+    print(json.dumps(result))
+    return result
