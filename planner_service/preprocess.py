@@ -1,6 +1,8 @@
 """Camera bytes to model input: decode, resize, crop, mosaic, and the reference clip the VAE encodes.
 
-Per view (`decode_view`): JPEG or PNG bytes are decoded with OpenCV, resized to cover
+Per view (`decode_view`): JPEG bytes are decoded with libjpeg-turbo through simplejpeg in strict mode (a
+corrupt entropy-coded segment, which libjpeg reports only as a warning and OpenCV hides by patching the
+blocks, is refused as `undecodable`), PNG bytes with OpenCV; the view is resized to cover
 (cfg.resize_width, cfg.resize_height) with the aspect ratio kept, and center-cropped to
 (cfg.view_width, cfg.view_height). A 16:9 frame is therefore resized exactly to the resize size; any other
 aspect ratio is scaled until both sides cover it, and the crop cuts the excess symmetrically. Views go side by
@@ -8,16 +10,26 @@ side in `cfg.cameras` order (`mosaic`), one mosaic per history frame, frame 0 th
 `reference_clip` turns the uint8 mosaics into the VAE's [-1, 1] float clip [f0, f0, f1, ..., f_{T-1}].
 
 Fast path (`fast=True`): a JPEG whose 1/2, 1/4 or 1/8 scale still covers the resize target is decoded at the
-smallest such scale (libjpeg's DCT-domain scaling, `cv2.IMREAD_REDUCED_COLOR_*`), which skips most of the
-inverse DCT, upsampling and colour-conversion work; then the same resize and crop. It differs from the full
+smallest such scale (libjpeg's DCT-domain scaling, the same 1/2, 1/4, 1/8 factors OpenCV's
+`IMREAD_REDUCED_COLOR_*` use, bit for bit), which skips most of the inverse DCT, upsampling and colour-conversion
+work; then the same resize and crop. It differs from the full
 decode + resize by about 1 in 8-bit units on average (benchmarks/preprocess.py measures it). Decoding runs in
-threads: OpenCV releases the GIL, so the images of a request decode in parallel.
+threads: both decoders release the GIL, so the images of a request decode in parallel.
+
+Cost budget, known before any pixel is decoded (`DecodeLimits`): every image's decoded size is computed from
+its header (PNG IHDR: width x height x channels x bytes per sample of its bit depth and colour type; JPEG SOF:
+the output at the chosen scale x 3 channels, plus the whole-image coefficient buffer libjpeg keeps for a
+progressive or multi-scan JPEG) and held against a per-image and a per-request limit, so a 400 KB 16-bit
+8192x8192 PNG is refused in microseconds instead of taking gigabytes. `DecodePool` bounds the backlog of the
+decode threads (a request's images are admitted together, or wait for room while still wanted), and `stop()`
+is asked while waiting and before each image, so the decode work of a request nobody waits for ends after the images already running.
 
 Conventions: output is uint8 RGB, (H, W, 3) per view, (history, H, len(cameras) * W, 3) per request.
 Grayscale input is replicated to three channels, an alpha channel is dropped (camera frames are opaque),
 16-bit PNG is rounded to 8 bit (v / 257, not truncated), EXIF orientation is ignored (cameras are mounted,
 frames are used as stored). An image smaller than the resize size is refused, never upscaled; so is one
-over MAX_PIXELS before it is decoded (decompression bombs), and so is anything that is not JPEG or PNG.
+over MAX_PIXELS or over its decoded-size budget before it is decoded (decompression bombs), and so is anything
+that is not JPEG or PNG (or a CMYK JPEG: cameras send YCbCr or grayscale).
 Every refusal is an `InputError` naming the camera and frame.
 
 What it does not know: the model, devices other than the one `reference_clip` is asked for, HTTP.
@@ -27,11 +39,14 @@ from __future__ import annotations
 
 import os
 import threading
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Executor, ThreadPoolExecutor
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import simplejpeg
 import torch
 
 from planner_service.config import PlannerConfig
@@ -42,7 +57,34 @@ _JPEG_SOI = b"\xff\xd8"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # Start-of-frame markers that carry the image size (C4 DHT, C8 JPG and CC DAC are not frames).
 _JPEG_SOF = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
-_REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
+_JPEG_PROGRESSIVE = frozenset({0xC2, 0xC6, 0xCA, 0xCE})  # these keep every DCT coefficient of the image in memory
+_REDUCED = (8, 4, 2)  # libjpeg DCT-domain scale denominators tried by the fast path, smallest output first
+# PNG colour type -> channels OpenCV decodes it to (IMREAD_UNCHANGED expands a palette, gray+alpha goes to BGRA).
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 4, 4: 4, 6: 4}
+
+
+@dataclass(frozen=True)
+class DecodeLimits:
+    """Decoded-size budget in bytes, checked from the headers before any decode."""
+
+    max_image_bytes: int = 48 * 2**20  # a 4K 8-bit RGBA frame is 33 MB
+    max_request_bytes: int = 384 * 2**20  # 24 full-HD 8-bit PNGs are 149 MB
+
+
+DEFAULT_LIMITS = DecodeLimits()
+
+
+class DecodeStopped(RuntimeError):
+    """`stop()` answered True before an image was decoded (its request is no longer wanted)."""
+
+
+@dataclass(frozen=True)
+class _Header:
+    fmt: str  # "jpeg" | "png"
+    width: int
+    height: int
+    denom: int  # JPEG DCT scale denominator the decode will use (1 = full size; always 1 for PNG)
+    decoded_bytes: int  # memory the decode needs, from the header
 
 
 class InputError(ValueError):
@@ -56,8 +98,9 @@ class InputError(ValueError):
 
 # -- one view ------------------------------------------------------------------------------------------------
 
-def _jpeg_size(data: bytes) -> tuple[int, int, int] | None:
-    """(width, height, start of scan) read from the marker segments, or None if they are broken."""
+def _jpeg_size(data: bytes) -> tuple[int, int, int, int, bool] | None:
+    """(width, height, start of scan, components, progressive) read from the marker segments, or None if they
+    are broken."""
     i, n, size = 2, len(data), None
     while i + 4 <= n:
         if data[i] != 0xFF:
@@ -72,16 +115,18 @@ def _jpeg_size(data: bytes) -> tuple[int, int, int] | None:
         length = int.from_bytes(data[i + 2:i + 4], "big")
         if length < 2:
             return None
-        if marker in _JPEG_SOF and i + 9 <= n:
-            size = int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big")
+        if marker in _JPEG_SOF and i + 10 <= n:
+            size = (int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big"),
+                    data[i + 9], marker in _JPEG_PROGRESSIVE)
         if marker == 0xDA:
-            return (*size, i) if size else None
+            return (size[0], size[1], i, size[2], size[3]) if size else None
         i += 2 + length
     return None
 
 
-def _header(data: bytes, camera: str | None, frame: int | None) -> tuple[str, int, int]:
-    """(format, width, height) from the header alone; refuses what can not or must not be decoded."""
+def _header(data: bytes, cfg: PlannerConfig, camera: str | None, frame: int | None, fast: bool,
+            limits: DecodeLimits) -> _Header:
+    """What decoding `data` will take, from the header alone; refuses what can not or must not be decoded."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise InputError("bad_image_type", f"image must be bytes, got {type(data).__name__}", camera, frame)
     data = bytes(data) if isinstance(data, memoryview) else data
@@ -91,15 +136,22 @@ def _header(data: bytes, camera: str | None, frame: int | None) -> tuple[str, in
         parsed = _jpeg_size(data)
         if parsed is None:
             raise InputError("undecodable", "JPEG header is broken (no frame size before the scan)", camera, frame)
-        w, h, scan = parsed
+        w, h, scan, components, progressive = parsed
         if data.find(b"\xff\xd9", scan) < 0:
             raise InputError("undecodable", "JPEG is truncated (no end-of-image marker)", camera, frame)
-        fmt = "jpeg"
+        if components not in (1, 3):
+            raise InputError("unsupported_format", f"JPEG has {components} colour components; only YCbCr (3) or "
+                             f"grayscale (1) camera frames are decoded", camera, frame)
+        fmt, channels, sample_bytes = "jpeg", 3, 1
     elif data.startswith(_PNG_SIGNATURE):
-        if len(data) < 24 or data[12:16] != b"IHDR":
+        if len(data) < 26 or data[12:16] != b"IHDR":
             raise InputError("undecodable", "PNG header is broken (no IHDR chunk)", camera, frame)
         w, h = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
-        fmt = "png"
+        depth, color_type = data[24], data[25]
+        if color_type not in _PNG_CHANNELS or depth not in (1, 2, 4, 8, 16):
+            raise InputError("undecodable", f"PNG header is broken (bit depth {depth}, colour type {color_type})",
+                             camera, frame)
+        fmt, channels, sample_bytes, progressive = "png", _PNG_CHANNELS[color_type], 2 if depth == 16 else 1, False
     else:
         raise InputError("unsupported_format", f"image is neither JPEG nor PNG (starts {data[:4].hex()})",
                          camera, frame)
@@ -107,7 +159,18 @@ def _header(data: bytes, camera: str | None, frame: int | None) -> tuple[str, in
         raise InputError("image_too_large", f"image is {w}x{h}, over the {MAX_PIXELS}-pixel limit", camera, frame)
     if w == 0 or h == 0:
         raise InputError("undecodable", f"image header says {w}x{h}", camera, frame)
-    return fmt, w, h
+    denom = 1
+    if fmt == "jpeg" and fast and w >= cfg.resize_width and h >= cfg.resize_height:
+        nw, nh = _cover_size(w, h, cfg)  # the smallest DCT-domain scale still covering it (libjpeg rounds up)
+        denom = next((d for d in _REDUCED if -(-w // d) >= nw and -(-h // d) >= nh), 1)
+    decoded = -(-w // denom) * -(-h // denom) * channels * sample_bytes
+    if fmt == "jpeg" and progressive:
+        decoded += w * h * (3 if components == 3 else 1) * 2  # 16-bit coefficients of the whole image
+    if decoded > limits.max_image_bytes:
+        depth_note = f"{channels} channels x {8 * sample_bytes} bit" + (", progressive" if progressive else "")
+        raise InputError("image_too_large", f"image ({w}x{h}, {depth_note}) needs {decoded:,d} bytes to decode, "
+                         f"over the {limits.max_image_bytes:,d}-byte per-image limit", camera, frame)
+    return _Header(fmt, w, h, denom, decoded)
 
 
 def _cover_size(w: int, h: int, cfg: PlannerConfig) -> tuple[int, int]:
@@ -119,7 +182,7 @@ def _cover_size(w: int, h: int, cfg: PlannerConfig) -> tuple[int, int]:
 def _to_bgr8(img: np.ndarray, camera: str | None, frame: int | None) -> np.ndarray:
     """Any decoded image -> uint8 (H, W, 3) BGR: 16 bit rounded (v / 257), gray replicated, alpha dropped."""
     if img.dtype == np.uint16:
-        img = ((img.astype(np.uint32) * 255 + 32767) // 65535).astype(np.uint8)
+        img = cv2.convertScaleAbs(img, alpha=1 / 257)  # round(v / 257), no wider temporaries; v / 257 is never x.5
     elif img.dtype != np.uint8:
         raise InputError("undecodable", f"unsupported sample type {img.dtype}", camera, frame)
     channels = 1 if img.ndim == 2 else img.shape[2]
@@ -132,22 +195,25 @@ def _to_bgr8(img: np.ndarray, camera: str | None, frame: int | None) -> np.ndarr
     return img
 
 
-def _decode_bgr(data: bytes, cfg: PlannerConfig, camera: str | None, frame: int | None, fast: bool) -> np.ndarray:
+def _decode_bgr(data: bytes, cfg: PlannerConfig, camera: str | None, frame: int | None, fast: bool,
+                head: _Header | None = None) -> np.ndarray:
     """Decode, resize to cover, center-crop: uint8 (view_h, view_w, 3) BGR (a view into the resized image)."""
-    fmt, w, h = _header(data, camera, frame)
+    head = head or _header(data, cfg, camera, frame, fast, DEFAULT_LIMITS)
+    w, h = head.width, head.height
     if w < cfg.resize_width or h < cfg.resize_height:
         raise InputError("image_too_small", f"image is {w}x{h}, smaller than the "
                          f"{cfg.resize_width}x{cfg.resize_height} resize size", camera, frame)
     nw, nh = _cover_size(w, h, cfg)
-    flags = cv2.IMREAD_UNCHANGED  # PNG: keep 16 bit and alpha so they are converted on purpose, not by accident
-    if fmt == "jpeg":
-        flags = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
-        if fast:  # the smallest DCT-domain scale that still covers the target (libjpeg rounds sizes up)
-            flags = next((f | cv2.IMREAD_IGNORE_ORIENTATION for d, f in _REDUCED
-                          if -(-w // d) >= nw and -(-h // d) >= nh), flags)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
-    if img is None:
-        raise InputError("undecodable", f"{fmt.upper()} data could not be decoded", camera, frame)
+    if head.fmt == "jpeg":
+        try:  # strict: libjpeg's "corrupt data" warnings are errors; EXIF orientation is not applied
+            img = simplejpeg.decode_jpeg(bytes(data), "BGR", min_width=-(-w // head.denom),
+                                         min_height=-(-h // head.denom), strict=True)
+        except ValueError as exc:
+            raise InputError("undecodable", f"JPEG data is corrupt ({exc})", camera, frame) from None
+    else:  # PNG: keep 16 bit and alpha so they are converted on purpose, not by accident
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise InputError("undecodable", "PNG data could not be decoded", camera, frame)
     img = _to_bgr8(img, camera, frame)
     # Shrinking by more than 2x needs area averaging against aliasing; up to 2x, bilinear still reads every
     # source pixel and is ~5x faster (after a reduced decode the remaining shrink is under 2x below 16x images).
@@ -167,6 +233,36 @@ def decode_view(data: bytes, cfg: PlannerConfig, camera: str | None = None, fram
 
 # -- a request's images --------------------------------------------------------------------------------------
 
+class DecodePool(ThreadPoolExecutor):
+    """Decode threads with a bounded backlog: a request's images are admitted together (`admit(n, stop)`) while
+    at most `max_pending` images are waiting or decoding; a request that does not fit waits for room until its
+    `stop()` says it is no longer wanted (`DecodeStopped`), so the backlog never grows past the bound."""
+
+    def __init__(self, threads: int, max_pending: int):
+        super().__init__(max_workers=threads, thread_name_prefix="decode")
+        self.max_pending, self._pending = max_pending, 0
+        self._room = threading.Condition()
+
+    @contextmanager
+    def admit(self, n: int, stop: Callable[[], bool] | None = None):
+        with self._room:
+            while self._pending and self._pending + n > self.max_pending:  # one request alone always fits
+                if stop is not None and stop():
+                    raise DecodeStopped("decode stopped while waiting for the decode pool")
+                self._room.wait(0.01)
+            self._pending += n
+        try:
+            yield
+        finally:
+            with self._room:
+                self._pending -= n
+                self._room.notify_all()
+
+    @property
+    def pending(self) -> int:
+        return self._pending
+
+
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
 
@@ -181,20 +277,39 @@ def default_pool() -> ThreadPoolExecutor:
 
 
 def _decode_into(jobs: list[tuple[bytes, str, int | None, np.ndarray]], cfg: PlannerConfig, fast: bool,
-                 pool: Executor | None) -> None:
-    """Decode each job's bytes into its output slice, in parallel; the first error in job order is raised."""
-    def one(job):
-        data, camera, frame, out = job
-        out[...] = cv2.cvtColor(_decode_bgr(data, cfg, camera, frame, fast), cv2.COLOR_BGR2RGB)  # ~15x a numpy flip
+                 pool: Executor | None, limits: DecodeLimits | None, stop: Callable[[], bool] | None) -> None:
+    """Check every job's decoded-size budget from its header, then decode each job's bytes into its output
+    slice, in parallel; the first error in job order is raised."""
+    limits = limits or DEFAULT_LIMITS
+    heads = [_header(data, cfg, camera, frame, fast, limits) for data, camera, frame, _ in jobs]
+    total = sum(hd.decoded_bytes for hd in heads)
+    if total > limits.max_request_bytes:
+        raise InputError("image_too_large", f"the request's {len(jobs)} images need {total:,d} bytes to decode, "
+                         f"over the {limits.max_request_bytes:,d}-byte per-request limit")
 
-    futures = [(pool or default_pool()).submit(one, job) for job in jobs]
-    try:
-        for f in futures:
-            f.result()
-    except BaseException:
-        for f in futures:
-            f.cancel()
-        raise
+    def one(job, head):
+        if stop is not None and stop():
+            raise DecodeStopped("decode stopped: the request is no longer wanted")
+        data, camera, frame, out = job
+        out[...] = cv2.cvtColor(_decode_bgr(data, cfg, camera, frame, fast, head), cv2.COLOR_BGR2RGB)  # ~15x a flip
+
+    pool = pool or default_pool()
+    admit = getattr(pool, "admit", None)
+    with admit(len(jobs), stop) if admit is not None else nullcontext():
+        futures = [pool.submit(one, job, head) for job, head in zip(jobs, heads)]
+        try:
+            for f in futures:
+                f.result()
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            for f in futures:  # the admitted backlog is released only once no image of it still runs
+                if not f.cancelled():
+                    try:
+                        f.result()
+                    except BaseException:  # noqa: BLE001 - the first error is the one raised
+                        pass
+            raise
 
 
 def _view_slice(out: np.ndarray, i: int, cfg: PlannerConfig) -> np.ndarray:
@@ -202,7 +317,8 @@ def _view_slice(out: np.ndarray, i: int, cfg: PlannerConfig) -> np.ndarray:
 
 
 def decode_camera_set(images: Mapping[str, bytes], cfg: PlannerConfig, frame: int | None = None,
-                      fast: bool = True, pool: Executor | None = None) -> np.ndarray:
+                      fast: bool = True, pool: Executor | None = None, limits: DecodeLimits | None = None,
+                      stop: Callable[[], bool] | None = None) -> np.ndarray:
     """One time step, keyed by camera name (exactly cfg.cameras) -> uint8 mosaic (view_h, mosaic_width, 3)."""
     for name in images:
         if name not in cfg.cameras:
@@ -214,12 +330,13 @@ def decode_camera_set(images: Mapping[str, bytes], cfg: PlannerConfig, frame: in
                              f"sent, expected {list(cfg.cameras)}", camera, frame)
     out = np.empty((cfg.view_height, cfg.mosaic_width, 3), np.uint8)  # (H, cameras * W, 3)
     jobs = [(images[c], c, frame, _view_slice(out, i, cfg)) for i, c in enumerate(cfg.cameras)]
-    _decode_into(jobs, cfg, fast, pool)
+    _decode_into(jobs, cfg, fast, pool, limits, stop)
     return out
 
 
 def decode_frames(images: Mapping[str, bytes], cfg: PlannerConfig, fast: bool = True,
-                  pool: Executor | None = None) -> np.ndarray:
+                  pool: Executor | None = None, limits: DecodeLimits | None = None,
+                  stop: Callable[[], bool] | None = None) -> np.ndarray:
     """All history frames, keyed "{camera}_{t}" (t = 0 oldest .. history-1 current), exactly that key set
     -> uint8 mosaics (history, view_h, mosaic_width, 3)."""
     expected = {f"{c}_{t}": (c, t) for t in range(cfg.history) for c in cfg.cameras}
@@ -238,7 +355,7 @@ def decode_frames(images: Mapping[str, bytes], cfg: PlannerConfig, fast: bool = 
     out = np.empty((cfg.history, cfg.view_height, cfg.mosaic_width, 3), np.uint8)  # (T, H, cameras * W, 3)
     jobs = [(images[f"{c}_{t}"], c, t, _view_slice(out[t], i, cfg))
             for t in range(cfg.history) for i, c in enumerate(cfg.cameras)]
-    _decode_into(jobs, cfg, fast, pool)
+    _decode_into(jobs, cfg, fast, pool, limits, stop)
     return out
 
 

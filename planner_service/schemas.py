@@ -5,6 +5,8 @@ Ego state, in the current rear-axle frame (x forward, y left), SI units:
 - `velocity` [vx, vy] m/s and `acceleration` [ax, ay] m/s^2, finite and physically plausible
   (|component| <= 70 m/s and <= 20 m/s^2). Values outside are refused, never clipped; inside, the model's
   min-max normalization saturates at its training range as the paper's does.
+Numbers in requests are strict: a number must be a JSON number (the string "8.0" or `true` is refused, never
+coerced) and an integer (`seed`) a JSON integer (7, not 7.0 or "7").
 Poses: x, y in metres, heading in radians wrapped to (-pi, pi], t in seconds after the current frame.
 Image parts are not part of these models: they travel as multipart parts or base64 strings (see server/parsing.py). Shared by the server and the client; it imports neither.
 """
@@ -13,15 +15,18 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, field_validator
 
 COMMANDS = ("left", "straight", "right", "unknown")
 MAX_SPEED = 70.0  # m/s per component (252 km/h)
 MAX_ACCEL = 20.0  # m/s^2 per component (~2 g)
 MAX_SEED = 2**63 - 1
 
-Speed = Annotated[float, Field(ge=-MAX_SPEED, le=MAX_SPEED, allow_inf_nan=False)]
-Accel = Annotated[float, Field(ge=-MAX_ACCEL, le=MAX_ACCEL, allow_inf_nan=False)]
+MAX_IMAGES = 64  # base64 images per JSON body (a plan needs 24): bounds the validation work
+
+Number = Annotated[float, Strict()]  # a JSON number (an integer is a number too); never a string or a bool
+Speed = Annotated[float, Strict(), Field(ge=-MAX_SPEED, le=MAX_SPEED, allow_inf_nan=False)]
+Accel = Annotated[float, Strict(), Field(ge=-MAX_ACCEL, le=MAX_ACCEL, allow_inf_nan=False)]
 
 
 class _Strict(BaseModel):
@@ -29,7 +34,7 @@ class _Strict(BaseModel):
 
 
 class EgoState(_Strict):
-    command: Literal["left", "straight", "right", "unknown"] | list[float]
+    command: Literal["left", "straight", "right", "unknown"] | list[Number]
     velocity: tuple[Speed, Speed] = Field(description="[vx, vy] in m/s, rear-axle frame")
     acceleration: tuple[Accel, Accel] = Field(description="[ax, ay] in m/s^2, rear-axle frame")
 
@@ -48,9 +53,10 @@ class EgoState(_Strict):
 
 
 class _Deadline(_Strict):
-    seed: int | None = Field(None, ge=0, le=MAX_SEED, description="noise seed; random when absent, returned")
-    timeout_ms: float | None = Field(None, gt=0, allow_inf_nan=False,
-                                     description="deadline from arrival; X-Request-Timeout-Ms also works")
+    seed: Annotated[int, Strict()] | None = Field(None, ge=0, le=MAX_SEED,
+                                                  description="noise seed; random when absent, returned")
+    timeout_ms: Number | None = Field(None, gt=0, allow_inf_nan=False,
+                                      description="deadline from arrival; X-Request-Timeout-Ms also works")
 
 
 class PlanRequest(_Deadline):
@@ -62,18 +68,18 @@ class PlanRequest(_Deadline):
 class PlanRequestJSON(PlanRequest):
     """POST /v1/plan as application/json: the same fields plus base64 images keyed `{camera}_{t}`."""
 
-    images: dict[str, str] = Field(description="base64 JPEG/PNG per `{camera}_{t}`, t = 0 oldest")
+    images: dict[str, str] = Field(max_length=MAX_IMAGES, description="base64 JPEG/PNG per `{camera}_{t}`, t = 0 oldest")
 
 
 class VehicleFrame(_Deadline):
     """The JSON part `request` of POST /v1/vehicles/{vehicle_id}/plan: one time step."""
 
-    timestamp: float = Field(allow_inf_nan=False, description="frame time in seconds, strictly increasing")
+    timestamp: Number = Field(allow_inf_nan=False, description="frame time in seconds, strictly increasing")
     ego_state: EgoState
 
 
 class VehicleFrameJSON(VehicleFrame):
-    images: dict[str, str] = Field(description="base64 JPEG/PNG per camera name")
+    images: dict[str, str] = Field(max_length=MAX_IMAGES, description="base64 JPEG/PNG per camera name")
 
 
 class Pose(_Strict):

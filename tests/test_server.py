@@ -22,6 +22,7 @@ from planner_service.config import CAMERAS
 from planner_service.planner import Planner
 from planner_service.server.app import create_app
 from planner_service.server.settings import Settings
+from planner_service.server.transport import uvicorn_config
 
 W, H = 130, 74  # covers the tiny preset's 65x37 resize
 EGO = sample_ego_states()
@@ -33,7 +34,8 @@ class Served:
         sock = socket.socket()
         sock.bind(("127.0.0.1", 0))
         self.url = f"http://127.0.0.1:{sock.getsockname()[1]}"
-        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
+        self.port = sock.getsockname()[1]
+        self.server = uvicorn.Server(uvicorn_config(app, self.rt.settings, log_level="warning"))
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [sock]}, daemon=True)
         self.thread.start()
         deadline = time.monotonic() + 30
@@ -63,12 +65,12 @@ class GatedPlanner:
     def __getattr__(self, name):
         return getattr(self.planner, name)
 
-    def plan(self, mosaics, ego_states, seeds):
+    def plan(self, mosaics, ego_states, seeds, abort=None):
         self.waiting.set()
         assert self.gate.wait(30)
         self.waiting.clear()
         self.seeds += seeds
-        return self.planner.plan(mosaics, ego_states, seeds)
+        return self.planner.plan(mosaics, ego_states, seeds, abort=abort)
 
 
 @pytest.fixture(scope="module")
@@ -500,7 +502,9 @@ def test_sigterm_drains_queued_and_in_flight_work_then_exits(ckpt, images, tmp_p
             futures = [pool.submit(httpx.post, url + "/v1/plan", files=body, timeout=30) for _ in range(3)]
             time.sleep(0.3)  # all three sit in the worker's 800 ms batching window
             proc.send_signal(signal.SIGTERM)
-            codes = [f.result().status_code for f in futures]
+            answers = [f.result() for f in futures]
+            codes = [r.status_code for r in answers]
+            print([r.text for r in answers])
         assert codes == [200, 200, 200]
         # uvicorn re-raises the captured SIGTERM once its graceful shutdown is done, so the process ends by it.
         assert proc.wait(30) in (0, -signal.SIGTERM)

@@ -23,12 +23,12 @@ class GatedPlanner:
         self.gate.set()
         self.batches: list[list[int]] = []
 
-    def plan(self, mosaics, ego_states, seeds):
+    def plan(self, mosaics, ego_states, seeds, abort=None):
         self.waiting.set()
         assert self.gate.wait(20)
         self.waiting.clear()
         self.batches.append(list(seeds))
-        return self.planner.plan(mosaics, ego_states, seeds)
+        return self.planner.plan(mosaics, ego_states, seeds, abort=abort)
 
 
 @pytest.fixture(scope="module")

@@ -4,11 +4,12 @@ Start-up happens off the event loop on a loader thread, so liveness answers whil
 load (hash-verified, video branch stripped) -> warm-up plans -> self-check that the cached action path matches
 the masked uncached forward on random inputs -> start the inference worker -> ready. Until then, and from
 SIGTERM on, /v2/health/ready answers 503. Shutdown (uvicorn's graceful shutdown, then the lifespan's end)
-lets in-flight requests finish, drains the worker's queue, then exits.
+lets in-flight requests finish, drains the worker's queue, then exits with status 0; with status 3 when the
+drain timed out (requests were cut off or the worker did not finish), 1 when start-up failed.
 
 The service middleware (pure ASGI, so it sees every request, errors included) stamps the arrival time and
-request id, refuses a declared Content-Length over the limit before anything is parsed, counts responses and
-failures, tracks in-flight requests and times the plan routes.
+request id, refuses a declared Content-Length over the limit before anything is parsed, counts responses,
+failures and deadline refusals by stage, tracks in-flight requests and times the plan routes.
 """
 
 from __future__ import annotations
@@ -17,11 +18,12 @@ import asyncio
 import json
 import logging
 import re
+import signal
 import threading
 import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import asynccontextmanager
+from contextlib import asynccontextmanager, contextmanager
 from typing import Callable
 
 import torch
@@ -29,12 +31,18 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
 from planner_service import __version__
+from planner_service.preprocess import DecodePool
 from planner_service.server import routes
+from planner_service.server.admission import Admission, ServiceTimes
 from planner_service.server.errors import NotFound, NotReady, PayloadTooLarge, error_body, install_error_handlers
+from planner_service.server.intake import BodyBudget
 from planner_service.server.metrics import Metrics
-from planner_service.server.sessions import SessionStore
+from planner_service.server.sessions import ArrivalOrder, SessionStore
 from planner_service.server.settings import Settings
+from planner_service.server.transport import uvicorn_config
 from planner_service.server.worker import InferenceWorker
+
+EXIT_DRAIN_TIMED_OUT = 3
 
 log = logging.getLogger(__name__)
 
@@ -54,9 +62,20 @@ class Runtime:
         self.sessions: SessionStore | None = None
         self.model_info: dict | None = None
         self.startup: dict = {}
-        self.decode_pool = ThreadPoolExecutor(settings.decode_threads, thread_name_prefix="decode")
+        s, m = settings, self.metrics
+        self.times = ServiceTimes(quantile=s.admission_quantile)
+        self.admission = Admission(self.times, enabled=s.admission, retry_after_s=s.retry_after_s)
+        self.bodies = BodyBudget(s.max_inflight_body_bytes, s.max_inflight_bodies, s.retry_after_s, m)
+        self.decode_pool = DecodePool(s.decode_threads, s.decode_backlog_images)
+        self.parse_pool = ThreadPoolExecutor(s.max_inflight_bodies, thread_name_prefix="parse")
+        self.order = ArrivalOrder()
+        m.decode_pending.set_function(lambda: self.decode_pool.pending)
+        for part, key in (("model", ("model", 1)), ("intake_plan", ("intake", "plan")),
+                          ("intake_stream", ("intake", "stream"))):
+            m.service_time.labels(part).set_function(lambda key=key: self.times.estimate(key))
         self.planner_factory = planner_factory or self._load_checkpoint
         self.on_fatal: Callable[[], None] | None = None  # serve() sets it to stop the process
+        self.drained = True  # False once a drain cut work off (uvicorn cancelled requests, or the worker overran)
 
     @property
     def ready(self) -> bool:
@@ -90,6 +109,8 @@ class Runtime:
             self.status = "warming"
             batch_sizes = tuple(sorted({1, s.max_batch_size}))
             self.startup["warmup_ms"] = planner.warm_up(s.warmup_iters, batch_sizes) if s.warmup_iters else []
+            for ms in self.startup["warmup_ms"][1:s.warmup_iters]:  # batch 1, the first (cold) run left out
+                self.times.record(("model", 1), ms / 1e3)
             check = planner.self_check()
             tol = s.self_check_tolerance * (1 if planner.model.compute_dtype == torch.float32 else 100)
             self.startup["self_check"] = {**check, "tolerance": tol}
@@ -104,7 +125,7 @@ class Runtime:
             self.metrics.active_sessions.set_function(lambda: len(self.sessions))
             worker = InferenceWorker(planner, max_queue_size=s.max_queue_size, max_batch_size=s.max_batch_size,
                                      max_queue_delay_ms=s.max_queue_delay_ms, metrics=self.metrics,
-                                     retry_after_s=s.retry_after_s, name=str(planner.device))
+                                     retry_after_s=s.retry_after_s, name=str(planner.device), times=self.times)
             self.planner = planner
             worker.start()
             self.worker = worker
@@ -128,7 +149,9 @@ class Runtime:
         self.begin_drain()
         if self.worker is not None and not self.worker.stop(self.settings.drain_timeout_s):
             log.error("inference worker did not drain within %.0f s", self.settings.drain_timeout_s)
+            self.drained = False
         self.decode_pool.shutdown(wait=True, cancel_futures=True)
+        self.parse_pool.shutdown(wait=True, cancel_futures=True)
 
     def describe(self) -> dict:
         self.require_serving()
@@ -142,7 +165,8 @@ class Runtime:
             "device": str(p.device), "dtype": str(p.model.compute_dtype).removeprefix("torch."),
             "parameters": sum(t.numel() for t in p.model.parameters()),
             "execution": {"max_batch_size": s.max_batch_size, "max_queue_size": s.max_queue_size,
-                          "max_queue_delay_ms": s.max_queue_delay_ms, "default_timeout_ms": s.default_timeout_ms},
+                          "max_queue_delay_ms": s.max_queue_delay_ms, "default_timeout_ms": s.default_timeout_ms,
+                          "admission": s.admission, "service_time_estimates_s": self.times.snapshot()},
             "startup": self.startup,
         }
 
@@ -176,22 +200,28 @@ class ServiceMiddleware:
             if rid and not _REQUEST_ID.match(rid):
                 state["request_id"] = uuid.uuid4().hex
                 state["failure_reason"] = "invalid_input"
-                return await _send_error(send_wrapper, 400, "malformed_request",
+                return await _send_error(send_wrapper, path, 400, "malformed_request",
                                          "X-Request-ID must be 1-128 printable ASCII characters without spaces",
                                          field="X-Request-ID")
             state["request_id"] = rid or uuid.uuid4().hex
             declared = headers.get(b"content-length")
             if declared is not None and declared.isdigit() and int(declared) > limit:
                 state["failure_reason"] = "invalid_input"
-                return await _send_error(send_wrapper, 413, PayloadTooLarge.code,
+                return await _send_error(send_wrapper, path, 413, PayloadTooLarge.code,
                                          f"request body of {int(declared)} bytes exceeds the {limit}-byte limit")
             await self.app(scope, receive, send_wrapper)
+        except asyncio.CancelledError:
+            if self.rt.status == "draining":  # uvicorn's graceful shutdown timed out and cut this request off
+                self.rt.drained = False
+            raise
         finally:
             m.inflight.dec()
             code = status.get("code", 500)
             m.requests.labels(str(code)).inc()
             if code >= 400:
                 m.failures.labels(state.get("failure_reason") or _reason(code)).inc()
+            if state.get("deadline_stage"):
+                m.deadline_exceeded.labels(state["deadline_stage"]).inc()
             if _PLAN_PATH.match(path) and scope["method"] == "POST":
                 m.request_duration.observe(time.monotonic() - t_arrival)
 
@@ -200,8 +230,8 @@ def _reason(code: int) -> str:
     return "not_found" if code in (404, 405) else "internal" if code >= 500 else "invalid_input"
 
 
-async def _send_error(send, status: int, code: str, message: str, **detail) -> None:
-    body = json.dumps(error_body(code, message, **detail)).encode()
+async def _send_error(send, path: str, status: int, code: str, message: str, **detail) -> None:
+    body = json.dumps(error_body(code, message, path, **detail)).encode()
     await send({"type": "http.response.start", "status": status,
                 "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
                             (b"connection", b"close")]})
@@ -243,7 +273,8 @@ def create_app(settings: Settings | None = None, planner_factory: Callable | Non
 
 
 def serve(settings: Settings) -> int:
-    """Run the service until SIGTERM/SIGINT; the exit code is 1 if start-up failed."""
+    """Run the service until SIGTERM/SIGINT. Exit status: 0 after a clean drain, EXIT_DRAIN_TIMED_OUT (3) when the
+    drain cut work off, 1 if start-up failed."""
     import uvicorn
 
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -255,8 +286,22 @@ def serve(settings: Settings) -> int:
             runtime.begin_drain()  # readiness 503 before uvicorn stops accepting
             super().handle_exit(sig, frame)
 
-    server = Server(uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level,
-                                   timeout_graceful_shutdown=settings.drain_timeout_s, access_log=False))
+        @contextmanager
+        def capture_signals(self):
+            """uvicorn's, without re-raising the signal at the end: a drained server exits by its status."""
+            if threading.current_thread() is not threading.main_thread():
+                yield
+                return
+            original = {sig: signal.signal(sig, self.handle_exit) for sig in (signal.SIGINT, signal.SIGTERM)}
+            try:
+                yield
+            finally:
+                for sig, handler in original.items():
+                    signal.signal(sig, handler)
+
+    server = Server(uvicorn_config(app, settings))
     runtime.on_fatal = lambda: setattr(server, "should_exit", True)
     server.run()
-    return 1 if runtime.status == "failed" else 0
+    if runtime.status == "failed":
+        return 1
+    return 0 if runtime.drained else EXIT_DRAIN_TIMED_OUT

@@ -1,7 +1,8 @@
 """FastAPI dependencies: the app's runtime, bearer-token auth, and the request's id and deadline.
 
-Auth compares the whole `Authorization: Bearer <token>` credential in constant time (`hmac.compare_digest`);
-with no token configured every route is open. The health probes never depend on it.
+Auth parses `Authorization` as RFC 6750 says: the scheme `Bearer` (case-insensitive, RFC 7235), exactly one
+space, then one b64token and nothing else (no second space, no trailing space); the token is compared in
+constant time (`hmac.compare_digest`). With no token configured every route is open. The health probes never depend on it.
 Deadlines are `time.monotonic()` seconds counted from the request's arrival (set by the service middleware).
 The dependencies are `async def` because they only read headers: FastAPI would run plain `def` ones on a
 thread, a hop each, on every request.
@@ -11,12 +12,14 @@ from __future__ import annotations
 
 import hmac
 import math
+import re
 
 from fastapi import Request
 
 from planner_service.server.errors import InvalidInput, MalformedRequest, Unauthorized
 
 TIMEOUT_HEADER = "x-request-timeout-ms"
+_BEARER = re.compile(r"[Bb][Ee][Aa][Rr][Ee][Rr] ([A-Za-z0-9\-._~+/]+=*)")  # RFC 6750 section 2.1 credentials
 
 
 async def get_runtime(request: Request):
@@ -27,10 +30,11 @@ async def require_token(request: Request) -> None:
     token = request.app.state.runtime.settings.api_token
     if token is None:
         return
-    scheme, _, credential = request.headers.get("authorization", "").partition(" ")
+    match = _BEARER.fullmatch(request.headers.get("authorization", ""))
     expected = token.get_secret_value().encode()
-    # compare_digest on bytes of any length is constant-time in the secret; the scheme is not secret.
-    if not (hmac.compare_digest(credential.strip().encode(), expected) and scheme.lower() == "bearer"):
+    # compare_digest on bytes of any length is constant-time in the secret; the header's syntax is not secret.
+    given = match.group(1).encode() if match else b""
+    if not (hmac.compare_digest(given, expected) and match):
         raise Unauthorized()
 
 

@@ -1,8 +1,9 @@
 """The service's domain errors and the one place that maps them to HTTP answers.
 
 Every error answer is JSON `{"error": {"code": ..., "message": ...}}` (plus `field`/`camera`/`frame` when the
-error is about one input). A traceback goes to the log, never to the client. `reason` is the low-cardinality
-label of `planner_request_failures_total`.
+error is about one input); under `/v2` (Open Inference Protocol) it is `{"error": "<message>"}` as that protocol
+says. A traceback goes to the log, never to the client. `reason` is the low-cardinality label of
+`planner_request_failures_total`.
 """
 
 from __future__ import annotations
@@ -76,9 +77,33 @@ class SessionLimit(ServiceError):
 
 
 class DeadlineExpired(ServiceError):
+    """The deadline passed; `stage` says where the request was then (metrics only, not in the body)."""
+
     status, code, reason = 503, "deadline", "deadline"
 
-    def __init__(self, message: str = "Request timeout expired"):
+    def __init__(self, message: str = "Request timeout expired", stage: str = "queue", headers=None):
+        super().__init__(message, headers=headers)
+        self.stage = stage
+
+
+class DeadlineUnmeetable(ServiceError):
+    """Admission: the measured service time and the work ahead say the deadline cannot be met."""
+
+    status, code, reason = 503, "deadline_unmeetable", "admission"
+
+
+class Busy(ServiceError):
+    """A per-server cost budget is spent (bodies in flight, decode backlog): refused at once, never queued."""
+
+    status, code, reason = 503, "busy", "busy"
+
+
+class ClientGone(ServiceError):
+    """The client disconnected; the answer goes nowhere (499, as nginx logs it)."""
+
+    status, code, reason = 499, "client_closed_request", "cancelled"
+
+    def __init__(self, message: str = "the client closed the connection"):
         super().__init__(message)
 
 
@@ -86,37 +111,44 @@ class NotReady(ServiceError):
     status, code, reason = 503, "not_ready", "not_ready"
 
 
-def error_body(code: str, message: str, **detail) -> dict:
+def error_body(code: str, message: str, path: str = "", **detail) -> dict:
+    if path == "/v2" or path.startswith("/v2/"):
+        return {"error": message}  # Open Inference Protocol error body
     return {"error": {"code": code, "message": message, **detail}}
 
 
-def error_response(exc: ServiceError) -> JSONResponse:
-    return JSONResponse(error_body(exc.code, exc.message, **exc.detail), status_code=exc.status,
+def error_response(exc: ServiceError, path: str = "") -> JSONResponse:
+    return JSONResponse(error_body(exc.code, exc.message, path, **exc.detail), status_code=exc.status,
                         headers=exc.headers)
 
 
 def install_error_handlers(app: FastAPI) -> None:
     async def on_service_error(request: Request, exc: ServiceError) -> JSONResponse:
         request.state.failure_reason = exc.reason
+        if isinstance(exc, DeadlineExpired):
+            request.state.deadline_stage = exc.stage
+        elif isinstance(exc, DeadlineUnmeetable):
+            request.state.deadline_stage = "admission"
         if exc.status >= 500 and exc.reason == "internal":
             log.error("internal error on %s: %s", request.url.path, exc.message)
-        return error_response(exc)
+        return error_response(exc, request.url.path)
 
     async def on_validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
         request.state.failure_reason = "invalid_input"
         first = exc.errors()[0]
         field = ".".join(str(p) for p in first["loc"])
-        return JSONResponse(error_body("invalid_input", f"{field}: {first['msg']}", field=field), status_code=422)
+        return JSONResponse(error_body("invalid_input", f"{field}: {first['msg']}", request.url.path, field=field),
+                            status_code=422)
 
     async def on_http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
-        return JSONResponse(error_body(code, str(exc.detail)), status_code=exc.status_code,
+        return JSONResponse(error_body(code, str(exc.detail), request.url.path), status_code=exc.status_code,
                             headers=getattr(exc, "headers", None))
 
     async def on_unexpected(request: Request, exc: Exception) -> JSONResponse:
         request.state.failure_reason = "internal"
         log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return JSONResponse(error_body("internal", "internal server error"), status_code=500)
+        return JSONResponse(error_body("internal", "internal server error", request.url.path), status_code=500)
 
     app.add_exception_handler(ServiceError, on_service_error)
     app.add_exception_handler(RequestValidationError, on_validation_error)

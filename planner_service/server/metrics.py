@@ -14,9 +14,12 @@ from prometheus_client.core import GaugeMetricFamily
 BUDGET_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5,
                   0.75, 1.0, 2.5, 5.0, 10.0)
 BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64)
-FAILURE_REASONS = ("queue_full", "deadline", "invalid_input", "unauthorized", "internal", "not_ready",
-                   "session_limit", "not_found")
+FAILURE_REASONS = ("queue_full", "deadline", "admission", "busy", "cancelled", "invalid_input", "unauthorized",
+                   "internal", "not_ready", "session_limit", "not_found")
 STAGES = ("vis_enc", "core_gen", "other")
+# Where a request was when its deadline passed (or was known to be unmeetable, at admission).
+DEADLINE_STAGES = ("admission", "upload", "decode", "queue", "vis_enc", "prefix", "step")
+ABORT_STAGES = ("vis_enc", "prefix", "step")
 
 
 class Metrics:
@@ -38,6 +41,21 @@ class Metrics:
                                         buckets=BUDGET_BUCKETS, registry=r)
         for stage in STAGES:
             self.stage_duration.labels(stage)
+        self.deadline_exceeded = Counter("planner_deadline_exceeded", "plan requests answered 503 for their "
+                                         "deadline, by the stage they were in", ["stage"], registry=r)
+        for stage in DEADLINE_STAGES:
+            self.deadline_exceeded.labels(stage)
+        self.plans_aborted = Counter("planner_plans_aborted", "worker batches dropped at a stage boundary because "
+                                     "no request of the batch was still waited for", ["stage"], registry=r)
+        for stage in ABORT_STAGES:
+            self.plans_aborted.labels(stage)
+        self.bodies_inflight = Gauge("planner_inflight_bodies", "request bodies being read or decoded", registry=r)
+        self.body_bytes_inflight = Gauge("planner_inflight_body_bytes", "bytes reserved by bodies being read or "
+                                         "decoded", registry=r)
+        self.decode_pending = Gauge("planner_decode_pending_images", "images waiting for or in the decode pool",
+                                    registry=r)
+        self.service_time = Gauge("planner_service_time_estimate_seconds", "admission's running service-time "
+                                  "estimates (quantile of recent samples)", ["part"], registry=r)
         self.batch_size = Histogram("planner_batch_size", "plans per worker batch", buckets=BATCH_BUCKETS,
                                     registry=r)
         self.inflight = Gauge("planner_inflight_requests", "API requests being handled", registry=r)

@@ -4,46 +4,62 @@ Two body forms carry the same content:
 - `multipart/form-data`: a part `request` holding the JSON request, then one part per image whose name is its
   key (`{camera}_{t}` for /v1/plan, `{camera}` for streaming);
 - `application/json`: the request fields plus `images: {key: base64}`.
-`read_body` enforces the size limit while the bytes stream in (a chunked body has no Content-Length);
-`split_body` is CPU work and runs on a worker thread, never on the event loop. Errors name the field
+`read_body` enforces the size limit while the bytes stream in (a chunked body has no Content-Length) and the
+request's deadline while it waits for them (a stalled upload is answered 503 at the deadline and its connection
+closed, never held); `split_body` is CPU work and runs on a worker thread, never on the event loop. A multipart
+body may hold at most `max_parts` parts with at most `max_part_header_bytes` of headers each: the parser stops
+at the first part over the limit (413), so a body of many tiny parts costs no more than its first few. Errors
+name the field
 (`request.ego_states.2.velocity.0`, `images.front_3`, part `rear_1`), and nothing a client sent is dropped:
 an unknown part or field is an error.
 """
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import binascii
+import time
 
 from pydantic import BaseModel, ValidationError
 from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.requests import ClientDisconnect, Request
 
-from planner_service.server.errors import InvalidInput, MalformedRequest, PayloadTooLarge, UnsupportedMediaType
+from planner_service.server.errors import (
+    DeadlineExpired, InvalidInput, MalformedRequest, PayloadTooLarge, UnsupportedMediaType)
 
 JSON_PART = "request"
+CLOSE = {"Connection": "close"}  # the body was not read to its end: the connection cannot carry another request
 
 
-async def read_body(request: Request, limit: int) -> bytes:
-    """The whole body, refusing more than `limit` bytes as they arrive (Content-Length is checked earlier)."""
+async def read_body(request: Request, limit: int, deadline: float = float("inf")) -> bytes:
+    """The whole body, refusing more than `limit` bytes as they arrive (Content-Length is checked earlier) and
+    answering `DeadlineExpired(stage="upload")` when the body is not complete by `deadline` (monotonic)."""
     chunks, size = [], 0
+    stream = request.stream().__aiter__()
     try:
-        async for chunk in request.stream():
+        while True:
+            try:
+                chunk = await asyncio.wait_for(stream.__anext__(), deadline - time.monotonic())
+            except StopAsyncIteration:
+                break
+            except TimeoutError:
+                raise DeadlineExpired(stage="upload", headers=CLOSE) from None
             size += len(chunk)
             if size > limit:
-                raise PayloadTooLarge(f"request body exceeds the {limit}-byte limit")
+                raise PayloadTooLarge(f"request body exceeds the {limit}-byte limit", headers=CLOSE)
             chunks.append(chunk)
     except ClientDisconnect:
         raise MalformedRequest("the client disconnected before sending the whole body") from None
     return b"".join(chunks)
 
 
-def split_body(content_type: str, body: bytes, multipart_model: type[BaseModel],
-               json_model: type[BaseModel]) -> tuple[BaseModel, dict[str, bytes]]:
+def split_body(content_type: str, body: bytes, multipart_model: type[BaseModel], json_model: type[BaseModel],
+               max_parts: int = 32, max_part_header_bytes: int = 2048) -> tuple[BaseModel, dict[str, bytes]]:
     """(request model, {image key: bytes}) from a multipart or JSON body."""
     ctype, options = parse_options_header(content_type)
     if ctype == b"multipart/form-data":
-        parts = _multipart_parts(body, options.get(b"boundary"))
+        parts = _multipart_parts(body, options.get(b"boundary"), max_parts, max_part_header_bytes)
         if JSON_PART not in parts:
             raise InvalidInput(f"multipart body has no '{JSON_PART}' part with the JSON request", field=JSON_PART)
         req = _validate(multipart_model, parts.pop(JSON_PART), prefix=JSON_PART)
@@ -76,20 +92,31 @@ def _validate(model: type[BaseModel], raw: bytes, prefix: str) -> BaseModel:
         raise InvalidInput(message, field=where(err)) from None
 
 
-def _multipart_parts(body: bytes, boundary: bytes | None) -> dict[str, bytes]:
+def _multipart_parts(body: bytes, boundary: bytes | None, max_parts: int, max_header_bytes: int) -> dict[str, bytes]:
     if not boundary:
         raise MalformedRequest("multipart content type has no boundary")
     parts: dict[str, bytes] = {}
     current: dict = {}
+    count = [0]
 
     def on_part_begin():
+        count[0] += 1
+        if count[0] > max_parts:
+            raise PayloadTooLarge(f"multipart body has more than {max_parts} parts")
         current.clear()
-        current.update(headers={}, field=b"", value=b"", data=[])
+        current.update(headers={}, field=b"", value=b"", data=[], header_bytes=0)
+
+    def header_bytes(n):
+        current["header_bytes"] += n
+        if current["header_bytes"] > max_header_bytes:
+            raise PayloadTooLarge(f"multipart part {count[0]} has more than {max_header_bytes} bytes of headers")
 
     def on_header_field(data, start, end):
+        header_bytes(end - start)
         current["field"] += data[start:end]
 
     def on_header_value(data, start, end):
+        header_bytes(end - start)
         current["value"] += data[start:end]
 
     def on_header_end():
@@ -117,7 +144,7 @@ def _multipart_parts(body: bytes, boundary: bytes | None) -> dict[str, bytes]:
     try:
         parser.write(body)
         parser.finalize()
-    except (MalformedRequest, InvalidInput):
+    except (MalformedRequest, InvalidInput, PayloadTooLarge):
         raise
     except Exception as exc:  # noqa: BLE001 - python-multipart raises several parse error types
         raise MalformedRequest(f"malformed multipart body: {exc.args[0] if exc.args else exc}") from None

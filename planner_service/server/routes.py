@@ -1,26 +1,26 @@
 """HTTP routes: the /v1 planning API, Open Inference Protocol health/metadata, /metrics, /openapi.json.
 
-Handlers are transport only: read the body (size-limited), hand parsing and image decoding to a thread,
-enqueue the job on the inference worker and await it, shape the response. No torch runs here.
+Handlers are transport only: admit, read the body, hand parsing and image decoding to a thread, enqueue the
+job on the inference worker and await it, shape the response (`intake.PlanIntake` holds the deadline over all
+of it). No torch runs here. Streaming frames of one vehicle take their turn in arrival order and enter the
+vehicle's history only once validated and accepted by the worker's queue (sessions.py).
 """
 
 from __future__ import annotations
 
-import asyncio
-import secrets
 import time
 
 import numpy as np
 from fastapi import APIRouter, Depends, Path, Request, Response
 from fastapi.responses import JSONResponse
-from starlette.concurrency import run_in_threadpool
 
-from planner_service.preprocess import InputError, decode_camera_set, decode_frames
-from planner_service import schemas
-from planner_service.server.deps import deadline, get_runtime, header_timeout_ms, request_id, require_token
+from planner_service import __version__, schemas
+from planner_service.preprocess import DecodeLimits, InputError, decode_camera_set, decode_frames
+from planner_service.server.deps import get_runtime, header_timeout_ms, request_id, require_token
 from planner_service.server.errors import DeadlineExpired, InvalidInput, MalformedRequest, NotFound
-from planner_service.server.parsing import read_body, split_body
-from planner_service.server.worker import Job
+from planner_service.server.intake import PlanIntake
+from planner_service.responses import response_fields
+from planner_service.server.parsing import split_body
 
 # Image bytes that are not an image are malformed (400); a real image the planner refuses is invalid (422).
 _MALFORMED_IMAGE = {"undecodable", "unsupported_format", "empty_image", "bad_image_type"}
@@ -54,12 +54,12 @@ async def plan(request: Request, rt=Depends(get_runtime), rid: str = Depends(req
                timeout_ms: float | None = Depends(header_timeout_ms)):
     """Plan from the full history: 24 images (6 cameras x 4 frames) and 4 ego states."""
     rt.require_serving()
-    body = await read_body(request, rt.settings.max_body_bytes)
-    t0 = time.monotonic()
-    req, mosaics = await run_in_threadpool(_parse_history, rt, request.headers.get("content-type", ""), body)
-    decode_ms = (time.monotonic() - t0) * 1e3
-    ego = np.asarray([s.vector() for s in req.ego_states], np.float32)  # (history, 8)
-    return await _run(request, rt, req, timeout_ms, mosaics, ego, decode_ms, rid)
+    async with PlanIntake(request, rt, "plan", timeout_ms) as intake:
+        req, mosaics = await intake.parse(_parse_history, await intake.read())
+        ego = np.asarray([s.vector() for s in req.ego_states], np.float32)  # (history, 8)
+        plan, queue_ms = await intake.run(req, mosaics, ego)
+        return response_fields(plan, rt.model_info, rid, decode_ms=intake.decode_ms, queue_ms=queue_ms,
+                               total_ms=intake.elapsed_ms())
 
 
 @api.post("/v1/vehicles/{vehicle_id}/plan", response_model=schemas.VehiclePlanResponse, tags=["plan"],
@@ -69,12 +69,32 @@ async def plan_vehicle(request: Request, vehicle_id: str = VEHICLE_ID, rt=Depend
     """Streaming at ~2 Hz: the 6 current images, the current ego state and the frame timestamp; the server
     keeps the vehicle's last 4 steps."""
     rt.require_serving()
-    body = await read_body(request, rt.settings.max_body_bytes)
-    t0 = time.monotonic()
-    req, frame = await run_in_threadpool(_parse_step, rt, request.headers.get("content-type", ""), body)
-    decode_ms = (time.monotonic() - t0) * 1e3
-    hist = rt.sessions.push(vehicle_id, req.timestamp, frame, np.asarray(req.ego_state.vector(), np.float32))
-    out = await _run(request, rt, req, timeout_ms, hist.mosaics, hist.ego_states, decode_ms, rid)
+    turn = rt.order.arrive(vehicle_id)  # this vehicle's frames reach its history in arrival order
+    try:
+        async with PlanIntake(request, rt, "stream", timeout_ms) as intake:
+            req, frame = await intake.parse(_parse_step, await intake.read())
+            try:
+                await turn.wait(intake.due - time.monotonic())
+            except TimeoutError:
+                raise DeadlineExpired(stage="queue") from None
+            pending = rt.sessions.prepare(vehicle_id, req.timestamp, frame,
+                                          np.asarray(req.ego_state.vector(), np.float32))  # 409, session_limit
+
+            def commit():  # accepted by the queue: the frame enters the history, the next frame may go
+                rt.sessions.commit(pending)
+                turn.release()
+
+            try:
+                plan, queue_ms = await intake.run(req, pending.history.mosaics, pending.history.ego_states, commit)
+            except BaseException:
+                rt.sessions.finish(pending, served=False)
+                raise
+            rt.sessions.finish(pending, served=True)
+            hist = pending.history
+            out = response_fields(plan, rt.model_info, rid, decode_ms=intake.decode_ms, queue_ms=queue_ms,
+                                  total_ms=intake.elapsed_ms())
+    finally:
+        turn.release()
     out.update(vehicle_id=vehicle_id, history_frames=hist.frames, history_padded=hist.padded,
                history_reset=hist.reset)
     return out
@@ -95,6 +115,12 @@ async def model(rt=Depends(get_runtime)):
 
 
 # -- Open Inference Protocol v2 ------------------------------------------------------------------------
+
+@api.get("/v2", tags=["model"])
+async def server_metadata():
+    """Open Inference Protocol server metadata."""
+    return {"name": "planner_service", "version": __version__, "extensions": []}
+
 
 @probes.get("/v2/health/live", tags=["health"])
 async def live(rt=Depends(get_runtime)):
@@ -142,25 +168,39 @@ async def openapi(request: Request):
 
 # -- shared steps ---------------------------------------------------------------------------------------
 
-def _parse_history(rt, content_type: str, body: bytes):
-    """Worker-thread part of /v1/plan: body -> (PlanRequest, mosaics (history, H, mosaic_w, 3) uint8)."""
-    req, images = split_body(content_type, body, schemas.PlanRequest, schemas.PlanRequestJSON)
+def _split(rt, content_type: str, body: bytes, multipart_model, json_model):
+    st = rt.settings
+    return split_body(content_type, body, multipart_model, json_model, max_parts=st.max_parts,
+                      max_part_header_bytes=st.max_part_header_bytes)
+
+
+def _decode_args(rt, stop) -> dict:
+    st = rt.settings
+    return {"fast": st.fast_decode, "pool": rt.decode_pool, "stop": stop,
+            "limits": DecodeLimits(st.max_image_decoded_bytes, st.max_request_decoded_bytes)}
+
+
+def _parse_history(rt, content_type: str, body: bytes, stop=None):
+    """Parse-thread part of /v1/plan: body -> (PlanRequest, mosaics (history, H, mosaic_w, 3) uint8)."""
+    req, images = _split(rt, content_type, body, schemas.PlanRequest, schemas.PlanRequestJSON)
+    del body
     cfg = rt.planner.cfg
     if len(req.ego_states) != cfg.history:
         raise InvalidInput(f"ego_states must hold {cfg.history} states (oldest first), got {len(req.ego_states)}",
                            field="ego_states")
     try:
-        return req, decode_frames(images, cfg, fast=rt.settings.fast_decode, pool=rt.decode_pool)
+        return req, decode_frames(images, cfg, **_decode_args(rt, stop))
     except InputError as exc:
         key = f"{exc.camera}_{exc.frame}" if exc.camera and exc.frame is not None else None
         raise _image_error(exc, key) from None
 
 
-def _parse_step(rt, content_type: str, body: bytes):
-    """Worker-thread part of streaming: body -> (VehicleFrame, mosaic (H, mosaic_w, 3) uint8)."""
-    req, images = split_body(content_type, body, schemas.VehicleFrame, schemas.VehicleFrameJSON)
+def _parse_step(rt, content_type: str, body: bytes, stop=None):
+    """Parse-thread part of streaming: body -> (VehicleFrame, mosaic (H, mosaic_w, 3) uint8)."""
+    req, images = _split(rt, content_type, body, schemas.VehicleFrame, schemas.VehicleFrameJSON)
+    del body
     try:
-        return req, decode_camera_set(images, rt.planner.cfg, fast=rt.settings.fast_decode, pool=rt.decode_pool)
+        return req, decode_camera_set(images, rt.planner.cfg, **_decode_args(rt, stop))
     except InputError as exc:
         raise _image_error(exc, exc.camera) from None
 
@@ -171,38 +211,6 @@ def _image_error(exc: InputError, field: str | None):
     return cls(str(exc), code=exc.code, field=field, camera=exc.camera, frame=exc.frame)
 
 
-async def _run(request: Request, rt, req, header_timeout: float | None, mosaics, ego: np.ndarray,
-               decode_ms: float, rid: str) -> dict:
-    """Enqueue one plan on the worker, await it, shape the common response fields."""
-    due = deadline(request, header_timeout, req.timeout_ms)
-    if time.monotonic() >= due:
-        raise DeadlineExpired()  # decoding alone used the budget: never queue stale work
-    seed = req.seed if req.seed is not None else secrets.randbits(31)
-    rt.metrics.decode_duration.observe(decode_ms / 1e3)
-    job = Job(mosaics=mosaics, ego_states=ego, seed=seed, deadline=due)
-    future = rt.worker.submit(job)
-    try:
-        plan, queue_ms = await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(future)), due - time.monotonic())
-    except TimeoutError:
-        if future.cancel():  # still queued: the worker will skip it, so answer now rather than when it is popped
-            raise DeadlineExpired() from None
-        plan, queue_ms = await asyncio.wrap_future(future)  # already computing: its answer is moments away
-    total = (time.monotonic() - request.scope["state"]["t_arrival"]) * 1e3
-    return response_fields(plan, rt.model_info, rid, decode_ms=decode_ms, queue_ms=queue_ms, total_ms=total)
-
-
 def model_info(info) -> dict:
     """schemas.ModelInfo fields of a checkpoint.CheckpointInfo."""
     return {"name": info.name, "version": str(info.version), "sha256": info.sha256, "trained": bool(info.trained)}
-
-
-def response_fields(plan, model: dict, rid: str, decode_ms: float, queue_ms: float, total_ms: float) -> dict:
-    """The fields every plan response shares (schemas.PlanResponse), from a planner.Plan."""
-    pose = lambda t, p: {"t": float(t), "x": float(p[0]), "y": float(p[1]), "heading": float(p[2])}  # noqa: E731
-    trajectory = [pose(t, p) for t, p in zip(plan.times, plan.poses)]
-    timing = {k: plan.timing_ms[k] for k in ("vis_enc", "core_gen", "other")}
-    return {
-        "request_id": rid, "trajectory": trajectory, "navsim_trajectory": trajectory[:len(plan.navsim)],
-        "seed": plan.seed, "timing_ms": {"decode": decode_ms, **timing, "queue": queue_ms, "total": total_ms},
-        "model": model,
-    }

@@ -3,7 +3,9 @@
 Every knob of the service lives here with its unit in the name; `create_app(settings)` receives one
 `Settings` object, nothing reads the environment anywhere else. Defaults suit one 2 Hz vehicle fleet served
 from one device: a request deadline below the 500 ms frame budget, a short bounded queue, a 32 MiB body
-limit (24 full-HD JPEGs are 4-8 MB; base64 JSON adds a third).
+limit (24 full-HD JPEGs are 4-8 MB; base64 JSON adds a third). Every input has a cost budget known before
+the expensive step: header bytes and time before a request exists, body bytes (each and all in flight) before
+they are read, multipart part counts while parsing, decoded bytes before decoding.
 """
 
 from __future__ import annotations
@@ -31,7 +33,22 @@ class Settings(BaseSettings):
     port: int = Field(8000, ge=0, le=65535)
     api_token: SecretStr | None = Field(None, description="bearer token required on every route but health")
     max_body_bytes: int = Field(32 * 2**20, gt=0, description="larger bodies get 413 before parsing")
+    max_inflight_body_bytes: int = Field(
+        64 * 2**20, gt=0, description="bodies being read or decoded, all requests together (declared length, or "
+                                      "max_body_bytes when chunked); beyond it 503 busy before reading")
+    max_inflight_bodies: int = Field(16, ge=1, description="requests reading or decoding a body at once")
+    max_parts: int = Field(32, ge=2, description="multipart parts per body (a plan needs 25)")
+    max_part_header_bytes: int = Field(2048, ge=128, description="header bytes per multipart part")
+    header_timeout_s: float = Field(5.0, gt=0, description="a connection must send a request's headers within this")
+    keep_alive_timeout_s: int = Field(5, ge=1, description="an idle keep-alive connection is closed after this")
+    max_header_bytes: int = Field(16 * 2**10, ge=1024, description="request line + headers; larger closes with 400")
+    max_connections: int = Field(256, ge=1, description="open connections (and running requests) at most; "
+                                                        "uvicorn answers 503 beyond")
     decode_threads: int = Field(4, ge=1, description="threads decoding JPEG/PNG (they release the GIL)")
+    decode_backlog_images: int = Field(48, ge=1, description="images waiting or decoding at once; a request whose "
+                                                             "images do not fit gets 503 busy")
+    max_image_decoded_bytes: int = Field(48 * 2**20, gt=0, description="decoded size of one image, from its header")
+    max_request_decoded_bytes: int = Field(384 * 2**20, gt=0, description="decoded size of a request's images")
     fast_decode: bool = Field(True, description="JPEG decode at reduced scale when it still covers the resize")
 
     # -- execution -------------------------------------------------------------------------------
@@ -39,6 +56,8 @@ class Settings(BaseSettings):
     max_batch_size: int = Field(1, ge=1, description="plans the worker may run as one batch")
     max_queue_delay_ms: float = Field(0.0, ge=0, description="how long the worker waits to fill a batch")
     default_timeout_ms: float = Field(450.0, gt=0, description="deadline when the request names none")
+    admission: bool = Field(True, description="refuse at arrival what the measured service times say will be late")
+    admission_quantile: float = Field(0.9, gt=0, le=1, description="service-time quantile admission plans with")
     max_timeout_ms: float = Field(10_000.0, gt=0, description="largest deadline a client may ask for")
     retry_after_s: int = Field(1, ge=0, description="Retry-After on 503 answers")
     drain_timeout_s: float = Field(30.0, ge=0, description="SIGTERM: how long in-flight work may take")

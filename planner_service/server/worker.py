@@ -1,36 +1,43 @@
-"""The inference worker: one thread per device, fed by a bounded queue, running plans in micro-batches.
+"""The inference worker: one thread per device, fed by a bounded earliest-deadline-first queue, running plans in
+micro-batches and dropping work nobody waits for at every stage boundary.
 
 The event loop only enqueues a `Job` and awaits its future; torch runs on this thread alone, so requests are
-serialized on the device. The worker takes the first queued job, then up to `max_batch_size - 1` more that
-arrive within `max_queue_delay_ms` (0: only what is already waiting), and runs them as one batch. A job whose
-deadline has passed when its batch starts is dropped, never computed stale, and fails with
-`DeadlineExpired`. A job whose future was cancelled is skipped: the route cancels a job still queued when its
-deadline passes, so the client hears 503 at its deadline rather than when the job reaches the front. `stop()` drains: it refuses new
-jobs, finishes every queued one, then joins the thread.
+serialized on the device. The queue is a heap ordered by (deadline, arrival) under a condition variable: the
+worker takes the job with the earliest deadline, then up to `max_batch_size - 1` more that are queued within
+`max_queue_delay_ms` (0: only what is already waiting), and runs them as one batch.
 
+A job is wanted while it is not cancelled and its deadline has not passed. A job that is not wanted when its
+batch starts is dropped, never computed stale (it fails with `DeadlineExpired(stage="queue")` or `ClientGone`);
+so is one whose deadline is closer than the median measured plan time. While a batch computes,
+`Planner.plan` asks before the VAE encode, the prefix pass and every Euler step whether any job of the batch is
+still wanted; when none is, the rest of the batch's work is dropped (`planner_plans_aborted_total{stage}`). A
+route whose deadline passes answers 503 at once and cancels its job (`cancel`): a queued job leaves the heap,
+a computing one is dropped at the next boundary. `job.stage` says where a job is: queue, vis_enc, prefix, step.
+
+`stop()` drains: it refuses new jobs, finishes every queued one, then joins the thread.
 Clocks: `time.monotonic()` seconds for deadlines and queue time.
 """
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import logging
-import queue
 import threading
 import time
-from concurrent.futures import Future
 from collections.abc import Sequence
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from planner_service.server.errors import DeadlineExpired, NotReady, QueueFull
+from planner_service.planner import PlanAborted
+from planner_service.server.errors import ClientGone, DeadlineExpired, NotReady, QueueFull
 
 log = logging.getLogger(__name__)
 
-_STOP = object()
 
-
-@dataclass
+@dataclass(eq=False)
 class Job:
     mosaics: np.ndarray | Sequence[np.ndarray]  # (history, view_h, mosaic_w, 3) uint8, or history such frames
     ego_states: np.ndarray  # (history, 8) float32, raw units
@@ -38,19 +45,29 @@ class Job:
     deadline: float  # time.monotonic() after which the job is not worth computing
     future: Future = field(default_factory=Future)  # -> (Plan, queue_ms)
     enqueued: float = field(default_factory=time.monotonic)
+    ticket: object | None = None  # admission.Ticket: told when the job starts computing
+    cancelled: bool = False
+    stage: str = "queue"  # queue -> vis_enc -> prefix -> step
+
+    def wanted(self, now: float) -> bool:
+        return not self.cancelled and now < self.deadline
 
 
 class InferenceWorker:
     def __init__(self, planner, *, max_queue_size: int, max_batch_size: int = 1, max_queue_delay_ms: float = 0.0,
-                 metrics=None, retry_after_s: int = 1, name: str = "cpu"):
+                 metrics=None, retry_after_s: int = 1, name: str = "cpu", times=None):
         self.planner = planner
+        self.max_queue_size = max_queue_size
         self.max_batch_size = max_batch_size
         self.max_queue_delay_s = max_queue_delay_ms / 1e3
         self.metrics = metrics
         self.retry_after_s = retry_after_s
-        self._queue: queue.Queue = queue.Queue(maxsize=max_queue_size)
+        self.times = times  # admission.ServiceTimes: records ("model", batch size) seconds
+        self._heap: list[tuple[float, int, Job]] = []  # (deadline, arrival, job)
+        self._seq = itertools.count()
+        self._cond = threading.Condition()  # guards the heap, _accepting and _stopping
         self._accepting = False
-        self._lock = threading.Lock()  # orders submit() against stop()
+        self._stopping = False
         self._thread = threading.Thread(target=self._run, name=f"planner-worker-{name}", daemon=True)
 
     # -- event-loop side ---------------------------------------------------------------------------
@@ -59,83 +76,121 @@ class InferenceWorker:
         self._thread.start()
 
     def submit(self, job: Job) -> Future:
-        with self._lock:
+        with self._cond:
             if not self._accepting:
                 raise NotReady("the service is shutting down", headers=self._retry_after())
-            try:
-                self._queue.put_nowait(job)
-            except queue.Full:
-                raise QueueFull(f"the inference queue is full ({self._queue.maxsize} waiting)",
-                                headers=self._retry_after()) from None
-        self._observe_queue()
+            if len(self._heap) >= self.max_queue_size:
+                raise QueueFull(f"the inference queue is full ({len(self._heap)} waiting)",
+                                headers=self._retry_after())
+            heapq.heappush(self._heap, (job.deadline, next(self._seq), job))
+            self._cond.notify()
+            self._observe_queue()
         return job.future
+
+    def cancel(self, job: Job) -> None:
+        """Nobody waits for `job` any more: a queued job leaves the queue, a computing one stops at the next
+        stage boundary (unless another job of its batch is still wanted)."""
+        job.cancelled = True
+        with self._cond:
+            for i, (_, _, queued) in enumerate(self._heap):
+                if queued is job:
+                    self._heap[i] = self._heap[-1]
+                    self._heap.pop()
+                    heapq.heapify(self._heap)
+                    break
+            self._observe_queue()
+        job.future.cancel()
 
     def stop(self, timeout: float | None = None) -> bool:
         """Refuse new jobs, finish the queued ones, join the thread; False if it did not finish in time."""
-        with self._lock:
-            if not self._accepting:
-                return not self._thread.is_alive()
+        with self._cond:
+            if not self._accepting and not self._thread.is_alive():
+                return True
             self._accepting = False
+            self._stopping = True
+            self._cond.notify_all()
         if not self._thread.is_alive():
             return True
-        self._queue.put(_STOP)  # after every accepted job; the worker frees room as it drains
         self._thread.join(timeout)
         return not self._thread.is_alive()
 
     @property
     def queued(self) -> int:
-        return self._queue.qsize()
+        return len(self._heap)
 
     def _retry_after(self) -> dict[str, str]:
         return {"Retry-After": str(self.retry_after_s)}
 
     def _observe_queue(self) -> None:
         if self.metrics is not None:
-            self.metrics.queue_size.set(self._queue.qsize())
+            self.metrics.queue_size.set(len(self._heap))
 
     # -- worker thread -----------------------------------------------------------------------------
-    def _run(self) -> None:
-        stopping = False
-        while not stopping:
-            first = self._queue.get()
-            if first is _STOP:
-                break
-            batch = [first]
+    def _next_batch(self) -> list[Job] | None:
+        with self._cond:
+            while not self._heap and not self._stopping:
+                self._cond.wait()
+            if not self._heap:
+                return None  # stopping and drained
+            batch = [heapq.heappop(self._heap)[2]]
             fill_until = time.monotonic() + self.max_queue_delay_s
             while len(batch) < self.max_batch_size:
+                if self._heap:
+                    batch.append(heapq.heappop(self._heap)[2])
+                    continue
                 wait = fill_until - time.monotonic()
-                try:
-                    job = self._queue.get(timeout=wait) if wait > 0 else self._queue.get_nowait()
-                except queue.Empty:
+                if wait <= 0 or self._stopping:
                     break
-                if job is _STOP:
-                    stopping = True
-                    break
-                batch.append(job)
+                self._cond.wait(wait)
             self._observe_queue()
+            return batch
+
+    def _run(self) -> None:
+        while (batch := self._next_batch()) is not None:
             self._run_batch(batch)
 
     def _run_batch(self, batch: list[Job]) -> None:
         start = time.monotonic()
+        typical = self.times.estimate(("model", 1), 0.5) if self.times is not None else 0.0
         live = []
         for job in batch:
             if not job.future.set_running_or_notify_cancel():
-                continue  # the client went away
-            if start >= job.deadline:
-                job.future.set_exception(DeadlineExpired())
-                continue
-            live.append(job)
+                continue  # cancelled while queued: its route has answered
+            if job.cancelled:
+                job.future.set_exception(ClientGone())
+            elif not job.wanted(start + typical):  # expired, or would expire before a typical plan ends
+                job.future.set_exception(DeadlineExpired(stage="queue"))
+            else:
+                if job.ticket is not None:
+                    job.ticket.started = start
+                live.append(job)
         if not live:
             return
+
+        def abort(stage: str) -> bool:
+            if not any(j.wanted(time.monotonic()) for j in live):
+                return True
+            for j in live:
+                j.stage = stage
+            return False
+
+        m = self.metrics
         try:
             plans = self.planner.plan([j.mosaics for j in live], np.stack([j.ego_states for j in live]),
-                                      [j.seed for j in live])
+                                      [j.seed for j in live], abort=abort)
+        except PlanAborted as exc:
+            if m is not None:
+                m.plans_aborted.labels(exc.stage).inc()
+            for job in live:
+                job.future.set_exception(ClientGone() if job.cancelled else DeadlineExpired(stage=exc.stage))
+            return
         except Exception as exc:  # noqa: BLE001 - every waiting request must get an answer
             log.exception("batch of %d plans failed", len(live))
             for job in live:
                 job.future.set_exception(exc)
             return
-        m = self.metrics
+        if self.times is not None:
+            self.times.record(("model", len(live)), time.monotonic() - start)
         if m is not None:
             m.batch_size.observe(len(live))
             for stage in ("vis_enc", "core_gen", "other"):
@@ -145,4 +200,3 @@ class InferenceWorker:
             if m is not None:
                 m.queue_duration.observe(queue_ms / 1e3)
             job.future.set_result((plan, queue_ms))
-
