@@ -1,15 +1,36 @@
 #!/usr/bin/env bash
-# The latency tables on one GPU, as one prepared run: wan2.2-ti2v-5b with seeded random weights, bf16, batch 1,
-# 5 warm-up + 30 samples per path (the paper's protocol), all three paths, then the action path again with each
-# engine (CUDA graph, torch.compile, both) on the same model. Tables are rewritten after every path, so a run cut
-# short keeps what it measured. Expected wall time on an H100: ~1 min build, ~1-4 min compile, ~1 min timing.
+# The one prepared GPU run: every check and timing that needs a GPU, in about 8 minutes on an H100.
+#   1. the latency tables: wan2.2-ti2v-5b with seeded random weights, bf16, batch 1, 5 warm-up + 30 samples per
+#      path (the paper's protocol), all three paths; the action path (Planner.plan, the service's code) with the
+#      engine eager, then again with compile and cuda-graph on the same model, each self-checked against the
+#      eager reference sampler first (their set-up time reported apart);
+#   2. memory over 200 plans with the cuda-graph engine: CUDA allocator and RSS flat, the K/V cache one storage;
+#   3. a real service plan: `planner-service serve` with PLANNER_ENGINE=cuda-graph on a 5B bf16 checkpoint,
+#      30 posted /v1/plan requests, their model stages beside the bench action path on the same checkpoint.
+# Each step has its own time limit and a failed step does not stop the next; tables are written after every path.
 #
 #   OUT=/some/dir bash benchmarks/latency_gpu.sh        # default OUT=benchmarks/results
-set -euo pipefail
+set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT="${OUT:-benchmarks/results}"
 PY="${PY:-python}"
+CKPT="${CKPT:-/tmp/planner-ckpt-5b}"
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,power.limit --format=csv > "$OUT/gpu-info.csv" || true
-"$PY" benchmarks/latency.py --preset wan2.2-ti2v-5b --device cuda --dtype bfloat16 --warmup 5 --samples 30 \
-  --engines graph,compile,compile+graph --out "$OUT" --plot 2>&1 | tee "$OUT/latency-gpu.log"
+status=0
+step() {  # step NAME SECONDS CMD...: run with a time limit, log to $OUT/NAME.log, remember a failure
+  local name=$1 limit=$2; shift 2
+  echo "== $name (limit ${limit}s)"
+  timeout "$limit" "$@" 2>&1 | tee "$OUT/$name.log"
+  local rc=${PIPESTATUS[0]}
+  [ "$rc" -eq 0 ] || { echo "== $name failed ($rc)"; status=1; }
+}
+step latency-gpu 300 "$PY" benchmarks/latency.py --preset wan2.2-ti2v-5b --device cuda --dtype bfloat16 \
+  --warmup 5 --samples 30 --engine eager --engines compile,cuda-graph --out "$OUT" --plot
+step plan-memory-gpu 90 "$PY" benchmarks/plan_memory.py --preset wan2.2-ti2v-5b --device cuda --dtype bfloat16 \
+  --engine cuda-graph --plans 200 --every 20 --out "$OUT"
+[ -f "$CKPT/manifest.json" ] || step make-checkpoint 120 "$PY" -m planner_service.cli make-demo \
+  --preset wan2.2-ti2v-5b --dtype bf16 "$CKPT"
+step service-plan-gpu 180 "$PY" benchmarks/service_plan.py --checkpoint "$CKPT" --device cuda --dtype bfloat16 \
+  --engine cuda-graph --warmup 5 --requests 30 --out "$OUT"
+exit $status
