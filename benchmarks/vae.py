@@ -32,7 +32,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from benchmarks.common import RESULTS, add_output_flags, device_name, device_slug, matmul_peak_flops, md_table, stats, sync, time_ms, write_results
-from planner_service.config import VAEConfig
+from planner_service.config import VAEConfig, torch_dtype
 from planner_service.model.vae import RMSNorm, WanVAE, rms_norm
 
 log = logging.getLogger("benchmarks.vae")
@@ -40,7 +40,6 @@ log = logging.getLogger("benchmarks.vae")
 # wan22.md 4.2, official encode at 224 x 2688: 2.810 T for frame 0, 8.422 T per further 4-frame chunk.
 OFFICIAL_FIRST_FRAME_FLOPS, OFFICIAL_CHUNK_FLOPS, OFFICIAL_PIXELS = 2.810e12, 8.422e12, 224 * 2688
 LAYOUTS = {"cf": torch.contiguous_format, "cl": torch.channels_last_3d}
-DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 HISTORY = "## Optimization history"
 
 
@@ -67,7 +66,7 @@ def counted_flops(fn) -> float:
 
 def set_variant(model: WanVAE, name: str, device: str) -> torch.dtype:
     dtype, layout, *fused = name.split("-")
-    model.to(device=device, dtype=DTYPES[dtype])
+    model.to(device=device, dtype=torch_dtype(dtype))  # variant names use the short spellings (fp32, bf16)
     model.memory_format = LAYOUTS[layout]
     if fused:
         model.compile_norms()
@@ -75,7 +74,7 @@ def set_variant(model: WanVAE, name: str, device: str) -> torch.dtype:
         for m in model.modules():
             if isinstance(m, RMSNorm):
                 m.impl = rms_norm
-    return DTYPES[dtype]
+    return torch_dtype(dtype)
 
 
 def run_variants(model: WanVAE, call, warm_call, variants: list[str], device: str, iters: int, fp32_iters: int,
