@@ -259,3 +259,99 @@ def test_one_bad_image_among_many_is_reported_with_its_camera_and_frame():
     images = {f"{c}_{t}": png(solid((5, 5, 5))) for t in range(TINY.history) for c in TINY.cameras}
     images["front_right_2"] = b"\xff\xd8\xff\xe0garbage"
     refused("undecodable", lambda: decode_frames(images, TINY), camera="front_right", frame=2)
+
+
+# -- cost budget and corrupt data -----------------------------------------------------------------------------
+
+def png_header_only(w: int, h: int, depth: int, color_type: int) -> bytes:
+    """A PNG whose IHDR claims w x h at `depth` bits, followed by garbage: decoding it would fail as undecodable,
+    so a refusal naming its size proves it was refused from the header alone."""
+    import zlib
+
+    ihdr = w.to_bytes(4, "big") + h.to_bytes(4, "big") + bytes([depth, color_type, 0, 0, 0])
+    chunk = lambda kind, data: (len(data).to_bytes(4, "big") + kind + data  # noqa: E731
+                                + zlib.crc32(kind + data).to_bytes(4, "big"))
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", b"garbage") + chunk(b"IEND", b"")
+
+
+def corrupt_entropy(data: bytes, seed: int = 0) -> bytes:
+    """Overwrite bytes inside the entropy-coded scan (markers kept, so the file still parses and OpenCV decodes it)."""
+    out = bytearray(data)
+    sos = data.index(b"\xff\xda")
+    rng = np.random.default_rng(seed)
+    for i in rng.integers(sos + 40, len(data) - 10, 40):
+        if out[i] != 0xFF and out[i - 1] != 0xFF:
+            out[i] = int(rng.integers(0, 255)) & 0x7F
+    return bytes(out)
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_a_jpeg_with_corrupt_entropy_data_is_refused_not_planned_on(fast):
+    data = corrupt_entropy(jpeg(scene(520, 296), quality=90))
+    assert cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) is not None  # OpenCV patches the blocks
+    err = refused("undecodable", lambda: decode_view(data, TINY, camera="front", frame=2, fast=fast))
+    assert "corrupt" in str(err).lower()
+
+
+def test_a_16bit_png_bomb_is_refused_from_its_header_by_decoded_bytes_not_pixels():
+    bomb = png_header_only(8192, 8192, 16, 2)  # 8192^2 <= MAX_PIXELS, but 402 MB to decode
+    assert 8192 * 8192 <= MAX_PIXELS
+    err = refused("image_too_large", lambda: decode_view(bomb, TINY, camera="front", frame=2))
+    assert "16 bit" in str(err) and "402,653,184" in str(err)
+    ok = png_header_only(1920, 1080, 8, 2)  # within budget: gets as far as decoding, which fails
+    refused("undecodable", lambda: decode_view(ok, TINY, camera="front", frame=2))
+
+
+def test_a_progressive_jpeg_counts_its_whole_image_coefficient_buffer():
+    data = bytearray(cv2.imencode(".jpg", scene(130, 74)[..., ::-1].copy(), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1])
+    sof = data.index(b"\xff\xc2")
+    data[sof + 5:sof + 9] = (4000).to_bytes(2, "big") * 2  # 4000 x 4000: 16 M pixels x 3 x 2 bytes of coefficients
+    refused("image_too_large", lambda: decode_view(bytes(data), TINY, camera="front", frame=2))
+
+
+def test_the_request_budget_sums_every_image_before_any_is_decoded():
+    from planner_service.preprocess import DecodeLimits
+
+    images = {f"{c}_{t}": png(scene(130, 74, seed=t)) for t in range(TINY.history) for c in TINY.cameras}
+    per_image = 130 * 74 * 3
+    with pytest.raises(InputError) as e:
+        decode_frames(images, TINY, limits=DecodeLimits(max_image_bytes=per_image, max_request_bytes=per_image * 23))
+    assert e.value.code == "image_too_large" and "per-request" in str(e.value)
+    refused("image_too_large", lambda: decode_frames(images, TINY, limits=DecodeLimits(per_image - 1, 10 * 2**20)),
+            camera=TINY.cameras[0], frame=0)
+    assert decode_frames(images, TINY, limits=DecodeLimits(per_image, per_image * 24)).shape[0] == TINY.history
+
+
+def test_decode_stops_before_the_next_image_once_the_request_is_not_wanted():
+    from planner_service.preprocess import DecodeStopped
+
+    images = {f"{c}_{t}": jpeg(scene(130, 74, seed=t)) for t in range(TINY.history) for c in TINY.cameras}
+    answers = []
+
+    def stop():
+        answers.append(len(answers) >= 2)  # wanted for the first two images only
+        return answers[-1]
+
+    with ThreadPoolExecutor(1) as pool, pytest.raises(DecodeStopped):
+        decode_frames(images, TINY, pool=pool, stop=stop)
+    assert answers.count(False) == 2  # two images decoded; every later one stopped before its decode
+
+
+def test_decode_pool_backlog_is_bounded_and_a_waiting_request_gives_up_when_stopped():
+    import threading
+
+    from planner_service.preprocess import DecodePool, DecodeStopped
+
+    pool = DecodePool(threads=2, max_pending=24)
+    images = {f"{c}_{t}": jpeg(scene(130, 74, seed=t)) for t in range(TINY.history) for c in TINY.cameras}
+    with pool.admit(24):  # another request holds the whole backlog
+        assert pool.pending == 24
+        with pytest.raises(DecodeStopped):
+            decode_frames(images, TINY, pool=pool, stop=lambda: True)
+        done = threading.Event()
+        waiter = threading.Thread(target=lambda: (decode_frames(images, TINY, pool=pool), done.set()))
+        waiter.start()
+        assert not done.wait(0.2)  # waits for room, never queues past the bound
+    waiter.join(10)
+    assert done.is_set() and pool.pending == 0
+    pool.shutdown()

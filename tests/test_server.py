@@ -477,38 +477,66 @@ def test_expired_deadline_is_503_at_the_deadline_and_never_computed(gated, image
     assert 2 not in planner.seeds and gated.rt.worker.queued == 0
 
 
-def test_sigterm_drains_queued_and_in_flight_work_then_exits(ckpt, images, tmp_path):
+def serve_subprocess(ckpt, **env_settings):
+    """`planner-service serve` as its own process, ready; (proc, url)."""
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
     sock.close()
     env = {**os.environ, "PLANNER_CHECKPOINT": str(ckpt), "PLANNER_PORT": str(port), "PLANNER_WARMUP_ITERS": "1",
-           "PLANNER_MAX_BATCH_SIZE": "8", "PLANNER_MAX_QUEUE_DELAY_MS": "800", "PLANNER_LOG_LEVEL": "warning"}
+           "PLANNER_LOG_LEVEL": "warning", **{f"PLANNER_{k.upper()}": str(v) for k, v in env_settings.items()}}
     proc = subprocess.Popen([sys.executable, "-m", "planner_service.cli", "serve"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while True:
+        assert time.monotonic() < deadline and proc.poll() is None, "server did not become ready"
+        try:
+            if httpx.get(url + "/v2/health/ready").status_code == 200:
+                return proc, url
+        except httpx.TransportError:
+            pass
+        time.sleep(0.1)
+
+
+def wait_inflight(url, n, timeout=20):
+    """Until n plan requests are in flight (the scrape itself counts one)."""
+    deadline = time.monotonic() + timeout
+    while _metric(httpx.get(url + "/metrics").text, "planner_inflight_requests") < n + 1:
+        assert time.monotonic() < deadline, "requests did not arrive"
+        time.sleep(0.02)
+
+
+def test_sigterm_drains_queued_and_in_flight_work_then_exits_0(ckpt, images):
+    proc, url = serve_subprocess(ckpt, max_batch_size=8, max_queue_delay_ms=1500)
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            assert time.monotonic() < deadline and proc.poll() is None, "server did not become ready"
-            try:
-                if httpx.get(url + "/v2/health/ready").status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
         body = multipart({"ego_states": EGO, "timeout_ms": 10_000}, images)
         with ThreadPoolExecutor(3) as pool:
             futures = [pool.submit(httpx.post, url + "/v1/plan", files=body, timeout=30) for _ in range(3)]
-            time.sleep(0.3)  # all three sit in the worker's 800 ms batching window
+            wait_inflight(url, 3)  # all three sit in the worker's 1.5 s batching window
             proc.send_signal(signal.SIGTERM)
-            answers = [f.result() for f in futures]
-            codes = [r.status_code for r in answers]
-            print([r.text for r in answers])
+            codes = [f.result().status_code for f in futures]
         assert codes == [200, 200, 200]
-        # uvicorn re-raises the captured SIGTERM once its graceful shutdown is done, so the process ends by it.
-        assert proc.wait(30) in (0, -signal.SIGTERM)
+        assert proc.wait(30) == 0  # a clean drain exits 0 (not by the signal: orchestrators read 143 as a kill)
         assert b"Traceback" not in proc.stdout.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_a_drain_that_times_out_exits_non_zero(ckpt, images):
+    proc, url = serve_subprocess(ckpt, max_batch_size=8, max_queue_delay_ms=8000, drain_timeout_s=0.2)
+    try:
+        body = multipart({"ego_states": EGO, "timeout_ms": 10_000}, images)
+        with ThreadPoolExecutor(1) as pool:
+            future = pool.submit(httpx.post, url + "/v1/plan", files=body, timeout=30)
+            wait_inflight(url, 1)  # waiting in an 8 s batching window: cannot finish within 0.2 s
+            proc.send_signal(signal.SIGTERM)
+            code = proc.wait(30)
+            assert code == 3, (code, proc.stdout.read().decode(errors="replace")[-2000:])
+            with pytest.raises(httpx.HTTPError):
+                future.result().raise_for_status()
     finally:
         if proc.poll() is None:
             proc.kill()

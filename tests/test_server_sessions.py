@@ -92,3 +92,68 @@ def test_vehicle_limit_refuses_a_new_vehicle_without_evicting_a_live_one():
     clock.now += 11
     s.push("d", 0.0, *frame(1))  # a and c expired: room again
     assert len(s) == 1
+
+
+# -- transactions and arrival order ---------------------------------------------------------------------------
+
+def test_a_prepared_frame_changes_nothing_until_committed():
+    s = store(Clock())
+    p = s.prepare("car", 0.0, *frame(1))
+    assert ids(p.history) == ([1, 1, 1, 1], [1, 1, 1, 1]) and len(s) == 0
+    s.prepare("car", 0.0, *frame(2))  # the same timestamp again: nothing was entered, so no 409
+    s.commit(p)
+    assert len(s) == 1
+
+
+def test_a_new_vehicle_whose_only_plan_failed_leaves_no_session_and_holds_no_slot():
+    s = store(Clock(), max_vehicles=1)
+    p = s.prepare("car", 0.0, *frame(1))
+    s.commit(p)
+    with pytest.raises(SessionLimit):
+        s.prepare("other", 0.0, *frame(1))  # while its first plan computes, the vehicle holds its slot
+    s.finish(p, served=False)
+    assert len(s) == 0
+    s.push("other", 0.0, *frame(1))
+    assert len(s) == 1
+
+
+def test_a_retry_of_a_frame_that_got_no_plan_replaces_it_and_a_served_frame_is_not_planned_twice():
+    s = store(Clock())
+    s.push("car", 0.0, *frame(1))
+    p = s.prepare("car", 0.5, *frame(2))
+    s.commit(p)
+    s.finish(p, served=False)  # e.g. its deadline passed while it computed: it stays in the history
+    retry = s.prepare("car", 0.5, *frame(3))
+    assert ids(retry.history)[0] == [1, 1, 1, 3] and retry.history.frames == 2  # replaced, not appended
+    s.commit(retry)
+    s.finish(retry, served=True)
+    with pytest.raises(OutOfOrder):
+        s.prepare("car", 0.5, *frame(4))
+    assert ids(s.push("car", 1.0, *frame(5)))[0] == [1, 1, 3, 5]
+
+
+def test_frames_take_their_turn_in_arrival_order_even_when_a_later_one_is_ready_first():
+    import asyncio
+
+    from planner_service.server.sessions import ArrivalOrder
+
+    async def scenario():
+        order, log = ArrivalOrder(), []
+        first, second, third = (order.arrive("car") for _ in range(3))
+
+        async def frame_(turn, name, delay, timeout=5.0):
+            await asyncio.sleep(delay)  # the decode of this frame
+            try:
+                await turn.wait(timeout)
+                log.append(name)
+            except TimeoutError:
+                log.append(f"{name} gave up")
+            finally:
+                turn.release()
+
+        await asyncio.gather(frame_(first, "t=1.0", 0.2), frame_(second, "t=1.5", 0.0),
+                             frame_(third, "t=2.0", 0.0, timeout=0.05))
+        return log, len(order)
+
+    log, left = asyncio.run(scenario())
+    assert log == ["t=2.0 gave up", "t=1.0", "t=1.5"] and left == 0

@@ -1,4 +1,5 @@
-"""The inference worker: micro-batching, deadlines (expired work is never computed), queue bound, drain."""
+"""The inference worker and admission: micro-batching, earliest-deadline-first order, deadlines and cancellation
+checked at every stage boundary (work nobody waits for is dropped), queue bound, drain, service-time estimates."""
 
 import threading
 import time
@@ -10,7 +11,8 @@ import torch
 from planner_service.config import preset
 from planner_service.model.sv_wam import SVWAM, init_weights
 from planner_service.planner import Planner
-from planner_service.server.errors import DeadlineExpired, NotReady, QueueFull
+from planner_service.server.admission import Admission, ServiceTimes
+from planner_service.server.errors import ClientGone, DeadlineExpired, DeadlineUnmeetable, NotReady, QueueFull
 from planner_service.server.metrics import Metrics
 from planner_service.server.worker import InferenceWorker, Job
 
@@ -127,3 +129,108 @@ def test_queue_time_and_batch_metrics_are_recorded(planner, inputs):
     assert "planner_batch_size_count 1.0" in text
     assert 'planner_stage_duration_seconds_count{stage="core_gen"} 1.0' in text
     assert w.stop(10)
+
+
+class StagePlanner:
+    """The real planner; `hook(stage)` runs when the planner reaches each stage boundary (before the worker's check)."""
+
+    def __init__(self, planner, hook):
+        self.planner, self.hook, self.stages, self.finished = planner, hook, [], 0
+
+    def plan(self, mosaics, ego_states, seeds, abort=None):
+        def check(stage):
+            self.stages.append(stage)
+            self.hook(stage)
+            return abort(stage)
+
+        plans = self.planner.plan(mosaics, ego_states, seeds, abort=check)
+        self.finished += 1
+        return plans
+
+
+def test_queue_is_earliest_deadline_first_not_arrival_order(planner, inputs):
+    gated = GatedPlanner(planner)
+    gated.gate.clear()
+    w = worker(gated)
+    busy = w.submit(job(inputs, 1))
+    assert gated.waiting.wait(10)
+    late, soon = w.submit(job(inputs, 2, deadline_s=20)), w.submit(job(inputs, 3, deadline_s=10))
+    gated.gate.set()
+    for f in (busy, late, soon):
+        f.result(20)
+    assert gated.batches == [[1], [3], [2]]
+    assert w.stop(10)
+
+
+def test_a_job_cancelled_while_computing_stops_at_the_next_stage_boundary(planner, inputs):
+    box = {}
+    staged = StagePlanner(planner, lambda stage: stage == "prefix" and box["worker"].cancel(box["job"]))
+    w = box["worker"] = worker(staged)
+    box["job"] = j = job(inputs, 4)
+    w.submit(j)
+    with pytest.raises(ClientGone):
+        j.future.result(20)
+    assert staged.stages == ["vis_enc", "prefix"] and staged.finished == 0  # no Euler step ran
+    assert 'planner_plans_aborted_total{stage="prefix"} 1.0' in w.metrics.render().decode()
+    assert w.stop(10)
+
+
+def test_a_job_whose_deadline_passes_while_computing_is_dropped_at_the_next_step(planner, inputs):
+    j = job(inputs, 5, deadline_s=30)
+    staged = StagePlanner(planner, lambda stage: stage == "step" and setattr(j, "deadline", time.monotonic()))
+    w = worker(staged)
+    w.submit(j)
+    with pytest.raises(DeadlineExpired) as e:
+        j.future.result(20)
+    assert e.value.stage == "step" and staged.stages == ["vis_enc", "prefix", "step"] and staged.finished == 0
+    assert w.stop(10)
+
+
+def test_a_batch_keeps_computing_while_one_of_its_jobs_is_still_wanted(planner, inputs):
+    box = {}
+    staged = StagePlanner(planner, lambda stage: stage == "prefix" and box["worker"].cancel(box["gone"]))
+    w = box["worker"] = worker(staged, max_batch_size=2, max_queue_delay_ms=2000)
+    box["gone"], kept = job(inputs, 6), job(inputs, 7)
+    w.submit(box["gone"])
+    w.submit(kept)
+    assert kept.future.result(20)[0].seed == 7 and staged.finished == 1
+    assert w.stop(10)
+
+
+def test_measured_plan_times_feed_the_service_time_estimate(planner, inputs):
+    times = ServiceTimes()
+    w = worker(planner, times=times)
+    w.submit(job(inputs, 8)).result(20)
+    assert times.estimate(("model", 1)) > 0
+    assert w.stop(10)
+
+
+# -- admission (a synthetic clock: the logic alone) ----------------------------------------------------------
+
+def test_admission_refuses_what_cannot_finish_by_its_deadline_counting_only_earlier_deadlines_ahead():
+    times = ServiceTimes(quantile=0.9)
+    for _ in range(5):
+        times.record(("model", 1), 0.2)
+    times.record(("intake", "plan"), 0.05)
+    a = Admission(times, retry_after_s=1)
+    now = 100.0
+    first = a.admit("plan", now + 0.45, now)  # empty queue: 0.05 intake + 0.2 plan fit in 450 ms
+    second = a.admit("plan", now + 0.45, now)  # 0.2 ahead + 0.2 own fit
+    with pytest.raises(DeadlineUnmeetable) as e:
+        a.admit("plan", now + 0.45, now)  # 0.4 ahead + 0.2 own do not
+    assert e.value.status == 503 and e.value.headers["Retry-After"] == "1"
+    assert a.admit("stream", now + 0.3, now)  # an earlier deadline goes first: nothing ahead of it
+    first.started = now - 0.15  # computing for 150 ms: 50 ms of it left
+    a.release(second)
+    assert a.work_ahead(now + 0.45, now) == pytest.approx(0.05 + 0.2)
+    a.release(first)
+    with pytest.raises(DeadlineUnmeetable):
+        a.admit("plan", now + 0.1, now)  # shorter than one plan, even alone
+
+
+def test_admission_without_samples_admits_and_can_be_switched_off():
+    a = Admission(ServiceTimes())
+    assert a.admit("plan", 1.0, 0.99)
+    times = ServiceTimes()
+    times.record(("model", 1), 5.0)
+    assert Admission(times, enabled=False).admit("plan", 1.0, 0.99)

@@ -47,6 +47,10 @@ class ServiceTimes:
         q = self.quantile if quantile is None else quantile
         return xs[min(len(xs) - 1, math.ceil(q * len(xs)) - 1)]
 
+    def clear(self) -> None:
+        with self._lock:
+            self._samples.clear()
+
     def snapshot(self) -> dict[str, float]:
         with self._lock:
             keys = list(self._samples)
