@@ -21,7 +21,16 @@ built once before the clock starts; each level starts with warm-up requests that
 Goals: outside-model p50 <= 80 ms (24-frame /v1/plan), <= 25 ms (6-frame streaming); no errors at the highest
 load the model sustains. Bounded: every level sends exactly N * rate * duration requests.
 
-    .venv/bin/python benchmarks/load.py [--vehicles 1 2] [--duration 20] [--dtype bfloat16]
+The real-time contract, per level: every request carries `X-Request-Timeout-Ms` (--timeout-ms, 450 by default,
+as a vehicle that wants to be refused before its upload does), and the columns count the ways it ends:
+late 200s (a 200 received more than --late-slack-ms after the request's own send time plus its timeout: must be
+0), refused at admission (503 deadline_unmeetable), busy (503 busy: body or decode budget), expired before
+computing (upload, decode or queue) and expired while computing (vis_enc, prefix, Euler steps); the expired
+ones are the server's own `planner_deadline_exceeded_total{stage}` over the level. Deadline-met fraction =
+200s on time / requests.
+
+    .venv/bin/python benchmarks/load.py [--vehicles 1 2] [--duration 20] [--dtype bfloat16] [--save]
+    .venv/bin/python benchmarks/load.py --url http://127.0.0.1:8000 --server-pid PID   # a running server
 """
 
 from __future__ import annotations
@@ -41,12 +50,45 @@ from pathlib import Path
 import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import md_table, write_results  # noqa: E402
+from common import add_output_flags, md_table, write_results  # noqa: E402
 from planner_service.client import sample_ego_states, sample_images  # noqa: E402
 from planner_service.config import CAMERAS  # noqa: E402
 
 BOUNDARY = "loadbench0boundary"
 GOALS_MS = {"plan": 80.0, "stream": 25.0}
+BEFORE_COMPUTE, COMPUTING = ("upload", "decode", "queue"), ("vis_enc", "prefix", "step")
+
+
+def scrape(url: str) -> dict[str, float]:
+    """The server's planner_* samples, {"name{labels}": value}."""
+    text = httpx.get(url + "/metrics", timeout=10).text
+    return {line.rsplit(" ", 1)[0]: float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
+            if line.startswith("planner_")}
+
+
+def deadline_counts(before: dict[str, float], after: dict[str, float]) -> dict[str, int]:
+    """planner_deadline_exceeded_total{stage} over an interval, per stage."""
+    out = {}
+    for key, value in after.items():
+        if key.startswith("planner_deadline_exceeded_total{"):
+            stage = key.split('stage="', 1)[1].split('"', 1)[0]
+            out[stage] = int(value - before.get(key, 0.0))
+    return out
+
+
+def rss_mb(pid: int) -> float:
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def outcome(row: dict, timeout_ms: float, slack_ms: float) -> str:
+    """on_time | late_200 | admission | busy | deadline | other (from one client-side row)."""
+    if row["status"] == 200:
+        return "late_200" if row["sent_latency_ms"] > timeout_ms + slack_ms else "on_time"
+    code = str(row["status"]).split(" ", 1)[-1]
+    return {"deadline_unmeetable": "admission", "busy": "busy", "deadline": "deadline"}.get(code, "other")
 
 
 def multipart(request: dict, images: dict[str, bytes]) -> bytes:
@@ -76,27 +118,43 @@ def pct(xs: list[float], q: float) -> float:
     return xs[min(len(xs) - 1, round(q * (len(xs) - 1)))] if xs else float("nan")
 
 
+def status_of(r: httpx.Response):
+    if r.status_code == 200:
+        return 200
+    try:
+        err = r.json()["error"]
+        return f"{r.status_code} {err['code'] if isinstance(err, dict) else 'error'}"
+    except (ValueError, KeyError, TypeError):
+        return f"{r.status_code} http"
+
+
 async def run_level(url: str, endpoint: str, vehicles: int, rate: float, duration: float, bodies, warmup: int,
-                    level: int, pids: list[int]) -> dict:
-    headers = {"content-type": f"multipart/form-data; boundary={BOUNDARY}"}
+                    level: int, pids: list[int], timeout_ms: float = 450.0, slack_ms: float = 5.0) -> dict:
+    headers = {"content-type": f"multipart/form-data; boundary={BOUNDARY}", "x-request-timeout-ms": f"{timeout_ms:g}"}
     limits = httpx.Limits(max_connections=64, max_keepalive_connections=64)
     cpu_before = cpu_seconds(pids)
     results: list[dict] = []
     async with httpx.AsyncClient(base_url=url, limits=limits, timeout=30) as http:
         async def send(v: int, k: int, scheduled: float, record: bool):
             path, body = bodies(endpoint, v, k, level)
-            r = await http.post(path, content=body, headers=headers)
+            sent = time.perf_counter()
+            try:
+                r = await http.post(path, content=body, headers=headers)
+                status = status_of(r)
+            except httpx.TransportError as exc:
+                r, status = None, f"transport {type(exc).__name__}"
             done = time.perf_counter()
             if record:
-                status = r.status_code if r.status_code == 200 else f"{r.status_code} {r.json()['error']['code']}"
-                row = {"status": status, "latency_ms": (done - scheduled) * 1e3, "at_s": scheduled - t0}
-                if r.status_code == 200:
+                row = {"status": status, "latency_ms": (done - scheduled) * 1e3, "at_s": scheduled - t0,
+                       "sent_latency_ms": (done - sent) * 1e3}
+                if status == 200:
                     row["timing"] = r.json()["timing_ms"]
                 results.append(row)
 
         for k in range(warmup):  # not counted: the server's first requests at this shape
             await send(0, -warmup + k, time.perf_counter(), record=False)
         n = int(round(duration * rate))
+        server_before = scrape(url)
         t0 = time.perf_counter() + 0.05
         tasks = []
         for k in range(n):
@@ -106,6 +164,7 @@ async def run_level(url: str, endpoint: str, vehicles: int, rate: float, duratio
                 tasks.append(asyncio.create_task(send(v, k, at, record=True)))
         await asyncio.gather(*tasks)
         wall = time.perf_counter() - t0
+        expired = deadline_counts(server_before, scrape(url))
     (busy0, mine0), (busy1, mine1) = cpu_before, cpu_seconds(pids)
     ok = [r for r in results if r["status"] == 200]  # errors are "503 deadline", "503 queue_full", ...
     t = [r["timing"] for r in ok]
@@ -117,7 +176,15 @@ async def run_level(url: str, endpoint: str, vehicles: int, rate: float, duratio
         codes[str(r["status"])] = codes.get(str(r["status"]), 0) + 1
     lat = [r["latency_ms"] for r in ok]
     med = lambda xs: statistics.median(xs) if xs else float("nan")  # noqa: E731
+    ends = {k: 0 for k in ("on_time", "late_200", "admission", "busy", "deadline", "other")}
+    for r in results:
+        ends[outcome(r, timeout_ms, slack_ms)] += 1
+    contract = {**ends, "expired_before_compute": sum(expired.get(s, 0) for s in BEFORE_COMPUTE),
+                "expired_computing": sum(expired.get(s, 0) for s in COMPUTING), "expired_by_stage": expired,
+                "deadline_met_fraction": ends["on_time"] / max(1, len(results)), "timeout_ms": timeout_ms,
+                "late_slack_ms": slack_ms}
     return {
+        "contract": contract,
         "endpoint": endpoint, "vehicles": vehicles, "rate_hz": rate, "offered_rps": vehicles * rate, "requests": len(results),
         "throughput_rps": len(ok) / wall, "error_rate": 1 - len(ok) / max(1, len(results)), "codes": codes,
         "latency_ms": {"p50": pct(lat, 0.5), "p90": pct(lat, 0.9), "p99": pct(lat, 0.99), "max": max(lat, default=0)},
@@ -133,7 +200,7 @@ async def run_level(url: str, endpoint: str, vehicles: int, rate: float, duratio
 
 def probe(url: str, endpoint: str, bodies, n: int, pids: list[int]) -> dict:
     """Closed loop, one request at a time (nothing overlaps): the service time and the isolated outside-model time."""
-    headers = {"content-type": f"multipart/form-data; boundary={BOUNDARY}"}
+    headers = {"content-type": f"multipart/form-data; boundary={BOUNDARY}", "x-request-timeout-ms": "10000"}
     rows = []
     cpu0, t0 = cpu_seconds(pids), time.perf_counter()
     with httpx.Client(base_url=url, timeout=60) as http:
@@ -158,7 +225,7 @@ def probe(url: str, endpoint: str, bodies, n: int, pids: list[int]) -> dict:
     }
 
 
-def start_server(args) -> tuple[subprocess.Popen, str]:
+def start_server(args, env: dict | None = None) -> tuple[subprocess.Popen, str]:
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
@@ -167,7 +234,7 @@ def start_server(args) -> tuple[subprocess.Popen, str]:
     for flag in ("checkpoint", "dtype"):
         if getattr(args, flag):
             cmd += [f"--{flag}", getattr(args, flag)]
-    proc = subprocess.Popen(cmd, env={**os.environ, "PLANNER_MAX_QUEUE_SIZE": str(args.queue)})
+    proc = subprocess.Popen(cmd, env={**os.environ, "PLANNER_MAX_QUEUE_SIZE": str(args.queue), **(env or {})})
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and proc.poll() is None:
@@ -191,6 +258,11 @@ def main() -> None:
     ap.add_argument("--queue", type=int, default=8, help="server max_queue_size")
     ap.add_argument("--checkpoint", default=None, help="default: the embedded demo checkpoint")
     ap.add_argument("--dtype", default=None, choices=["float32", "bfloat16"], help="serve flag; default the config's")
+    ap.add_argument("--url", default=None, help="drive this running server instead of starting one")
+    ap.add_argument("--server-pid", type=int, default=None, help="with --url: its pid, for the CPU accounting")
+    ap.add_argument("--timeout-ms", type=float, default=450.0, help="X-Request-Timeout-Ms of every request")
+    ap.add_argument("--late-slack-ms", type=float, default=5.0, help="a 200 later than timeout + this is late")
+    add_output_flags(ap)
     args = ap.parse_args()
 
     images = sample_images()  # 24 x 1920x1080, ~270 KB each
@@ -205,8 +277,8 @@ def main() -> None:
         req = {"timestamp": 1000.0 * level + 0.5 * k, "ego_state": ego[0]}  # a fresh history per level
         return f"/v1/vehicles/bench-{level}-{v}/plan", multipart(req, frames)
 
-    proc, url = start_server(args)
-    pids = [proc.pid, os.getpid()]
+    proc, url = (None, args.url.rstrip("/")) if args.url else start_server(args)
+    pids = [p for p in (proc.pid if proc else args.server_pid, os.getpid()) if p]
     try:
         model = httpx.get(url + "/v1/model").json()
         rows, probes, level = [], {}, 0
@@ -224,15 +296,18 @@ def main() -> None:
             for n, rate in levels:
                 level += 1
                 rows.append(asyncio.run(run_level(url, endpoint, n, rate, args.duration, bodies, args.warmup,
-                                                  level, pids)))
-                r = rows[-1]
+                                                  level, pids, args.timeout_ms, args.late_slack_ms)))
+                r, c = rows[-1], rows[-1]["contract"]
                 print(f"{endpoint:6s} N={n} at {rate:g} Hz: p50 {r['latency_ms']['p50']:.0f} ms, p99 {r['latency_ms']['p99']:.0f} ms, "
-                      f"{r['throughput_rps']:.2f} rps, errors {r['error_rate']:.1%}, "
-                      f"outside-model p50 {r['outside_model_ms']['p50']:.1f} ms, other CPU {r['other_cpu_cores']:.2f} cores",
-                      flush=True)
+                      f"{r['throughput_rps']:.2f} rps, errors {r['error_rate']:.1%}, deadline met "
+                      f"{c['deadline_met_fraction']:.1%} (late 200s {c['late_200']}, admission {c['admission']}, "
+                      f"busy {c['busy']}, expired before/while computing {c['expired_before_compute']}/"
+                      f"{c['expired_computing']}), outside-model p50 {r['outside_model_ms']['p50']:.1f} ms, "
+                      f"other CPU {r['other_cpu_cores']:.2f} cores", flush=True)
     finally:
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(60)
+        if proc is not None:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(60)
 
     body_mb = {"plan": len(plan_body) / 1e6, "stream": len(frame_parts) / 1e6}
     sustained = {e: max([r["offered_rps"] for r in rows if r["endpoint"] == e and r["error_rate"] == 0], default=0)
@@ -259,6 +334,12 @@ def main() -> None:
         f"{r['stages_ms_p50']['decode']:.1f}", f"{r['model_ms_p50']:.0f}", f"{r['stages_ms_p50']['queue']:.1f}",
         f"{r['other_cpu_cores']:.2f}"]
         for r in rows])
+    contract = md_table(["endpoint", "vehicles x Hz", "requests", "deadline met", "late 200s", "refused at admission",
+                         "busy", "expired before computing", "expired while computing", "other errors"], [[
+        r["endpoint"], f"{r['vehicles']} x {r['rate_hz']:g}", r["requests"], f"{r['contract']['deadline_met_fraction']:.1%}",
+        r["contract"]["late_200"], r["contract"]["admission"], r["contract"]["busy"],
+        r["contract"]["expired_before_compute"], r["contract"]["expired_computing"], r["contract"]["other"]]
+        for r in rows])
     md = (f"# Service load: open loop, {args.rate:g} Hz per vehicle, {args.duration:g} s per level "
           f"({os.cpu_count()} cores, CPU)\n\n"
           f"Server: `planner-service serve`, checkpoint `{model['name']}` ({model['config']['preset']}, "
@@ -269,15 +350,18 @@ def main() -> None:
           f"(HTTP body read + parse + decode/resize + response). Other CPU: cores' worth of CPU that other "
           f"processes used meanwhile (this machine is shared; well above 0 means the row is contended).\n\n"
           f"One request at a time ({args.probe} after 2 warm-up):\n\n{alone}\n\nOpen loop:\n\n{table}\n\n"
+          f"Real-time contract (X-Request-Timeout-Ms {args.timeout_ms:g}; late = a 200 more than "
+          f"{args.late_slack_ms:g} ms after its send time plus the timeout; expired = the server's "
+          f"planner_deadline_exceeded_total over the level):\n\n{contract}\n\n"
           + "\n".join(f"- {e}: outside-model p50 {g['outside_model_p50_ms_alone']:.1f} ms alone, "
                       f"{g['outside_model_p50_ms_lowest_load']:.1f} ms at the lowest open-loop load; goal "
                       f"<= {g['goal_ms']:.0f} ms: {'met' if g['met'] else 'NOT met'}" for e, g in goals.items())
           + f"\n- highest error-free offered load: {sustained['plan']:g} req/s on /v1/plan, "
             f"{sustained['stream']:g} req/s streaming\n")
-    write_results("load-cpu", payload, md)
+    write_results("load-cpu", payload, md, args)
     print(json.dumps({"goals": goals, "max_error_free_rps": sustained, "alone": probes,
                       "levels": [{k: r[k] for k in ("endpoint", "vehicles", "latency_ms", "error_rate",
-                                                    "outside_model_ms")} for r in rows]}))
+                                                    "outside_model_ms", "contract")} for r in rows]}))
 
 
 if __name__ == "__main__":

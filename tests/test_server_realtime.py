@@ -80,6 +80,7 @@ def srv(ckpt):
 def rt(srv):
     srv.planner.reset()
     srv.rt.times.clear()
+    srv.rt.admission.probe_after_s = 3600  # no probes: a refusal in a test is the estimate's alone
     yield srv.rt
     srv.planner.gate.set()
     srv.rt.times.clear()
@@ -188,12 +189,15 @@ def test_admission_refuses_before_the_body_is_read_when_the_header_deadline_cann
         rt.times.record(("model", 1), 2.0)  # plans measured at 2 s
     head, body = raw_request("/v1/plan", {"ego_states": EGO}, images, headers={"X-Request-Timeout-Ms": "500"})
     sock = connect(srv)
-    sock.sendall(head)  # headers only: the body is never sent
+    sock.sendall(head)  # headers only: the answer comes before any of the body is sent
     status, headers, payload = read_response(sock)
     assert status == 503 and json.loads(payload)["error"]["code"] == "deadline_unmeetable"
-    assert int(headers["retry-after"]) >= 2 and headers["connection"] == "close" and closed(sock)
+    assert int(headers["retry-after"]) >= 2
+    sock.sendall(body + b"GET /v2/health/live HTTP/1.1\r\nHost: x\r\n\r\n")  # discarded, then the next request
+    assert read_response(sock)[0] == 200
+    sock.close()
     # Without the header the body's deadline decides, after parsing; a long one is still admitted.
-    r = post(srv, "/v1/plan", files=multipart({"ego_states": EGO, "timeout_ms": 500}, images))
+    r = post(srv, "/v1/plan", files=multipart({"ego_states": EGO, "timeout_ms": 1500}, images))
     assert r.status_code == 503 and r.json()["error"]["code"] == "deadline_unmeetable"
     assert post(srv, "/v1/plan", files=multipart({"ego_states": EGO, "timeout_ms": 9000}, images)).status_code == 200
     text = metrics(srv)

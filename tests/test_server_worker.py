@@ -226,6 +226,8 @@ def test_admission_refuses_what_cannot_finish_by_its_deadline_counting_only_earl
     a.release(first)
     with pytest.raises(DeadlineUnmeetable):
         a.admit("plan", now + 0.1, now)  # shorter than one plan, even alone
+    # Nothing of the endpoint admitted for probe_after_s: one is admitted anyway so the estimate stays current.
+    assert a.admit("plan", now + 2.6, now + 2.5).probe
 
 
 def test_admission_without_samples_admits_and_can_be_switched_off():

@@ -14,7 +14,10 @@ one computing. Requests are checked twice: at arrival, before the body is read, 
 default, so arrival checks against `max_timeout_ms`), and after parsing with the final deadline. A refusal is
 `DeadlineUnmeetable` (503 with Retry-After: when the work ahead will have cleared).
 
-Until a key has samples its estimate is 0 (admit; the first answers measure it). Clocks: `time.monotonic()`.
+Until a key has samples its estimate is 0 (admit; the first answers measure it). The estimates are measured
+on admitted work only, so a request that would be refused is admitted anyway as a probe when nothing of its
+endpoint was admitted for `probe_after_s`: after a slow spell the estimate follows the machine back down
+instead of refusing everything forever. Clocks: `time.monotonic()`.
 """
 
 from __future__ import annotations
@@ -64,11 +67,13 @@ class Ticket:
     cost: float  # model seconds this request will need (estimate at admission)
     seq: int
     started: float | None = None  # set by the worker when its batch starts
+    probe: bool = False  # admitted to measure, although the estimate said it would be late
 
 
 class Admission:
-    def __init__(self, times: ServiceTimes, enabled: bool = True, retry_after_s: int = 1):
-        self.times, self.enabled, self.retry_after_s = times, enabled, retry_after_s
+    def __init__(self, times: ServiceTimes, enabled: bool = True, retry_after_s: int = 1, probe_after_s: float = 2.0):
+        self.times, self.enabled, self.retry_after_s, self.probe_after_s = times, enabled, retry_after_s, probe_after_s
+        self._last_admitted: dict[str, float] = {}
         self._tickets: dict[int, Ticket] = {}
         self._seq = itertools.count()
         self._lock = threading.Lock()
@@ -84,15 +89,22 @@ class Admission:
     def admit(self, endpoint: str, deadline: float, now: float) -> Ticket:
         """A ticket for a request arriving now, or DeadlineUnmeetable (nothing is kept)."""
         ticket = Ticket(endpoint, deadline, self.model_cost(), next(self._seq))
-        self._check(ticket, now, self.times.estimate(("intake", endpoint)))
+        try:
+            self._check(ticket, now, self.times.estimate(("intake", endpoint)))
+        except DeadlineUnmeetable:
+            if now - self._last_admitted.get(endpoint, -math.inf) < self.probe_after_s:
+                raise
+            ticket.probe = True
         with self._lock:
             self._tickets[ticket.seq] = ticket
+            self._last_admitted[endpoint] = now
         return ticket
 
     def recheck(self, ticket: Ticket, deadline: float, now: float) -> None:
         """After intake: the final deadline, the queue as it is now."""
         ticket.deadline = deadline
-        self._check(ticket, now, 0.0)
+        if not ticket.probe:
+            self._check(ticket, now, 0.0)
 
     def release(self, ticket: Ticket | None) -> None:
         if ticket is not None:

@@ -27,8 +27,8 @@ from fastapi import Request
 
 from planner_service.preprocess import DecodeStopped
 from planner_service.server.deps import deadline
-from planner_service.server.errors import Busy, ClientGone, DeadlineExpired, DeadlineUnmeetable
-from planner_service.server.parsing import CLOSE, read_body
+from planner_service.server.errors import Busy, ClientGone, DeadlineExpired
+from planner_service.server.parsing import read_body
 from planner_service.server.worker import Job
 
 
@@ -48,7 +48,7 @@ class BodyBudget:
                     or large and self.large + n > self.max_bytes // 2):
                 raise Busy(f"the server is reading {self.bodies} request bodies ({self.bytes:,d} bytes); a body of "
                            f"{n:,d} bytes does not fit its {self.max_bodies}-body, {self.max_bytes:,d}-byte budget",
-                           headers={"Retry-After": str(self.retry_after_s), **CLOSE})
+                           headers={"Retry-After": str(self.retry_after_s)})
             self.bodies += 1
             self.bytes += n
             self.large += n if large else 0
@@ -85,11 +85,9 @@ class PlanIntake:
 
     async def __aenter__(self) -> "PlanIntake":
         rt = self.rt
-        try:
-            self.ticket = rt.admission.admit(self.endpoint, self.admit_due, time.monotonic())
-        except DeadlineUnmeetable as exc:
-            exc.headers.update(CLOSE)  # its body is never read
-            raise
+        # A refusal here leaves the body unread: uvicorn discards it as it arrives (nothing is buffered) and the
+        # connection stays usable, so the client reads its 503 instead of a reset while it is still sending.
+        self.ticket = rt.admission.admit(self.endpoint, self.admit_due, time.monotonic())
         declared = self.request.headers.get("content-length", "")
         size = int(declared) if declared.isdigit() else rt.settings.max_body_bytes
         try:

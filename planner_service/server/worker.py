@@ -7,8 +7,8 @@ worker takes the job with the earliest deadline, then up to `max_batch_size - 1`
 `max_queue_delay_ms` (0: only what is already waiting), and runs them as one batch.
 
 A job is wanted while it is not cancelled and its deadline has not passed. A job that is not wanted when its
-batch starts is dropped, never computed stale (it fails with `DeadlineExpired(stage="queue")` or `ClientGone`);
-so is one whose deadline is closer than the median measured plan time. While a batch computes,
+batch starts is dropped, never computed stale (it fails with `DeadlineExpired(stage="queue")` or `ClientGone`).
+(Whether it can still finish in time is admission's call, made earlier.) While a batch computes,
 `Planner.plan` asks before the VAE encode, the prefix pass and every Euler step whether any job of the batch is
 still wanted; when none is, the rest of the batch's work is dropped (`planner_plans_aborted_total{stage}`). A
 route whose deadline passes answers 503 at once and cancels its job (`cancel`): a queued job leaves the heap,
@@ -151,14 +151,13 @@ class InferenceWorker:
 
     def _run_batch(self, batch: list[Job]) -> None:
         start = time.monotonic()
-        typical = self.times.estimate(("model", 1), 0.5) if self.times is not None else 0.0
         live = []
         for job in batch:
             if not job.future.set_running_or_notify_cancel():
                 continue  # cancelled while queued: its route has answered
             if job.cancelled:
                 job.future.set_exception(ClientGone())
-            elif not job.wanted(start + typical):  # expired, or would expire before a typical plan ends
+            elif not job.wanted(start):
                 job.future.set_exception(DeadlineExpired(stage="queue"))
             else:
                 if job.ticket is not None:
