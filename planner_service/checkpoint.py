@@ -158,11 +158,13 @@ def save_checkpoint(
     dtype: str | torch.dtype | None = None,
     name: str | None = None,
     version: str = "1",
+    training: Mapping[str, Any] | None = None,
 ) -> CheckpointInfo:
     """Write a checkpoint directory holding `branches` (video-branch tensors are left out without "video").
 
     `dtype` casts floating tensors (those `keep_fp32` names stay float32); `shard_bytes` splits the tensors
-    into shards of at most that many bytes (a tensor larger than a shard gets a shard of its own). The
+    into shards of at most that many bytes (a tensor larger than a shard gets a shard of its own); `training`,
+    when given, is stored as config.json's "training" object (how a trained checkpoint was made). The
     tensors are checked against the model that `cfg` and `branches` describe before anything is written,
     and the directory appears atomically: out_dir must not exist yet.
     """
@@ -202,6 +204,8 @@ def save_checkpoint(
             "weights_dtype": weights_dtype,
             "planner": cfg.to_dict(),
         }
+        if training is not None:
+            config["training"] = dict(training)
         _write_json(tmp / CONFIG_FILE, config)
         write_manifest(tmp)
         os.chmod(tmp, 0o755)  # mkdtemp makes it private
@@ -601,7 +605,8 @@ def strip_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, dtype: str 
         shard_bytes = max(per_file.values())
     sd, _ = read_state_dict(src, ("action",), "cpu", dtype=None, verify=False)
     out = save_checkpoint(sd, info.config, dst, branches=("action",), trained=info.trained, shard_bytes=shard_bytes,
-                          dtype=dtype, name=info.name, version=info.version)
+                          dtype=dtype, name=info.name, version=info.version,
+                          training=read_config(src).get("training"))
     kept = {"tensors": out.tensors, "parameters": out.parameters, "bytes": out.bytes}
     return StripReport(removed=removed, kept=kept, info=out)
 

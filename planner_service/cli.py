@@ -1,4 +1,5 @@
-"""`planner-service` command line: serve | plan | strip | import-wan | make-demo | inspect | bench | check-equivalence.
+"""`planner-service` command line: serve | plan | strip | import-wan | make-demo | inspect | bench | check-equivalence |
+train-demo | eval-demo | drive.
 
 Each subcommand parses its flags here and calls into the module that owns the work; heavy imports happen
 inside the handlers so `planner-service --help` stays fast. Command, dtype and engine names are the
@@ -149,6 +150,34 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_demo(args: argparse.Namespace) -> int:
+    import logging
+
+    from planner_service.demo.train import TrainConfig, run
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    tc = TrainConfig(preset=args.preset, steps=args.steps, time_budget_s=args.time_budget_s, batch=args.batch,
+                     draws=args.draws, video_weight=args.video_weight, video_every=args.video_every, lr=args.lr,
+                     seed=args.seed, data_seed=args.seed, checkpoint_every=args.checkpoint_every,
+                     threads=args.threads, warmup=min(100, max(1, args.steps // 10)))
+    last = run(args.out, tc, data=args.data, episodes=args.episodes, samples_per_episode=args.samples_per_episode,
+               video_share=args.video_share, progress_bar=not args.no_progress)
+    print(f"wrote {last}")
+    return 0
+
+
+def _eval_demo(args: argparse.Namespace) -> int:
+    from planner_service.demo.evaluate import main as eval_main
+
+    return eval_main(args)
+
+
+def _drive(args: argparse.Namespace) -> int:
+    from planner_service.demo.drive import main as drive_main
+
+    return drive_main(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="planner-service", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -217,6 +246,48 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--save-frames", default=None, metavar="DIR", help="also write the images and request.json here")
     p.add_argument("--warmup", type=int, default=1, help="plans run first, excluded from the printed timings")
     p.set_defaults(handler=_plan)
+
+    p = sub.add_parser("train-demo", help="train a planner in the demo world (flow matching, joint masked form)")
+    p.add_argument("out", metavar="OUT", help="run folder: data/, step-N checkpoints, history.jsonl")
+    p.add_argument("--preset", default="demo")
+    p.add_argument("--steps", type=int, default=4000)
+    p.add_argument("--time-budget-s", type=float, default=None, help="also stop (and decay the lr) by wall clock")
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--draws", type=int, default=4, help="noisy action draws per sample sharing one prefix pass")
+    p.add_argument("--video-weight", type=float, default=0.25, help="lambda_vid of the future-video loss")
+    p.add_argument("--video-every", type=int, default=4, help="a video-loss step every N steps (0: never)")
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--seed", type=int, default=0, help="model init (0 = the embedded default's encoder) and data")
+    p.add_argument("--data", nargs="*", default=None, help="prepared latent dataset folders (default: make OUT/data)")
+    p.add_argument("--episodes", type=int, default=200, help="training episodes to render when making the data")
+    p.add_argument("--samples-per-episode", type=int, default=12)
+    p.add_argument("--video-share", type=float, default=0.125, help="share of samples with future latents")
+    p.add_argument("--checkpoint-every", type=int, default=500)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(handler=_train_demo)
+
+    p = sub.add_parser("eval-demo", help="open- and closed-loop evaluation of a checkpoint in the demo world")
+    p.add_argument("ckpt", metavar="CKPT")
+    p.add_argument("--scenes", type=int, default=300, help="held-out open-loop scenes")
+    p.add_argument("--episodes", type=int, default=50, help="closed-loop episodes")
+    p.add_argument("--seconds", type=float, default=20.0, help="closed-loop episode length")
+    p.add_argument("--joint-scenes", type=int, default=8, help="scenes for the joint-vs-cached comparison")
+    p.add_argument("--steps", type=int, nargs="*", default=[1, 2, 4, 10], help="Euler steps of the ablation")
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--out", default=None, help="write NAME.json and NAME.md here (e.g. benchmarks/results/demo-eval-cpu)")
+    p.set_defaults(handler=_eval_demo)
+
+    p = sub.add_parser("drive", help="drive the demo world through a running service; write a GIF and a PNG strip")
+    p.add_argument("--url", default="http://127.0.0.1:8000")
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--seconds", type=float, default=20.0)
+    p.add_argument("--seed", type=int, default=3_000_000, help="first episode's world seed")
+    p.add_argument("--vehicle", default="demo-car")
+    p.add_argument("--token", default=None, help="bearer token, if the service wants one")
+    p.add_argument("--out", default="drive-out", metavar="DIR")
+    p.set_defaults(handler=_drive)
 
     # The bench flags are the harness's own parser (`planner-service bench --help`); they pass through untouched,
     # which keeps torch out of this parser.

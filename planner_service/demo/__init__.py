@@ -1,0 +1,15 @@
+"""The demo world: a small seeded driving simulator in which the `demo` preset learns to drive.
+
+- `world`: procedural roads (straight, arcs, S-curves; 2-3 lanes of 3.5 m), traffic with IDM following, an
+  expert ego driver (pure pursuit, speed keeping and IDM following, lane changes on a route command when the
+  target lane is free), episodes recorded at 2 Hz;
+- `cameras`: the six pinhole cameras of the rig and a numpy/OpenCV renderer at any image size;
+- `data`: samples in the planner's frame and units (history mosaics, ego states, 12 future poses, normalized
+  actions, future frames) and the precomputed latent dataset the trainer reads;
+- `train`: the flow-matching trainer of the joint sequence under the action-centered mask (DESIGN.md section 8);
+- `evaluate`: open-loop and closed-loop evaluation;
+- `drive`: the world as a vehicle client of the real service.
+
+Nothing in the serving path imports this package. Units: metres, seconds, radians; world frame x east, y north;
+ego poses at the rear axle; planner-frame quantities as in `planner_service.geometry`.
+"""

@@ -1,0 +1,195 @@
+"""Samples of the demo world in the planner's own frame and units, and the latent dataset the trainer reads.
+
+A sample at 2 Hz tick k of an expert episode (`planner_service.demo.world`):
+- `mosaics`: uint8 (history, view_h, mosaic_w, 3) RGB, ticks k-3 .. k (oldest first), views in the config's
+  camera order;
+- `ego_states`: (history, 8) raw `[c_left, c_straight, c_right, c_unknown, vx, vy, ax, ay]` per tick, each in
+  that tick's own rear-axle frame (vy = 0: the car does not slip; ay = v^2 kappa);
+- `poses`: (12, 3) the expert's rear-axle poses at ticks k+1 .. k+12 (0.5 s apart) in tick k's rear-axle frame
+  (x forward, y left, heading), `actions` (12, 3) the per-step SE(2) increments (dx, dy, dpsi), each in the
+  frame of the pose it starts from, so `geometry.integrate_se2(actions) == poses`; `actions_norm` normalized
+  with the paper's constants (`geometry.normalize_actions`);
+- `future`: uint8 (future_frames, view_h, mosaic_w, 3), ticks k+1 .. k+12: the video branch's supervision.
+
+The dataset (`build_dataset`) stores what the trainer needs per sample, with the fixed VAE encoder already
+applied: `state` normalized (history, 8), `actions` normalized (12, 3), `z_ref` (z_dim, 2, h, w) from the
+reference clip [f_{k-3}, f_{k-3}, f_{k-2}, f_{k-1}, f_k] exactly as the planner builds it, and for a share of
+the samples `z_fut` (z_dim, 3, h, w): the last three latent frames of the causal encoding of the 17-frame clip
+[reference clip, f_{k+1} .. f_{k+12}] (the VAE is causal, so its first two latent frames are z_ref).
+Stored bf16 in `.pt` shards, with `meta.json` (seeds, counts, the VAE checkpoint's weights digest).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from planner_service.config import PlannerConfig
+from planner_service.demo.cameras import Scene, render_mosaic, view_rig
+from planner_service.demo.world import COMMANDS, Episode, expert_episode
+from planner_service.geometry import normalize_actions, normalize_state
+
+log = logging.getLogger(__name__)
+
+HORIZON = 12  # future ticks per sample (the action tokens)
+
+
+def relative_pose(a, b) -> np.ndarray:
+    """Pose b (x, y, heading) expressed in pose a's frame: a^-1 (*) b. Broadcasts over leading dims."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    dth = np.arctan2(np.sin(b[..., 2] - a[..., 2]), np.cos(b[..., 2] - a[..., 2]))
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, dth], -1)
+
+
+def ego_state(frame) -> np.ndarray:
+    """Raw ego state (8,) of a recorded tick: command one-hot, vx, vy, ax, ay in its own rear-axle frame."""
+    onehot = [float(frame.command == c) for c in COMMANDS]
+    return np.array([*onehot, frame.v, 0.0, frame.a, frame.v * frame.v * frame.kappa], dtype=np.float32)
+
+
+def targets(ep: Episode, k: int, horizon: int = HORIZON) -> tuple[np.ndarray, np.ndarray]:
+    """(poses (H, 3) in tick k's frame, actions (H, 3) per-step increments) of the ticks after k."""
+    world = np.array([f.ego for f in ep.frames[k:k + horizon + 1]])  # (H+1, 3)
+    poses = relative_pose(world[0], world[1:])
+    actions = relative_pose(world[:-1], world[1:])
+    return poses.astype(np.float32), actions.astype(np.float32)
+
+
+def sample_at(ep: Episode, k: int, cfg: PlannerConfig, mosaics: list[np.ndarray] | None = None,
+              with_future: bool = False) -> dict:
+    """The sample at tick k (needs ticks k-history+1 .. k+12); mosaics: the episode's rendered ticks (or None)."""
+    n = cfg.history
+    if mosaics is None:
+        scene, cams = Scene(ep.road), view_rig(cfg)
+        hi = k + 1 + (cfg.future_frames if with_future else 0)
+        mosaics = [None] * (k - n + 1) + [render_mosaic(f, scene, cams) for f in ep.frames[k - n + 1:hi]]
+    poses, actions = targets(ep, k)
+    out = {
+        "mosaics": np.stack(mosaics[k - n + 1:k + 1]),
+        "ego_states": np.stack([ego_state(f) for f in ep.frames[k - n + 1:k + 1]]),
+        "poses": poses,
+        "actions": actions,
+        "actions_norm": normalize_actions(actions, cfg).numpy(),
+        "command": ep.frames[k].command,
+    }
+    if with_future:
+        out["future"] = np.stack(mosaics[k + 1:k + 1 + cfg.future_frames])
+    return out
+
+
+def clip_tensor(frames: np.ndarray) -> torch.Tensor:
+    """uint8 (T, H, W, 3) -> float32 (1, 3, 1 + T, H, W) in [-1, 1], the first frame repeated (the planner's clip)."""
+    from planner_service.preprocess import reference_clip
+
+    return reference_clip(frames[None])
+
+
+def build_dataset(out: str | Path, vae, cfg: PlannerConfig, seeds: list[int], samples_per_episode: int = 20,
+                  video_share: float = 0.25, lane_change_prob: float = 0.5, log_every: int = 20) -> dict:
+    """Episodes of the expert for `seeds`, rendered and encoded by the (fixed) `vae`, into `out`/shard-*.pt.
+
+    Each episode gives `samples_per_episode` samples at consecutive ticks; a `video_share` of them (every
+    round(1 / video_share)-th) also get future latents. Returns the meta dict (also written to meta.json)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    n, fut = cfg.history, cfg.future_frames
+    every = max(1, round(1 / video_share)) if video_share > 0 else 0
+    scene_cams = view_rig(cfg)
+    t0, count, n_video = time.time(), 0, 0
+    for si, seed in enumerate(seeds):
+        ep = expert_episode(seed, n - 1 + samples_per_episode + HORIZON, lane_change_prob)
+        scene = Scene(ep.road)
+        mosaics = [render_mosaic(f, scene, scene_cams) for f in ep.frames]
+        rec = {k: [] for k in ("state", "actions", "z_ref", "z_fut", "has_fut", "command", "seed", "tick")}
+        for j in range(samples_per_episode):
+            k = n - 1 + j
+            s = sample_at(ep, k, cfg, mosaics)
+            video = every > 0 and (count % every == 0)
+            frames = np.stack(mosaics[k - n + 1:k + 1 + (fut if video else 0)])
+            with torch.inference_mode():
+                z = vae.encode(clip_tensor(frames))[0]  # (z_dim, F, h, w)
+            rec["state"].append(normalize_state(s["ego_states"], cfg))
+            rec["actions"].append(torch.from_numpy(s["actions_norm"]))
+            rec["z_ref"].append(z[:, :cfg.ref_latent_frames].to(torch.bfloat16))
+            rec["z_fut"].append(z[:, cfg.ref_latent_frames:].to(torch.bfloat16) if video else None)
+            rec["has_fut"].append(video)
+            rec["command"].append(COMMANDS.index(s["command"]))
+            rec["seed"].append(seed)
+            rec["tick"].append(k)
+            count += 1
+            n_video += int(video)
+        shard = {
+            "state": torch.stack(rec["state"]), "actions": torch.stack(rec["actions"]),
+            "z_ref": torch.stack(rec["z_ref"]),
+            "z_fut": [z for z in rec["z_fut"]],
+            "has_fut": torch.tensor(rec["has_fut"]), "command": torch.tensor(rec["command"]),
+            "seed": torch.tensor(rec["seed"]), "tick": torch.tensor(rec["tick"]),
+        }
+        torch.save(shard, out / f"shard-{seed:06d}.pt")
+        if (si + 1) % log_every == 0 or si + 1 == len(seeds):
+            dt = time.time() - t0
+            log.info("episodes %d/%d, samples %d (%d with video), %.1f s, %.2f s/sample", si + 1, len(seeds), count,
+                     n_video, dt, dt / max(count, 1))
+    meta = {"seeds": [int(s) for s in seeds], "samples": count, "video_samples": n_video,
+            "samples_per_episode": samples_per_episode, "lane_change_prob": lane_change_prob,
+            "video_share": video_share, "seconds": round(time.time() - t0, 1)}
+    (out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+    return meta
+
+
+class LatentDataset:
+    """All shards of a dataset directory (or several) in memory: normalized states/actions, bf16 latents."""
+
+    def __init__(self, dirs):
+        dirs = [Path(d) for d in ([dirs] if isinstance(dirs, (str, Path)) else dirs)]
+        state, actions, z_ref, fut_idx, z_fut, command = [], [], [], [], [], []
+        base = 0
+        for d in dirs:
+            for p in sorted(d.glob("shard-*.pt")):
+                try:
+                    sh = torch.load(p, weights_only=True)
+                except (RuntimeError, EOFError, OSError) as e:  # a shard cut short by a stopped writer
+                    log.warning("skipping unreadable shard %s (%s)", p, e)
+                    continue
+                state.append(sh["state"])
+                actions.append(sh["actions"])
+                z_ref.append(sh["z_ref"])
+                command.append(sh["command"])
+                for i, z in enumerate(sh["z_fut"]):
+                    if z is not None:
+                        fut_idx.append(base + i)
+                        z_fut.append(z)
+                base += len(sh["state"])
+        if not state:
+            raise FileNotFoundError(f"no shard-*.pt under {[str(d) for d in dirs]}")
+        self.state = torch.cat(state).float()
+        self.actions = torch.cat(actions).float()
+        self.z_ref = torch.cat(z_ref)
+        self.command = torch.cat(command)
+        self.fut_index = torch.tensor(fut_idx, dtype=torch.long)
+        self.z_fut = torch.stack(z_fut) if z_fut else None
+
+    def __len__(self) -> int:
+        return len(self.state)
+
+    def batch(self, idx: torch.Tensor) -> dict:
+        return {"state": self.state[idx], "actions": self.actions[idx], "z_ref": self.z_ref[idx].float()}
+
+    def video_batch(self, idx: torch.Tensor) -> dict:
+        """Samples fut_index[idx] with their future latents."""
+        j = self.fut_index[idx]
+        return {"state": self.state[j], "actions": self.actions[j], "z_ref": self.z_ref[j].float(),
+                "z_fut": self.z_fut[idx].float()}
+
+
+def split_seeds(split: str, count: int) -> list[int]:
+    """Disjoint seed ranges: train from 0, held-out evaluation from 1_000_000 (never used in training)."""
+    base = {"train": 0, "eval": 1_000_000, "closed": 2_000_000}[split]
+    return list(range(base, base + count))

@@ -1,0 +1,414 @@
+"""Evaluation of a checkpoint in the demo world: open loop on held-out scenes, closed loop on held-out episodes.
+
+Open loop (`open_loop`): one scene per held-out seed (`data.split_seeds("eval")`, never used in training) at a
+seeded tick; the planner's inputs exactly as the service builds them (views rendered at the view size with the
+service's crop intrinsics, the reference clip, raw ego states). Reported per method: ADE and FDE over the 8
+NAVSIM poses (4 s) and over all 12 (6 s), metres, in the current rear-axle frame. Methods:
+- `model`: the deployed path (video branch stripped, prefix K/V cache, `cfg.num_steps` Euler steps);
+- `constant_velocity`: the current ego velocity extrapolated; `constant_velocity_yaw_rate`: with the current
+  yaw rate ay / v as well (a state-only baseline that knows the road's curvature under the car);
+- `cameras_blanked`: every view black; `side_rear_blanked` (lane-change scenes, command left/right): all but
+  the front view black, the same scenes with all views beside it;
+- the step ablation: 1, 2, 4, 10 Euler steps on the same prefix and noise.
+Plus the joint masked path (both branches, [S, V_ref, A_t, V_fut_t] under the mask, actions and future
+latents denoised together) against the stripped cached path on the trained weights.
+
+Closed loop (`closed_loop`): the planner drives 20 s at 2 Hz from the world's state after 1.5 s of expert
+driving (the history). Each tick: render, plan, then a tracker follows the plan for 0.5 s (pure pursuit on the
+planned path, acceleration to the planned distance). An episode ends at its first collision or off-road
+event. Per episode: collision, off-road (a footprint corner past the road edge), lane keeping (share of ticks
+within 0.75 m of a lane centre, ticks under a lane-change command count as kept), progress (metres along the
+road over the expert's on the same seed, capped at 1) and a score in the spirit of NAVSIM's PDMS:
+NC x DAC x (5 EP + 2 LK) / 7 (no-collision and drivable-area multipliers, ego progress and lane keeping
+weighted). The expert and constant velocity run through the same loop.
+
+Timing: renderer frames per second (six views at the view size) are measured here too.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from planner_service.config import CAMERAS, self_check_tolerance
+from planner_service.demo.cameras import Scene, render_mosaic, view_rig
+from planner_service.demo.data import ego_state, sample_at, split_seeds, targets
+from planner_service.demo.world import A_MAX, A_MIN, FRAME_DT, SUBSTEPS, World, expert_episode
+from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
+
+log = logging.getLogger(__name__)
+
+SIDE_REAR = tuple(c for c in CAMERAS if c != "front")
+LANE_KEEP_M = 0.75
+
+
+def ade_fde(pred: np.ndarray, gt: np.ndarray, n: int) -> tuple[float, float]:
+    err = np.linalg.norm(pred[..., :n, :2] - gt[..., :n, :2], axis=-1)  # (..., n)
+    return float(err.mean()), float(err[..., n - 1].mean())
+
+
+def constant_velocity(ego: np.ndarray, times: np.ndarray, yaw_rate: bool = False) -> np.ndarray:
+    """(12, 3) poses from the current raw ego state (8,): straight at (vx, vy), or on the arc of yaw rate ay/v."""
+    vx, vy, ay = float(ego[4]), float(ego[5]), float(ego[7])
+    if not yaw_rate or vx < 0.5:
+        return np.stack([vx * times, vy * times, np.zeros_like(times)], -1)
+    w = ay / vx
+    th = w * times
+    if abs(w) < 1e-6:
+        return np.stack([vx * times, 0 * times, th], -1)
+    return np.stack([vx * np.sin(th) / w, vx * (1 - np.cos(th)) / w, th], -1)
+
+
+def schedule(n: int, shift: float) -> list[float]:
+    return [shift * u / (1 + (shift - 1) * u) for u in (1 - i / n for i in range(n + 1))]
+
+
+class ModelRunner:
+    """The stripped model (action branch, cached path) at the model level, so the ablations share work."""
+
+    def __init__(self, ckpt: str | Path):
+        from planner_service.planner import Planner
+
+        self.planner = Planner.from_checkpoint(ckpt)  # hash-verified, video branch stripped, cached engine
+        self.model, self.cfg = self.planner.model, self.planner.cfg
+        self.blank_cache: dict[tuple, torch.Tensor] = {}
+
+    @torch.inference_mode()
+    def encode(self, mosaics: np.ndarray) -> torch.Tensor:
+        from planner_service.preprocess import reference_clip
+
+        return self.model.vae.encode(reference_clip(mosaics, device=self.model.device))
+
+    @torch.inference_mode()
+    def sample(self, ego_states: np.ndarray, z_ref: torch.Tensor, seeds: list[int], steps: list[int]) -> dict:
+        """{steps: poses (B, 12, 3)} for each step count, one prefix pass, the planner's seeded noise."""
+        from planner_service.engine import action_noise
+        from planner_service.model.sv_wam import euler
+
+        cfg, m = self.cfg, self.model
+        state = normalize_state(torch.as_tensor(ego_states, dtype=torch.float32), cfg).to(m.device)
+        cache = m.encode_prefix(state, z_ref)
+        noise = action_noise(cfg, seeds, m.device)
+        out = {}
+        for n in steps:
+            a0 = euler(lambda a, t: m.action_velocity(cache, a, t), noise, schedule(n, cfg.flow_shift))
+            out[n] = integrate_se2(denormalize_actions(a0.float().cpu(), cfg)).numpy()
+        return out
+
+
+def scenes(count: int, cfg, rng_seed: int = 0) -> list[dict]:
+    """Held-out scenes: (seed, tick) with the sample and its rendered variants."""
+    rng = np.random.default_rng(rng_seed)
+    out = []
+    cams = view_rig(cfg)
+    for seed in split_seeds("eval", count):
+        k = int(rng.integers(cfg.history - 1, cfg.history - 1 + 24))
+        ep = expert_episode(seed, k + 13)
+        scene = Scene(ep.road)
+        frames = ep.frames[k - cfg.history + 1:k + 1]
+        mosaics = [render_mosaic(f, scene, cams) for f in frames]
+        s = sample_at(ep, k, cfg, [None] * (k - cfg.history + 1) + mosaics)
+        item = {"seed": seed, "tick": k, "sample": s, "lane_change": s["command"] in ("left", "right")}
+        if item["lane_change"]:
+            item["front_only"] = np.stack([render_mosaic(f, scene, cams, blank=set(SIDE_REAR)) for f in frames])
+        out.append(item)
+    return out
+
+
+def open_loop(runner: ModelRunner, count: int, steps: list[int], batch: int = 8) -> dict:
+    cfg = runner.cfg
+    t0 = time.time()
+    items = scenes(count, cfg)
+    render_s = time.time() - t0
+    times = runner.planner.times
+    gt = np.stack([it["sample"]["poses"] for it in items])
+    ego = np.stack([it["sample"]["ego_states"] for it in items])
+    preds = {n: [] for n in steps}
+    blank = []
+    lc_full, lc_front = [], []
+    blank_z = runner.encode(np.zeros((1, cfg.history, cfg.view_height, cfg.mosaic_width, 3), np.uint8))
+    t1 = time.time()
+    for i in range(0, len(items), batch):
+        part = items[i:i + batch]
+        seeds = [it["seed"] for it in part]
+        zs = torch.cat([runner.encode(it["sample"]["mosaics"][None]) for it in part])
+        e = ego[i:i + batch]
+        res = runner.sample(e, zs, seeds, steps)
+        for n in steps:
+            preds[n].append(res[n])
+        blank.append(runner.sample(e, blank_z.expand(len(part), *blank_z.shape[1:]), seeds,
+                                   [cfg.num_steps])[cfg.num_steps])
+        for j, it in enumerate(part):
+            if it["lane_change"]:
+                z = runner.encode(it["front_only"][None])
+                lc_front.append(runner.sample(e[j:j + 1], z, [it["seed"]], [cfg.num_steps])[cfg.num_steps][0])
+                lc_full.append(i + j)
+    model_s = time.time() - t1
+    preds = {n: np.concatenate(v) for n, v in preds.items()}
+    blank = np.concatenate(blank)
+    cv = np.stack([constant_velocity(e[-1], times) for e in ego])
+    cvy = np.stack([constant_velocity(e[-1], times, yaw_rate=True) for e in ego])
+
+    def metrics(pred, target):
+        a8, f8 = ade_fde(pred, target, cfg.navsim_poses)
+        a12, f12 = ade_fde(pred, target, cfg.action_tokens)
+        return {"ade_4s": a8, "fde_4s": f8, "ade_6s": a12, "fde_6s": f12}
+
+    n0 = cfg.num_steps
+    table = {
+        "model": metrics(preds[n0], gt),
+        "constant_velocity": metrics(cv, gt),
+        "constant_velocity_yaw_rate": metrics(cvy, gt),
+        "cameras_blanked": metrics(blank, gt),
+    }
+    lc = {"scenes": len(lc_full)}
+    if lc_full:
+        idx = np.array(lc_full)
+        lc.update({"model": metrics(preds[n0][idx], gt[idx]), "side_rear_blanked": metrics(np.stack(lc_front), gt[idx]),
+                   "constant_velocity": metrics(cv[idx], gt[idx])})
+    return {
+        "scenes": len(items), "seeds": [items[0]["seed"], items[-1]["seed"]], "steps_default": n0,
+        "methods": table, "lane_change": lc,
+        "step_ablation": {str(n): metrics(preds[n], gt) for n in steps},
+        "commands": {c: int(sum(it["sample"]["command"] == c for it in items)) for c in ("left", "straight", "right")},
+        "seconds": {"render": round(render_s, 1), "model": round(model_s, 1)},
+    }
+
+
+@torch.inference_mode()
+def joint_vs_cached(ckpt: str | Path, runner: ModelRunner, count: int) -> dict:
+    """The joint masked form (both branches; actions and future latents denoised together over the joint
+    sequence with the explicit mask tensor) against the deployed cached path, same weights, inputs and noise."""
+    from planner_service.checkpoint import load_checkpoint
+    from planner_service.engine import action_noise, seeded_noise
+    from planner_service.model.sv_wam import euler
+
+    full, _ = load_checkpoint(ckpt, branches=("action", "video"))
+    cfg = full.cfg
+    items = scenes(count, cfg, rng_seed=1)
+    worst_pose, worst_rel = 0.0, 0.0
+    lh, lw = cfg.latent_hw
+    for it in items:
+        s = it["sample"]
+        seeds = [it["seed"]]
+        plan = runner.planner.plan(s["mosaics"][None], s["ego_states"][None], seeds)[0]
+        z_ref = full.vae.encode(__import__("planner_service.preprocess", fromlist=["reference_clip"]).reference_clip(
+            s["mosaics"][None]))
+        state = normalize_state(torch.as_tensor(s["ego_states"][None]), cfg)
+        a1 = action_noise(cfg, seeds)
+        z1 = seeded_noise([it["seed"] + 1], [(cfg.vae.z_dim, cfg.fut_latent_frames, lh, lw)])[0]
+
+        def vel(x, t):
+            return full.joint_velocity(state, z_ref, x[0], x[1], t, mask="tensor")
+
+        a0, _ = euler(vel, (a1, z1), cfg.schedule())
+        poses = integrate_se2(denormalize_actions(a0.float(), cfg)).numpy()[0]
+        worst_pose = max(worst_pose, float(np.abs(poses - plan.poses).max()))
+        t = cfg.schedule()[0]
+        v_joint, _ = full.joint_velocity(state, z_ref, a1, z1, t, mask="tensor")
+        cache = runner.model.encode_prefix(state, z_ref)
+        v_cached = runner.model.action_velocity(cache, a1, t)
+        worst_rel = max(worst_rel, float((v_joint - v_cached).abs().max() / v_joint.abs().max()))
+    tol = self_check_tolerance(runner.planner.dtype_name)
+    return {"scenes": len(items), "max_abs_pose_diff_m": worst_pose, "max_rel_velocity_diff": worst_rel,
+            "self_check_tolerance": tol, "within_tolerance": worst_rel <= tol}
+
+
+# -- closed loop -------------------------------------------------------------------------------------------
+
+def tracker(plan_poses: np.ndarray, v: float) -> tuple[float, float]:
+    """(curvature, acceleration) that follow a plan (12, 3) in the current frame for the next 0.5 s: pure
+    pursuit on the planned polyline at a speed-dependent look-ahead, acceleration to cover the first
+    planned step's distance in 0.5 s."""
+    pts = np.concatenate([[[0.0, 0.0]], plan_poses[:, :2]])
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    look = float(np.clip(0.9 * v + 3.0, 4.0, 16.0))
+    if cum[-1] < 0.5:
+        return 0.0, A_MIN
+    look = min(look, float(cum[-1]))
+    x = float(np.interp(look, cum, pts[:, 0]))
+    y = float(np.interp(look, cum, pts[:, 1]))
+    kappa = 2 * y / max(x * x + y * y, 1e-6)
+    d1 = float(cum[1])
+    a = 2 * (d1 - v * FRAME_DT) / FRAME_DT ** 2
+    return kappa, float(np.clip(a, A_MIN, A_MAX))
+
+
+def closed_loop(policy, seeds: list[int], cfg, seconds: float = 20.0, runner: ModelRunner | None = None,
+                expert_progress: dict | None = None) -> dict:
+    """Drive each seed's world with `policy` in {"model", "expert", "constant_velocity"}; per-episode records."""
+    cams = view_rig(cfg)
+    ticks = round(seconds / FRAME_DT)
+    episodes = []
+    t0 = time.time()
+    for seed in seeds:
+        w = World(seed)
+        scene = Scene(w.road)
+        frames = [w.frame()]
+        for _ in range(cfg.history - 1):
+            frames.append(w.advance())
+        mosaics = [render_mosaic(f, scene, cams) for f in frames] if policy == "model" else []
+        s_start = w.ego.s
+        collided = off = False
+        kept = 0
+        done = 0
+        for tick in range(ticks):
+            f = frames[-1]
+            ego = np.stack([ego_state(x) for x in frames[-cfg.history:]])
+            if policy == "model":
+                z = runner.encode(np.stack(mosaics[-cfg.history:])[None])
+                poses = runner.sample(ego[None], z, [seed * 1000 + tick], [cfg.num_steps])[cfg.num_steps][0]
+            elif policy == "constant_velocity":
+                poses = constant_velocity(ego[-1], runner.planner.times if runner else np.arange(1, 13) * 0.5)
+            else:
+                poses = None
+            for _ in range(SUBSTEPS):
+                w.step(None if poses is None else tracker(poses, w.ego.v))
+                collided |= w.collision()
+                off |= w.off_road()
+                if collided or off:
+                    break
+            frames.append(w.frame())
+            if policy == "model":
+                mosaics.append(render_mosaic(frames[-1], scene, cams))
+            done = tick + 1
+            lane_err = abs(w.ego.d - float(w.road.lane_offset(w.road.lane_of(w.ego.d))))
+            kept += int(lane_err < LANE_KEEP_M or frames[-1].command in ("left", "right"))
+            if collided or off:
+                break
+        progress = w.ego.s - s_start
+        episodes.append({"seed": seed, "collision": bool(collided), "off_road": bool(off), "ticks": done,
+                         "lane_keeping": kept / ticks, "progress_m": round(progress, 2)})
+    for e in episodes:
+        ref = (expert_progress or {}).get(e["seed"])
+        e["progress"] = min(1.0, e["progress_m"] / ref) if ref else 1.0
+        nc, dac = float(not e["collision"]), float(not e["off_road"])
+        e["score"] = nc * dac * (5 * e["progress"] + 2 * e["lane_keeping"]) / 7
+    n = len(episodes)
+    return {
+        "episodes": n,
+        "collision_rate": sum(e["collision"] for e in episodes) / n,
+        "off_road_rate": sum(e["off_road"] for e in episodes) / n,
+        "failure_rate": sum(e["collision"] or e["off_road"] for e in episodes) / n,
+        "lane_keeping": float(np.mean([e["lane_keeping"] for e in episodes])),
+        "progress": float(np.mean([e["progress"] for e in episodes])),
+        "progress_m": float(np.mean([e["progress_m"] for e in episodes])),
+        "score": float(np.mean([e["score"] for e in episodes])),
+        "seconds": round(time.time() - t0, 1),
+        "per_episode": episodes,
+    }
+
+
+def renderer_fps(cfg, frames: int = 40) -> float:
+    ep = expert_episode(split_seeds("eval", 1)[0], frames)
+    scene, cams = Scene(ep.road), view_rig(cfg)
+    render_mosaic(ep.frames[0], scene, cams)
+    t = time.time()
+    for f in ep.frames:
+        render_mosaic(f, scene, cams)
+    return frames / (time.time() - t)
+
+
+def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds: float = 20.0,
+             steps: list[int] = (1, 2, 4, 10), joint_scenes: int = 8, batch: int = 8) -> dict:
+    from planner_service.checkpoint import verify_checkpoint
+
+    info = verify_checkpoint(ckpt)
+    runner = ModelRunner(ckpt)
+    cfg = runner.cfg
+    t0 = time.time()
+    out = {"checkpoint": {"path": str(ckpt), "name": info.name, "sha256": info.sha256, "trained": info.trained,
+                          "dtype": runner.planner.dtype_name},
+           "machine": {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads()}}
+    out["renderer_six_view_fps"] = round(renderer_fps(cfg), 1)
+    log.info("renderer %.1f six-view frames/s", out["renderer_six_view_fps"])
+    out["open_loop"] = open_loop(runner, scenes_n, list(steps), batch)
+    log.info("open loop: %s", json.dumps(out["open_loop"]["methods"]))
+    if joint_scenes:
+        out["joint_vs_cached"] = joint_vs_cached(ckpt, runner, joint_scenes)
+        log.info("joint vs cached: %s", out["joint_vs_cached"])
+    seeds = split_seeds("closed", episodes)
+    cl = {}
+    cl["expert"] = closed_loop("expert", seeds, cfg, seconds, runner)
+    expert_progress = {e["seed"]: e["progress_m"] for e in cl["expert"]["per_episode"]}
+    cl["expert"] = closed_loop("expert", seeds, cfg, seconds, runner, expert_progress)
+    cl["constant_velocity"] = closed_loop("constant_velocity", seeds, cfg, seconds, runner, expert_progress)
+    log.info("closed loop baselines done")
+    cl["model"] = closed_loop("model", seeds, cfg, seconds, runner, expert_progress)
+    out["closed_loop"] = cl
+    out["seconds"] = round(time.time() - t0, 1)
+    ol = out["open_loop"]["methods"]
+    out["goals"] = {
+        "ade_4s_at_most_half_of_constant_velocity": ol["model"]["ade_4s"] <= 0.5 * ol["constant_velocity"]["ade_4s"],
+        "cameras_blanked_worse": ol["cameras_blanked"]["ade_4s"] > 1.2 * ol["model"]["ade_4s"],
+        "closed_loop_failures_at_most_5_percent": cl["model"]["failure_rate"] <= 0.05,
+    }
+    return out
+
+
+def markdown(res: dict) -> str:
+    ol = res["open_loop"]
+    lines = [f"# Demo world evaluation: `{res['checkpoint']['name']}`", "",
+             f"Checkpoint sha256 `{res['checkpoint']['sha256'][:16]}...` (trained: {res['checkpoint']['trained']}, "
+             f"{res['checkpoint']['dtype']}), CPU, {res['machine']['threads']} threads; "
+             f"renderer {res['renderer_six_view_fps']} six-view frames/s at 448x224.", "",
+             f"## Open loop: {ol['scenes']} held-out scenes (seeds {ol['seeds'][0]}..{ol['seeds'][1]}), "
+             f"commands {ol['commands']}", "",
+             "| method | ADE 4 s (m) | FDE 4 s (m) | ADE 6 s (m) | FDE 6 s (m) |", "|---|---:|---:|---:|---:|"]
+    for name, m in ol["methods"].items():
+        lines.append(f"| {name} | {m['ade_4s']:.2f} | {m['fde_4s']:.2f} | {m['ade_6s']:.2f} | {m['fde_6s']:.2f} |")
+    lc = ol["lane_change"]
+    if lc.get("scenes"):
+        lines += ["", f"Lane-change scenes (command left/right): {lc['scenes']}", "",
+                  "| method | ADE 4 s | FDE 4 s | ADE 6 s | FDE 6 s |", "|---|---:|---:|---:|---:|"]
+        for name in ("model", "side_rear_blanked", "constant_velocity"):
+            m = lc[name]
+            lines.append(f"| {name} | {m['ade_4s']:.2f} | {m['fde_4s']:.2f} | {m['ade_6s']:.2f} | {m['fde_6s']:.2f} |")
+    lines += ["", "Euler steps (same prefix and noise):", "", "| steps | ADE 4 s | FDE 4 s | ADE 6 s | FDE 6 s |",
+              "|---:|---:|---:|---:|---:|"]
+    for n, m in ol["step_ablation"].items():
+        lines.append(f"| {n} | {m['ade_4s']:.2f} | {m['fde_4s']:.2f} | {m['ade_6s']:.2f} | {m['fde_6s']:.2f} |")
+    if "joint_vs_cached" in res:
+        j = res["joint_vs_cached"]
+        lines += ["", f"Joint masked path (both branches, actions and future latents denoised together) vs the "
+                      f"stripped cached path, {j['scenes']} scenes: max pose difference {j['max_abs_pose_diff_m']:.4f} m, "
+                      f"max relative velocity difference {j['max_rel_velocity_diff']:.2e} (bf16 self-check tolerance "
+                      f"{j['self_check_tolerance']:.0e}: {'within' if j['within_tolerance'] else 'NOT within'})."]
+    cl = res["closed_loop"]
+    lines += ["", f"## Closed loop: {cl['model']['episodes']} held-out episodes of 20 s at 2 Hz", "",
+              "| driver | collision | off-road | collision or off-road | lane keeping | progress | score |",
+              "|---|---:|---:|---:|---:|---:|---:|"]
+    for name, m in cl.items():
+        lines.append(f"| {name} | {m['collision_rate']:.0%} | {m['off_road_rate']:.0%} | {m['failure_rate']:.0%} | "
+                     f"{m['lane_keeping']:.2f} | {m['progress']:.2f} | {m['score']:.2f} |")
+    lines += ["", "Score = NC x DAC x (5 EP + 2 LK) / 7 per episode (NAVSIM-PDMS-like), averaged.", "",
+              "## Goals", ""]
+    for k, v in res["goals"].items():
+        lines.append(f"- {k.replace('_', ' ')}: {'met' if v else 'NOT met'}")
+    return "\n".join(lines) + "\n"
+
+
+def main(args) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    res = evaluate(args.ckpt, args.scenes, args.episodes, args.seconds, args.steps, args.joint_scenes, args.batch)
+    text = json.dumps(res, indent=2)
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.with_suffix(".json").write_text(text + "\n")
+        out.with_suffix(".md").write_text(markdown(res))
+    print(json.dumps({k: res[k] for k in ("goals", "seconds")}))
+    return 0
+
+
+_ = math

@@ -1,0 +1,353 @@
+"""The demo trainer: flow matching on the joint sequence [S, V_ref, A_t, V_fut_t] under the action-centered mask.
+
+Training form (DESIGN.md section 8):
+- x_t = (1 - t) x_0 + t eps for the normalized actions A_0 and the future latents Z_0^fut alike, one t per
+  sample; targets v_a = eps_a - A_0 and v_z = eps_z - Z_0^fut; loss
+  lambda_act mean||v_a_hat - v_a||^2 + lambda_vid mean||v_z_hat - v_z||^2;
+- t sampling: u ~ U(0, 1), t = alpha u / (1 + (alpha - 1) u) with the sampler's shift alpha = cfg.flow_shift (5):
+  the distribution of the sampler's own shifted schedule, which spends its steps near t = 1;
+- prefix tokens S, V_ref at t = 0; A_t and V_fut_t at t; V_fut on the 3D RoPE grid after V_ref;
+- the mask: S and V_ref see S + V_ref, A sees S + V_ref + A, V_fut sees everything.
+
+`joint_forward` is the training forward with gradients, built from the model's public pieces (embeddings,
+patchify, the blocks' modules, the action head, the video head). It takes `draws` noisy action sets per
+sample: draw 0 is the joint sequence's A (the one V_fut attends to); further draws are extra action queries
+against the same prefix, each seeing S + V_ref + its own actions only, which under the mask is exactly the
+action part of another joint sequence with the same prefix. Prefix compute is shared, so the action loss gets
+several noise/t draws for the price of one prefix. Video supervision runs on the samples that carry future
+latents, every `video_every`-th step (the action loss of a step does not depend on V_fut, by the mask).
+
+AdamW, bf16 autocast on CPU (fp32 master weights, the model's fp32 residual stream), gradient clipping, a
+weight EMA that the checkpoints hold; the VAE (encoder fixed; see the evaluation notes) is frozen. Periodic
+checkpoints in the project's format with both branches, `trained: true` and this training config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from planner_service.config import WAN_TIME_SCALE, PlannerConfig
+from planner_service.model.dit import grid_positions, rope_tables
+from planner_service.model.sv_wam import SVWAM, init_weights
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    preset: str = "demo"
+    steps: int = 4000
+    time_budget_s: float | None = None  # stop (and decay the learning rate) by wall clock as well
+    batch: int = 8
+    draws: int = 4  # noisy action sets per sample, sharing one prefix pass
+    video_weight: float = 0.25  # lambda_vid (lambda_act = 1)
+    video_every: int = 4  # a step with the video term every this many steps (0: never)
+    video_batch: int = 2
+    lr: float = 3e-4
+    min_lr_ratio: float = 0.1
+    warmup: int = 100
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    ema: float = 0.999
+    seed: int = 0  # model init (0: the embedded default's seed, so the VAE is the same fixed encoder)
+    data_seed: int = 0
+    checkpoint_every: int = 500
+    threads: int | None = None
+    autocast: bool = True
+
+
+def flow_times(n: int, shift: float, g: torch.Generator) -> Tensor:
+    """(n,) flow times t = shift u / (1 + (shift - 1) u), u ~ U(0, 1): the sampler's schedule distribution."""
+    u = torch.rand(n, generator=g)
+    return shift * u / (1 + (shift - 1) * u)
+
+
+def _positions(cfg: PlannerConfig, with_video: bool) -> Tensor:
+    zeros = torch.zeros(cfg.history, 3, dtype=torch.long)
+    parts = [zeros, grid_positions(cfg.ref_latent_frames, *cfg.token_hw)]
+    if with_video:
+        parts.append(grid_positions(cfg.fut_latent_frames, *cfg.token_hw, first_frame=cfg.ref_latent_frames))
+    return torch.cat(parts)  # prefix (+ future); actions have no rotation
+
+
+def _modulated(block, x: Tensor, e0: Tensor):
+    """The block's six modulation terms for tokens x with per-token (or broadcast) e0."""
+    return (block.modulation + e0).unbind(2)
+
+
+def _block(block, xs: list[Tensor], e0s: list[Tensor], ropes: list[Tensor | None], text_kv, attend) -> list[Tensor]:
+    """One DiT block over token groups xs (each (B_i, L_i, D)) whose self-attention pattern `attend` builds from
+    the groups' (q, k, v); the rest of the block (cross-attention, FFN) is per token, as in `Block.forward`."""
+    mods = [_modulated(block, x, e0) for x, e0 in zip(xs, e0s)]
+    qkv = []
+    for x, (sh, sc, _, _, _, _), rope in zip(xs, mods, ropes):
+        h = torch.addcmul(sh, block.norm1(x), 1 + sc)
+        qkv.append(block.self_attn.qkv(h, rope))
+    ys = attend(qkv)
+    out = []
+    for x, y, (_, _, g_sa, sh_ff, sc_ff, g_ff) in zip(xs, ys, mods):
+        x = torch.addcmul(x, g_sa, block.self_attn.out(y))
+        x = x + block.cross_attn(block.norm3(x), text_kv)
+        h = torch.addcmul(sh_ff, block.norm2(x), 1 + sc_ff)
+        ffn = block.ffn
+        x = torch.addcmul(x, g_ff, ffn[2](ffn[1](ffn[0](h.to(ffn[0].weight.dtype)))).float())
+        out.append(x)
+    return out
+
+
+def joint_forward(model: SVWAM, state: Tensor, z_ref: Tensor, a_t: Tensor, t: Tensor,
+                  z_fut: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+    """Training forward with gradients. state (B, history, 8) normalized, z_ref (B, C, 2, h, w), a_t (B, K, A, 3)
+    noisy actions of K draws, t (B, K) their flow times, z_fut (B, C, 3, h, w) noisy future latents at t[:, 0]
+    or None -> (action velocities (B, K, A, 3), video velocity (B, C, 3, h, w) or None)."""
+    cfg, dit, sv = model.cfg, model.dit, model.sv
+    b, k, n_a, _ = a_t.shape
+    dev = model.device
+    text_kv = dit.text_kv(sv.prompt_context[None])  # with gradients through the text embedding
+    e_0, e0_0 = dit.embed_time(torch.zeros(1, device=dev))  # (1, D), (1, 6, D): the prefix at t = 0
+    e_t, e0_t = dit.embed_time(WAN_TIME_SCALE * t.reshape(-1).to(dev, torch.float32))  # (B*K, D), (B*K, 6, D)
+    with_video = z_fut is not None
+    rope = rope_tables(cfg.dit, _positions(cfg, with_video)).to(dev)
+    lp = cfg.prefix_tokens
+    xp = model.embed_prefix(state, z_ref)  # (B, Lp, D)
+    xa = model.embed_suffix(a_t.reshape(b * k, n_a, -1))  # (B*K, A, D)
+    groups = [xp, xa]
+    e0s = [e0_0[:, None], e0_t[:, None]]  # (1, 1, 6, D), (B*K, 1, 6, D)
+    ropes = [rope[:lp], None]
+    if with_video:
+        xf, grid = dit.patchify(z_fut.to(dev))  # (B, Lf, D)
+        groups.append(xf)
+        e0s.append(e0_t.view(b, k, 6, -1)[:, :1])  # draw 0's time: (B, 1, 6, D)
+        ropes.append(rope[lp:])
+
+    half = torch.is_autocast_enabled("cpu") or torch.is_autocast_enabled(dev.type)
+
+    def attend(qkv):
+        if half:  # SDPA is not on autocast's list: run it in bf16 too (the fused CPU kernel accumulates in fp32)
+            qkv = [tuple(x.to(torch.bfloat16) for x in group) for group in qkv]
+        (qp, kp, vp), (qa, ka, va) = qkv[0], qkv[1]
+        h, dh = qp.shape[1], qp.shape[3]
+        yp = F.scaled_dot_product_attention(qp, kp, vp)  # prefix sees the prefix
+        kpe = kp[:, None].expand(b, k, h, lp, dh).reshape(b * k, h, lp, dh)
+        vpe = vp[:, None].expand(b, k, h, lp, dh).reshape(b * k, h, lp, dh)
+        ya = F.scaled_dot_product_attention(qa, torch.cat([kpe, ka], 2), torch.cat([vpe, va], 2))  # + own draw
+        out = [yp, ya]
+        if with_video:
+            qf, kf, vf = qkv[2]
+            a0k = ka.view(b, k, h, n_a, dh)[:, 0]
+            a0v = va.view(b, k, h, n_a, dh)[:, 0]
+            out.append(F.scaled_dot_product_attention(qf, torch.cat([kp, a0k, kf], 2), torch.cat([vp, a0v, vf], 2)))
+        return out
+
+    for block, kv in zip(dit.blocks, text_kv):
+        groups = _block(block, groups, e0s, ropes, kv, attend)
+    v_a = sv.action_head(groups[1], e_t[:, None]).view(b, k, n_a, -1)
+    if not with_video:
+        return v_a, None
+    e_f = e_t.view(b, k, -1)[:, :1]  # (B, 1, D)
+    return v_a, dit.unpatchify(dit.head(groups[2], e_f), grid)
+
+
+def flow_loss(model: SVWAM, batch: dict, draws: int, g: torch.Generator, video_weight: float = 0.0,
+              with_video: bool = False) -> tuple[Tensor, dict]:
+    """The section-8 loss on one batch (normalized states/actions, latents); returns (loss, parts)."""
+    a0 = batch["actions"]  # (B, A, 3)
+    b = a0.shape[0]
+    shift = model.cfg.flow_shift
+    t = flow_times(b * draws, shift, g).view(b, draws)
+    eps = torch.randn(b, draws, *a0.shape[1:], generator=g)
+    a_t = (1 - t)[..., None, None] * a0[:, None] + t[..., None, None] * eps
+    z_t = eps_z = None
+    if with_video:
+        z0 = batch["z_fut"]
+        eps_z = torch.randn(z0.shape, generator=g)
+        tz = t[:, 0].view(b, 1, 1, 1, 1)
+        z_t = (1 - tz) * z0 + tz * eps_z
+    v_a, v_z = joint_forward(model, batch["state"], batch["z_ref"], a_t, t, z_t)
+    loss_a = F.mse_loss(v_a.float(), eps - a0[:, None])
+    parts = {"action": float(loss_a.detach())}
+    loss = loss_a
+    if with_video:
+        loss_z = F.mse_loss(v_z.float(), eps_z - batch["z_fut"])
+        loss = loss + video_weight * loss_z
+        parts["video"] = float(loss_z.detach())
+    return loss, parts
+
+
+def build_model(tc: TrainConfig, cfg: PlannerConfig) -> SVWAM:
+    with torch.device("meta"):
+        model = SVWAM(cfg, branches=("action", "video"))
+    init_weights(model, tc.seed)
+    model.vae.requires_grad_(False)
+    return model
+
+
+def trainable(model: SVWAM) -> list[torch.nn.Parameter]:
+    return [p for n, p in model.named_parameters() if not n.startswith("vae.")]
+
+
+def make_optimizer(model: SVWAM, tc: TrainConfig) -> torch.optim.Optimizer:
+    decay, no_decay = [], []
+    for n, p in model.named_parameters():
+        if n.startswith("vae."):
+            continue
+        (decay if p.ndim >= 2 else no_decay).append(p)
+    return torch.optim.AdamW([{"params": decay, "weight_decay": tc.weight_decay},
+                              {"params": no_decay, "weight_decay": 0.0}], lr=tc.lr, betas=(0.9, 0.99))
+
+
+def lr_at(tc: TrainConfig, progress: float, step: int) -> float:
+    """Linear warm-up, then cosine from lr to min_lr_ratio * lr over the run's progress (steps or time)."""
+    warm = min(1.0, (step + 1) / max(tc.warmup, 1))
+    cos = 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
+    return tc.lr * warm * (tc.min_lr_ratio + (1 - tc.min_lr_ratio) * cos)
+
+
+def save(model: SVWAM, ema: dict[str, Tensor] | None, cfg: PlannerConfig, out: Path, tc: TrainConfig,
+         step: int, extra: dict) -> Path:
+    """A checkpoint of the EMA weights (or the live ones), both branches, trained: true, the training config."""
+    from planner_service.checkpoint import save_checkpoint
+
+    sd = model.state_dict()
+    if ema is not None:
+        sd = {k: ema.get(k, v) for k, v in sd.items()}
+    path = out / f"step-{step:06d}"
+    training = {**dataclasses.asdict(tc), **extra, "step": step, "ema_weights": ema is not None,
+                "form": "flow matching x_t = (1 - t) x_0 + t eps, targets eps - x_0, prefix at t = 0, "
+                        "action-centered mask; t = a u / (1 + (a - 1) u), u ~ U(0, 1)"}
+    save_checkpoint(sd, cfg, path, ("action", "video"), trained=True, name=f"sv-wam-{cfg.name}-demo-world",
+                    version=str(step), training=training)
+    latest = out / "latest"
+    latest.unlink(missing_ok=True)
+    latest.symlink_to(path.name)
+    return path
+
+
+def train(tc: TrainConfig, data_dirs, out: str | Path, progress_bar: bool = True) -> Path:
+    """Train on the latent dataset in `data_dirs`; periodic checkpoints under out/step-N; returns the last."""
+    from planner_service.config import preset
+    from planner_service.demo.data import LatentDataset
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if tc.threads:
+        torch.set_num_threads(tc.threads)
+    cfg = preset(tc.preset)
+    data = LatentDataset(data_dirs)
+    log.info("dataset: %d samples, %d with future latents", len(data), len(data.fut_index))
+    torch.manual_seed(tc.seed)
+    model = build_model(tc, cfg).train()
+    opt = make_optimizer(model, tc)
+    params = dict((n, p) for n, p in model.named_parameters() if not n.startswith("vae."))
+    ema = {n: p.detach().clone() for n, p in params.items()} if tc.ema > 0 else None
+    g = torch.Generator().manual_seed(tc.data_seed)
+    perm, pos = torch.randperm(len(data), generator=g), 0
+    vperm, vpos = (torch.randperm(len(data.fut_index), generator=g), 0) if len(data.fut_index) else (None, 0)
+    t0 = time.time()
+    history = []
+    run = {"dataset_samples": len(data), "dataset_video_samples": int(len(data.fut_index)),
+           "data": [str(d) for d in ([data_dirs] if isinstance(data_dirs, (str, Path)) else data_dirs)]}
+    (out / "train_config.json").write_text(json.dumps({**dataclasses.asdict(tc), **run}, indent=2) + "\n")
+    last = None
+    step = 0
+    ema_a = None
+    for step in range(tc.steps):
+        elapsed = time.time() - t0
+        if tc.time_budget_s is not None and elapsed > tc.time_budget_s:
+            break
+        progress = max(step / tc.steps, elapsed / tc.time_budget_s if tc.time_budget_s else 0.0)
+        lr = lr_at(tc, progress, step)
+        for group in opt.param_groups:
+            group["lr"] = lr
+        if pos + tc.batch > len(data):
+            perm, pos = torch.randperm(len(data), generator=g), 0
+        batch = data.batch(perm[pos:pos + tc.batch])
+        pos += tc.batch
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=tc.autocast):
+            loss, parts = flow_loss(model, batch, tc.draws, g)
+        loss.backward()
+        if vperm is not None and tc.video_every and step % tc.video_every == 0 and tc.video_weight > 0:
+            if vpos + tc.video_batch > len(vperm):
+                vperm, vpos = torch.randperm(len(data.fut_index), generator=g), 0
+            vb = data.video_batch(vperm[vpos:vpos + tc.video_batch])
+            vpos += tc.video_batch
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=tc.autocast):
+                vloss, vparts = flow_loss(model, vb, 1, g, tc.video_weight, with_video=True)
+            vloss.backward()
+            parts["video"] = vparts["video"]
+        gnorm = float(torch.nn.utils.clip_grad_norm_(list(params.values()), tc.grad_clip))
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        if ema is not None:
+            decay = min(tc.ema, (1 + step) / (10 + step))
+            with torch.no_grad():
+                for n, p in params.items():
+                    ema[n].lerp_(p.detach(), 1 - decay)
+        ema_a = parts["action"] if ema_a is None else 0.98 * ema_a + 0.02 * parts["action"]
+        rec = {"step": step, "t_s": round(time.time() - t0, 1), "lr": lr, "loss_action": parts["action"],
+               "loss_action_smooth": ema_a, "grad_norm": gnorm}
+        if "video" in parts:
+            rec["loss_video"] = parts["video"]
+        history.append(rec)
+        if progress_bar and (step % 10 == 0):
+            sys.stderr.write(f"\rstep {step}/{tc.steps} {rec['t_s']:.0f}s loss {ema_a:.4f} "
+                             f"(video {parts.get('video', float('nan')):.4f}) lr {lr:.2e}   ")
+            sys.stderr.flush()
+        if step % 50 == 0:
+            log.info(json.dumps(rec))
+        if tc.checkpoint_every and step > 0 and step % tc.checkpoint_every == 0:
+            last = save(model, ema, cfg, out, tc, step, {**run, "seconds": round(time.time() - t0, 1)})
+            _write_history(out, history)
+    steps_done = step + 1 if history else 0
+    last = save(model, ema, cfg, out, tc, steps_done, {**run, "seconds": round(time.time() - t0, 1)})
+    _write_history(out, history)
+    if progress_bar:
+        sys.stderr.write("\n")
+    log.info("trained %d steps in %.0f s -> %s", steps_done, time.time() - t0, last)
+    return last
+
+
+def _write_history(out: Path, history: list[dict]) -> None:
+    with open(out / "history.jsonl", "w") as f:
+        for rec in history:
+            f.write(json.dumps(rec) + "\n")
+
+
+def encoder_model(cfg: PlannerConfig, seed: int = 0) -> SVWAM:
+    """The fixed VAE encoder of a run, in the config's dtype (as the planner runs it): the seeded init of `seed`."""
+    from planner_service.config import torch_dtype
+    from planner_service.model.sv_wam import cast_for_inference
+
+    with torch.device("meta"):
+        model = SVWAM(cfg, branches=("action",))
+    init_weights(model, seed)
+    return cast_for_inference(model, torch_dtype(cfg.dtype)).eval()
+
+
+def run(out: str | Path, tc: TrainConfig, data: list[str] | None = None, episodes: int = 200,
+        samples_per_episode: int = 12, video_share: float = 0.125, progress_bar: bool = True) -> Path:
+    """`planner-service train-demo`: make the latent dataset under out/data (training seeds) unless `data`
+    names prepared ones, then train; returns the last checkpoint."""
+    from planner_service.config import preset
+    from planner_service.demo.data import build_dataset, split_seeds
+
+    out = Path(out)
+    if not data:
+        cfg = preset(tc.preset)
+        d = out / "data"
+        if not (d / "meta.json").exists():
+            build_dataset(d, encoder_model(cfg, tc.seed).vae, cfg, split_seeds("train", episodes),
+                          samples_per_episode=samples_per_episode, video_share=video_share)
+        data = [str(d)]
+    return train(tc, data, out, progress_bar=progress_bar)

@@ -1,0 +1,415 @@
+"""The demo world: a procedural road, traffic, and the expert ego driver, simulated at 10 Hz, recorded at 2 Hz.
+
+Road: a centreline sampled every `DS` metres of arc length from piecewise-constant curvature segments
+(straight, arcs, S-curves; |curvature| <= 1/30 m, with 10 m linear transitions between segments), 2 or 3
+lanes of `LANE_WIDTH`, a curb and a verge either side. Frenet coordinates (s along the centreline, d to the
+left of it) place every vehicle; lane i (0 = rightmost) is centred at `lane_offset(i)`.
+
+Traffic: other vehicles keep their lane and follow their leader with IDM (the ego counts as a leader).
+
+Expert: lane keeping (road curvature feed-forward plus lateral and heading error feedback) on a lateral reference that moves towards the target lane's centre at a bounded rate;
+speed from IDM towards min(desired speed, curve speed) behind the leader in the current or target lane; a
+lane change on a `left`/`right` route command only when the target lane is free beside and behind (a gap
+the side and rear cameras show). The command is derived from the route (the lane the route wants, as NAVSIM
+derives its command from the route): `left`/`right` while the route's lane differs from the ego's, otherwise
+`straight`.
+
+Everything is seeded (`numpy.random.default_rng(seed)`) and deterministic. The world does not know cameras,
+the model or torch.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+DS = 0.5  # centreline sampling, metres
+LANE_WIDTH = 3.5
+CURB_WIDTH = 0.3
+VERGE_WIDTH = 4.0
+MAX_CURVATURE = 1.0 / 30.0
+CAR_LENGTH, CAR_WIDTH, CAR_HEIGHT = 4.6, 1.9, 1.5
+REAR_OVERHANG = 1.0  # rear axle to rear bumper; front bumper at CAR_LENGTH - REAR_OVERHANG
+SIM_DT = 0.1  # physics step
+FRAME_DT = 0.5  # recording period (2 Hz)
+SUBSTEPS = round(FRAME_DT / SIM_DT)
+COMMANDS = ("left", "straight", "right", "unknown")  # the one-hot order of the ego state
+LAT_ACCEL_MAX = 2.0  # m/s^2: the expert's curve speed
+A_MIN, A_MAX = -5.0, 2.0  # expert acceleration bounds
+
+
+class Road:
+    """A centreline from piecewise-constant curvature, sampled every DS metres: s, x, y, heading, curvature."""
+
+    def __init__(self, curvature: np.ndarray, lanes: int, x0: float = 0.0, y0: float = 0.0, heading0: float = 0.0):
+        self.k = np.asarray(curvature, dtype=np.float64)
+        self.lanes = int(lanes)
+        n = len(self.k)
+        self.s = np.arange(n) * DS
+        self.heading = heading0 + np.concatenate([[0.0], np.cumsum(self.k[:-1] * DS)])
+        mid = self.heading + 0.5 * self.k * DS  # midpoint rule for the position
+        self.x = x0 + np.concatenate([[0.0], np.cumsum(np.cos(mid[:-1]) * DS)])
+        self.y = y0 + np.concatenate([[0.0], np.cumsum(np.sin(mid[:-1]) * DS)])
+
+    @property
+    def length(self) -> float:
+        return float(self.s[-1])
+
+    @property
+    def half_width(self) -> float:
+        return self.lanes * LANE_WIDTH / 2
+
+    def lane_offset(self, lane) -> np.ndarray | float:
+        return (np.asarray(lane) - (self.lanes - 1) / 2) * LANE_WIDTH
+
+    def lane_of(self, d) -> np.ndarray | int:
+        return np.clip(np.round(np.asarray(d) / LANE_WIDTH + (self.lanes - 1) / 2), 0, self.lanes - 1).astype(int)
+
+    def _interp(self, s, arr):
+        return np.interp(s, self.s, arr)
+
+    def curvature_at(self, s):
+        return self._interp(s, self.k)
+
+    def to_world(self, s, d) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Frenet (s, d) -> world x, y and the centreline heading there (arrays broadcast)."""
+        s = np.clip(np.asarray(s, dtype=np.float64), 0, self.length)
+        i = np.minimum((s / DS).astype(int), len(self.s) - 2)
+        u = s / DS - i
+        th0 = self.heading[i]
+        # exact arc from sample i over u*DS with curvature k[i]
+        k = self.k[i]
+        ds = u * DS
+        th = th0 + k * ds
+        small = np.abs(k) < 1e-9
+        kk = np.where(small, 1.0, k)
+        dx = np.where(small, ds * np.cos(th0), (np.sin(th) - np.sin(th0)) / kk)
+        dy = np.where(small, ds * np.sin(th0), (np.cos(th0) - np.cos(th)) / kk)
+        cx, cy = self.x[i] + dx, self.y[i] + dy
+        d = np.asarray(d, dtype=np.float64)
+        return cx - d * np.sin(th), cy + d * np.cos(th), th
+
+    def to_frenet(self, x: float, y: float, s_guess: float, window: float = 25.0) -> tuple[float, float]:
+        """World point -> (s, d) near s_guess (local search: the road never comes back within `window`)."""
+        lo = max(0, int((s_guess - window) / DS))
+        hi = min(len(self.s), int((s_guess + window) / DS) + 2)
+        dx, dy = x - self.x[lo:hi], y - self.y[lo:hi]
+        j = int(np.argmin(dx * dx + dy * dy))
+        i = lo + j
+        th = self.heading[i]
+        along = dx[j] * math.cos(th) + dy[j] * math.sin(th)
+        s = float(np.clip(self.s[i] + along, 0, self.length))
+        px, py, th_s = self.to_world(s, 0.0)
+        d = -(x - float(px)) * math.sin(float(th_s)) + (y - float(py)) * math.cos(float(th_s))
+        return s, float(d)
+
+
+def random_road(rng: np.random.Generator, length: float = 700.0) -> Road:
+    """Straight, arcs and S-curves with 10 m curvature ramps, starting with 60 m of straight road."""
+    k: list[float] = [0.0] * int(60 / DS)
+    while len(k) * DS < length:
+        kind = rng.choice(["straight", "arc", "s"], p=[0.3, 0.4, 0.3])
+        prev = k[-1]
+        if kind == "straight":
+            segs = [(0.0, rng.uniform(30, 100))]
+        elif kind == "arc":
+            segs = [(rng.choice([-1, 1]) * rng.uniform(1 / 200, MAX_CURVATURE), rng.uniform(30, 90))]
+        else:
+            c = rng.choice([-1, 1]) * rng.uniform(1 / 120, MAX_CURVATURE)
+            segs = [(c, rng.uniform(25, 60)), (-c, rng.uniform(25, 60))]
+        for c, seg_len in segs:
+            ramp = int(10 / DS)
+            k.extend(np.linspace(prev, c, ramp + 1)[1:].tolist())
+            k.extend([c] * int(seg_len / DS))
+            prev = c
+    lanes = int(rng.choice([2, 3]))
+    return Road(np.array(k[: int(length / DS)]), lanes, heading0=float(rng.uniform(-math.pi, math.pi)))
+
+
+@dataclass
+class Car:
+    """Another vehicle: Frenet position of its rear axle, speed, desired speed, lane; stays in its lane."""
+
+    s: float
+    lane: int
+    v: float
+    v_des: float
+    color: tuple[int, int, int]
+    d: float = 0.0
+
+
+@dataclass
+class Ego:
+    """The ego's rear-axle pose in the world, speed, acceleration, path curvature, Frenet position."""
+
+    x: float
+    y: float
+    heading: float
+    v: float
+    a: float = 0.0
+    kappa: float = 0.0
+    s: float = 0.0
+    d: float = 0.0
+
+
+@dataclass
+class Frame:
+    """What one 2 Hz tick records: ego pose/state, command, route lane, others (s, d, heading, color)."""
+
+    t: float
+    ego: tuple[float, float, float]  # world x, y, heading (rear axle)
+    v: float
+    a: float
+    kappa: float
+    s: float
+    d: float
+    command: str
+    cars: np.ndarray  # (N, 3) world x, y, heading of the other vehicles' rear axles
+    colors: np.ndarray  # (N, 3) uint8 RGB
+
+
+def idm(v: float, v0: float, gap: float | None, dv: float, a_max: float = 1.5, b: float = 2.5,
+        s0: float = 4.0, headway: float = 1.5) -> float:
+    """Intelligent driver model acceleration; gap bumper to bumper (None: free road); dv = v - v_lead."""
+    free = 1 - (v / max(v0, 0.1)) ** 4
+    if gap is None:
+        return a_max * free
+    s_star = s0 + max(0.0, v * headway + v * dv / (2 * math.sqrt(a_max * b)))
+    return a_max * (free - (s_star / max(gap, 0.1)) ** 2)
+
+
+@dataclass
+class Route:
+    """The route's wish: from time t_change on, be in `lane` (None: keep the lane)."""
+
+    t_change: float = math.inf
+    lane: int | None = None
+
+
+class World:
+    """One episode: road, traffic, ego, route. `step(plan_kappa=None)` advances one 0.1 s physics step with the
+    expert in control, or with the given (curvature, acceleration) command from a tracker."""
+
+    def __init__(self, seed: int, lane_change_prob: float = 0.5):
+        rng = np.random.default_rng(seed)
+        self.seed = seed
+        self.road = random_road(rng)
+        r = self.road
+        self.t = 0.0
+        lane = int(rng.integers(0, r.lanes))
+        self.v_des = float(rng.uniform(6.0, 14.0))
+        s0 = 40.0
+        x, y, th = r.to_world(s0, r.lane_offset(lane))
+        self.ego = Ego(float(x), float(y), float(th), v=float(self.v_des * rng.uniform(0.7, 1.0)), s=s0,
+                       d=float(r.lane_offset(lane)))
+        self.ego_lane = lane  # the lane the expert is driving towards
+        self.d_ref = float(r.lane_offset(lane))  # lateral reference (moves towards the target lane)
+        self.route = Route()
+        if r.lanes > 1 and rng.random() < lane_change_prob:
+            options = [lane + o for o in (-1, 1) if 0 <= lane + o < r.lanes]
+            self.route = Route(t_change=float(rng.uniform(1.0, 10.0)), lane=int(rng.choice(options)))
+        self.cars: list[Car] = []
+        palette = [(200, 40, 40), (40, 80, 200), (230, 230, 230), (30, 30, 30), (220, 180, 30), (60, 160, 70),
+                   (150, 150, 160), (120, 60, 150)]
+        n = int(rng.integers(2, 4 + 2 * r.lanes))
+        for _ in range(60):
+            if len(self.cars) >= n:
+                break
+            c_lane = int(rng.integers(0, r.lanes))
+            c_s = float(rng.uniform(s0 - 50, s0 + 120))
+            if c_lane == lane and abs(c_s - s0) < 15:
+                continue
+            if any(c.lane == c_lane and abs(c.s - c_s) < 14 for c in self.cars):
+                continue
+            v_des = float(rng.uniform(5.0, 15.0))
+            color = palette[int(rng.integers(0, len(palette)))]
+            self.cars.append(Car(c_s, c_lane, v_des * float(rng.uniform(0.8, 1.0)), v_des, color,
+                                 float(r.lane_offset(c_lane))))
+        if self.route.lane is not None and rng.random() < 0.6:
+            # A vehicle in the target lane near the ego: the change must wait until it has passed or fallen back.
+            c_s = s0 + float(rng.uniform(-18.0, 4.0))
+            if not any(c.lane == self.route.lane and abs(c.s - c_s) < 14 for c in self.cars):
+                v = self.ego.v + float(rng.uniform(-2.0, 3.0))
+                self.cars.append(Car(c_s, self.route.lane, max(v, 3.0), max(v, 3.0) + 1.0,
+                                     palette[int(rng.integers(0, len(palette)))],
+                                     float(r.lane_offset(self.route.lane))))
+        self.lane_change_started: float | None = None
+        self.route_done = False
+
+    # -- queries ---------------------------------------------------------------------------------------
+    def command(self) -> str:
+        """The route's command: left/right while the route wants another lane than the ego's, else straight."""
+        if self.route.lane is None or self.t < self.route.t_change or self.route_done:
+            return "straight"
+        here = int(self.road.lane_of(self.ego.d))
+        if self.route.lane == here and abs(self.ego.d - self.road.lane_offset(here)) < 0.5:
+            self.route_done = True  # the route's lane is reached: the command goes back to straight for good
+            return "straight"
+        if self.route.lane == here:  # still settling into the lane
+            return "left" if self.road.lane_offset(self.route.lane) > self.ego.d else "right"
+        return "left" if self.route.lane > here else "right"
+
+    def lane_free(self, lane: int) -> bool:
+        """No vehicle in `lane` from 10 m + 3 s of closing speed behind to 8 m ahead of the ego's bumpers."""
+        e = self.ego
+        for c in self.cars:
+            if c.lane != lane:
+                continue
+            ds = c.s - e.s
+            behind = max(10.0, 10.0 + 3.0 * (c.v - e.v))
+            if -CAR_LENGTH - behind < ds < CAR_LENGTH + 8.0:
+                return False
+        return True
+
+    def leader(self, s: float, d_lo: float, d_hi: float, exclude=None) -> tuple[float | None, float]:
+        """Gap (bumper to bumper) and speed of the nearest vehicle ahead overlapping lateral band [d_lo, d_hi]."""
+        best, v_lead = None, 0.0
+        for c in self.cars:
+            if c is exclude:
+                continue
+            if c.d + CAR_WIDTH / 2 + 0.3 < d_lo or c.d - CAR_WIDTH / 2 - 0.3 > d_hi:
+                continue
+            gap = c.s - s - CAR_LENGTH
+            if c.s > s and (best is None or gap < best):
+                best, v_lead = gap, c.v
+        return best, v_lead
+
+    def expert_controls(self) -> tuple[float, float]:
+        """(path curvature, acceleration) of the expert now."""
+        r, e = self.road, self.ego
+        cmd_lane = self.route.lane if (self.route.lane is not None and self.t >= self.route.t_change) else None
+        if cmd_lane is not None and cmd_lane != self.ego_lane and self.lane_free(cmd_lane):
+            self.ego_lane = cmd_lane
+            self.lane_change_started = self.t
+        target = float(r.lane_offset(self.ego_lane))
+        step = 1.0 * SIM_DT  # lateral reference moves at 1 m/s: a lane change takes about 3.5 s
+        self.d_ref += float(np.clip(target - self.d_ref, -step, step))
+        # lane keeping: curvature feed-forward of the road plus a critically damped feedback on the lateral
+        # error (to d_ref) and the heading error, over a preview length that grows with speed
+        _, _, th_road = r.to_world(e.s, 0.0)
+        e_head = math.atan2(math.sin(e.heading - float(th_road)), math.cos(e.heading - float(th_road)))
+        preview = float(np.clip(0.6 * e.v + 4.0, 5.0, 14.0))
+        k_road = float(r.curvature_at(e.s))
+        kappa = k_road / max(1 - k_road * e.d, 0.5) - 1.8 * e_head / preview - (e.d - self.d_ref) / preview ** 2
+        # speed: desired, limited by the curvature ahead, IDM behind the leader in the band we occupy/enter
+        ahead = r.curvature_at(e.s + np.arange(0.0, 40.0, 2.0))
+        v_curve = math.sqrt(LAT_ACCEL_MAX / max(float(np.abs(ahead).max()), 1e-4))
+        v0 = min(self.v_des, v_curve)
+        lo = min(e.d, target) - CAR_WIDTH / 2
+        hi = max(e.d, target) + CAR_WIDTH / 2
+        gap, v_lead = self.leader(e.s, lo, hi)
+        a = idm(e.v, v0, gap, e.v - v_lead)
+        return kappa, float(np.clip(a, A_MIN, A_MAX))
+
+    # -- dynamics --------------------------------------------------------------------------------------
+    def step(self, controls: tuple[float, float] | None = None) -> None:
+        """One physics step: the ego by (curvature, acceleration) from `controls` or the expert; then traffic."""
+        kappa, a = controls if controls is not None else self.expert_controls()
+        e = self.ego
+        kappa = float(np.clip(kappa, -0.25, 0.25))
+        v_new = max(0.0, e.v + a * SIM_DT)
+        a = (v_new - e.v) / SIM_DT
+        dist = 0.5 * (e.v + v_new) * SIM_DT
+        # exact arc of constant curvature
+        th0, th1 = e.heading, e.heading + kappa * dist
+        if abs(kappa) < 1e-9:
+            e.x += dist * math.cos(th0)
+            e.y += dist * math.sin(th0)
+        else:
+            e.x += (math.sin(th1) - math.sin(th0)) / kappa
+            e.y += (math.cos(th0) - math.cos(th1)) / kappa
+        e.heading = math.atan2(math.sin(th1), math.cos(th1))
+        e.v, e.a, e.kappa = v_new, a, kappa
+        e.s, e.d = self.road.to_frenet(e.x, e.y, e.s)
+        # traffic: IDM in lane, the ego as a possible leader
+        for c in self.cars:
+            gap, v_lead = self.leader(c.s, c.d - 0.5, c.d + 0.5, exclude=c)
+            if abs(e.d - c.d) < CAR_WIDTH and e.s > c.s:
+                g = e.s - c.s - CAR_LENGTH
+                if gap is None or g < gap:
+                    gap, v_lead = g, e.v
+            acc = float(np.clip(idm(c.v, c.v_des, gap, c.v - v_lead), -6.0, 2.0))
+            v_new = max(0.0, c.v + acc * SIM_DT)
+            c.s += 0.5 * (c.v + v_new) * SIM_DT
+            c.v = v_new
+        self.t += SIM_DT
+
+    def frame(self) -> Frame:
+        r, e = self.road, self.ego
+        if self.cars:
+            s = np.array([c.s for c in self.cars])
+            d = np.array([c.d for c in self.cars])
+            x, y, th = r.to_world(s, d)
+            cars = np.stack([x, y, th], -1)
+            colors = np.array([c.color for c in self.cars], dtype=np.uint8)
+        else:
+            cars, colors = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+        return Frame(t=round(self.t, 6), ego=(e.x, e.y, e.heading), v=e.v, a=e.a, kappa=e.kappa, s=e.s, d=e.d,
+                     command=self.command(), cars=cars, colors=colors)
+
+    def advance(self, controls_fn=None) -> Frame:
+        """One 2 Hz tick (5 physics steps); controls_fn(world) -> (curvature, acceleration) or None (expert)."""
+        for _ in range(SUBSTEPS):
+            self.step(controls_fn(self) if controls_fn is not None else None)
+        return self.frame()
+
+    # -- safety checks ------------------------------------------------------------------------------------
+    def ego_corners(self) -> np.ndarray:
+        """(4, 2) world corners of the ego's footprint."""
+        return footprint(self.ego.x, self.ego.y, self.ego.heading)
+
+    def off_road(self) -> bool:
+        """A footprint corner beyond the road edge (the curb)."""
+        for cx, cy in self.ego_corners():
+            _, d = self.road.to_frenet(float(cx), float(cy), self.ego.s)
+            if abs(d) > self.road.half_width:
+                return True
+        return False
+
+    def collision(self) -> bool:
+        """The ego's footprint overlaps another vehicle's (separating axis test on the rectangles)."""
+        mine = self.ego_corners()
+        f = self.frame()
+        for x, y, th in f.cars:
+            if math.hypot(x - self.ego.x, y - self.ego.y) > 8.0:
+                continue
+            if rects_overlap(mine, footprint(x, y, th)):
+                return True
+        return False
+
+
+def footprint(x: float, y: float, heading: float) -> np.ndarray:
+    """(4, 2) corners of a car whose rear axle is at (x, y) with `heading`."""
+    c, s = math.cos(heading), math.sin(heading)
+    lx = np.array([-REAR_OVERHANG, CAR_LENGTH - REAR_OVERHANG, CAR_LENGTH - REAR_OVERHANG, -REAR_OVERHANG])
+    ly = np.array([-CAR_WIDTH / 2, -CAR_WIDTH / 2, CAR_WIDTH / 2, CAR_WIDTH / 2])
+    return np.stack([x + c * lx - s * ly, y + s * lx + c * ly], -1)
+
+
+def rects_overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    for poly in (a, b):
+        for i in range(4):
+            ex, ey = poly[(i + 1) % 4] - poly[i]
+            axis = np.array([-ey, ex])
+            pa, pb = a @ axis, b @ axis
+            if pa.max() < pb.min() or pb.max() < pa.min():
+                return False
+    return True
+
+
+@dataclass
+class Episode:
+    seed: int
+    road: Road
+    frames: list[Frame] = field(default_factory=list)
+
+
+def expert_episode(seed: int, frames: int, lane_change_prob: float = 0.5) -> Episode:
+    """The expert driving `frames` 2 Hz ticks from t = 0 (frame 0 is the start state)."""
+    w = World(seed, lane_change_prob)
+    ep = Episode(seed, w.road, [w.frame()])
+    for _ in range(frames - 1):
+        ep.frames.append(w.advance())
+    return ep

@@ -1,0 +1,175 @@
+"""The demo world: determinism, camera geometry, expert targets in SE(2), the trainer's forward and step, and a
+train-demo checkpoint that loads, strips and serves."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from planner_service.config import preset
+from planner_service.demo.cameras import Scene, rig, render_views, view_rig
+from planner_service.demo.data import sample_at, targets
+from planner_service.demo.world import Frame, World, expert_episode
+from planner_service.geometry import denormalize_actions, integrate_se2, normalize_actions
+
+TINY = preset("tiny")
+DEMO = preset("demo")
+
+
+def test_world_is_deterministic_per_seed():
+    a, b, c = expert_episode(7, 20), expert_episode(7, 20), expert_episode(8, 20)
+    for fa, fb in zip(a.frames, b.frames):
+        assert fa.ego == fb.ego and fa.command == fb.command and np.array_equal(fa.cars, fb.cars)
+    assert np.array_equal(a.road.k, b.road.k)
+    assert not np.array_equal(a.road.k, c.road.k) or a.frames[-1].ego != c.frames[-1].ego
+    cams = view_rig(TINY)
+    va = render_views(a.frames[5], Scene(a.road), cams)
+    vb = render_views(b.frames[5], Scene(b.road), cams)
+    assert all(np.array_equal(x, y) for x, y in zip(va, vb))
+
+
+def _camera(name, cams):
+    return next(c for c in cams if c.name == name)
+
+
+@pytest.mark.parametrize("cams", [rig(), view_rig(DEMO)], ids=["1920x1080", "view"])
+def test_a_point_straight_ahead_projects_to_the_front_views_centre_column(cams):
+    front = _camera("front", cams)
+    ahead = np.array([[30.0, 0.0, 1.0]])
+    u, v = front.project(front.to_camera(ahead))[0]
+    assert abs(u - front.width / 2) <= 0.5 and 0 <= v < front.height
+    rear = _camera("rear", cams)
+    assert rear.to_camera(ahead)[0, 2] < 0  # behind the rear camera: not seen
+
+
+def test_the_rear_camera_sees_what_is_behind():
+    cams = view_rig(DEMO)
+    rear, front = _camera("rear", cams), _camera("front", cams)
+    behind = np.array([[-25.0, 0.0, 0.8]])
+    pc = rear.to_camera(behind)
+    u, v = rear.project(pc)[0]
+    assert pc[0, 2] > 0 and abs(u - rear.width / 2) <= 0.5 and 0 <= v < rear.height
+    assert front.to_camera(behind)[0, 2] < 0
+    # a car 12 m behind the ego in its lane shows in the rear view and in no front view
+    frame = Frame(t=0, ego=(0.0, 0.0, 0.0), v=0, a=0, kappa=0, s=0, d=0, command="straight",
+                  cars=np.array([[-12.0, 0.0, 0.0]]), colors=np.array([[255, 0, 0]], np.uint8))
+    empty = Frame(**{**frame.__dict__, "cars": np.zeros((0, 3)), "colors": np.zeros((0, 3), np.uint8)})
+    road = World(1).road
+    scene = Scene(road)
+    with_car = dict(zip(DEMO.cameras, render_views(frame, scene, cams)))
+    without = dict(zip(DEMO.cameras, render_views(empty, scene, cams)))
+    changed = {n for n in DEMO.cameras if not np.array_equal(with_car[n], without[n])}
+    assert "rear" in changed and not changed & {"front", "front_left", "front_right"}
+
+
+def test_expert_actions_integrate_to_its_poses_and_survive_normalization():
+    ep = expert_episode(11, 30)
+    for k in (3, 10, 15):
+        poses, actions = targets(ep, k)
+        got = integrate_se2(torch.from_numpy(actions)).numpy()
+        assert np.abs(got - poses).max() < 1e-4
+        back = denormalize_actions(normalize_actions(actions, DEMO), DEMO).numpy()
+        assert np.abs(integrate_se2(torch.from_numpy(back)).numpy() - poses).max() < 1e-4
+        assert poses[-1, 0] > 0  # driving forward
+
+
+def test_expert_changes_lane_on_command_and_drives_safely():
+    changed = 0
+    for seed in range(12):
+        w = World(seed)
+        start_lane = int(w.road.lane_of(w.ego.d))
+        for _ in range(40):
+            w.advance()
+            assert not w.collision() and not w.off_road()
+        if w.route.lane is not None and int(w.road.lane_of(w.ego.d)) == w.route.lane != start_lane:
+            changed += 1
+    assert changed >= 2
+
+
+def test_sample_is_in_the_planners_shapes_and_units():
+    ep = expert_episode(5, 20)
+    s = sample_at(ep, 3, TINY, with_future=True)
+    assert s["mosaics"].shape == (4, TINY.view_height, TINY.mosaic_width, 3) and s["mosaics"].dtype == np.uint8
+    assert s["future"].shape == (TINY.future_frames, TINY.view_height, TINY.mosaic_width, 3)
+    assert s["ego_states"].shape == (4, 8) and s["ego_states"][:, :4].sum(1).tolist() == [1.0] * 4
+    assert s["poses"].shape == (12, 3) and s["actions_norm"].shape == (12, 3)
+    assert abs(s["ego_states"][-1, 4] * 0.5 - s["actions"][0, 0]) < 1.5  # first step ~ speed x 0.5 s
+
+
+def _tiny_model():
+    from planner_service.demo.train import TrainConfig, build_model
+
+    return build_model(TrainConfig(preset="tiny"), TINY.replace(dtype="float32"))
+
+
+def test_training_forward_equals_the_models_masked_joint_forward():
+    from planner_service.demo.train import joint_forward
+
+    model = _tiny_model().eval().prepare()
+    x = TINY.dummy_inputs(batch=2)
+    a = torch.stack([x["a_t"], x["a_t"].flip(1)], 1)  # two draws per sample
+    t = torch.tensor([[0.8333, 0.3], [0.8333, 0.7]])
+    with torch.no_grad():
+        va, vz = joint_forward(model, x["state"], x["z_ref"], a, t, x["z_fut"])
+        ra, rz = model.joint_velocity(x["state"], x["z_ref"], x["a_t"], x["z_fut"], 0.8333, mask="tensor")
+        rb, _ = model.joint_velocity(x["state"][1:], x["z_ref"][1:], x["a_t"][1:].flip(1), None, 0.7, mask="tensor")
+    assert (va[:, 0] - ra).abs().max() < 1e-5 and (vz - rz).abs().max() < 1e-5
+    assert (va[1:, 1] - rb).abs().max() < 1e-5
+
+
+def test_one_training_step_lowers_the_loss_on_a_fixed_batch():
+    from planner_service.demo.train import TrainConfig, flow_loss, make_optimizer
+
+    torch.manual_seed(0)
+    model = _tiny_model().train()
+    opt = make_optimizer(model, TrainConfig(lr=1e-3, weight_decay=0.0))
+    x = TINY.dummy_inputs(batch=4, seed=1)
+    batch = {"state": x["state"], "actions": x["a_t"].clamp(-1, 1), "z_ref": x["z_ref"], "z_fut": x["z_fut"]}
+
+    def loss():
+        return flow_loss(model, batch, 2, torch.Generator().manual_seed(0), 0.5, with_video=True)[0]
+
+    before = loss()
+    before.backward()
+    opt.step()
+    with torch.no_grad():
+        after = loss()
+    assert float(after) < float(before.detach())
+
+
+def test_a_train_demo_checkpoint_loads_strips_and_serves(tmp_path, capsys):
+    from planner_service.checkpoint import read_config, strip_checkpoint, verify_checkpoint
+    from planner_service.cli import main
+    from planner_service.planner import Planner
+
+    out = tmp_path / "run"
+    assert main(["train-demo", str(out), "--preset", "tiny", "--steps", "3", "--episodes", "1",
+                 "--samples-per-episode", "2", "--video-share", "0.5", "--batch", "2", "--draws", "2",
+                 "--video-every", "1", "--no-progress"]) == 0
+    ckpt = out / "latest"
+    info = verify_checkpoint(ckpt)
+    assert info.trained is True and info.branches == ("action", "video")
+    assert read_config(ckpt)["training"]["steps"] == 3
+    report = strip_checkpoint(ckpt, tmp_path / "deploy")
+    assert report.info.branches == ("action",) and read_config(tmp_path / "deploy")["training"]["preset"] == "tiny"
+    planner = Planner.from_checkpoint(tmp_path / "deploy")
+    assert planner.card()["trained"] is True
+    ep = expert_episode(0, 20)
+    s = sample_at(ep, 3, TINY)
+    plan = planner.plan(s["mosaics"][None], s["ego_states"][None], [0])[0]
+    assert plan.poses.shape == (12, 3) and np.isfinite(plan.poses).all()
+
+
+def test_the_tracker_follows_a_straight_plan():
+    from planner_service.demo.evaluate import tracker
+
+    plan = np.stack([np.arange(1, 13) * 5.0, np.zeros(12), np.zeros(12)], -1)
+    kappa, a = tracker(plan, 10.0)
+    assert abs(kappa) < 1e-9 and abs(a) < 1e-6
+    left = plan.copy()
+    left[:, 1] = np.linspace(0.2, 3.0, 12)
+    assert tracker(left, 10.0)[0] > 0
+    assert math.isfinite(tracker(np.zeros((12, 3)), 0.0)[1])
