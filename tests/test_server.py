@@ -534,7 +534,7 @@ def test_a_drain_that_times_out_exits_non_zero(ckpt, images):
             wait_inflight(url, 1)  # waiting in an 8 s batching window: cannot finish within 0.2 s
             proc.send_signal(signal.SIGTERM)
             code = proc.wait(30)
-            assert code == 3, (code, proc.stdout.read().decode(errors="replace")[-2000:])
+            assert code == 3, (code, proc.stdout.read().decode(errors="replace")[-6000:])
             with pytest.raises(httpx.HTTPError):
                 future.result().raise_for_status()
     finally:

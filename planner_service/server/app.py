@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import os
 import re
 import signal
 import threading
@@ -304,4 +305,9 @@ def serve(settings: Settings) -> int:
     server.run()
     if runtime.status == "failed":
         return 1
-    return 0 if runtime.drained else EXIT_DRAIN_TIMED_OUT
+    if not runtime.drained:
+        # The worker may still be inside torch: interpreter shutdown under a running native thread aborts the
+        # process (SIGABRT), so a timed-out drain leaves at once with its own status.
+        logging.shutdown()
+        os._exit(EXIT_DRAIN_TIMED_OUT)
+    return 0
