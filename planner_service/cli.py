@@ -286,6 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=3_000_000, help="first episode's world seed")
     p.add_argument("--vehicle", default="demo-car")
     p.add_argument("--token", default=None, help="bearer token, if the service wants one")
+    p.add_argument("--timeout-ms", type=float, default=5000.0, help="each plan's deadline (a loaded CPU needs slack)")
     p.add_argument("--out", default="drive-out", metavar="DIR")
     p.set_defaults(handler=_drive)
 
