@@ -453,9 +453,15 @@ def test_full_queue_answers_503_with_retry_after(gated, images):
             time.sleep(0.01)
         r = post(gated, "/v1/plan", files=body)
         assert r.status_code == 503 and r.json()["error"]["code"] == "queue_full" and r.headers["retry-after"] == "2"
+        req = httpx.Request("POST", gated.url + "/v1/plan", files=body)
+        head = (f"POST /v1/plan HTTP/1.1\r\nHost: x\r\ncontent-type: {req.headers['content-type']}\r\n"
+                f"content-length: {len(req.read())}\r\n\r\n").encode()
+        with socket.create_connection(("127.0.0.1", gated.port), timeout=10) as sock:
+            sock.sendall(head)  # the queue is full: refused before any of the body is sent or decoded
+            assert sock.recv(4096).startswith(b"HTTP/1.1 503")
         planner.gate.set()
         assert running.result().status_code == 200 and queued.result().status_code == 200
-    assert 'planner_request_failures_total{reason="queue_full"} 1.0' in gated.rt.metrics.render().decode()
+    assert 'planner_request_failures_total{reason="queue_full"} 2.0' in gated.rt.metrics.render().decode()
 
 
 def test_expired_deadline_is_503_at_the_deadline_and_never_computed(gated, images):

@@ -278,10 +278,13 @@ def test_a_jpeg_with_corrupt_entropy_data_is_400_naming_camera_and_frame(srv, rt
 
 def test_a_refused_frame_leaves_no_trace_and_creates_no_session(srv, rt, images):
     before = len(rt.sessions)
-    for i in range(57):  # vehicles whose first frame is invalid
-        r = post(srv, f"/v1/vehicles/bad-{i}/plan", files=multipart({"timestamp": 1.0, "ego_state": EGO[0]},
-                                                                     {**current(images), "front": b"junk"}))
-        assert r.status_code == 400
+    for i in range(57):  # vehicles whose first frame is refused after its images decoded
+        r = post(srv, f"/v1/vehicles/bad-{i}/plan", files=multipart({"timestamp": 1.0, "ego_state": EGO[0],
+                                                                      "timeout_ms": 1e9}, current(images)))
+        assert r.status_code == 422 and r.json()["error"]["field"] == "timeout_ms"
+    r = post(srv, "/v1/vehicles/bad-0/plan", files=multipart({"timestamp": 1.0, "ego_state": EGO[0]},
+                                                              {**current(images), "front": b"junk"}))
+    assert r.status_code == 400
     assert len(rt.sessions) == before
     for _ in range(10):
         rt.times.record(("model", 1), 2.0)
@@ -293,6 +296,9 @@ def test_a_refused_frame_leaves_no_trace_and_creates_no_session(srv, rt, images)
     r = post(srv, "/v1/vehicles/veh-tx/plan", files=multipart({"timestamp": 1.0, "ego_state": EGO[0]},
                                                                current(images)))
     assert r.status_code == 200 and r.json()["history_frames"] == 1  # the honest retry: no 409
+    r = post(srv, "/v1/vehicles/bad-0/plan", files=multipart({"timestamp": 1.0, "ego_state": EGO[0]},
+                                                              current(images)))
+    assert r.status_code == 200 and r.json()["history_frames"] == 1  # its retry is its first frame, not a 409
 
 
 def test_a_retry_of_a_frame_that_timed_out_while_computing_is_planned_not_refused(srv, rt, images):

@@ -27,7 +27,7 @@ from fastapi import Request
 
 from planner_service.preprocess import DecodeStopped
 from planner_service.server.deps import deadline
-from planner_service.server.errors import Busy, ClientGone, DeadlineExpired
+from planner_service.server.errors import Busy, ClientGone, DeadlineExpired, QueueFull
 from planner_service.server.parsing import read_body
 from planner_service.server.worker import Job
 
@@ -87,6 +87,9 @@ class PlanIntake:
         rt = self.rt
         # A refusal here leaves the body unread: uvicorn discards it as it arrives (nothing is buffered) and the
         # connection stays usable, so the client reads its 503 instead of a reset while it is still sending.
+        if rt.worker.queued >= rt.worker.max_queue_size:  # full now: known before the upload and the decode
+            raise QueueFull(f"the inference queue is full ({rt.worker.queued} waiting)",
+                            headers={"Retry-After": str(rt.settings.retry_after_s)})
         self.ticket = rt.admission.admit(self.endpoint, self.admit_due, time.monotonic())
         declared = self.request.headers.get("content-length", "")
         size = int(declared) if declared.isdigit() else rt.settings.max_body_bytes
