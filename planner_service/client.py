@@ -56,7 +56,7 @@ class PlannerClient:
              timeout_ms: float | None = None, request_id: str | None = None) -> PlanResponse:
         """POST /v1/plan with the whole history (24 images, 4 ego states oldest first)."""
         body = _fields(ego_states=[dict(s) for s in ego_states], seed=seed, timeout_ms=timeout_ms)
-        r = self._post("/v1/plan", body, images, request_id)
+        r = self._post("/v1/plan", body, images, request_id, timeout_ms)
         return PlanResponse.model_validate(r)
 
     def plan_vehicle(self, vehicle_id: str, images: Mapping[str, ImageLike], ego_state: Mapping, timestamp: float,
@@ -64,7 +64,7 @@ class PlannerClient:
                      request_id: str | None = None) -> VehiclePlanResponse:
         """POST /v1/vehicles/{id}/plan with the current frame of each camera."""
         body = _fields(timestamp=timestamp, ego_state=dict(ego_state), seed=seed, timeout_ms=timeout_ms)
-        r = self._post(f"/v1/vehicles/{vehicle_id}/plan", body, images, request_id)
+        r = self._post(f"/v1/vehicles/{vehicle_id}/plan", body, images, request_id, timeout_ms)
         return VehiclePlanResponse.model_validate(r)
 
     def end_session(self, vehicle_id: str) -> bool:
@@ -90,10 +90,13 @@ class PlannerClient:
         _raise_for(r)
         return r.text
 
-    def _post(self, path: str, body: dict, images: Mapping[str, ImageLike], request_id: str | None) -> dict:
+    def _post(self, path: str, body: dict, images: Mapping[str, ImageLike], request_id: str | None,
+              timeout_ms: float | None) -> dict:
         files = [("request", ("request.json", json.dumps(body).encode(), "application/json"))]
         files += [(key, (f"{key}.jpg", encode_image(img), "application/octet-stream")) for key, img in images.items()]
         headers = {"X-Request-ID": request_id} if request_id else {}
+        if timeout_ms is not None:  # in the header too, so a request that cannot be met is refused before upload
+            headers["X-Request-Timeout-Ms"] = f"{timeout_ms:g}"
         return _json(self._http.post(path, files=files, headers=headers))
 
 

@@ -547,3 +547,59 @@ def test_a_drain_that_times_out_exits_non_zero(ckpt, images):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+# -- the engine setting ---------------------------------------------------------------------------------------
+
+def test_model_card_of_a_planner_built_in_memory_is_served(images):
+    from planner_service.config import preset
+    from planner_service.model.sv_wam import SVWAM, init_weights
+
+    cfg = preset("tiny")
+    planner = Planner(init_weights(SVWAM(cfg, branches=("action",)), 0), cfg)
+    s = Served(create_app(Settings(warmup_iters=0, default_timeout_ms=10_000), planner_factory=lambda: planner))
+    try:
+        s.wait_ready()
+        with PlannerClient(s.url) as c:
+            m = c.model()
+            r = c.plan(images, EGO, seed=3)
+        assert m["name"] == "sv-wam-tiny-in-memory" and m["trained"] is False and m["engine"] == "eager"
+        assert m["startup"]["self_check"]["ok"] is True and r.model.name == m["name"]
+    finally:
+        s.stop()
+
+
+def test_engine_cuda_graph_on_a_cpu_fails_start_up_clearly(ckpt, caplog):
+    s = Served(create_app(Settings(checkpoint=ckpt, warmup_iters=0, engine="cuda-graph")))
+    try:
+        deadline = time.monotonic() + 30
+        while s.rt.status != "failed":
+            assert time.monotonic() < deadline, s.rt.status
+            time.sleep(0.02)
+        assert httpx.get(s.url + "/v2/health/ready").status_code == 503
+        assert "engine 'cuda-graph' needs a CUDA device" in caplog.text
+    finally:
+        s.stop()
+
+
+@pytest.mark.slow
+def test_engine_compile_serves_the_eager_trajectories_within_the_self_check_tolerance(ckpt, images, served):
+    s = Served(create_app(Settings(checkpoint=ckpt, warmup_iters=1, engine="compile", default_timeout_ms=10_000)))
+    try:
+        s.wait_ready(timeout=600)  # warm-up compiles every graph size
+        with PlannerClient(s.url) as c, PlannerClient(served.url) as eager:
+            m = c.model()
+            assert m["engine"] == "compile" and m["startup"]["self_check"]["ok"] is True
+            assert "engine_vs_eager" in m["startup"]["self_check"]
+            for seed in (1, 2):
+                got, want = poses(c.plan(images, EGO, seed=seed)), poses(eager.plan(images, EGO, seed=seed))
+                np.testing.assert_allclose(got, want, rtol=0, atol=1e-3 * max(1.0, np.abs(want).max()))
+    finally:
+        s.stop()
+
+
+def test_client_sends_its_timeout_as_the_header_so_an_unmeetable_request_is_refused_before_upload(client, images):
+    client.plan(images, EGO, seed=1)  # the service has measured its time for this endpoint
+    with pytest.raises(PlannerError) as err:
+        client.plan(images, EGO, seed=1, timeout_ms=1)
+    assert err.value.status == 503 and err.value.code == "deadline_unmeetable"

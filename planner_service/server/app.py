@@ -27,12 +27,12 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager, contextmanager
 from typing import Callable
 
-import torch
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
 from planner_service import __version__
 from planner_service.preprocess import DecodePool
+from planner_service.responses import model_info
 from planner_service.server import routes
 from planner_service.server.admission import Admission, ServiceTimes
 from planner_service.server.errors import NotFound, NotReady, PayloadTooLarge, error_body, install_error_handlers
@@ -61,7 +61,8 @@ class Runtime:
         self.planner = None
         self.worker: InferenceWorker | None = None
         self.sessions: SessionStore | None = None
-        self.model_info: dict | None = None
+        self.model_info: dict | None = None  # name, version, sha256, trained: every answer carries it
+        self.card: dict | None = None  # the planner's whole model card (GET /v1/model)
         self.startup: dict = {}
         s, m = settings, self.metrics
         self.times = ServiceTimes(quantile=s.admission_quantile)
@@ -97,8 +98,10 @@ class Runtime:
         from planner_service.planner import Planner
 
         path = self.settings.checkpoint or default_checkpoint_dir()
-        log.info("loading checkpoint %s on %s", path, self.settings.device)
-        return Planner.from_checkpoint(path, device=self.settings.device, dtype=self.settings.dtype)
+        s = self.settings
+        log.info("loading checkpoint %s on %s (engine %s)", path, s.device, s.engine)
+        return Planner.from_checkpoint(path, device=s.device, dtype=s.dtype, engine=s.engine,
+                                       max_batch_size=s.max_batch_size)
 
     def load(self) -> None:
         """Loader thread: load, warm up, self-check, start the worker. Any failure marks the runtime failed."""
@@ -112,13 +115,14 @@ class Runtime:
             self.startup["warmup_ms"] = planner.warm_up(s.warmup_iters, batch_sizes) if s.warmup_iters else []
             for ms in self.startup["warmup_ms"][1:s.warmup_iters]:  # batch 1, the first (cold) run left out
                 self.times.record(("model", 1), ms / 1e3)
-            check = planner.self_check()
-            tol = s.self_check_tolerance * (1 if planner.model.compute_dtype == torch.float32 else 100)
-            self.startup["self_check"] = {**check, "tolerance": tol}
-            if not check["max_rel_diff"] <= tol:
-                raise RuntimeError(f"self-check failed: cached action path differs from the masked forward by "
-                                   f"{check['max_rel_diff']:.3g} (relative) > {tol:g}")
-            self.model_info = routes.model_info(planner.info)
+            check = planner.self_check(s.self_check_tolerance)  # cached vs explicit mask; engine vs eager
+            self.startup["self_check"] = check
+            if not check["ok"]:
+                raise RuntimeError(f"self-check failed: the deployed path ({check['engine']}) differs from the "
+                                   f"masked reference by {check['max_rel_diff']:.3g} (relative) > "
+                                   f"{check['tolerance']:g}")
+            self.card = planner.card()
+            self.model_info = model_info(self.card)
             self.metrics.set_model(**self.model_info)
             if planner.device.type == "cuda":
                 self.metrics.watch_cuda(planner.device)
@@ -156,16 +160,10 @@ class Runtime:
 
     def describe(self) -> dict:
         self.require_serving()
-        cfg, p, s = self.planner.cfg, self.planner, self.settings
+        s = self.settings
         return {
-            **self.model_info,
-            "branches": list(p.model.branches),
-            "config": {"preset": cfg.name, "cameras": list(cfg.cameras), "view": [cfg.view_width, cfg.view_height],
-                       "history": cfg.history, "action_tokens": cfg.action_tokens, "action_dt": cfg.action_dt,
-                       "num_steps": cfg.num_steps, "flow_shift": cfg.flow_shift},
-            "device": str(p.device), "dtype": str(p.model.compute_dtype).removeprefix("torch."),
-            "parameters": sum(t.numel() for t in p.model.parameters()),
-            "execution": {"max_batch_size": s.max_batch_size, "max_queue_size": s.max_queue_size,
+            **self.card,
+            "execution": {"engine": self.card["engine"], "max_batch_size": s.max_batch_size, "max_queue_size": s.max_queue_size,
                           "max_queue_delay_ms": s.max_queue_delay_ms, "default_timeout_ms": s.default_timeout_ms,
                           "admission": s.admission, "service_time_estimates_s": self.times.snapshot()},
             "startup": self.startup,

@@ -209,8 +209,3 @@ def _image_error(exc: InputError, field: str | None):
     """preprocess.InputError -> 400/422 keeping its code, naming the image part, camera and frame."""
     cls = MalformedRequest if exc.code in _MALFORMED_IMAGE else InvalidInput
     return cls(str(exc), code=exc.code, field=field, camera=exc.camera, frame=exc.frame)
-
-
-def model_info(info) -> dict:
-    """schemas.ModelInfo fields of a checkpoint.CheckpointInfo."""
-    return {"name": info.name, "version": str(info.version), "sha256": info.sha256, "trained": bool(info.trained)}
