@@ -647,13 +647,20 @@ def make_demo_checkpoint(out: str | os.PathLike, preset: str = "demo", seed: int
 
 
 def default_checkpoint_dir(root: str | os.PathLike | None = None) -> Path:
-    """The embedded default checkpoint, `weights/demo`: the demo preset with random weights from a fixed seed.
-    Made on first use (a few seconds) into a temp directory and renamed into place, so a half-written
-    checkpoint is never seen and concurrent first uses agree."""
+    """The embedded default checkpoint, `weights/demo`: the demo preset trained in the demo world
+    (`planner-service train-demo`, then strip to bf16), committed with its manifest and loaded verified like any
+    other, `trained: true`.
+
+    Where `root/demo` holds no checkpoint (an empty `root`, as in tests, or a checkout without the weights), the
+    demo preset with seeded random weights (seed `DEFAULT_DEMO_SEED`, `trained: false`) is made there on first
+    use (a few seconds) into a temp directory and renamed into place, so a half-written checkpoint is never seen
+    and concurrent first uses agree. `make_demo_checkpoint` / `planner-service make-demo` make that random one
+    anywhere."""
     root = Path(root) if root is not None else WEIGHTS_DIR
     path = root / "demo"
     if not (path / MANIFEST_FILE).exists():
-        log.info("creating the default (untrained, seed %d) demo checkpoint at %s", DEFAULT_DEMO_SEED, path)
+        log.info("no checkpoint at %s: creating the untrained (random, seed %d) demo checkpoint there", path,
+                 DEFAULT_DEMO_SEED)
         root.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=".demo.build-", dir=root))
         try:

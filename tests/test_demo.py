@@ -140,6 +140,7 @@ def test_one_training_step_lowers_the_loss_on_a_fixed_batch():
     assert float(after) < float(before.detach())
 
 
+@pytest.mark.slow
 def test_a_train_demo_checkpoint_loads_strips_and_serves(tmp_path, capsys):
     from planner_service.checkpoint import read_config, strip_checkpoint, verify_checkpoint
     from planner_service.cli import main

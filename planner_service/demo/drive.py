@@ -152,11 +152,14 @@ def drive_episode(client, seed: int, seconds: float, vehicle: str, out: Path, in
         if collided or off:
             break
     client.end_session(vehicle)
-    from PIL import Image
-
-    frames = [Image.fromarray(p) for p in panels]
-    frames[0].save(out / f"episode-{index}.gif", save_all=True, append_images=frames[1:],
-                   duration=int(FRAME_DT * 1000), loop=0, optimize=True)
+    try:
+        from PIL import Image
+    except ImportError:  # the `demo` extra; the PNG and JSON are written without it
+        log.warning("Pillow is not installed (pip install 'planner-service[demo]'): no GIF")
+    else:
+        frames = [Image.fromarray(p) for p in panels]
+        frames[0].save(out / f"episode-{index}.gif", save_all=True, append_images=frames[1:],
+                       duration=int(FRAME_DT * 1000), loop=0, optimize=True)
     pick = min(len(panels) - 1, history - 1 + len(panels) // 2)
     cv2.imwrite(str(out / f"episode-{index}.png"), cv2.cvtColor(panels[pick], cv2.COLOR_RGB2BGR))
     summary = {"seed": seed, "ticks": len(ticks), "collision": any(t["collision"] for t in ticks),

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import platform
 import time
 from pathlib import Path
@@ -307,6 +306,48 @@ def closed_loop(policy, seeds: list[int], cfg, seconds: float = 20.0, runner: Mo
     }
 
 
+def encoder_probe(data_dirs, cfg, max_samples: int = 1200, ridge: float = 10.0, seed: int = 0) -> dict:
+    """How much of the road the fixed random VAE encoder keeps: a linear ridge probe from the front view's slot
+    of the last reference latent frame (as DESIGN.md section 8) to quantities the planner needs, R^2 on a
+    held-out fifth of the samples (split by episode). Labels are re-simulated from each sample's (seed, tick)."""
+    from planner_service.demo.world import expert_episode as episode
+
+    feats, labels, groups = [], [], []
+    front = list(cfg.cameras).index("front")
+    _, lw = cfg.latent_hw
+    wv = lw // len(cfg.cameras)
+    for d in [Path(x) for x in data_dirs]:
+        for p in sorted(d.glob("shard-*.pt")):
+            try:
+                sh = torch.load(p, weights_only=True)
+            except (RuntimeError, EOFError, OSError):
+                continue
+            seed_ = int(sh["seed"][0])
+            ticks = sh["tick"].tolist()
+            ep = episode(seed_, max(ticks) + 13)
+            for i, k in enumerate(ticks):
+                f = ep.frames[k]
+                lane_c = float(ep.road.lane_offset(ep.road.lane_of(f.d)))
+                ahead = float(np.mean(ep.road.curvature_at(f.s + np.arange(10.0, 40.0, 2.0))))
+                poses, _ = targets(ep, k)
+                feats.append(sh["z_ref"][i, :, -1, :, front * wv:(front + 1) * wv].float().reshape(-1))
+                labels.append([ahead * 100, f.d - lane_c, poses[7, 1]])
+                groups.append(seed_)
+            if len(feats) >= max_samples:
+                break
+    x, y, g = torch.stack(feats).double(), torch.tensor(labels, dtype=torch.float64), np.array(groups)
+    test = torch.from_numpy(np.isin(g, np.unique(g)[::5]))
+    xm, ym = x[~test].mean(0), y[~test].mean(0)
+    xtr, ytr = x[~test] - xm, y[~test] - ym
+    kernel = xtr @ xtr.T
+    alpha = torch.linalg.solve(kernel + ridge * kernel.diagonal().mean() * 1e-3 * torch.eye(len(xtr),
+                                                                                          dtype=torch.float64), ytr)
+    pred = (x[test] - xm) @ (xtr.T @ alpha) + ym
+    r2 = 1 - ((pred - y[test]) ** 2).sum(0) / ((y[test] - y[test].mean(0)) ** 2).sum(0)
+    names = ["curvature_10_40m_ahead", "lateral_offset_in_lane", "expert_lateral_position_at_4s"]
+    return {"samples": len(x), "held_out": int(test.sum()), "r2": dict(zip(names, [round(float(v), 3) for v in r2]))}
+
+
 def renderer_fps(cfg, frames: int = 40) -> float:
     ep = expert_episode(split_seeds("eval", 1)[0], frames)
     scene, cams = Scene(ep.road), view_rig(cfg)
@@ -318,7 +359,8 @@ def renderer_fps(cfg, frames: int = 40) -> float:
 
 
 def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds: float = 20.0,
-             steps: list[int] = (1, 2, 4, 10), joint_scenes: int = 8, batch: int = 8) -> dict:
+             steps: list[int] = (1, 2, 4, 10), joint_scenes: int = 8, batch: int = 8,
+             probe_data: list[str] | None = None) -> dict:
     from planner_service.checkpoint import verify_checkpoint
 
     info = verify_checkpoint(ckpt)
@@ -329,6 +371,9 @@ def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds:
                           "dtype": runner.planner.dtype_name},
            "machine": {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads()}}
     out["renderer_six_view_fps"] = round(renderer_fps(cfg), 1)
+    if probe_data:
+        out["encoder_probe"] = encoder_probe(probe_data, cfg)
+        log.info("encoder probe: %s", out["encoder_probe"])
     log.info("renderer %.1f six-view frames/s", out["renderer_six_view_fps"])
     out["open_loop"] = open_loop(runner, scenes_n, list(steps), batch)
     log.info("open loop: %s", json.dumps(out["open_loop"]["methods"]))
@@ -344,6 +389,7 @@ def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds:
     log.info("closed loop baselines done")
     cl["model"] = closed_loop("model", seeds, cfg, seconds, runner, expert_progress)
     out["closed_loop"] = cl
+    out["closed_loop_seconds"] = seconds
     out["seconds"] = round(time.time() - t0, 1)
     ol = out["open_loop"]["methods"]
     out["goals"] = {
@@ -383,14 +429,20 @@ def markdown(res: dict) -> str:
                       f"max relative velocity difference {j['max_rel_velocity_diff']:.2e} (bf16 self-check tolerance "
                       f"{j['self_check_tolerance']:.0e}: {'within' if j['within_tolerance'] else 'NOT within'})."]
     cl = res["closed_loop"]
-    lines += ["", f"## Closed loop: {cl['model']['episodes']} held-out episodes of 20 s at 2 Hz", "",
+    lines += ["", f"## Closed loop: {cl['model']['episodes']} held-out episodes of {res['closed_loop_seconds']:g} s "
+                  "at 2 Hz", "",
               "| driver | collision | off-road | collision or off-road | lane keeping | progress | score |",
               "|---|---:|---:|---:|---:|---:|---:|"]
     for name, m in cl.items():
         lines.append(f"| {name} | {m['collision_rate']:.0%} | {m['off_road_rate']:.0%} | {m['failure_rate']:.0%} | "
                      f"{m['lane_keeping']:.2f} | {m['progress']:.2f} | {m['score']:.2f} |")
-    lines += ["", "Score = NC x DAC x (5 EP + 2 LK) / 7 per episode (NAVSIM-PDMS-like), averaged.", "",
-              "## Goals", ""]
+    lines += ["", "Score = NC x DAC x (5 EP + 2 LK) / 7 per episode (NAVSIM-PDMS-like), averaged.", ""]
+    if "encoder_probe" in res:
+        p = res["encoder_probe"]
+        lines += [f"Fixed random VAE encoder, linear ridge probe from the front slot of the last reference latent "
+                  f"frame ({p['samples']} training-set samples, {p['held_out']} held out by episode), R^2: "
+                  + ", ".join(f"{k} {v}" for k, v in p["r2"].items()) + ".", ""]
+    lines += ["## Goals", ""]
     for k, v in res["goals"].items():
         lines.append(f"- {k.replace('_', ' ')}: {'met' if v else 'NOT met'}")
     return "\n".join(lines) + "\n"
@@ -400,7 +452,8 @@ def main(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     if args.threads:
         torch.set_num_threads(args.threads)
-    res = evaluate(args.ckpt, args.scenes, args.episodes, args.seconds, args.steps, args.joint_scenes, args.batch)
+    res = evaluate(args.ckpt, args.scenes, args.episodes, args.seconds, args.steps, args.joint_scenes, args.batch,
+                   args.probe_data)
     text = json.dumps(res, indent=2)
     if args.out:
         out = Path(args.out)
@@ -410,5 +463,3 @@ def main(args) -> int:
     print(json.dumps({k: res[k] for k in ("goals", "seconds")}))
     return 0
 
-
-_ = math
