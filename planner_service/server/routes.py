@@ -16,10 +16,10 @@ from fastapi.responses import JSONResponse
 
 from planner_service import __version__, schemas
 from planner_service.preprocess import DecodeLimits, InputError, decode_camera_set, decode_frames
+from planner_service.responses import response_fields
 from planner_service.server.deps import get_runtime, header_timeout_ms, request_id, require_token
 from planner_service.server.errors import DeadlineExpired, InvalidInput, MalformedRequest, NotFound
 from planner_service.server.intake import PlanIntake
-from planner_service.responses import response_fields
 from planner_service.server.parsing import split_body
 
 # Image bytes that are not an image are malformed (400); a real image the planner refuses is invalid (422).
