@@ -276,6 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, nargs="*", default=[1, 2, 4, 10], help="Euler steps of the ablation")
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--jobs", type=int, default=1, help="2: the closed loop in a second process beside the open loop")
     p.add_argument("--probe-data", nargs="*", default=None, help="latent dataset folders for the encoder probe")
     p.add_argument("--out", default=None, help="write NAME.json and NAME.md here (e.g. benchmarks/results/demo-eval-cpu)")
     p.set_defaults(handler=_eval_demo)

@@ -358,36 +358,58 @@ def renderer_fps(cfg, frames: int = 40) -> float:
     return frames / (time.time() - t)
 
 
-def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds: float = 20.0,
-             steps: list[int] = (1, 2, 4, 10), joint_scenes: int = 8, batch: int = 8,
-             probe_data: list[str] | None = None) -> dict:
-    from planner_service.checkpoint import verify_checkpoint
-
-    info = verify_checkpoint(ckpt)
+def closed_loop_all(ckpt: str | Path, episodes: int, seconds: float, threads: int | None = None) -> dict:
+    """Expert, constant velocity and the model over the same held-out closed-loop seeds."""
+    if threads:
+        torch.set_num_threads(threads)
     runner = ModelRunner(ckpt)
     cfg = runner.cfg
-    t0 = time.time()
-    out = {"checkpoint": {"path": str(ckpt), "name": info.name, "sha256": info.sha256, "trained": info.trained,
-                          "dtype": runner.planner.dtype_name},
-           "machine": {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads()}}
-    out["renderer_six_view_fps"] = round(renderer_fps(cfg), 1)
-    if probe_data:
-        out["encoder_probe"] = encoder_probe(probe_data, cfg)
-        log.info("encoder probe: %s", out["encoder_probe"])
-    log.info("renderer %.1f six-view frames/s", out["renderer_six_view_fps"])
-    out["open_loop"] = open_loop(runner, scenes_n, list(steps), batch)
-    log.info("open loop: %s", json.dumps(out["open_loop"]["methods"]))
-    if joint_scenes:
-        out["joint_vs_cached"] = joint_vs_cached(ckpt, runner, joint_scenes)
-        log.info("joint vs cached: %s", out["joint_vs_cached"])
     seeds = split_seeds("closed", episodes)
-    cl = {}
-    cl["expert"] = closed_loop("expert", seeds, cfg, seconds, runner)
+    cl = {"expert": closed_loop("expert", seeds, cfg, seconds, runner)}
     expert_progress = {e["seed"]: e["progress_m"] for e in cl["expert"]["per_episode"]}
     cl["expert"] = closed_loop("expert", seeds, cfg, seconds, runner, expert_progress)
     cl["constant_velocity"] = closed_loop("constant_velocity", seeds, cfg, seconds, runner, expert_progress)
     log.info("closed loop baselines done")
     cl["model"] = closed_loop("model", seeds, cfg, seconds, runner, expert_progress)
+    return cl
+
+
+def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds: float = 20.0,
+             steps: list[int] = (1, 2, 4, 10), joint_scenes: int = 8, batch: int = 8,
+             probe_data: list[str] | None = None, jobs: int = 1) -> dict:
+    """Everything; with jobs=2 the closed loop runs in a second process (one thread each), beside the open loop."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from planner_service.checkpoint import verify_checkpoint
+
+    info = verify_checkpoint(ckpt)
+    t0 = time.time()
+    pool = future = None
+    if jobs > 1:
+        torch.set_num_threads(1)
+        pool = ProcessPoolExecutor(max_workers=1)
+        future = pool.submit(closed_loop_all, str(ckpt), episodes, seconds, 1)
+    runner = ModelRunner(ckpt)
+    cfg = runner.cfg
+    out = {"checkpoint": {"path": str(ckpt), "name": info.name, "sha256": info.sha256, "trained": info.trained,
+                          "dtype": runner.planner.dtype_name},
+           "machine": {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
+                       "jobs": jobs}}
+    out["renderer_six_view_fps"] = round(renderer_fps(cfg), 1)
+    log.info("renderer %.1f six-view frames/s", out["renderer_six_view_fps"])
+    if probe_data:
+        out["encoder_probe"] = encoder_probe(probe_data, cfg)
+        log.info("encoder probe: %s", out["encoder_probe"])
+    out["open_loop"] = open_loop(runner, scenes_n, list(steps), batch)
+    log.info("open loop: %s", json.dumps(out["open_loop"]["methods"]))
+    if joint_scenes:
+        out["joint_vs_cached"] = joint_vs_cached(ckpt, runner, joint_scenes)
+        log.info("joint vs cached: %s", out["joint_vs_cached"])
+    if future is not None:
+        cl = future.result()
+        pool.shutdown()
+    else:
+        cl = closed_loop_all(ckpt, episodes, seconds)
     out["closed_loop"] = cl
     out["closed_loop_seconds"] = seconds
     out["seconds"] = round(time.time() - t0, 1)
@@ -426,7 +448,7 @@ def markdown(res: dict) -> str:
         j = res["joint_vs_cached"]
         lines += ["", f"Joint masked path (both branches, actions and future latents denoised together) vs the "
                       f"stripped cached path, {j['scenes']} scenes: max pose difference {j['max_abs_pose_diff_m']:.4f} m, "
-                      f"max relative velocity difference {j['max_rel_velocity_diff']:.2e} (bf16 self-check tolerance "
+                      f"max relative velocity difference {j['max_rel_velocity_diff']:.2e} (the self-check tolerance of these weights, "
                       f"{j['self_check_tolerance']:.0e}: {'within' if j['within_tolerance'] else 'NOT within'})."]
     cl = res["closed_loop"]
     lines += ["", f"## Closed loop: {cl['model']['episodes']} held-out episodes of {res['closed_loop_seconds']:g} s "
@@ -453,7 +475,7 @@ def main(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     res = evaluate(args.ckpt, args.scenes, args.episodes, args.seconds, args.steps, args.joint_scenes, args.batch,
-                   args.probe_data)
+                   args.probe_data, args.jobs)
     text = json.dumps(res, indent=2)
     if args.out:
         out = Path(args.out)
