@@ -47,6 +47,11 @@ EGO = sample_ego_states()
 HEADERS = {"content-type": f"multipart/form-data; boundary={BOUNDARY}"}
 
 
+def answered(samples: dict[str, float], code: int) -> float:
+    """planner_requests_total of one HTTP status, summed over handlers and methods."""
+    return sum(v for k, v in samples.items() if k.startswith("planner_requests_total{") and f'code="{code}"' in k)
+
+
 class Watch:
     """During an attack: the server's RSS every 50 ms and its readiness every 100 ms."""
 
@@ -261,8 +266,7 @@ def contract_checks(url, pid, plan_body, images, frames) -> dict:
         after = scrape(url)
         out["hung_up_clients"] = {"clients": 5, "plans_computed": int(after.get("planner_batch_size_count", 0)
                                                                       - before.get("planner_batch_size_count", 0)),
-                                  "answered_499": int(after.get('planner_requests_total{code="499"}', 0)
-                                                      - before.get('planner_requests_total{code="499"}', 0))}
+                                  "answered_499": int(answered(after, 499) - answered(before, 499))}
 
         # JPEG has no checksum: only corruption that breaks the entropy coding can be seen (libjpeg reports it as
         # a warning); this seed's does, as most random corruption does.

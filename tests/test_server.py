@@ -338,13 +338,24 @@ def _metric(text, name):
     return 0.0
 
 
+def _requests(text, **labels):
+    """planner_requests_total summed over the samples whose labels include `labels`."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    return sum(s.value for f in text_string_to_metric_families(text) if f.name == "planner_requests"
+               for s in f.samples if s.name == "planner_requests_total" and labels.items() <= s.labels.items())
+
+
 def test_metrics_are_present_and_count_requests(client, images, served):
     before = client.metrics()
     client.plan(images, EGO, seed=2)
     post(served, "/v1/plan", files=multipart({"ego_states": EGO[:1]}, images))
     after = client.metrics()
-    for name in ('planner_requests_total{code="200"}', 'planner_requests_total{code="422"}',
-                 'planner_request_failures_total{reason="invalid_input"}', "planner_request_duration_seconds_count",
+    for code in ("200", "422"):
+        assert _requests(after, handler="/v1/plan", method="POST", code=code) >= \
+            _requests(before, handler="/v1/plan", method="POST", code=code) + 1, code
+    for name in ('planner_request_failures_total{reason="invalid_input"}',
+                 'planner_request_duration_seconds_count{handler="/v1/plan",method="POST"}',
                  "planner_queue_duration_seconds_count", "planner_decode_duration_seconds_count",
                  'planner_stage_duration_seconds_count{stage="vis_enc"}', "planner_batch_size_count"):
         assert _metric(after, name) >= _metric(before, name) + 1, name

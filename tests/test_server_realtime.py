@@ -176,7 +176,7 @@ def test_a_client_that_hangs_up_cancels_its_queued_job(srv, rt, images):
         sock.sendall(head + body)
         wait_for(lambda: srv.rt.worker.queued == 1)
         sock.close()  # the vehicle gave up
-        wait_for(lambda: 'planner_requests_total{code="499"}' in metrics(srv))
+        wait_for(lambda: 'code="499"' in metrics(srv))
         assert srv.rt.worker.queued == 0  # left the queue at once
         srv.planner.gate.set()
         assert busy.result().status_code == 200

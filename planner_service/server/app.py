@@ -8,8 +8,9 @@ lets in-flight requests finish, drains the worker's queue, then exits with statu
 drain timed out (requests were cut off or the worker did not finish), 1 when start-up failed.
 
 The service middleware (pure ASGI, so it sees every request, errors included) stamps the arrival time and
-request id, refuses a declared Content-Length over the limit before anything is parsed, counts responses,
-failures and deadline refusals by stage, tracks in-flight requests and times the plan routes.
+request id, refuses a declared Content-Length over the limit before anything is parsed, counts responses by
+route template (`handler`), method and status, failures by reason and deadline refusals by stage, tracks
+in-flight requests and times every request by route template and method.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from typing import Callable
 
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
+from starlette.routing import Match
 
 from planner_service import __version__
 from planner_service.preprocess import DecodePool
@@ -37,7 +39,7 @@ from planner_service.server import routes
 from planner_service.server.admission import Admission, ServiceTimes
 from planner_service.server.errors import NotFound, NotReady, PayloadTooLarge, error_body, install_error_handlers
 from planner_service.server.intake import BodyBudget
-from planner_service.server.metrics import Metrics
+from planner_service.server.metrics import UNMATCHED, Metrics
 from planner_service.server.sessions import ArrivalOrder, SessionStore
 from planner_service.server.settings import Settings
 from planner_service.server.transport import uvicorn_config
@@ -48,7 +50,6 @@ EXIT_DRAIN_TIMED_OUT = 3
 log = logging.getLogger(__name__)
 
 _REQUEST_ID = re.compile(r"^[\x21-\x7e]{1,128}$")  # printable ASCII, no spaces
-_PLAN_PATH = re.compile(r"^/v1/(plan|vehicles/[^/]+/plan)$")
 
 
 class Runtime:
@@ -170,9 +171,30 @@ class Runtime:
         }
 
 
+def route_template(routes, scope) -> str:
+    """The path template of the route serving `scope` (`/v1/vehicles/{vehicle_id}/plan`), never the raw path; a
+    route matching the path but not the method counts as its template too (405). `unmatched` otherwise."""
+    partial = None
+    for route in _flat(routes):
+        match, _ = route.matches(scope)
+        if match is Match.FULL:
+            return route.path
+        if match is Match.PARTIAL and partial is None:
+            partial = route.path
+    return partial or UNMATCHED
+
+
+def _flat(routes):
+    for route in routes:
+        if hasattr(route, "original_router"):  # FastAPI's included router (no prefixes here)
+            yield from _flat(route.original_router.routes)
+        else:
+            yield route
+
+
 class ServiceMiddleware:
-    def __init__(self, app, runtime: Runtime):
-        self.app, self.rt = app, runtime
+    def __init__(self, app, runtime: Runtime, routes=()):
+        self.app, self.rt, self.routes = app, runtime, routes
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -198,14 +220,14 @@ class ServiceMiddleware:
         try:
             if rid and not _REQUEST_ID.match(rid):
                 state["request_id"] = uuid.uuid4().hex
-                state["failure_reason"] = "invalid_input"
+                state["failure_reason"] = "malformed_request"
                 return await _send_error(send_wrapper, path, 400, "malformed_request",
                                          "X-Request-ID must be 1-128 printable ASCII characters without spaces",
                                          field="X-Request-ID")
             state["request_id"] = rid or uuid.uuid4().hex
             declared = headers.get(b"content-length")
             if declared is not None and declared.isdigit() and int(declared) > limit:
-                state["failure_reason"] = "invalid_input"
+                state["failure_reason"] = "payload_too_large"
                 return await _send_error(send_wrapper, path, 413, PayloadTooLarge.code,
                                          f"request body of {int(declared)} bytes exceeds the {limit}-byte limit")
             await self.app(scope, receive, send_wrapper)
@@ -216,17 +238,23 @@ class ServiceMiddleware:
         finally:
             m.inflight.dec()
             code = status.get("code", 500)
-            m.requests.labels(str(code)).inc()
+            route = scope.get("route")
+            handler = getattr(route, "path", None) or route_template(self.routes, scope)
+            m.observe_request(handler, scope["method"], code, time.monotonic() - t_arrival)
             if code >= 400:
                 m.failures.labels(state.get("failure_reason") or _reason(code)).inc()
             if state.get("deadline_stage"):
                 m.deadline_exceeded.labels(state["deadline_stage"]).inc()
-            if _PLAN_PATH.match(path) and scope["method"] == "POST":
-                m.request_duration.observe(time.monotonic() - t_arrival)
+
+
+_REASONS = {400: "malformed_request", 401: "unauthorized", 404: "not_found", 405: "method_not_allowed",
+            409: "out_of_order", 413: "payload_too_large", 415: "unsupported_media_type", 422: "invalid_input",
+            499: "cancelled", 503: "not_ready"}
 
 
 def _reason(code: int) -> str:
-    return "not_found" if code in (404, 405) else "internal" if code >= 500 else "invalid_input"
+    """The failure reason of an answer no domain error named (routing, FastAPI's own refusals)."""
+    return _REASONS.get(code) or ("internal" if code >= 500 else "invalid_input")
 
 
 async def _send_error(send, path: str, status: int, code: str, message: str, **detail) -> None:
@@ -254,7 +282,7 @@ def create_app(settings: Settings | None = None, planner_factory: Callable | Non
     install_error_handlers(app)
     app.include_router(routes.api)
     app.include_router(routes.probes)
-    app.add_middleware(ServiceMiddleware, runtime=runtime)
+    app.add_middleware(ServiceMiddleware, runtime=runtime, routes=app.router.routes)
 
     def openapi() -> dict:
         if app.openapi_schema is None:

@@ -3,7 +3,8 @@
 Every error answer is JSON `{"error": {"code": ..., "message": ...}}` (plus `field`/`camera`/`frame` when the
 error is about one input); under `/v2` (Open Inference Protocol) it is `{"error": "<message>"}` as that protocol
 says. A traceback goes to the log, never to the client. `reason` is the low-cardinality label of
-`planner_request_failures_total`.
+`planner_request_failures_total`: one per status code and cause (metrics.FAILURE_REASONS), so a 400 never
+counts as a 422.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ class ServiceError(Exception):
 class MalformedRequest(ServiceError):
     """The body could not be read as the declared content type (bad JSON, multipart, base64, image bytes)."""
 
-    status, code, reason = 400, "malformed_request", "invalid_input"
+    status, code, reason = 400, "malformed_request", "malformed_request"
 
 
 class InvalidInput(ServiceError):
@@ -51,11 +52,11 @@ class Unauthorized(ServiceError):
 
 
 class PayloadTooLarge(ServiceError):
-    status, code, reason = 413, "payload_too_large", "invalid_input"
+    status, code, reason = 413, "payload_too_large", "payload_too_large"
 
 
 class UnsupportedMediaType(ServiceError):
-    status, code, reason = 415, "unsupported_media_type", "invalid_input"
+    status, code, reason = 415, "unsupported_media_type", "unsupported_media_type"
 
 
 class NotFound(ServiceError):
@@ -65,7 +66,7 @@ class NotFound(ServiceError):
 class OutOfOrder(ServiceError):
     """A streaming frame whose timestamp is not after the vehicle's last one."""
 
-    status, code, reason = 409, "out_of_order", "invalid_input"
+    status, code, reason = 409, "out_of_order", "out_of_order"
 
 
 class QueueFull(ServiceError):

@@ -17,6 +17,7 @@ from fastapi.responses import JSONResponse
 from planner_service import __version__, schemas
 from planner_service.preprocess import DecodeLimits, InputError, decode_camera_set, decode_frames
 from planner_service.responses import response_fields
+from planner_service.server import oip
 from planner_service.server.deps import get_runtime, header_timeout_ms, request_id, require_token
 from planner_service.server.errors import DeadlineExpired, InvalidInput, MalformedRequest, NotFound
 from planner_service.server.intake import PlanIntake
@@ -138,16 +139,38 @@ async def ready(rt=Depends(get_runtime)):
 async def model_metadata(name: str, rt=Depends(get_runtime)):
     rt.require_model(name)
     cfg = rt.planner.cfg
-    h, w = cfg.view_height, cfg.mosaic_width
-    return {
-        "name": name, "versions": [rt.model_info["version"]], "platform": "pytorch",
-        "inputs": [
-            {"name": "images", "datatype": "BYTES", "shape": [cfg.history * len(cfg.cameras)]},
-            {"name": "ego_states", "datatype": "FP32", "shape": [cfg.history, cfg.state_dim]},
-            {"name": "mosaics", "datatype": "UINT8", "shape": [cfg.history, h, w, 3]},
-        ],
-        "outputs": [{"name": "trajectory", "datatype": "FP32", "shape": [cfg.action_tokens, 3]}],
-    }
+    return {"name": name, "versions": [rt.model_info["version"]], "platform": "pytorch",
+            "inputs": oip.metadata_inputs(cfg), "outputs": oip.metadata_outputs(cfg)}
+
+
+@api.post("/v2/models/{name}/infer", tags=["inference"])
+async def infer(name: str, request: Request, rt=Depends(get_runtime), rid: str = Depends(request_id),
+                timeout_ms: float | None = Depends(header_timeout_ms)):
+    """Open Inference Protocol inference: the /v1/plan planner, deadlines, admission and errors, as tensors."""
+    rt.require_model(name)
+    header_length = request.headers.get(oip.HEADER_LENGTH)
+
+    def parse(rt, content_type, body, stop=None):
+        parsed = oip.parse_infer(content_type, header_length, body, rt.planner.cfg)
+        del body
+        try:
+            mosaics = decode_frames(parsed.images, rt.planner.cfg, **_decode_args(rt, stop))
+        except InputError as exc:
+            key = f"{exc.camera}_{exc.frame}" if exc.camera and exc.frame is not None else None
+            raise _image_error(exc, key) from None
+        parsed.images = None
+        return parsed.request, (parsed, mosaics)
+
+    async with PlanIntake(request, rt, "plan", timeout_ms) as intake:
+        req, (parsed, mosaics) = await intake.parse(parse, await intake.read())
+        ego = np.asarray([s.vector() for s in req.ego_states], np.float32)  # (history, 8)
+        plan, queue_ms = await intake.run(req, mosaics, ego)
+        timing = response_fields(plan, rt.model_info, rid, decode_ms=intake.decode_ms, queue_ms=queue_ms,
+                                 total_ms=intake.elapsed_ms())["timing_ms"]
+    if parsed.id is None:
+        parsed.id = rid
+    body, headers = oip.infer_response(parsed, plan, rt.model_info, timing)
+    return Response(body, headers=headers)
 
 
 @api.get("/v2/models/{name}/ready", tags=["health"])

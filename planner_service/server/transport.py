@@ -6,19 +6,21 @@ beyond it a request is answered 503), but not the time a client may take to send
 headers: a slowloris client trickling one header byte at a time would hold its connection forever.
 `header_timeout_protocol(seconds)` is uvicorn's h11 protocol with that timer: from the connection's start, and
 from the first byte of every later request on it, the head must be complete within `seconds`, else the
-connection is answered 408 and closed. The body's time is the app's (bounded by the request's deadline).
+connection is answered 408 and closed (and `on_timeout()` called: the metrics count it). The body's time is the
+app's (bounded by the request's deadline).
 """
 
 from __future__ import annotations
 
 import json
+from typing import Callable
 
 import h11
 import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
 
-def header_timeout_protocol(seconds: float) -> type[H11Protocol]:
+def header_timeout_protocol(seconds: float, on_timeout: Callable[[], None] | None = None) -> type[H11Protocol]:
     class HeaderTimeoutH11Protocol(H11Protocol):
         _header_timer = None
 
@@ -59,6 +61,8 @@ def header_timeout_protocol(seconds: float) -> type[H11Protocol]:
                                  b"connection: close\r\ncontent-length: " + str(len(body)).encode() + b"\r\n\r\n"
                                  + body)
             self.transport.close()
+            if on_timeout is not None:
+                on_timeout()
 
         def _partial(self) -> bool:
             return bool(self.conn.trailing_data[0])
@@ -71,5 +75,12 @@ def uvicorn_config(app, settings, **overrides) -> uvicorn.Config:
     kw = dict(host=settings.host, port=settings.port, log_level=settings.log_level, access_log=False,
               timeout_graceful_shutdown=settings.drain_timeout_s, timeout_keep_alive=settings.keep_alive_timeout_s,
               limit_concurrency=settings.max_connections, h11_max_incomplete_event_size=settings.max_header_bytes,
-              http=header_timeout_protocol(settings.header_timeout_s))
+              http=header_timeout_protocol(settings.header_timeout_s, _timeout_counter(app)))
     return uvicorn.Config(app, **{**kw, **overrides})
+
+
+def _timeout_counter(app) -> Callable[[], None] | None:
+    runtime = getattr(getattr(app, "state", None), "runtime", None)
+    if runtime is None:
+        return None
+    return lambda: runtime.metrics.failures.labels("request_timeout").inc()

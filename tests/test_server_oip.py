@@ -1,0 +1,158 @@
+"""Open Inference Protocol inference (`POST /v2/models/{name}/infer`) as KServe and Triton clients call it:
+tritonclient's InferInput/infer (binary tensor extension) and plain JSON, the /v1/plan planner's trajectory for
+the same seed, the same refusals with the protocol's error body."""
+
+import base64
+
+import httpx
+import numpy as np
+import pytest
+
+from planner_service.client import PlannerClient, sample_ego_states, sample_images
+from planner_service.config import CAMERAS
+from planner_service.server.app import create_app
+from planner_service.server.settings import Settings
+from test_server import Served
+
+http = pytest.importorskip("tritonclient.http")
+
+W, H = 130, 74
+EGO = sample_ego_states()
+
+
+@pytest.fixture(scope="module")
+def served(ckpt):
+    s = Served(create_app(Settings(checkpoint=ckpt, warmup_iters=1, default_timeout_ms=10_000)))
+    s.wait_ready()
+    yield s
+    s.stop()
+
+
+@pytest.fixture(scope="module")
+def images():
+    return sample_images(W, H)
+
+
+def ordered(images) -> list[bytes]:
+    """The `images` tensor: camera-major, then frame, oldest first."""
+    return [images[f"{c}_{t}"] for c in CAMERAS for t in range(4)]
+
+
+def ego_matrix() -> np.ndarray:
+    from planner_service.schemas import EgoState
+
+    return np.asarray([EgoState.model_validate(s).vector() for s in EGO], np.float32)  # (4, 8)
+
+
+def triton_inputs(images, seed=None, ego=None):
+    tensors = [("images", np.asarray(ordered(images), dtype=np.object_), "BYTES"),
+               ("ego_states", ego_matrix() if ego is None else ego, "FP32")]
+    if seed is not None:
+        tensors.append(("seed", np.asarray([seed], np.int64), "INT64"))
+    out = []
+    for name, value, datatype in tensors:
+        t = http.InferInput(name, list(value.shape), datatype)
+        t.set_data_from_numpy(value)
+        out.append(t)
+    return out
+
+
+def reference(served, images, seed):
+    with PlannerClient(served.url) as c:
+        r = c.plan(images, EGO, seed=seed)
+    return np.array([[p.x, p.y, p.heading] for p in r.trajectory], np.float32)
+
+
+def test_tritonclient_infer_gives_the_v1_plan_trajectory_for_the_same_seed(served, images):
+    name = served.rt.model_info["name"]
+    client = http.InferenceServerClient(served.url.removeprefix("http://"))
+    try:
+        meta = client.get_model_metadata(name)
+        assert [(i["name"], i["datatype"], i["shape"]) for i in meta["inputs"]] == [
+            ("images", "BYTES", [24]), ("ego_states", "FP32", [4, 8]), ("seed", "INT64", [1])]
+        assert [(o["name"], o["shape"]) for o in meta["outputs"]] == [
+            ("trajectory", [12, 3]), ("navsim_trajectory", [8, 3]), ("seed", [1])]
+        result = client.infer(name, triton_inputs(images, seed=7))
+        trajectory = result.as_numpy("trajectory")
+        assert trajectory.dtype == np.float32 and trajectory.shape == (12, 3)
+        np.testing.assert_array_equal(trajectory, reference(served, images, 7))
+        np.testing.assert_array_equal(result.as_numpy("navsim_trajectory"), trajectory[:8])
+        assert result.as_numpy("seed").tolist() == [7]
+        response = result.get_response()
+        assert response["model_name"] == name and response["parameters"]["total_ms"] > 0
+        # JSON outputs when asked per output
+        outputs = [http.InferRequestedOutput("trajectory", binary_data=False), http.InferRequestedOutput("seed")]
+        result = client.infer(name, triton_inputs(images, seed=7), outputs=outputs)
+        np.testing.assert_array_equal(result.as_numpy("trajectory"), trajectory)
+        assert result.as_numpy("navsim_trajectory") is None
+        # no seed: one is drawn and returned, and replays
+        drawn = client.infer(name, triton_inputs(images))
+        seed = int(drawn.as_numpy("seed")[0])
+        np.testing.assert_array_equal(drawn.as_numpy("trajectory"), reference(served, images, seed))
+    finally:
+        client.close()
+
+
+def test_json_body_with_base64_images_and_the_raw_ego_fields_plans_the_same(served, images):
+    name = served.rt.model_info["name"]
+    history = [{"name": "images", "datatype": "BYTES", "shape": [24],
+                "data": [base64.b64encode(b).decode() for b in ordered(images)]},
+               {"name": "seed", "datatype": "INT64", "shape": [1], "data": [3]}]
+    raw = [{"name": "command", "datatype": "BYTES", "shape": [4], "data": [s["command"] for s in EGO]},
+           {"name": "velocity", "datatype": "FP32", "shape": [4, 2], "data": [s["velocity"] for s in EGO]},
+           {"name": "acceleration", "datatype": "FP32", "shape": [4, 2], "data": [s["acceleration"] for s in EGO]}]
+    r = httpx.post(f"{served.url}/v2/models/{name}/infer", json={"id": "req-1", "inputs": history + raw}, timeout=30)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["id"] == "req-1" and body["model_version"] == served.rt.model_info["version"]
+    out = {o["name"]: o for o in body["outputs"]}
+    assert out["trajectory"]["shape"] == [12, 3] and out["trajectory"]["datatype"] == "FP32"
+    got = np.asarray(out["trajectory"]["data"], np.float32).reshape(12, 3)
+    np.testing.assert_array_equal(got, reference(served, images, 3))
+    flat = [{"name": "ego_states", "datatype": "FP32", "shape": [4, 8], "data": ego_matrix().reshape(-1).tolist()}]
+    r = httpx.post(f"{served.url}/v2/models/{name}/infer", json={"inputs": history + flat}, timeout=30)
+    np.testing.assert_array_equal(np.asarray(r.json()["outputs"][0]["data"], np.float32).reshape(12, 3), got)
+
+
+@pytest.mark.parametrize("edit, status, says", [
+    (lambda b: b["inputs"].pop(0), 422, "'images' is missing"),
+    (lambda b: b["inputs"][0].update(shape=[23], data=b["inputs"][0]["data"][:23]), 422, "shape [23]"),
+    (lambda b: b["inputs"][0]["data"].__setitem__(5, "bm90IGFuIGltYWdl"), 400, "camera 'front', frame 1"),
+    (lambda b: b["inputs"][1]["data"].__setitem__(4, 99.0), 422, "ego_states.0.velocity.0"),
+    (lambda b: b["inputs"][1]["data"].__setitem__(0, 0.5), 422, "one-hot"),
+    (lambda b: b["inputs"][1].update(datatype="FP64"), 422, "datatype FP64"),
+    (lambda b: b["inputs"].append({"name": "extra", "datatype": "FP32", "shape": [1], "data": [1]}), 422, "extra"),
+    (lambda b: b.update(outputs=[{"name": "video"}]), 422, "video"),
+    (lambda b: b.update(parameters={"priority": 1}), 422, "priority"),
+])
+def test_bad_inference_requests_get_the_plan_errors_in_the_protocol_body(served, images, edit, status, says):
+    name = served.rt.model_info["name"]
+    body = {"inputs": [{"name": "images", "datatype": "BYTES", "shape": [24],
+                        "data": [base64.b64encode(b).decode() for b in ordered(images)]},
+                       {"name": "ego_states", "datatype": "FP32", "shape": [4, 8],
+                        "data": ego_matrix().reshape(-1).tolist()}]}
+    edit(body)
+    r = httpx.post(f"{served.url}/v2/models/{name}/infer", json=body, timeout=30)
+    assert r.status_code == status, r.text
+    assert isinstance(r.json()["error"], str) and says in r.json()["error"]
+
+
+def test_unknown_model_and_unmeetable_deadline_are_refused_like_the_plan(served, images):
+    client = http.InferenceServerClient(served.url.removeprefix("http://"))
+    from tritonclient.utils import InferenceServerException
+
+    try:
+        with pytest.raises(InferenceServerException, match="unknown model"):
+            client.infer("nope", triton_inputs(images, seed=1))
+        body = {"inputs": [{"name": "images", "datatype": "BYTES", "shape": [24],
+                            "data": [base64.b64encode(b).decode() for b in ordered(images)]},
+                           {"name": "ego_states", "datatype": "FP32", "shape": [4, 8],
+                            "data": ego_matrix().reshape(-1).tolist()}]}
+        r = httpx.post(f"{served.url}/v2/models/{served.rt.model_info['name']}/infer", timeout=30,
+                       headers={"X-Request-Timeout-Ms": "0.001"}, json=body)
+        assert r.status_code == 503 and isinstance(r.json()["error"], str), r.text
+        r = httpx.post(f"{served.url}/v2/models/{served.rt.model_info['name']}/infer", timeout=30,
+                       json={**body, "parameters": {"timeout": 1}})  # Triton's timeout: microseconds
+        assert r.status_code == 503, r.text
+    finally:
+        client.close()
