@@ -154,6 +154,10 @@ def test_a_train_demo_checkpoint_loads_strips_and_serves(tmp_path, capsys):
     info = verify_checkpoint(ckpt)
     assert info.trained is True and info.branches == ("action", "video")
     assert read_config(ckpt)["training"]["steps"] == 3
+    from planner_service.demo.train import export_checkpoint
+
+    exported = verify_checkpoint(export_checkpoint(ckpt, tmp_path / "bf16"))
+    assert exported.weights_dtype == "bfloat16" and exported.trained and exported.branches == ("action", "video")
     report = strip_checkpoint(ckpt, tmp_path / "deploy")
     assert report.info.branches == ("action",) and read_config(tmp_path / "deploy")["training"]["preset"] == "tiny"
     planner = Planner.from_checkpoint(tmp_path / "deploy")

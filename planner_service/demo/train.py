@@ -351,3 +351,17 @@ def run(out: str | Path, tc: TrainConfig, data: list[str] | None = None, episode
                           samples_per_episode=samples_per_episode, video_share=video_share)
         data = [str(d)]
     return train(tc, data, out, progress_bar=progress_bar)
+
+
+def export_checkpoint(src: str | Path, dst: str | Path, dtype: str = "bfloat16",
+                      branches: tuple[str, ...] = ("action", "video")) -> Path:
+    """A trained checkpoint re-written in `dtype` (keep_fp32 tensors stay float32) with `branches` and its training
+    config: how the embedded default `weights/demo` is made from a run's last checkpoint (both branches, so the
+    joint masked form can be checked and training continued; the service strips the video branch at load)."""
+    from planner_service.checkpoint import read_config, read_state_dict, save_checkpoint
+
+    info_cfg = read_config(src)
+    sd, info = read_state_dict(src, branches, "cpu", dtype=None, verify=True)
+    save_checkpoint(sd, info.config, dst, branches, trained=info.trained, dtype=dtype, name=info.name,
+                    version=info.version, training=info_cfg.get("training"))
+    return Path(dst)
