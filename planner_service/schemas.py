@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, Strict, field_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, WithJsonSchema, field_validator
 
 COMMANDS = ("left", "straight", "right", "unknown")
 MAX_SPEED = 70.0  # m/s per component (252 km/h)
@@ -33,8 +33,16 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+_ONE_HOTS = [[float(i == k) for i in range(4)] for k in range(4)]
+# The schema says exactly what the validator accepts: a name, or one of the four one-hot vectors.
+_COMMAND_SCHEMA = {"anyOf": [{"type": "string", "enum": list(COMMANDS)},
+                             {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4,
+                              "enum": _ONE_HOTS}],
+                   "description": "a command name, or its one-hot [left, straight, right, unknown]"}
+
+
 class EgoState(_Strict):
-    command: Literal["left", "straight", "right", "unknown"] | list[Number]
+    command: Annotated[Literal["left", "straight", "right", "unknown"] | list[Number], WithJsonSchema(_COMMAND_SCHEMA)]
     velocity: tuple[Speed, Speed] = Field(description="[vx, vy] in m/s, rear-axle frame")
     acceleration: tuple[Accel, Accel] = Field(description="[ax, ay] in m/s^2, rear-axle frame")
 
@@ -133,3 +141,84 @@ class ErrorDetail(_Strict):
 
 class ErrorResponse(_Strict):
     error: ErrorDetail
+
+
+class OIPError(BaseModel):
+    """An error under /v2, as the Open Inference Protocol says."""
+
+    error: str
+
+
+class ModelCard(BaseModel):
+    """GET /v1/model: the served checkpoint, its config summary, device and dtype, execution settings and the
+    start-up report (load time, warm-up plans, self-check)."""
+
+    name: str
+    version: str
+    sha256: str
+    trained: bool
+    preset: str
+    config: dict
+    device: str
+    dtype: str
+    branches: list[str]
+    parameters: int
+    engine: str
+    execution: dict
+    startup: dict
+
+
+class Live(BaseModel):
+    live: bool
+    status: str | None = Field(None, description="present when start-up failed")
+
+
+class Ready(BaseModel):
+    ready: bool
+    status: Literal["loading", "warming", "ready", "draining", "failed"]
+
+
+class ModelReady(BaseModel):
+    name: str
+    ready: bool
+
+
+class ServerMetadata(BaseModel):
+    name: str
+    version: str
+    extensions: list[str]
+
+
+class TensorMetadata(BaseModel):
+    name: str
+    datatype: str
+    shape: list[int]
+
+
+class ModelMetadata(BaseModel):
+    name: str
+    versions: list[str]
+    platform: str
+    inputs: list[TensorMetadata]
+    outputs: list[TensorMetadata]
+
+
+class InferOutput(BaseModel):
+    name: Literal["trajectory", "navsim_trajectory", "seed"]
+    datatype: Literal["FP32", "INT64"]
+    shape: list[int]
+    data: list[float] | None = Field(None, description="row-major, flat (JSON outputs)")
+    parameters: dict | None = Field(None, description="`binary_data_size` of a binary output")
+
+
+class InferResponse(BaseModel):
+    """POST /v2/models/{name}/infer: `parameters` carry the timing breakdown (`*_ms`) and the checkpoint's
+    `sha256` and `trained` flag."""
+
+    model_config = ConfigDict(protected_namespaces=())
+
+    model_name: str
+    model_version: str
+    id: str
+    parameters: dict
+    outputs: list[InferOutput]

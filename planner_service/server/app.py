@@ -29,12 +29,12 @@ from contextlib import asynccontextmanager, contextmanager
 from typing import Callable
 
 from fastapi import FastAPI
-from fastapi.openapi.utils import get_openapi
 from starlette.routing import Match
 
 from planner_service import __version__
 from planner_service.preprocess import DecodePool
 from planner_service.responses import model_info
+from planner_service.server import openapi as openapi_doc
 from planner_service.server import routes
 from planner_service.server.admission import Admission, ServiceTimes
 from planner_service.server.errors import NotFound, NotReady, PayloadTooLarge, error_body, install_error_handlers
@@ -207,7 +207,8 @@ class ServiceMiddleware:
             return await self.app(scope, receive, send)  # probes: not counted, never refused
         state = scope.setdefault("state", {})
         state["t_arrival"] = t_arrival
-        rid = headers.get(b"x-request-id", b"").decode("latin-1")
+        rid = headers.get(b"x-request-id")
+        rid = None if rid is None else rid.decode("latin-1")
         status = {}
 
         async def send_wrapper(message):
@@ -218,7 +219,7 @@ class ServiceMiddleware:
 
         m.inflight.inc()
         try:
-            if rid and not _REQUEST_ID.match(rid):
+            if rid is not None and not _REQUEST_ID.match(rid):  # present but empty is malformed too
                 state["request_id"] = uuid.uuid4().hex
                 state["failure_reason"] = "malformed_request"
                 return await _send_error(send_wrapper, path, 400, "malformed_request",
@@ -282,17 +283,15 @@ def create_app(settings: Settings | None = None, planner_factory: Callable | Non
     install_error_handlers(app)
     app.include_router(routes.api)
     app.include_router(routes.probes)
+    app.include_router(routes.docs)
     app.add_middleware(ServiceMiddleware, runtime=runtime, routes=app.router.routes)
 
     def openapi() -> dict:
         if app.openapi_schema is None:
-            schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
-            components = schema.setdefault("components", {}).setdefault("schemas", {})
-            for model in routes.REQUEST_MODELS:
-                js = model.model_json_schema(ref_template="#/components/schemas/{model}")
-                components.update(js.pop("$defs", {}))
-                components[model.__name__] = js
-            app.openapi_schema = schema
+            doc = openapi_doc.build(app, runtime)
+            if runtime.planner is None:
+                return doc  # the checkpoint's sizes are not known yet: built again once they are
+            app.openapi_schema = doc
         return app.openapi_schema
 
     app.openapi = openapi

@@ -2,7 +2,8 @@
 
 Auth parses `Authorization` as RFC 6750 says: the scheme `Bearer` (case-insensitive, RFC 7235), exactly one
 space, then one b64token and nothing else (no second space, no trailing space); the token is compared in
-constant time (`hmac.compare_digest`). With no token configured every route is open. The health probes never depend on it.
+constant time (`hmac.compare_digest`). With no token configured every route is open. The health probes never depend on it;
+the documentation (/docs, /redoc, /openapi.json) does unless `docs_public`.
 Deadlines are `time.monotonic()` seconds counted from the request's arrival (set by the service middleware).
 The dependencies are `async def` because they only read headers: FastAPI would run plain `def` ones on a
 thread, a hop each, on every request.
@@ -38,18 +39,26 @@ async def require_token(request: Request) -> None:
         raise Unauthorized()
 
 
+async def require_docs_token(request: Request) -> None:
+    """/docs, /redoc and /openapi.json: the API's token, unless the operator made the documentation public."""
+    if not request.app.state.runtime.settings.docs_public:
+        await require_token(request)
+
+
 async def request_id(request: Request) -> str:
     return request.scope["state"]["request_id"]
 
 
 def deadline(request: Request, header_timeout_ms: float | None, body_timeout_ms: float | None) -> float:
-    """Monotonic deadline: the stricter of the header and the body field, else the server default."""
+    """Monotonic deadline: the stricter of the header and the body field, else the server default. Either one over
+    the server's limit is refused, even when the other is stricter (nothing a client sent is ignored)."""
     settings = request.app.state.runtime.settings
+    for field, t in (("X-Request-Timeout-Ms", header_timeout_ms), ("timeout_ms", body_timeout_ms)):
+        if t is not None and t > settings.max_timeout_ms:
+            raise InvalidInput(f"timeout {t:g} ms is over the server's {settings.max_timeout_ms:g} ms limit",
+                               field=field)
     asked = [t for t in (header_timeout_ms, body_timeout_ms) if t is not None]
     timeout_ms = min(asked) if asked else settings.default_timeout_ms
-    if timeout_ms > settings.max_timeout_ms:
-        raise InvalidInput(f"timeout {timeout_ms:g} ms is over the server's {settings.max_timeout_ms:g} ms limit",
-                           field="timeout_ms")
     return request.scope["state"]["t_arrival"] + timeout_ms / 1e3
 
 

@@ -205,9 +205,8 @@ def parse_infer(content_type: str, header_length: str | None, body: bytes, cfg) 
     wanted = req.outputs if req.outputs is not None else [RequestedOutput(name=n) for n in OUTPUTS]
     names, binary = [], set()
     for i, o in enumerate(wanted):
-        if o.name not in OUTPUTS or o.name in names:
-            why = "given twice" if o.name in names else f"unknown; outputs are {list(OUTPUTS)}"
-            raise InvalidInput(f"output {o.name!r} {why}", field=f"outputs.{i}.name")
+        if o.name not in OUTPUTS:
+            raise InvalidInput(f"output {o.name!r} unknown; outputs are {list(OUTPUTS)}", field=f"outputs.{i}.name")
         names.append(o.name)
         per = o.parameters.binary_data if o.parameters else None
         if per if per is not None else bool(params.binary_data_output):

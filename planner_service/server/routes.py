@@ -12,45 +12,47 @@ import time
 
 import numpy as np
 from fastapi import APIRouter, Depends, Path, Request, Response
-from fastapi.responses import JSONResponse
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
+from fastapi.responses import JSONResponse, PlainTextResponse
 
 from planner_service import __version__, schemas
 from planner_service.preprocess import DecodeLimits, InputError, decode_camera_set, decode_frames
 from planner_service.responses import response_fields
 from planner_service.server import oip
-from planner_service.server.deps import get_runtime, header_timeout_ms, request_id, require_token
+from planner_service.server.deps import get_runtime, header_timeout_ms, request_id, require_docs_token, require_token
 from planner_service.server.errors import DeadlineExpired, InvalidInput, MalformedRequest, NotFound
 from planner_service.server.intake import PlanIntake
 from planner_service.server.parsing import split_body
 
 # Image bytes that are not an image are malformed (400); a real image the planner refuses is invalid (422).
 _MALFORMED_IMAGE = {"undecodable", "unsupported_format", "empty_image", "bad_image_type"}
-VEHICLE_ID = Path(pattern=r"^[A-Za-z0-9._:-]{1,64}$", description="the vehicle's stable id")
-_ERRORS = {c: {"model": schemas.ErrorResponse} for c in (400, 401, 409, 413, 415, 422, 503)}
+# Not starting with a dot: "." and ".." are not path segments a client can send.
+VEHICLE_ID = Path(pattern=r"^[A-Za-z0-9_:-][A-Za-z0-9._:-]{0,63}$", description="the vehicle's stable id")
+_WHEN = {
+    400: "body, header or image bytes unreadable", 401: "bearer token missing or wrong",
+    404: "unknown model, session or route", 409: "streaming timestamp not after the vehicle's last one",
+    413: "body, part count or part headers over their limits", 415: "neither multipart/form-data nor JSON",
+    422: "valid syntax, invalid content", 503: "overload, deadline, admission, not ready",
+}
 
 
-def _body_doc(multipart_model, json_model, image_keys: str) -> dict:
-    ref = "#/components/schemas/{}"
-    return {"requestBody": {"required": True, "content": {
-        "multipart/form-data": {"schema": {
-            "type": "object", "required": ["request"],
-            "properties": {"request": {"$ref": ref.format(multipart_model.__name__)}},
-            "additionalProperties": {"type": "string", "format": "binary"},
-            "description": f"a JSON part `request`, then one JPEG/PNG part per image named {image_keys}"}},
-        "application/json": {"schema": {"$ref": ref.format(json_model.__name__)}},
-    }}}
+def _answers(*codes: int, oip: bool = False) -> dict:
+    """The error answers of a route: /v1's {"error": {"code", "message", ...}}, /v2's {"error": "<message>"}."""
+    model = schemas.OIPError if oip else schemas.ErrorResponse
+    return {c: {"model": model, "description": _WHEN[c]} for c in codes}
 
 
-REQUEST_MODELS = (schemas.PlanRequest, schemas.PlanRequestJSON, schemas.VehicleFrame, schemas.VehicleFrameJSON)
+_PLAN_ERRORS = _answers(400, 401, 413, 415, 422, 503)
+REQUEST_MODELS = (schemas.PlanRequest, schemas.VehicleFrame)
 
-api = APIRouter(dependencies=[Depends(require_token)], responses=_ERRORS)
+api = APIRouter(dependencies=[Depends(require_token)])
 probes = APIRouter()
+docs = APIRouter(dependencies=[Depends(require_docs_token)])
 
 
 # -- /v1 --------------------------------------------------------------------------------------------------
 
-@api.post("/v1/plan", response_model=schemas.PlanResponse, tags=["plan"],
-          openapi_extra=_body_doc(schemas.PlanRequest, schemas.PlanRequestJSON, "`{camera}_{t}` (t = 0 oldest)"))
+@api.post("/v1/plan", response_model=schemas.PlanResponse, tags=["plan"], responses=_PLAN_ERRORS)
 async def plan(request: Request, rt=Depends(get_runtime), rid: str = Depends(request_id),
                timeout_ms: float | None = Depends(header_timeout_ms)):
     """Plan from the full history: 24 images (6 cameras x 4 frames) and 4 ego states."""
@@ -64,7 +66,7 @@ async def plan(request: Request, rt=Depends(get_runtime), rid: str = Depends(req
 
 
 @api.post("/v1/vehicles/{vehicle_id}/plan", response_model=schemas.VehiclePlanResponse, tags=["plan"],
-          openapi_extra=_body_doc(schemas.VehicleFrame, schemas.VehicleFrameJSON, "`{camera}` (the current frame)"))
+          responses={**_PLAN_ERRORS, **_answers(409)})
 async def plan_vehicle(request: Request, vehicle_id: str = VEHICLE_ID, rt=Depends(get_runtime),
                        rid: str = Depends(request_id), timeout_ms: float | None = Depends(header_timeout_ms)):
     """Streaming at ~2 Hz: the 6 current images, the current ego state and the frame timestamp; the server
@@ -101,7 +103,7 @@ async def plan_vehicle(request: Request, vehicle_id: str = VEHICLE_ID, rt=Depend
     return out
 
 
-@api.delete("/v1/vehicles/{vehicle_id}", status_code=204, tags=["plan"])
+@api.delete("/v1/vehicles/{vehicle_id}", status_code=204, tags=["plan"], responses=_answers(401, 404, 422))
 async def end_session(vehicle_id: str = VEHICLE_ID, rt=Depends(get_runtime)):
     """End a vehicle's streaming session (its history is forgotten)."""
     if rt.sessions is None or not rt.sessions.end(vehicle_id):
@@ -109,7 +111,7 @@ async def end_session(vehicle_id: str = VEHICLE_ID, rt=Depends(get_runtime)):
     return Response(status_code=204)
 
 
-@api.get("/v1/model", tags=["model"])
+@api.get("/v1/model", tags=["model"], responses={200: {"model": schemas.ModelCard}, **_answers(401, 503)})
 async def model(rt=Depends(get_runtime)):
     """The served checkpoint, its config summary and the execution settings."""
     return rt.describe()
@@ -117,25 +119,28 @@ async def model(rt=Depends(get_runtime)):
 
 # -- Open Inference Protocol v2 ------------------------------------------------------------------------
 
-@api.get("/v2", tags=["model"])
+@api.get("/v2", tags=["model"], responses={200: {"model": schemas.ServerMetadata}, **_answers(401, oip=True)})
 async def server_metadata():
     """Open Inference Protocol server metadata."""
     return {"name": "planner_service", "version": __version__, "extensions": []}
 
 
-@probes.get("/v2/health/live", tags=["health"])
+@probes.get("/v2/health/live", tags=["health"], responses={
+    200: {"model": schemas.Live}, 503: {"model": schemas.Live, "description": "start-up failed"}})
 async def live(rt=Depends(get_runtime)):
     if rt.status == "failed":
         return JSONResponse({"live": False, "status": rt.status}, status_code=503)
     return {"live": True}
 
 
-@probes.get("/v2/health/ready", tags=["health"])
+@probes.get("/v2/health/ready", tags=["health"], responses={
+    200: {"model": schemas.Ready}, 503: {"model": schemas.Ready, "description": "loading, warming, draining or failed"}})
 async def ready(rt=Depends(get_runtime)):
     return JSONResponse({"ready": rt.ready, "status": rt.status}, status_code=200 if rt.ready else 503)
 
 
-@api.get("/v2/models/{name}", tags=["model"])
+@api.get("/v2/models/{name}", tags=["model"],
+         responses={200: {"model": schemas.ModelMetadata}, **_answers(401, 404, 503, oip=True)})
 async def model_metadata(name: str, rt=Depends(get_runtime)):
     rt.require_model(name)
     cfg = rt.planner.cfg
@@ -143,7 +148,10 @@ async def model_metadata(name: str, rt=Depends(get_runtime)):
             "inputs": oip.metadata_inputs(cfg), "outputs": oip.metadata_outputs(cfg)}
 
 
-@api.post("/v2/models/{name}/infer", tags=["inference"])
+@api.post("/v2/models/{name}/infer", tags=["inference"], responses={
+    200: {"model": schemas.InferResponse, "description": "JSON outputs, or the binary tensor extension when asked "
+          "(application/octet-stream with Inference-Header-Content-Length)"},
+    **_answers(400, 401, 404, 413, 415, 422, 503, oip=True)})
 async def infer(name: str, request: Request, rt=Depends(get_runtime), rid: str = Depends(request_id),
                 timeout_ms: float | None = Depends(header_timeout_ms)):
     """Open Inference Protocol inference: the /v1/plan planner, deadlines, admission and errors, as tensors."""
@@ -173,20 +181,37 @@ async def infer(name: str, request: Request, rt=Depends(get_runtime), rid: str =
     return Response(body, headers=headers)
 
 
-@api.get("/v2/models/{name}/ready", tags=["health"])
+@api.get("/v2/models/{name}/ready", tags=["health"], responses={
+    200: {"model": schemas.ModelReady}, 503: {"model": schemas.ModelReady, "description": "not ready"},
+    **_answers(401, 404, oip=True)})
 async def model_ready(name: str, rt=Depends(get_runtime)):
     rt.require_model(name)
     return JSONResponse({"name": name, "ready": rt.ready}, status_code=200 if rt.ready else 503)
 
 
-@api.get("/metrics", tags=["metrics"])
+@api.get("/metrics", tags=["metrics"], response_class=PlainTextResponse, responses={
+    200: {"description": "Prometheus text format 0.0.4", "content": {"text/plain": {"schema": {"type": "string"}}}},
+    **_answers(401)})
 async def metrics(rt=Depends(get_runtime)):
+    """Prometheus metrics (the README lists every series)."""
     return Response(rt.metrics.render(), media_type="text/plain; version=0.0.4; charset=utf-8")
 
 
-@api.get("/openapi.json", include_in_schema=False)
+# -- documentation: behind the API's token unless `docs_public` --------------------------------------------
+
+@docs.get("/openapi.json", include_in_schema=False)
 async def openapi(request: Request):
     return request.app.openapi()
+
+
+@docs.get("/docs", include_in_schema=False)
+async def swagger_ui(request: Request):
+    return get_swagger_ui_html(openapi_url="/openapi.json", title=f"{request.app.title} - Swagger UI")
+
+
+@docs.get("/redoc", include_in_schema=False)
+async def redoc(request: Request):
+    return get_redoc_html(openapi_url="/openapi.json", title=f"{request.app.title} - ReDoc")
 
 
 # -- shared steps ---------------------------------------------------------------------------------------

@@ -34,6 +34,7 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     api_token: SecretStr | None = Field(None, description="bearer token required on every route but health")
+    docs_public: bool = Field(False, description="serve /docs, /redoc and /openapi.json without the bearer token")
     max_body_bytes: int = Field(32 * 2**20, gt=0, description="larger bodies get 413 before parsing")
     max_inflight_body_bytes: int = Field(
         64 * 2**20, gt=0, description="bodies being read or decoded, all requests together (declared length, or "
