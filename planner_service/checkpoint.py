@@ -162,7 +162,8 @@ def save_checkpoint(
 ) -> CheckpointInfo:
     """Write a checkpoint directory holding `branches` (video-branch tensors are left out without "video").
 
-    `dtype` casts floating tensors (those `keep_fp32` names stay float32); `shard_bytes` splits the tensors
+    `dtype` casts floating tensors (those `keep_fp32` names stay float32) and becomes the config's serving dtype,
+    so the checkpoint serves in the dtype it was cast to; `shard_bytes` splits the tensors
     into shards of at most that many bytes (a tensor larger than a shard gets a shard of its own); `training`,
     when given, is stored as config.json's "training" object (how a trained checkpoint was made). The
     tensors are checked against the model that `cfg` and `branches` describe before anything is written,
@@ -173,6 +174,8 @@ def save_checkpoint(
     if out_dir.exists():
         raise CheckpointError("already exists; refusing to overwrite", out_dir)
     dtype = parse_dtype(dtype)
+    if dtype is not None and cfg.dtype != dtype_name(dtype):
+        cfg = cfg.replace(dtype=dtype_name(dtype))  # cast to bf16, served in bf16 (not upcast back to the config's)
     sd = model_or_state_dict.state_dict() if isinstance(model_or_state_dict, nn.Module) else model_or_state_dict
     tensors: dict[str, torch.Tensor] = {}
     for key, t in sd.items():

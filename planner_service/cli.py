@@ -1,5 +1,5 @@
-"""`planner-service` command line: serve | plan | strip | import-wan | make-demo | inspect | bench | check-equivalence |
-train-demo | eval-demo | drive.
+"""`planner-service` command line: serve | plan | strip | import-wan | make-demo | inspect | verify | bench |
+check-equivalence | train-demo | eval-demo | drive.
 
 Each subcommand parses its flags here and calls into the module that owns the work; heavy imports happen
 inside the handlers so `planner-service --help` stays fast. Command, dtype and engine names are the
@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from planner_service.config import COMMANDS, DTYPE_ALIASES, DTYPE_NAMES, ENGINES
 
 DTYPE_CHOICES = [*DTYPE_NAMES, *DTYPE_ALIASES]
+EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE: what a shell reports for a writer whose reader went away
 
 
 def _check_equivalence(args: argparse.Namespace) -> int:
@@ -75,13 +77,38 @@ def _make_demo(args: argparse.Namespace) -> int:
     return _wrote(info)
 
 
-def _inspect(args: argparse.Namespace) -> int:
+def _open_checkpoint(path: str, check_finite: bool):
+    """verify_checkpoint, or None after printing why not (and, for a Wan2.2 release folder, what to run)."""
     from planner_service.checkpoint import CheckpointError, verify_checkpoint
+    from planner_service.wan_import import import_hint
 
     try:
-        info = verify_checkpoint(args.ckpt, verify_hashes=True, check_finite=args.check_finite)
+        return verify_checkpoint(path, verify_hashes=True, check_finite=check_finite)
     except CheckpointError as e:
-        return _checkpoint_error(e)
+        hint = import_hint(path)
+        print(f"error: {hint or e}", file=sys.stderr)
+        return None
+
+
+def _verify(args: argparse.Namespace) -> int:
+    info = _open_checkpoint(args.ckpt, check_finite=not args.quick)
+    if info is None:
+        return 1
+    checks = ["manifest: every file's size and SHA-256", "config.json", "every tensor's key, shape and dtype"]
+    checks += [] if args.quick else ["every tensor finite (no NaN/Inf)"]
+    if args.json:
+        print(json.dumps({"ok": True, "path": str(info.path), "sha256": info.sha256, "checks": checks}))
+    else:
+        print("\n".join(f"ok  {c}" for c in checks))
+        print(f"verified {info.path}: {info.name} (version {info.version}), {info.tensors} tensors, "
+              f"sha256 {info.sha256}")
+    return 0
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    info = _open_checkpoint(args.ckpt, check_finite=args.check_finite)
+    if info is None:
+        return 1
     if args.json:
         print(json.dumps(info.to_dict()))
         return 0
@@ -219,6 +246,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--check-finite", action="store_true", help="also read every tensor and refuse NaN/Inf")
     p.set_defaults(handler=_inspect)
 
+    p = sub.add_parser("verify", help="verify a checkpoint: hashes, config, tensor headers, values; exit 1 if not")
+    p.add_argument("ckpt", metavar="CKPT")
+    p.add_argument("--quick", action="store_true", help="skip reading every tensor for NaN/Inf")
+    p.add_argument("--json", action="store_true", help="one JSON object")
+    p.set_defaults(handler=_verify)
+
     p = sub.add_parser("serve", help="run the HTTP planning service (settings also from PLANNER_* env vars)")
     p.add_argument("--checkpoint", default=None, help="checkpoint dir (default: the embedded demo, made on first use)")
     p.add_argument("--host", default=None, help="bind address (default 127.0.0.1; 0.0.0.0 in a container)")
@@ -276,7 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, nargs="*", default=[1, 2, 4, 10], help="Euler steps of the ablation")
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--jobs", type=int, default=1, help="2: the closed loop in a second process beside the open loop")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes for the model's closed-loop episodes (1 thread each)")
     p.add_argument("--probe-data", nargs="*", default=None, help="latent dataset folders for the encoder probe")
     p.add_argument("--out", default=None, help="write NAME.json and NAME.md here (e.g. benchmarks/results/demo-eval-cpu)")
     p.set_defaults(handler=_eval_demo)
@@ -306,7 +339,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return args.handler(args)
+    try:
+        status = args.handler(args)
+        sys.stdout.flush()  # inside the try: a reader that closed the pipe (`| head`) is not a traceback
+    except BrokenPipeError:
+        # Python flushes stdout again at exit; point it at /dev/null so that flush cannot fail too.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
+    return status
 
 
 if __name__ == "__main__":

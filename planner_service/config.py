@@ -49,7 +49,7 @@ DTYPE_ALIASES = {"fp32": "float32", "bf16": "bfloat16", "fp16": "float16"}  # ac
 STAGES = ("vis_enc", "core_gen", "other")  # the planner's stages (DESIGN.md section 6); "total" is their sum
 ABORT_POINTS = ("vis_enc", "prefix", "step")  # where Planner.plan asks abort(stage)
 ENGINES = ("eager", "compile", "cuda-graph")  # how the engine runs core generation
-COMMANDS = ("serve", "plan", "strip", "import-wan", "make-demo", "inspect", "bench", "check-equivalence",
+COMMANDS = ("serve", "plan", "strip", "import-wan", "make-demo", "inspect", "verify", "bench", "check-equivalence",
             "train-demo", "eval-demo", "drive")
 WAN_TIME_SCALE = 1000.0  # flow time t in [0, 1] -> the DiT's timestep input WAN_TIME_SCALE * t
 EQUIVALENCE_TOLERANCE = 1e-5  # float32 max abs diff: cached path == action-only == masked joint forward

@@ -61,18 +61,49 @@ def rename_dit_key(key: str) -> str:
     return _BLOCK.sub(f"blocks.{m.group(1)}.", official) if m else official
 
 
-def rename_vae_key(key: str) -> str:
-    """A diffusers AutoencoderKLWan key -> the official WanVAE_ key."""
-    return _diffusers_to_official("vae")[key]
+# The table is the 5B VAE's (num_res_blocks 2): an encoder stage holds resnets 0..1 then its downsampler at
+# index 2 of `downsamples`, a decoder stage resnets 0..2 then its upsampler at index 3 of `upsamples`. Any other
+# num_res_blocks moves those indices; a block key is looked up at the table's index and moved back.
+_VAE_STAGE = re.compile(r"^(encoder\.down_blocks|decoder\.up_blocks)\.(\d+)\.(resnets\.(\d+)|downsampler|upsampler)\.")
+_TABLE_RES_BLOCKS = 2
 
 
-def _rename(tensors: dict[str, torch.Tensor], rename, source: Path) -> dict[str, torch.Tensor]:
+def rename_vae_key(key: str, num_res_blocks: int = _TABLE_RES_BLOCKS) -> str:
+    """A diffusers AutoencoderKLWan key -> the official WanVAE_ key, for a VAE of `num_res_blocks` per stage."""
+    m = _VAE_STAGE.match(key)
+    if m is None:
+        return _diffusers_to_official("vae")[key]
+    decoder = m.group(1).startswith("decoder")
+    resnets = num_res_blocks + decoder  # a decoder stage has one more residual block
+    if m.group(4) is not None:
+        j = int(m.group(4))
+        if j >= resnets:
+            raise KeyError(key)
+        probe, index = f"resnets.{min(j, 1)}", j  # resnets 1.. share a layout (only resnet 0 has a shortcut)
+    else:
+        probe, index = m.group(3), resnets  # the sampler follows the stage's residual blocks
+    official = _diffusers_to_official("vae")[key[:m.start(3)] + probe + key[m.end(3):]]
+    parts = official.split(".")  # encoder.downsamples.{i}.downsamples.{index}.rest
+    parts[4] = str(index)
+    return ".".join(parts)
+
+
+def vae_res_blocks(tensors, layout: str) -> int | None:
+    """num_res_blocks as the VAE's tensor names say (residual blocks of the first encoder stage)."""
+    pattern = (re.compile(r"^encoder\.down_blocks\.0\.resnets\.(\d+)\.") if layout == "diffusers"
+               else re.compile(r"^encoder\.downsamples\.0\.downsamples\.(\d+)\.residual\."))
+    found = {int(m.group(1)) for k in tensors if (m := pattern.match(k))}
+    return len(found) or None
+
+
+def _rename(tensors: dict[str, torch.Tensor], rename, source: Path, layout: str = "") -> dict[str, torch.Tensor]:
     out = {}
     for key, t in tensors.items():
         try:
             out[rename(key)] = t
         except KeyError:
-            raise CheckpointError("diffusers key with no official name in the mapping table", source,
+            where = f" of a VAE with {layout}" if layout else ""
+            raise CheckpointError(f"diffusers key with no official name{where} in the mapping table", source,
                                   key=key) from None
     return out
 
@@ -170,9 +201,26 @@ def read_vae(path: str | os.PathLike, base: VAEConfig) -> tuple[dict[str, torch.
         tensors = _torch_load_state_dict(path)
     else:
         raise CheckpointError("--vae must be Wan2.2_VAE.pth, a .safetensors file or a diffusers vae/ folder", path)
-    if "quant_conv.weight" in tensors or "encoder.conv_in.weight" in tensors:
-        return _rename(tensors, rename_vae_key, path), cfg, "diffusers"
-    return tensors, cfg, "official"
+    layout = "diffusers" if "quant_conv.weight" in tensors or "encoder.conv_in.weight" in tensors else "official"
+    cfg = _with_res_blocks(cfg, vae_res_blocks(tensors, layout), path)
+    if layout == "diffusers":
+        rename = functools.partial(rename_vae_key, num_res_blocks=cfg.num_res_blocks)
+        return _rename(tensors, rename, path, f"num_res_blocks {cfg.num_res_blocks}"), cfg, layout
+    return tensors, cfg, layout
+
+
+def _with_res_blocks(cfg: VAEConfig, found: int | None, path: Path) -> VAEConfig:
+    """The VAE config with the num_res_blocks its tensors have (a config.json that says otherwise is refused)."""
+    if found is None or found == cfg.num_res_blocks:
+        return cfg
+    if path.is_dir() and (path / "config.json").exists():
+        raise CheckpointError(f"config.json says num_res_blocks {cfg.num_res_blocks}, the tensors hold {found} "
+                              "residual blocks per stage", path, "config.json")
+    log.info("VAE %s: num_res_blocks %d (from its tensors; the preset says %d)", path, found, cfg.num_res_blocks)
+    try:
+        return dataclasses.replace(cfg, num_res_blocks=found)
+    except (ConfigError, TypeError) as e:
+        raise CheckpointError(f"unsupported VAE layout: num_res_blocks {found} ({e})", path) from None
 
 
 def _torch_load_state_dict(path: Path) -> dict[str, torch.Tensor]:
@@ -260,3 +308,46 @@ def import_wan(
             raise CheckpointError(e.message.replace("config.json implies", "the config implies"), source,
                                   key=name) from None
         raise
+
+
+# -- recognizing a release -----------------------------------------------------------------------------------
+
+_RELEASE_CLASSES = {"WanModel": "official DiT", "WanTransformer3DModel": "diffusers DiT",
+                    "AutoencoderKLWan": "diffusers VAE"}
+
+
+def release_kind(path: str | os.PathLike) -> str | None:
+    """What Wan2.2 release folder `path` is ("official", "diffusers DiT", ...), or None for anything else; from the
+    file names and config.json's `_class_name`, without reading a tensor."""
+    path = Path(path)
+    if not path.is_dir() or (path / "manifest.json").exists():
+        return None
+    if (path / "model_index.json").exists() or ((path / "transformer").is_dir() and (path / "vae").is_dir()):
+        return "diffusers pipeline"
+    try:
+        cls = json.loads((path / "config.json").read_text()).get("_class_name")
+    except (OSError, json.JSONDecodeError, AttributeError):
+        cls = None
+    if cls in _RELEASE_CLASSES:
+        return _RELEASE_CLASSES[cls] if cls != "WanModel" else "official"
+    if (path / "Wan2.2_VAE.pth").exists() or any(path.glob("diffusion_pytorch_model*.safetensors")):
+        return "official"
+    return None
+
+
+def import_hint(path: str | os.PathLike) -> str | None:
+    """The command that turns the Wan2.2 release at `path` into a checkpoint, or None if it is not one."""
+    kind = release_kind(path)
+    if kind is None:
+        return None
+    path = Path(path)
+    if kind == "diffusers pipeline":
+        dit, vae = path / "transformer", path / "vae"
+    elif kind == "official":
+        dit, vae = path, path / "Wan2.2_VAE.pth"
+    elif kind == "diffusers DiT":
+        dit, vae = path, path.parent / "vae"
+    else:
+        dit, vae = path.parent / "transformer", path
+    return (f"{path} is a Wan2.2 release folder ({kind}), not an SV-WAM checkpoint; make one first:\n"
+            f"  planner-service import-wan --dit {dit} --vae {vae} OUT")

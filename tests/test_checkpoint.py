@@ -347,3 +347,69 @@ def test_cli_make_demo_and_strip_report_what_they_wrote(tmp_path, capsys):
     assert all(p in out for p in VIDEO_BRANCH_PREFIXES) and "kept" in out and "bfloat16" in out
     assert verify_checkpoint(tmp_path / "deploy").branches == ("action",)
     assert cli.main(["strip", str(tmp_path / "demo"), str(tmp_path / "deploy")]) == 1  # exists: refused
+
+
+def test_strip_to_bf16_writes_the_dtype_it_serves_in_its_config(tmp_path, ckpt):
+    assert verify_checkpoint(ckpt).config.dtype == "float32"
+    strip_checkpoint(ckpt, tmp_path / "deploy", dtype="bf16")
+    info = verify_checkpoint(tmp_path / "deploy")
+    assert info.weights_dtype == "bfloat16" and info.config.dtype == "bfloat16"
+    model, _ = load_checkpoint(tmp_path / "deploy")  # the config's dtype: served as bf16, not upcast
+    assert model.dit.blocks[0].ffn[0].weight.dtype == torch.bfloat16
+    strip_checkpoint(ckpt, tmp_path / "kept")  # no cast: the config keeps its dtype
+    assert verify_checkpoint(tmp_path / "kept").config.dtype == "float32"
+
+
+def _release_folders(root):
+    official = root / "Wan2.2-TI2V-5B"
+    official.mkdir()
+    (official / "config.json").write_text(json.dumps({"_class_name": "WanModel", "dim": 3072}))
+    (official / "Wan2.2_VAE.pth").write_bytes(b"")
+    pipeline = root / "Wan2.2-TI2V-5B-Diffusers"
+    for sub, cls in (("transformer", "WanTransformer3DModel"), ("vae", "AutoencoderKLWan")):
+        (pipeline / sub).mkdir(parents=True)
+        (pipeline / sub / "config.json").write_text(json.dumps({"_class_name": cls}))
+    (pipeline / "model_index.json").write_text("{}")
+    return official, pipeline
+
+
+def test_cli_inspect_and_verify_on_a_wan_release_folder_say_to_run_import_wan(tmp_path, capsys):
+    official, pipeline = _release_folders(tmp_path)
+    for command in ("inspect", "verify"):
+        assert cli.main([command, str(official)]) == 1
+        err = capsys.readouterr().err
+        assert "Wan2.2 release folder (official)" in err and "manifest.json: missing" not in err
+        assert f"planner-service import-wan --dit {official} --vae {official / 'Wan2.2_VAE.pth'} OUT" in err
+    assert cli.main(["inspect", str(pipeline)]) == 1
+    assert f"--dit {pipeline / 'transformer'} --vae {pipeline / 'vae'}" in capsys.readouterr().err
+    assert cli.main(["inspect", str(pipeline / "vae")]) == 1
+    assert "(diffusers VAE)" in capsys.readouterr().err
+    assert cli.main(["inspect", str(tmp_path)]) == 1  # an unrelated folder: the checkpoint error itself
+    assert "manifest.json: missing" in capsys.readouterr().err
+
+
+def test_cli_verify_checks_hashes_headers_and_values_and_exits_1_on_a_bad_checkpoint(tmp_path, capsys):
+    make_demo_checkpoint(tmp_path / "ok", preset="tiny", seed=3)
+    assert cli.main(["verify", str(tmp_path / "ok")]) == 0
+    out = capsys.readouterr().out
+    assert "ok  every tensor finite" in out and "verified" in out and verify_checkpoint(tmp_path / "ok").sha256 in out
+    assert cli.main(["verify", str(tmp_path / "ok"), "--json", "--quick"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["ok"] is True and len(report["checks"]) == 3
+    (tmp_path / "ok" / SINGLE_FILE).write_bytes((tmp_path / "ok" / SINGLE_FILE).read_bytes()[:-1])
+    assert cli.main(["verify", str(tmp_path / "ok")]) == 1
+    assert SINGLE_FILE in capsys.readouterr().err
+
+
+def test_cli_output_survives_a_reader_that_closes_the_pipe(tmp_path):
+    import subprocess
+    import sys
+
+    make_demo_checkpoint(tmp_path / "ckpt", preset="tiny", seed=4)
+    # `true` exits at once: the pipe is closed before the command (seconds of imports) writes a byte.
+    for flags in ("", "--json"):
+        run = subprocess.run(["bash", "-c", f"{sys.executable} -m planner_service.cli inspect {flags} "
+                                            f"{tmp_path / 'ckpt'} | true; echo ${{PIPESTATUS[0]}}"],
+                             capture_output=True, text=True, timeout=120)
+        assert "Traceback" not in run.stderr and "BrokenPipe" not in run.stderr, run.stderr
+        assert run.stdout.strip() == str(cli.EXIT_BROKEN_PIPE)

@@ -157,3 +157,56 @@ def test_cli_import_wan_writes_a_verified_untrained_checkpoint(release, tmp_path
     assert "trained false" in capsys.readouterr().out
     info = verify_checkpoint(tmp_path / "ckpt")
     assert info.weights_dtype == "bfloat16" and Path(info.path) == tmp_path / "ckpt"
+
+
+def _to_diffusers_vae(key: str, num_res_blocks: int) -> str:
+    """Official -> diffusers for a VAE of any num_res_blocks (the test-side direction of the mapping): a stage's
+    blocks are looked up at the 5B table's indices (resnet 0, resnet 1, the sampler at 2 / 3) and moved back."""
+    parts = key.split(".")
+    if parts[0] in ("encoder", "decoder") and parts[1] in ("downsamples", "upsamples") and len(parts) > 4:
+        decoder, j = parts[0] == "decoder", int(parts[4])
+        resnets = num_res_blocks + decoder
+        probe = (2 + decoder) if j == resnets else min(j, 1)
+        name = VAE_TABLE[".".join([*parts[:4], str(probe), *parts[5:]])]
+        return name if j == resnets else name.replace(f"resnets.{probe}.", f"resnets.{j}.", 1)
+    return VAE_TABLE[key]
+
+
+@pytest.mark.parametrize("num_res_blocks", [1, 3])
+def test_import_derives_the_vae_layout_from_num_res_blocks_in_both_layouts(release, tmp_path, num_res_blocks):
+    import dataclasses
+
+    vae_cfg = dataclasses.replace(CFG.vae, num_res_blocks=num_res_blocks)
+    vae = init_weights(WanVAE(vae_cfg), seed=13).state_dict()
+    (tmp_path / "vae").mkdir()
+    save_file({_to_diffusers_vae(k, num_res_blocks): v.contiguous() for k, v in vae.items()},
+              tmp_path / "vae" / "diffusion_pytorch_model.safetensors")
+    config = {"_class_name": "AutoencoderKLWan", "base_dim": vae_cfg.dim, "decoder_base_dim": vae_cfg.dec_dim,
+              "z_dim": vae_cfg.z_dim, "dim_mult": list(vae_cfg.dim_mult), "num_res_blocks": num_res_blocks,
+              "temperal_downsample": list(vae_cfg.temporal_downsample)}
+    (tmp_path / "vae" / "config.json").write_text(json.dumps(config))
+    torch.save(vae, tmp_path / "Wan2.2_VAE.pth")  # official: no config, the layout comes from the tensor names
+    dif = import_wan(release["diffusers"][0], tmp_path / "vae", tmp_path / "dif", preset_name="tiny", seed=1)
+    off = import_wan(release["official"][0], tmp_path / "Wan2.2_VAE.pth", tmp_path / "off", preset_name="tiny",
+                     seed=1)
+    assert dif.config.vae.num_res_blocks == off.config.vae.num_res_blocks == num_res_blocks
+    model, _ = load_checkpoint(tmp_path / "dif", dtype="float32", branches=("action", "video"))
+    sd = model.state_dict()
+    for k, v in vae.items():
+        assert torch.equal(sd[f"vae.{k}"], v), k
+    m_off, _ = load_checkpoint(tmp_path / "off", dtype="float32")
+    assert torch.equal(_plan(m_off, 2), _plan(load_checkpoint(tmp_path / "dif", dtype="float32")[0], 2))
+    # a config.json that disagrees with its tensors is refused by name
+    (tmp_path / "vae" / "config.json").write_text(json.dumps({**config, "num_res_blocks": 2}))
+    with pytest.raises(CheckpointError, match=f"num_res_blocks 2, the tensors hold {num_res_blocks}"):
+        import_wan(release["diffusers"][0], tmp_path / "vae", tmp_path / "bad", preset_name="tiny")
+
+
+def test_a_vae_key_outside_the_derived_layout_is_refused_by_name(release, tmp_path):
+    vae = {_to_diffusers_vae(k, 2): v.contiguous() for k, v in release["vae"].items()}
+    vae["encoder.down_blocks.0.resnets.0.extra.weight"] = torch.zeros(1)
+    (tmp_path / "vae").mkdir()
+    save_file(vae, tmp_path / "vae" / "diffusion_pytorch_model.safetensors")
+    with pytest.raises(CheckpointError, match="num_res_blocks 2") as e:
+        import_wan(release["diffusers"][0], tmp_path / "vae", tmp_path / "ckpt", preset_name="tiny")
+    assert e.value.key == "encoder.down_blocks.0.resnets.0.extra.weight"
