@@ -128,3 +128,14 @@ def test_failure_reasons_keep_the_status_codes_apart(served):
         got = value(after, "planner_request_failures", "planner_request_failures_total", reason=reason)
         assert got == value(before, "planner_request_failures", "planner_request_failures_total", reason=reason) + 1, \
             (status, reason)
+
+
+def test_the_readme_lists_every_series(served):
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    section = readme[readme.index("### Metrics (`GET /metrics`)"):readme.index("### Configuration")]
+    for fam in families(served).values():
+        names = {fam.name, *(s.name for s in fam.samples if not s.name.endswith(("_bucket", "_count", "_sum")))}
+        assert any(f"`{n}`" in section for n in names), fam.name
+    assert "histogram_quantile(0.99" in section and 'code=~"[45].."' in section  # the two example queries

@@ -118,7 +118,7 @@ def test_image_parts_are_named_properties_and_ego_states_has_its_length(spec):
 
 
 @pytest.mark.slow
-def test_schemathesis_finds_no_failure_of_any_check(served):
+def test_schemathesis_finds_no_failure_of_any_check(served, tmp_path):
     """`schemathesis run` with every check (status codes, content types, headers, response schemas, positive and
     negative data, auth, methods, stateful links) against the live service: no failure."""
     pytest.importorskip("schemathesis")
@@ -127,7 +127,7 @@ def test_schemathesis_finds_no_failure_of_any_check(served):
     cmd = [sys.executable, "-m", "schemathesis.cli", "--config-file", str(TESTS / "schemathesis.toml"), "run",
            served.url + "/openapi.json", "-H", f"Authorization: Bearer {TOKEN}", "--max-examples", "25",
            "--no-color", "--seed", "1"]
-    run = subprocess.run(cmd, cwd=TESTS, env=env, capture_output=True, text=True, timeout=600)
+    run = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     tail = run.stdout[-4000:]
     assert run.returncode == 0, tail
     assert "No issues found" in run.stdout, tail
