@@ -124,6 +124,9 @@ def test_json_body_with_base64_images_and_the_raw_ego_fields_plans_the_same(serv
     (lambda b: b["inputs"].append({"name": "extra", "datatype": "FP32", "shape": [1], "data": [1]}), 422, "extra"),
     (lambda b: b.update(outputs=[{"name": "video"}]), 422, "video"),
     (lambda b: b.update(parameters={"priority": 1}), 422, "priority"),
+    (lambda b: b["inputs"][1].update(data=[b["inputs"][1]["data"][:7], b["inputs"][1]["data"][7:16],
+                                           b["inputs"][1]["data"][16:24], b["inputs"][1]["data"][24:]]),
+     422, "not shaped [4, 8]"),
 ])
 def test_bad_inference_requests_get_the_plan_errors_in_the_protocol_body(served, images, edit, status, says):
     name = served.rt.model_info["name"]

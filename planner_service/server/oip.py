@@ -233,7 +233,7 @@ def _numbers(t: InferInput, blob: bytes | None, datatype: str, shape: list[int])
                                    f"{n * dtype.itemsize}", field=t.name)
         flat = np.frombuffer(blob, dtype).tolist()
     else:
-        flat = _flatten(t.data)
+        flat = _flatten(t, shape)
         ok = int if datatype == "INT64" else (int, float)
         if len(flat) != n or any(isinstance(v, bool) or not isinstance(v, ok) for v in flat):
             kind = "integers" if datatype == "INT64" else "numbers"
@@ -259,7 +259,7 @@ def _bytes(t: InferInput, blob: bytes | None, shape: list[int], b64: bool = True
             out.append(blob[pos + 4:pos + 4 + size])
             pos += 4 + size
     else:
-        flat = _flatten(t.data)
+        flat = _flatten(t, shape)
         if any(not isinstance(v, str) for v in flat):
             raise InvalidInput(f"input {t.name!r}: BYTES elements in JSON are strings", field=t.name)
         out = [] if b64 else [v.encode() for v in flat]
@@ -273,11 +273,22 @@ def _bytes(t: InferInput, blob: bytes | None, shape: list[int], b64: bool = True
     return out
 
 
-def _flatten(data) -> list:
-    out = []
-    for v in data:
-        out.extend(_flatten(v)) if isinstance(v, list) else out.append(v)
-    return out
+def _flatten(t: InferInput, shape: list[int]) -> list:
+    """`data` in row-major order: flat, or nested exactly as `shape` (every row its length)."""
+    def flat(data, shape):
+        if not any(isinstance(v, list) for v in data):
+            return list(data)
+        if not shape or len(data) != shape[0] or not all(isinstance(v, list) for v in data):
+            raise ValueError
+        rows = [flat(v, shape[1:]) for v in data]
+        if any(len(r) != int(np.prod(shape[1:])) for r in rows):
+            raise ValueError
+        return [x for r in rows for x in r]
+
+    try:
+        return flat(t.data, shape)
+    except ValueError:
+        raise InvalidInput(f"input {t.name!r}: nested data is not shaped {shape}", field=t.name) from None
 
 
 def infer_response(parsed: Parsed, plan, model: dict, timing_ms: dict) -> tuple[bytes, dict[str, str]]:
