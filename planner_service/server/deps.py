@@ -2,8 +2,8 @@
 
 Auth parses `Authorization` as RFC 6750 says: the scheme `Bearer` (case-insensitive, RFC 7235), exactly one
 space, then one b64token and nothing else (no second space, no trailing space); the token is compared in
-constant time (`hmac.compare_digest`). With no token configured every route is open. The health probes never depend on it;
-the documentation (/docs, /redoc, /openapi.json) does unless `docs_public`.
+constant time (`hmac.compare_digest`). With no token configured every route is open. The health probes never
+depend on it; the documentation (/docs, /redoc, /openapi.json) does unless `docs_public`.
 Deadlines are `time.monotonic()` seconds counted from the request's arrival (set by the service middleware).
 The dependencies are `async def` because they only read headers: FastAPI would run plain `def` ones on a
 thread, a hop each, on every request.

@@ -1,4 +1,5 @@
-"""HTTP routes: the /v1 planning API, Open Inference Protocol health/metadata, /metrics, /openapi.json.
+"""HTTP routes: the /v1 planning API, Open Inference Protocol health, metadata and inference, /metrics, and the
+documentation (/openapi.json, /docs, /redoc; the document itself is built in openapi.py).
 
 Handlers are transport only: admit, read the body, hand parsing and image decoding to a thread, enqueue the
 job on the inference worker and await it, shape the response (`intake.PlanIntake` holds the deadline over all
@@ -36,14 +37,14 @@ _WHEN = {
 }
 
 
-def _answers(*codes: int, oip: bool = False) -> dict:
-    """The error answers of a route: /v1's {"error": {"code", "message", ...}}, /v2's {"error": "<message>"}."""
-    model = schemas.OIPError if oip else schemas.ErrorResponse
+def _answers(*codes: int, protocol: bool = False) -> dict:
+    """The error answers of a route: /v1's {"error": {"code", "message", ...}}, /v2's (`protocol`)
+    {"error": "<message>"}."""
+    model = schemas.OIPError if protocol else schemas.ErrorResponse
     return {c: {"model": model, "description": _WHEN[c]} for c in codes}
 
 
 _PLAN_ERRORS = _answers(400, 401, 413, 415, 422, 503)
-REQUEST_MODELS = (schemas.PlanRequest, schemas.VehicleFrame)
 
 api = APIRouter(dependencies=[Depends(require_token)])
 probes = APIRouter()
@@ -119,7 +120,7 @@ async def model(rt=Depends(get_runtime)):
 
 # -- Open Inference Protocol v2 ------------------------------------------------------------------------
 
-@api.get("/v2", tags=["model"], responses={200: {"model": schemas.ServerMetadata}, **_answers(401, oip=True)})
+@api.get("/v2", tags=["model"], responses={200: {"model": schemas.ServerMetadata}, **_answers(401, protocol=True)})
 async def server_metadata():
     """Open Inference Protocol server metadata."""
     return {"name": "planner_service", "version": __version__, "extensions": []}
@@ -134,13 +135,14 @@ async def live(rt=Depends(get_runtime)):
 
 
 @probes.get("/v2/health/ready", tags=["health"], responses={
-    200: {"model": schemas.Ready}, 503: {"model": schemas.Ready, "description": "loading, warming, draining or failed"}})
+    200: {"model": schemas.Ready},
+    503: {"model": schemas.Ready, "description": "loading, warming, draining or failed"}})
 async def ready(rt=Depends(get_runtime)):
     return JSONResponse({"ready": rt.ready, "status": rt.status}, status_code=200 if rt.ready else 503)
 
 
 @api.get("/v2/models/{name}", tags=["model"],
-         responses={200: {"model": schemas.ModelMetadata}, **_answers(401, 404, 503, oip=True)})
+         responses={200: {"model": schemas.ModelMetadata}, **_answers(401, 404, 503, protocol=True)})
 async def model_metadata(name: str, rt=Depends(get_runtime)):
     rt.require_model(name)
     cfg = rt.planner.cfg
@@ -151,7 +153,7 @@ async def model_metadata(name: str, rt=Depends(get_runtime)):
 @api.post("/v2/models/{name}/infer", tags=["inference"], responses={
     200: {"model": schemas.InferResponse, "description": "JSON outputs, or the binary tensor extension when asked "
           "(application/octet-stream with Inference-Header-Content-Length)"},
-    **_answers(400, 401, 404, 413, 415, 422, 503, oip=True)})
+    **_answers(400, 401, 404, 413, 415, 422, 503, protocol=True)})
 async def infer(name: str, request: Request, rt=Depends(get_runtime), rid: str = Depends(request_id),
                 timeout_ms: float | None = Depends(header_timeout_ms)):
     """Open Inference Protocol inference: the /v1/plan planner, deadlines, admission and errors, as tensors."""
@@ -183,7 +185,7 @@ async def infer(name: str, request: Request, rt=Depends(get_runtime), rid: str =
 
 @api.get("/v2/models/{name}/ready", tags=["health"], responses={
     200: {"model": schemas.ModelReady}, 503: {"model": schemas.ModelReady, "description": "not ready"},
-    **_answers(401, 404, oip=True)})
+    **_answers(401, 404, protocol=True)})
 async def model_ready(name: str, rt=Depends(get_runtime)):
     rt.require_model(name)
     return JSONResponse({"name": name, "ready": rt.ready}, status_code=200 if rt.ready else 503)
