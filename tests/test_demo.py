@@ -178,3 +178,14 @@ def test_the_tracker_follows_a_straight_plan():
     left[:, 1] = np.linspace(0.2, 3.0, 12)
     assert tracker(left, 10.0)[0] > 0
     assert math.isfinite(tracker(np.zeros((12, 3)), 0.0)[1])
+
+
+def test_the_embedded_default_is_the_trained_demo_and_verifies():
+    from planner_service.checkpoint import WEIGHTS_DIR, default_checkpoint_dir, read_config, verify_checkpoint
+
+    path = default_checkpoint_dir()
+    assert path == WEIGHTS_DIR / "demo"
+    info = verify_checkpoint(path)  # every file's sha256 against the manifest
+    assert info.trained is True and info.config.name == "demo" and info.weights_dtype == "bfloat16"
+    training = read_config(path)["training"]
+    assert training["preset"] == "demo" and training["step"] > 0

@@ -291,6 +291,11 @@ def closed_loop(policy, seeds: list[int], cfg, seconds: float = 20.0, runner: Mo
         e["progress"] = min(1.0, e["progress_m"] / ref) if ref else 1.0
         nc, dac = float(not e["collision"]), float(not e["off_road"])
         e["score"] = nc * dac * (5 * e["progress"] + 2 * e["lane_keeping"]) / 7
+    return aggregate(episodes, time.time() - t0)
+
+
+def aggregate(episodes: list[dict], seconds: float) -> dict:
+    """Rates and means over per-episode records."""
     n = len(episodes)
     return {
         "episodes": n,
@@ -301,9 +306,16 @@ def closed_loop(policy, seeds: list[int], cfg, seconds: float = 20.0, runner: Mo
         "progress": float(np.mean([e["progress"] for e in episodes])),
         "progress_m": float(np.mean([e["progress_m"] for e in episodes])),
         "score": float(np.mean([e["score"] for e in episodes])),
-        "seconds": round(time.time() - t0, 1),
+        "seconds": round(seconds, 1),
         "per_episode": episodes,
     }
+
+
+def _model_episodes(ckpt: str, seeds: list[int], seconds: float, expert_progress: dict) -> list[dict]:
+    """A worker's share of the model's closed-loop episodes (one thread)."""
+    torch.set_num_threads(1)
+    runner = ModelRunner(ckpt)
+    return closed_loop("model", seeds, runner.cfg, seconds, runner, expert_progress)["per_episode"]
 
 
 def encoder_probe(data_dirs, cfg, max_samples: int = 1200, ridge: float = 10.0, seed: int = 0) -> dict:
@@ -358,10 +370,17 @@ def renderer_fps(cfg, frames: int = 40) -> float:
     return frames / (time.time() - t)
 
 
-def closed_loop_all(ckpt: str | Path, episodes: int, seconds: float, threads: int | None = None) -> dict:
-    """Expert, constant velocity and the model over the same held-out closed-loop seeds."""
-    if threads:
-        torch.set_num_threads(threads)
+def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds: float = 20.0,
+             steps: list[int] = (1, 2, 4, 10), joint_scenes: int = 8, batch: int = 8,
+             probe_data: list[str] | None = None, jobs: int = 1) -> dict:
+    """Everything. With jobs > 1 the model's closed-loop episodes run in `jobs` worker processes (one thread
+    each) while this process runs the baselines and the open loop."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from planner_service.checkpoint import verify_checkpoint
+
+    info = verify_checkpoint(ckpt)
+    t0 = time.time()
     runner = ModelRunner(ckpt)
     cfg = runner.cfg
     seeds = split_seeds("closed", episodes)
@@ -369,28 +388,12 @@ def closed_loop_all(ckpt: str | Path, episodes: int, seconds: float, threads: in
     expert_progress = {e["seed"]: e["progress_m"] for e in cl["expert"]["per_episode"]}
     cl["expert"] = closed_loop("expert", seeds, cfg, seconds, runner, expert_progress)
     cl["constant_velocity"] = closed_loop("constant_velocity", seeds, cfg, seconds, runner, expert_progress)
-    log.info("closed loop baselines done")
-    cl["model"] = closed_loop("model", seeds, cfg, seconds, runner, expert_progress)
-    return cl
-
-
-def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds: float = 20.0,
-             steps: list[int] = (1, 2, 4, 10), joint_scenes: int = 8, batch: int = 8,
-             probe_data: list[str] | None = None, jobs: int = 1) -> dict:
-    """Everything; with jobs=2 the closed loop runs in a second process (one thread each), beside the open loop."""
-    from concurrent.futures import ProcessPoolExecutor
-
-    from planner_service.checkpoint import verify_checkpoint
-
-    info = verify_checkpoint(ckpt)
-    t0 = time.time()
-    pool = future = None
+    pool, futures = None, []
     if jobs > 1:
         torch.set_num_threads(1)
-        pool = ProcessPoolExecutor(max_workers=1)
-        future = pool.submit(closed_loop_all, str(ckpt), episodes, seconds, 1)
-    runner = ModelRunner(ckpt)
-    cfg = runner.cfg
+        pool = ProcessPoolExecutor(max_workers=jobs)
+        futures = [pool.submit(_model_episodes, str(ckpt), seeds[i::jobs], seconds, expert_progress)
+                   for i in range(jobs)]
     out = {"checkpoint": {"path": str(ckpt), "name": info.name, "sha256": info.sha256, "trained": info.trained,
                           "dtype": runner.planner.dtype_name},
            "machine": {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
@@ -405,11 +408,15 @@ def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds:
     if joint_scenes:
         out["joint_vs_cached"] = joint_vs_cached(ckpt, runner, joint_scenes)
         log.info("joint vs cached: %s", out["joint_vs_cached"])
-    if future is not None:
-        cl = future.result()
+    t1 = time.time()
+    if pool is not None:
+        per_episode = sorted((e for f in futures for e in f.result()), key=lambda e: e["seed"])
         pool.shutdown()
+        cl["model"] = aggregate(per_episode, time.time() - t0)
     else:
-        cl = closed_loop_all(ckpt, episodes, seconds)
+        cl["model"] = closed_loop("model", seeds, cfg, seconds, runner, expert_progress)
+    log.info("closed loop: model failures %.0f%% (waited %.0f s after the open loop)",
+             100 * cl["model"]["failure_rate"], time.time() - t1)
     out["closed_loop"] = cl
     out["closed_loop_seconds"] = seconds
     out["seconds"] = round(time.time() - t0, 1)
