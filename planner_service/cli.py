@@ -310,6 +310,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--jobs", type=int, default=1, help="worker processes for the model's closed-loop episodes (1 thread each)")
+    p.add_argument("--time-limit-s", type=float, default=None,
+                   help="start no closed-loop model episode after this many seconds (the report counts them)")
     p.add_argument("--probe-data", nargs="*", default=None, help="latent dataset folders for the encoder probe")
     p.add_argument("--out", default=None, help="write NAME.json and NAME.md here (e.g. benchmarks/results/demo-eval-cpu)")
     p.set_defaults(handler=_eval_demo)

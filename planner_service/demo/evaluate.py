@@ -242,13 +242,17 @@ def tracker(plan_poses: np.ndarray, v: float) -> tuple[float, float]:
 
 
 def closed_loop(policy, seeds: list[int], cfg, seconds: float = 20.0, runner: ModelRunner | None = None,
-                expert_progress: dict | None = None) -> dict:
+                expert_progress: dict | None = None, deadline: float | None = None) -> dict:
     """Drive each seed's world with `policy` in {"model", "expert", "constant_velocity"}; per-episode records."""
     cams = view_rig(cfg)
     ticks = round(seconds / FRAME_DT)
     episodes = []
     t0 = time.time()
     for seed in seeds:
+        if deadline is not None and time.time() > deadline:  # out of wall-clock: report the episodes done
+            log.warning("closed loop (%s): time limit reached after %d of %d episodes", policy, len(episodes),
+                        len(seeds))
+            break
         w = World(seed)
         scene = Scene(w.road)
         frames = [w.frame()]
@@ -297,6 +301,8 @@ def closed_loop(policy, seeds: list[int], cfg, seconds: float = 20.0, runner: Mo
 def aggregate(episodes: list[dict], seconds: float) -> dict:
     """Rates and means over per-episode records."""
     n = len(episodes)
+    if n == 0:
+        return {"episodes": 0, "seconds": round(seconds, 1), "per_episode": []}
     return {
         "episodes": n,
         "collision_rate": sum(e["collision"] for e in episodes) / n,
@@ -311,11 +317,12 @@ def aggregate(episodes: list[dict], seconds: float) -> dict:
     }
 
 
-def _model_episodes(ckpt: str, seeds: list[int], seconds: float, expert_progress: dict) -> list[dict]:
+def _model_episodes(ckpt: str, seeds: list[int], seconds: float, expert_progress: dict,
+                    deadline: float | None) -> list[dict]:
     """A worker's share of the model's closed-loop episodes (one thread)."""
     torch.set_num_threads(1)
     runner = ModelRunner(ckpt)
-    return closed_loop("model", seeds, runner.cfg, seconds, runner, expert_progress)["per_episode"]
+    return closed_loop("model", seeds, runner.cfg, seconds, runner, expert_progress, deadline)["per_episode"]
 
 
 def encoder_probe(data_dirs, cfg, max_samples: int = 1200, ridge: float = 10.0, seed: int = 0) -> dict:
@@ -372,15 +379,18 @@ def renderer_fps(cfg, frames: int = 40) -> float:
 
 def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds: float = 20.0,
              steps: list[int] = (1, 2, 4, 10), joint_scenes: int = 8, batch: int = 8,
-             probe_data: list[str] | None = None, jobs: int = 1) -> dict:
+             probe_data: list[str] | None = None, jobs: int = 1, time_limit_s: float | None = None) -> dict:
     """Everything. With jobs > 1 the model's closed-loop episodes run in `jobs` worker processes (one thread
-    each) while this process runs the baselines and the open loop."""
+    each) while this process runs the baselines and the open loop. With `time_limit_s` the model's closed loop
+    starts no episode after that many seconds; the report says how many episodes ran (seeds in order, each
+    worker taking every jobs-th)."""
     from concurrent.futures import ProcessPoolExecutor
 
     from planner_service.checkpoint import verify_checkpoint
 
     info = verify_checkpoint(ckpt)
     t0 = time.time()
+    deadline = t0 + time_limit_s if time_limit_s else None
     runner = ModelRunner(ckpt)
     cfg = runner.cfg
     seeds = split_seeds("closed", episodes)
@@ -392,7 +402,7 @@ def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds:
     if jobs > 1:
         torch.set_num_threads(1)
         pool = ProcessPoolExecutor(max_workers=jobs)
-        futures = [pool.submit(_model_episodes, str(ckpt), seeds[i::jobs], seconds, expert_progress)
+        futures = [pool.submit(_model_episodes, str(ckpt), seeds[i::jobs], seconds, expert_progress, deadline)
                    for i in range(jobs)]
     out = {"checkpoint": {"path": str(ckpt), "name": info.name, "sha256": info.sha256, "trained": info.trained,
                           "dtype": runner.planner.dtype_name},
@@ -414,7 +424,12 @@ def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds:
         pool.shutdown()
         cl["model"] = aggregate(per_episode, time.time() - t0)
     else:
-        cl["model"] = closed_loop("model", seeds, cfg, seconds, runner, expert_progress)
+        cl["model"] = closed_loop("model", seeds, cfg, seconds, runner, expert_progress, deadline)
+    done = {e["seed"] for e in cl["model"]["per_episode"]}
+    if len(done) < len(seeds):  # the baselines over the same episodes as the model, for a like-for-like table
+        for name in ("expert", "constant_velocity"):
+            cl[name] = aggregate([e for e in cl[name]["per_episode"] if e["seed"] in done], cl[name]["seconds"])
+    out["closed_loop_episodes_planned"] = len(seeds)
     log.info("closed loop: model failures %.0f%% (waited %.0f s after the open loop)",
              100 * cl["model"]["failure_rate"], time.time() - t1)
     out["closed_loop"] = cl
@@ -458,8 +473,10 @@ def markdown(res: dict) -> str:
                       f"max relative velocity difference {j['max_rel_velocity_diff']:.2e} (the self-check tolerance of these weights, "
                       f"{j['self_check_tolerance']:.0e}: {'within' if j['within_tolerance'] else 'NOT within'})."]
     cl = res["closed_loop"]
-    lines += ["", f"## Closed loop: {cl['model']['episodes']} held-out episodes of {res['closed_loop_seconds']:g} s "
-                  "at 2 Hz", "",
+    planned = res.get("closed_loop_episodes_planned", cl["model"]["episodes"])
+    ran = "" if planned == cl["model"]["episodes"] else f" (of {planned} planned: the time limit stopped the rest)"
+    lines += ["", f"## Closed loop: {cl['model']['episodes']} held-out episodes{ran} of "
+                  f"{res['closed_loop_seconds']:g} s at 2 Hz", "",
               "| driver | collision | off-road | collision or off-road | lane keeping | progress | score |",
               "|---|---:|---:|---:|---:|---:|---:|"]
     for name, m in cl.items():
@@ -482,7 +499,7 @@ def main(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     res = evaluate(args.ckpt, args.scenes, args.episodes, args.seconds, args.steps, args.joint_scenes, args.batch,
-                   args.probe_data, args.jobs)
+                   args.probe_data, args.jobs, args.time_limit_s)
     text = json.dumps(res, indent=2)
     if args.out:
         out = Path(args.out)
