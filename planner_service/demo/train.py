@@ -81,15 +81,15 @@ def _positions(cfg: PlannerConfig, with_video: bool) -> Tensor:
     return torch.cat(parts)  # prefix (+ future); actions have no rotation
 
 
-def _modulated(block, x: Tensor, e0: Tensor):
-    """The block's six modulation terms for tokens x with per-token (or broadcast) e0."""
-    return (block.modulation + e0).unbind(2)
+def _modulated(block, e0: Tensor):
+    """The block's six modulation terms (shift, scale, gate for self-attention; the same for the FFN), fp32."""
+    return (block.modulation + e0).unbind(2)  # e0 (B, L|1, 6, D) -> six (B, L|1, D)
 
 
 def _block(block, xs: list[Tensor], e0s: list[Tensor], ropes: list[Tensor | None], text_kv, attend) -> list[Tensor]:
     """One DiT block over token groups xs (each (B_i, L_i, D)) whose self-attention pattern `attend` builds from
     the groups' (q, k, v); the rest of the block (cross-attention, FFN) is per token, as in `Block.forward`."""
-    mods = [_modulated(block, x, e0) for x, e0 in zip(xs, e0s)]
+    mods = [_modulated(block, e0) for e0 in e0s]
     qkv = []
     for x, (sh, sc, _, _, _, _), rope in zip(xs, mods, ropes):
         h = torch.addcmul(sh, block.norm1(x), 1 + sc)

@@ -156,7 +156,7 @@ class Ego:
 
 @dataclass
 class Frame:
-    """What one 2 Hz tick records: ego pose/state, command, route lane, others (s, d, heading, color)."""
+    """What one 2 Hz tick records: the ego's pose and state, the route command, the other vehicles' poses."""
 
     t: float
     ego: tuple[float, float, float]  # world x, y, heading (rear axle)
@@ -189,8 +189,8 @@ class Route:
 
 
 class World:
-    """One episode: road, traffic, ego, route. `step(plan_kappa=None)` advances one 0.1 s physics step with the
-    expert in control, or with the given (curvature, acceleration) command from a tracker."""
+    """One episode: road, traffic, ego, route. `step(controls=None)` advances one 0.1 s physics step with the
+    expert in control, or with the given (curvature, acceleration) of a tracker; `advance` one 2 Hz tick."""
 
     def __init__(self, seed: int, lane_change_prob: float = 0.5):
         rng = np.random.default_rng(seed)
