@@ -309,7 +309,7 @@ def train(tc: TrainConfig, data_dirs, out: str | Path, progress_bar: bool = True
         if tc.checkpoint_every and step > 0 and step % tc.checkpoint_every == 0:
             last = save(model, ema, cfg, out, tc, step, {**run, "seconds": round(time.time() - t0, 1)})
             _write_history(out, history)
-    steps_done = step + 1 if history else 0
+    steps_done = len(history)  # optimizer steps taken (the loop may stop on the time budget)
     last = save(model, ema, cfg, out, tc, steps_done, {**run, "seconds": round(time.time() - t0, 1)})
     _write_history(out, history)
     if progress_bar:
