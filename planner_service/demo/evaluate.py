@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing
 import platform
 import time
 from pathlib import Path
@@ -401,7 +402,8 @@ def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds:
     pool, futures = None, []
     if jobs > 1:
         torch.set_num_threads(1)
-        pool = ProcessPoolExecutor(max_workers=jobs)
+        # spawn, not fork: a child forked after torch ran its thread pools can hang in them
+        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
         futures = [pool.submit(_model_episodes, str(ckpt), seeds[i::jobs], seconds, expert_progress, deadline)
                    for i in range(jobs)]
     out = {"checkpoint": {"path": str(ckpt), "name": info.name, "sha256": info.sha256, "trained": info.trained,
