@@ -428,3 +428,18 @@ def test_every_plan_answer_is_on_time_under_concurrent_load(srv, rt, images):
         else:
             assert body["error"]["code"] in ("deadline", "deadline_unmeetable", "queue_full", "busy")
     assert np.isfinite([b["timing_ms"]["total"] for s, b, _ in results if s == 200]).all()
+
+
+def test_the_server_decides_by_the_response_margin_before_the_clients_deadline():
+    """The plan-or-503 decision is due response_margin_ms before the deadline, so shaping and sending the answer
+    (and an overloaded event loop's wait before it sees the request) still fit inside the client's deadline."""
+    from types import SimpleNamespace
+
+    from planner_service.server.deps import deadline
+    from planner_service.server.settings import Settings
+
+    settings = Settings(response_margin_ms=15.0, default_timeout_ms=450.0)
+    request = SimpleNamespace(app=SimpleNamespace(state=SimpleNamespace(runtime=SimpleNamespace(settings=settings))),
+                              scope={"state": {"t_arrival": 100.0}})
+    assert deadline(request, None, None) == pytest.approx(100.0 + 0.435)
+    assert deadline(request, 200.0, 300.0) == pytest.approx(100.0 + 0.185)  # the stricter one, less the margin

@@ -51,7 +51,8 @@ async def request_id(request: Request) -> str:
 
 def deadline(request: Request, header_timeout_ms: float | None, body_timeout_ms: float | None) -> float:
     """Monotonic deadline: the stricter of the header and the body field, else the server default. Either one over
-    the server's limit is refused, even when the other is stricter (nothing a client sent is ignored)."""
+    the server's limit is refused, even when the other is stricter (nothing a client sent is ignored). The server
+    works to `response_margin_ms` before it, so the answer (plan or 503) reaches the client by the deadline."""
     settings = request.app.state.runtime.settings
     for field, t in (("X-Request-Timeout-Ms", header_timeout_ms), ("timeout_ms", body_timeout_ms)):
         if t is not None and t > settings.max_timeout_ms:
@@ -59,7 +60,7 @@ def deadline(request: Request, header_timeout_ms: float | None, body_timeout_ms:
                                field=field)
     asked = [t for t in (header_timeout_ms, body_timeout_ms) if t is not None]
     timeout_ms = min(asked) if asked else settings.default_timeout_ms
-    return request.scope["state"]["t_arrival"] + timeout_ms / 1e3
+    return request.scope["state"]["t_arrival"] + (timeout_ms - settings.response_margin_ms) / 1e3
 
 
 async def header_timeout_ms(request: Request) -> float | None:
