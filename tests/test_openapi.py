@@ -134,6 +134,6 @@ def test_schemathesis_finds_no_failure_of_any_check(served, tmp_path):
     assert "Failures:" not in run.stdout and "unique failure" not in run.stdout, tail
     cases = re.search(r"(\d+) generated, (\d+) passed(?:, (\d+) errored)?", run.stdout)
     assert cases and int(cases.group(1)) > 500, tail
-    assert int(cases.group(1)) - int(cases.group(2)) == int(cases.group(3) or 0) <= 1, tail
+    assert cases.group(1) == cases.group(2) and int(cases.group(3) or 0) <= 1, tail
     assert run.returncode == 0 or cases.group(3), tail
     print(cases.group(0))
