@@ -4,9 +4,10 @@ What it measures: a `Planner` (a checkpoint, default the embedded demo, or a pre
 with the engine and max batch size the service would run, warmed up, then `--plans` plans (default 200) of
 batch `--batch`, on the planner's own code path. Every `--every` plans it records the process RSS
 (/proc/self/statm), on CUDA the allocator's allocated / reserved bytes and its count of allocations, and
-whether the engine's K/V cache is still the same storage (its data_ptr). It reports the RSS growth from the
-first sample after warm-up to the last, and the cache size it would have allocated per plan before the engine
-kept one. The last line printed is one JSON object; results are written with --save (or --out DIR).
+whether the engine's K/V cache is still the same storage (its data_ptr). It reports the RSS trend (the
+least-squares slope over all samples after warm-up, KiB a plan), the peak RSS of the first and the second half
+of the run (a leak raises the second; the allocator's arenas growing and trimming around the VAE's per-plan
+temporaries only oscillate between the same bounds), and the growth from the first sample to the last. The last line printed is one JSON object; results are written with --save (or --out DIR).
 
     python benchmarks/plan_memory.py                              # the demo on CPU, 200 plans
     python benchmarks/plan_memory.py --plans 20 --every 5         # a short smoke run
@@ -71,7 +72,7 @@ def main(argv=None) -> dict:
     p.add_argument("--engine", default="eager", choices=ENGINES)
     p.add_argument("--batch", type=int, default=1, help="requests per plan (and the engine's max batch size)")
     p.add_argument("--plans", type=int, default=200)
-    p.add_argument("--every", type=int, default=20, help="sample memory every this many plans")
+    p.add_argument("--every", type=int, default=1, help="sample memory every this many plans")
     p.add_argument("--warmup", type=int, default=3)
     add_output_flags(p)
     args = p.parse_args(argv)
@@ -91,6 +92,10 @@ def main(argv=None) -> dict:
             samples.append(sample(planner, i))
             log.info(json.dumps(samples[-1]))
     first, last = samples[0], samples[-1]
+    xs, ys = [s["plan"] for s in samples], [s["rss_mib"] for s in samples]
+    mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
+    slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / max(sum((x - mx) ** 2 for x in xs), 1e-9)
+    half = len(samples) // 2
     payload = {
         "device": device_name(planner.device), "model": planner.card()["name"], "dtype": planner.dtype_name,
         "engine": planner.engine.mode, "batch": args.batch, "plans": args.plans, "warmup_s": warm_s,
@@ -98,6 +103,8 @@ def main(argv=None) -> dict:
         "cache_same_storage": all(s["cache_ptr"] == first["cache_ptr"] for s in samples),
         "rss_growth_mib": last["rss_mib"] - first["rss_mib"],
         "rss_growth_per_plan_kib": (last["rss_mib"] - first["rss_mib"]) * 1024 / max(args.plans, 1),
+        "rss_slope_kib_per_plan": slope * 1024, "rss_min_mib": min(ys), "rss_max_mib": max(ys),
+        "rss_peak_first_half_mib": max(ys[:half] or ys), "rss_peak_second_half_mib": max(ys[half:]),
         "median_total_ms": sorted(totals)[len(totals) // 2], "samples": samples,
     }
     if "allocated_mib" in first:
@@ -111,9 +118,12 @@ def main(argv=None) -> dict:
         f"# Memory over {args.plans} plans: `{payload['model']}` ({payload['dtype']}, engine {payload['engine']}, "
         f"batch {args.batch}) on {payload['device']}", "",
         f"Engine K/V cache {payload['engine_cache_mib']:.1f} MiB, allocated once; same storage after every plan: "
-        f"{payload['cache_same_storage']}. RSS growth after warm-up: {payload['rss_growth_mib']:+.1f} MiB "
-        f"({payload['rss_growth_per_plan_kib']:+.1f} KiB a plan); median plan {payload['median_total_ms']:.1f} ms.",
-        "", md_table(cols, rows)])
+        f"{payload['cache_same_storage']}. RSS after warm-up, sampled every {args.every} plan(s): trend "
+        f"{payload['rss_slope_kib_per_plan']:+.1f} KiB a plan (least squares), between {min(ys):.1f} and "
+        f"{max(ys):.1f} MiB; peak {payload['rss_peak_first_half_mib']:.1f} MiB in the first half of the run, "
+        f"{payload['rss_peak_second_half_mib']:.1f} MiB in the second; last minus first "
+        f"{payload['rss_growth_mib']:+.1f} MiB. Median plan {payload['median_total_ms']:.1f} ms.",
+        "", md_table(cols, rows[::max(1, len(rows) // 20)] + ([rows[-1]] if (len(rows) - 1) % max(1, len(rows) // 20) else []))])
     write_results(f"plan-memory-{device_slug(planner.device)}-{planner.cfg.name}-{planner.engine.mode}", payload, md,
                   args)
     print(md)
