@@ -138,7 +138,24 @@ def _serve(args: argparse.Namespace) -> int:
                                            "log_level", "engine")}
     if flags["dtype"] is not None:
         flags["dtype"] = _dtype(flags["dtype"])
-    return serve(Settings(**{k: v for k, v in flags.items() if v is not None}))  # flags over PLANNER_* env
+    settings = Settings(**{k: v for k, v in flags.items() if v is not None})  # flags over PLANNER_* env
+    scale = {"replicas": args.replicas, "autoscale": args.autoscale, "address": args.address,
+             "cpus_per_replica": args.cpus_per_replica}
+    if not args.ray:
+        given = [f"--{k.replace('_', '-')}" for k, v in scale.items() if v is not None]
+        if given:
+            print(f"error: {', '.join(given)}: only with --ray", file=sys.stderr)
+            return 2
+        return serve(settings)
+    from planner_service.ray.deploy import parse_autoscale, run
+
+    try:
+        autoscale = None if args.autoscale is None else parse_autoscale(args.autoscale)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return run(settings, replicas=args.replicas, autoscale=autoscale, address=args.address,
+               cpus_per_replica=args.cpus_per_replica or 1.0)
 
 
 def _dtype(name: str | None) -> str | None:
@@ -264,6 +281,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-queue-delay-ms", type=float, default=None)
     p.add_argument("--default-timeout-ms", type=float, default=None, help="deadline when a request names none")
     p.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default=None)
+    p.add_argument("--ray", action="store_true", help="serve through Ray Serve: replicas behind its HTTP proxy "
+                   "on --host/--port (README: Scale-out on Ray Serve)")
+    count = p.add_mutually_exclusive_group()
+    count.add_argument("--replicas", type=int, default=None, help="with --ray: fixed replica count (default 1)")
+    count.add_argument("--autoscale", default=None, metavar="MIN:MAX",
+                       help="with --ray: autoscale between MIN and MAX replicas on ongoing requests")
+    p.add_argument("--address", default=None, help="with --ray: a running Ray cluster (default: start a local one)")
+    p.add_argument("--cpus-per-replica", type=float, default=None,
+                   help="with --ray: CPUs each replica reserves (default 1; a CUDA device also reserves 1 GPU)")
     p.set_defaults(handler=_serve)
 
     p = sub.add_parser("plan", help="plan once offline and print the response JSON")

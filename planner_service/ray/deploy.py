@@ -1,0 +1,103 @@
+"""The planner application on Ray Serve: build it (`build`, or `app_builder` for `serve run deploy/serve.yaml`) and
+run it from the command line (`planner-service serve --ray`).
+
+The application is two deployments: `planner` (replica.py: the service's app, one per GPU, or one per
+`cpus_per_replica` CPU share where there is none) and `metrics_hub` (metrics.py: one CPU-less replica). The HTTP
+entry is Ray Serve's proxy on `settings.host:port`, route prefix `/`, with the service's proxy middleware
+(proxy.py; Ray reads it from `RAY_SERVE_HTTP_PROXY_CALLBACK_IMPORT_PATH` when its proxy starts, so it must be in the
+environment where the cluster starts: `run` sets it for the local cluster it starts). Replica counts are fixed
+(`replicas`) or autoscaled on ongoing requests per replica (`autoscale=(min, max)`,
+`target_ongoing_requests`); a config file's deployment options override the code's.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import threading
+
+from ray import serve
+
+from planner_service.ray.metrics import MetricsHub
+from planner_service.ray.replica import PlannerReplica
+from planner_service.server.settings import Settings
+
+PROXY_CALLBACK_ENV = "RAY_SERVE_HTTP_PROXY_CALLBACK_IMPORT_PATH"
+PROXY_CALLBACK = "planner_service.ray.proxy:middlewares"
+APP_NAME = "planner"
+TARGET_ONGOING_REQUESTS = 2  # per replica: one computing, one queued (about a GPU's worth at 2 Hz vehicles)
+
+log = logging.getLogger(__name__)
+
+
+def parse_autoscale(text: str) -> tuple[int, int]:
+    """'MIN:MAX' -> (min, max) with 0 <= min <= max and max >= 1."""
+    lo, sep, hi = text.partition(":")
+    if not sep or not lo.isdigit() or not hi.isdigit() or int(lo) > int(hi) or int(hi) < 1:
+        raise ValueError(f"--autoscale wants MIN:MAX replicas with MIN <= MAX and MAX >= 1, got {text!r}")
+    return int(lo), int(hi)
+
+
+def replica_options(settings: Settings, *, replicas: int | None = None, autoscale: tuple[int, int] | None = None,
+                    cpus_per_replica: float = 1.0) -> dict:
+    """Deployment options of the planner: resources by device, replica count or autoscaling, drain time."""
+    actor = {"num_cpus": cpus_per_replica}
+    if settings.device.startswith("cuda"):
+        actor["num_gpus"] = 1
+    opts = {"ray_actor_options": actor, "graceful_shutdown_timeout_s": settings.drain_timeout_s + 5}
+    if autoscale is not None:
+        lo, hi = autoscale
+        opts["autoscaling_config"] = {"min_replicas": lo, "initial_replicas": max(lo, 1), "max_replicas": hi,
+                                      "target_ongoing_requests": TARGET_ONGOING_REQUESTS,
+                                      "upscale_delay_s": 10, "downscale_delay_s": 60}
+    else:
+        opts["num_replicas"] = replicas or 1
+    return opts
+
+
+def build(settings: Settings, *, replicas: int | None = None, autoscale: tuple[int, int] | None = None,
+          cpus_per_replica: float = 1.0, metrics_push_s: float = 5.0):
+    """The bound application. The replicas get the settings given here (flags and PLANNER_* as resolved now)."""
+    hub = MetricsHub.bind(stale_s=max(30.0, 6 * metrics_push_s))
+    planner = PlannerReplica.options(**replica_options(settings, replicas=replicas, autoscale=autoscale,
+                                                       cpus_per_replica=cpus_per_replica))
+    return planner.bind(settings.model_dump(exclude_unset=True), hub, metrics_push_s)
+
+
+def app_builder(args: dict):
+    """`import_path` of deploy/serve.yaml: `args` are Settings fields (each replica's PLANNER_* environment fills
+    the rest) and optionally `metrics_push_s`; replica counts and resources come from the config's deployments."""
+    args = dict(args)
+    push_s = float(args.pop("metrics_push_s", 5.0))
+    Settings(**args)  # refuse a bad field here, at deploy time, not in every replica
+    return PlannerReplica.bind(args, MetricsHub.bind(stale_s=max(30.0, 6 * push_s)), push_s)
+
+
+def run(settings: Settings, *, replicas: int | None = None, autoscale: tuple[int, int] | None = None,
+        address: str | None = None, cpus_per_replica: float = 1.0) -> int:
+    """`planner-service serve --ray`: deploy on a cluster (`address`, or a local one started here), serve until
+    SIGTERM/SIGINT, then drain. A local cluster is shut down; on a given cluster only this application goes."""
+    import ray
+
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if address is None:
+        os.environ.setdefault(PROXY_CALLBACK_ENV, PROXY_CALLBACK)  # read by the proxy this cluster starts
+    ray.init(address=address, include_dashboard=False if address is None else None)
+    stop = threading.Event()
+    try:
+        serve.start(http_options={"host": settings.host, "port": settings.port})
+        serve.run(build(settings, replicas=replicas, autoscale=autoscale, cpus_per_replica=cpus_per_replica),
+                  name=APP_NAME, route_prefix="/")
+        log.info("serving on http://%s:%d through Ray Serve (%s)", settings.host, settings.port,
+                 f"autoscale {autoscale[0]}..{autoscale[1]}" if autoscale else f"{replicas or 1} replicas")
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+        stop.wait()
+        log.info("draining: the replicas finish their in-flight and queued plans")
+        serve.delete(APP_NAME)
+        if address is None:
+            serve.shutdown()
+    finally:
+        ray.shutdown()
+    return 0
