@@ -57,11 +57,12 @@ def replica_options(settings: Settings, *, replicas: int | None = None, autoscal
 
 
 def build(settings: Settings, *, replicas: int | None = None, autoscale: tuple[int, int] | None = None,
-          cpus_per_replica: float = 1.0, metrics_push_s: float = 5.0):
-    """The bound application. The replicas get the settings given here (flags and PLANNER_* as resolved now)."""
+          cpus_per_replica: float = 1.0, metrics_push_s: float = 5.0, **options):
+    """The bound application. The replicas get the settings given here (flags and PLANNER_* as resolved now);
+    `options` override the planner deployment's options (`autoscaling_config`, `max_ongoing_requests`, ...)."""
     hub = MetricsHub.bind(stale_s=max(30.0, 6 * metrics_push_s))
-    planner = PlannerReplica.options(**replica_options(settings, replicas=replicas, autoscale=autoscale,
-                                                       cpus_per_replica=cpus_per_replica))
+    planner = PlannerReplica.options(**{**replica_options(settings, replicas=replicas, autoscale=autoscale,
+                                                          cpus_per_replica=cpus_per_replica), **options})
     return planner.bind(settings.model_dump(exclude_unset=True), hub, metrics_push_s)
 
 

@@ -1,0 +1,408 @@
+"""The planner on Ray Serve: a real local Ray cluster, the tiny checkpoint, HTTP through Serve's proxy.
+
+One cluster for the module (Serve's proxy on a free loopback port); each test deploys the replica count it needs.
+The single-process reference is the same app (`create_app`) served in this process.
+"""
+
+import json
+import os
+import socket
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import httpx
+import numpy as np
+import pytest
+import yaml
+from pydantic import SecretStr
+
+from planner_service.client import sample_ego_states, sample_images
+from planner_service.config import CAMERAS
+from planner_service.ray.router import rendezvous_rank, vehicle_id
+from planner_service.server.settings import Settings
+
+ray = pytest.importorskip("ray")
+from ray import serve  # noqa: E402
+
+from planner_service.ray.deploy import (  # noqa: E402
+    APP_NAME, PROXY_CALLBACK, PROXY_CALLBACK_ENV, app_builder, build, parse_autoscale, replica_options)
+from planner_service.ray.metrics import merge  # noqa: E402
+
+W, H = 130, 74  # covers the tiny preset's 65x37 resize
+EGO = sample_ego_states()
+TOKEN = "fleet-token"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+# -- without a cluster ------------------------------------------------------------------------------------
+
+def test_rendezvous_spreads_vehicles_and_a_lost_replica_moves_only_its_own():
+    replicas = ["a1", "b2", "c3"]
+    vehicles = [f"car-{i}" for i in range(3000)]
+    owner = {v: rendezvous_rank(v, replicas)[0] for v in vehicles}
+    counts = [sum(o == r for o in owner.values()) for r in replicas]
+    assert min(counts) > 850, counts  # about 1000 each
+    after = {v: rendezvous_rank(v, ["a1", "c3"])[0] for v in vehicles}
+    moved = [v for v in vehicles if after[v] != owner[v]]
+    assert moved and all(owner[v] == "b2" for v in moved)
+    assert len(moved) == counts[1]
+    assert rendezvous_rank("car-1", replicas) == rendezvous_rank("car-1", list(reversed(replicas)))
+
+
+def test_vehicle_paths_route_by_vehicle_and_the_rest_do_not():
+    assert vehicle_id("/v1/vehicles/car-17/plan") == "car-17"
+    assert vehicle_id("/v1/vehicles/car-17") == "car-17"
+    assert vehicle_id("/v1/plan") is None and vehicle_id("/v2/health/ready") is None
+
+
+def test_autoscale_and_replica_options():
+    assert parse_autoscale("1:4") == (1, 4)
+    for bad in ("4:1", "1", "a:b", "0:0", "-1:2"):
+        with pytest.raises(ValueError):
+            parse_autoscale(bad)
+    gpu = replica_options(Settings(device="cuda"), autoscale=(1, 4))
+    assert gpu["ray_actor_options"] == {"num_cpus": 1.0, "num_gpus": 1}
+    assert gpu["autoscaling_config"]["max_replicas"] == 4 and "num_replicas" not in gpu
+    cpu = replica_options(Settings(drain_timeout_s=10), replicas=3, cpus_per_replica=2)
+    assert cpu["ray_actor_options"] == {"num_cpus": 2} and cpu["num_replicas"] == 3
+    assert cpu["graceful_shutdown_timeout_s"] > 10  # Ray waits out the app's drain
+
+
+def test_merged_metrics_label_every_sample_with_its_replica():
+    from planner_service.server.metrics import Metrics
+
+    a, b = Metrics(), Metrics()
+    a.observe_request("/v1/plan", "POST", 200, 0.1)
+    b.observe_request("/v1/plan", "POST", 503, 0.2)
+    text = merge({"ra": a.render(), "rb": b.render()}).decode()
+    assert 'planner_requests_total{code="200",handler="/v1/plan",method="POST",replica="ra"} 1.0' in text
+    assert 'planner_requests_total{code="503",handler="/v1/plan",method="POST",replica="rb"} 1.0' in text
+    assert text.count("# TYPE planner_requests_total counter") == 1
+    assert 'planner_request_duration_seconds_bucket{handler="/v1/plan",le="0.25",method="POST",replica="rb"} 1.0' \
+        in text
+
+
+def test_serve_config_and_rayservice_manifest_deploy_this_application():
+    from ray.serve.schema import ServeDeploySchema
+
+    with open(os.path.join(REPO, "deploy", "serve.yaml")) as f:
+        config = ServeDeploySchema.model_validate(yaml.safe_load(f))
+    (app,) = config.applications
+    assert app.import_path == "planner_service.ray.deploy:app_builder" and app.route_prefix == "/"
+    planner = {d.name: d for d in app.deployments}["planner"]
+    assert planner.ray_actor_options.num_gpus == 1  # one replica per GPU
+    assert planner.autoscaling_config["min_replicas"] >= 1
+    built = app_builder(app.args)  # the args are valid Settings
+    assert built is not None
+    with open(os.path.join(REPO, "deploy", "rayservice.yaml")) as f:
+        manifest = yaml.safe_load(f)
+    assert manifest["kind"] == "RayService"
+    embedded = ServeDeploySchema.model_validate(yaml.safe_load(manifest["spec"]["serveConfigV2"]))
+    assert embedded.applications[0].import_path == app.import_path
+    workers = manifest["spec"]["rayClusterConfig"]["workerGroupSpecs"][0]["template"]["spec"]["containers"][0]
+    assert workers["resources"]["limits"]["nvidia.com/gpu"] == 1
+    assert any(v["mountPath"] == "/checkpoint" for v in workers["volumeMounts"])
+
+
+def test_cli_scale_flags_need_ray(capsys):
+    from planner_service.cli import main
+
+    assert main(["serve", "--replicas", "2"]) == 2
+    assert "--replicas: only with --ray" in capsys.readouterr().err
+    assert main(["serve", "--ray", "--autoscale", "3:1"]) == 2
+
+
+# -- on a local Ray cluster -------------------------------------------------------------------------------
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    previous = os.environ.get(PROXY_CALLBACK_ENV)
+    os.environ[PROXY_CALLBACK_ENV] = PROXY_CALLBACK  # read by the proxy the cluster starts
+    ray.init(num_cpus=8, include_dashboard=False, log_to_driver=False)
+    port = _free_port()
+    serve.start(http_options={"host": "127.0.0.1", "port": port})
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        serve.shutdown()
+        ray.shutdown()
+        if previous is None:
+            os.environ.pop(PROXY_CALLBACK_ENV, None)
+        else:
+            os.environ[PROXY_CALLBACK_ENV] = previous
+
+
+@pytest.fixture(scope="module")
+def settings(ckpt):
+    return Settings(checkpoint=ckpt, warmup_iters=1, default_timeout_ms=10_000, max_queue_size=64,
+                    api_token=SecretStr(TOKEN))  # a loaded test machine: generous deadlines
+
+
+@pytest.fixture(scope="module")
+def images():
+    return sample_images(W, H)
+
+
+def deploy(settings, **kw):
+    serve.run(build(settings, metrics_push_s=0.5, **kw), name=APP_NAME, route_prefix="/")
+
+
+def replicas() -> set[str]:
+    """The unique ids of the planner replica actors alive now."""
+    prefix = f"SERVE_REPLICA::{APP_NAME}#planner#"
+    return {a["name"][len(prefix):] for a in ray.util.list_named_actors(all_namespaces=True)
+            if a["name"].startswith(prefix)}
+
+
+def wait_replicas(n: int, timeout: float = 120) -> set[str]:
+    deadline = time.monotonic() + timeout
+    while True:
+        status = serve.status().applications.get(APP_NAME)
+        running = status and status.deployments["planner"].replica_states.get("RUNNING", 0)
+        ids = replicas()
+        if running == n and len(ids) == n:
+            return ids
+        assert time.monotonic() < deadline, f"{running} running replicas, {ids}, want {n}"
+        time.sleep(0.2)
+
+
+def multipart(request: dict, images: dict):
+    return [("request", ("r.json", json.dumps(request).encode(), "application/json"))] + [
+        (k, (f"{k}.jpg", v, "image/jpeg")) for k, v in images.items()]
+
+
+def plan(url, images, seed):
+    return httpx.post(url + "/v1/plan", files=multipart({"ego_states": EGO, "seed": seed}, images), headers=AUTH,
+                      timeout=60)
+
+
+def tick(url, images, vid, t, seed=1):
+    frame = {c: images[f"{c}_{t % 4}"] for c in CAMERAS}
+    body = {"timestamp": 100.0 + 0.5 * t, "ego_state": EGO[t % 4], "seed": seed}
+    return httpx.post(f"{url}/v1/vehicles/{vid}/plan", files=multipart(body, frame), headers=AUTH, timeout=60)
+
+
+def poses(body: dict) -> np.ndarray:
+    return np.array([[p["x"], p["y"], p["heading"]] for p in body["trajectory"]])
+
+
+def spread(ids: set[str], per_replica: int) -> list[str]:
+    """Vehicle ids whose rendezvous owners split `per_replica` onto each of `ids`."""
+    out, count = [], {r: 0 for r in ids}
+    for i in range(1000):
+        vid = f"car-{i}"
+        owner = rendezvous_rank(vid, sorted(ids))[0]
+        if count[owner] < per_replica:
+            count[owner] += 1
+            out.append(vid)
+    assert all(c == per_replica for c in count.values())
+    return out
+
+
+@pytest.mark.slow
+def test_plans_through_the_proxy_equal_the_single_process_server(cluster, settings, images):
+    from fastapi.testclient import TestClient
+
+    from planner_service.server.app import create_app
+
+    deploy(settings, replicas=2)
+    assert len(wait_replicas(2)) == 2
+    with ThreadPoolExecutor(4) as pool:
+        answers = list(pool.map(lambda s: plan(cluster, images, s), range(50)))
+    assert [r.status_code for r in answers] == [200] * 50, [r.text for r in answers if r.status_code != 200][:2]
+    assert len({r.headers["x-planner-replica"] for r in answers}) == 2  # both replicas served
+    app = create_app(settings)
+    with TestClient(app) as local:
+        while app.state.runtime.status != "ready":
+            assert app.state.runtime.status != "failed"
+            time.sleep(0.05)
+        for seed, r in enumerate(answers):
+            ref = local.post("/v1/plan", files=multipart({"ego_states": EGO, "seed": seed}, images), headers=AUTH)
+            assert ref.status_code == 200
+            np.testing.assert_allclose(poses(r.json()), poses(ref.json()), atol=1e-5)
+            assert r.json()["seed"] == seed and r.json()["model"] == ref.json()["model"]
+
+
+@pytest.mark.slow
+def test_the_api_answers_through_the_proxy_as_it_does_alone(cluster, settings, images):
+    """Auth, validation errors, health, model card, request ids: the app's own answers, from a replica."""
+    deploy(settings, replicas=2)
+    ids = wait_replicas(2)
+    r = httpx.post(cluster + "/v1/plan", files=multipart({"ego_states": EGO}, images))
+    assert r.status_code == 401 and r.json()["error"]["code"] == "unauthorized"
+    r = httpx.post(cluster + "/v1/plan", files=multipart({"ego_states": EGO[:3]}, images), headers=AUTH)
+    assert r.status_code == 422 and r.json()["error"]["field"] == "ego_states"
+    r = httpx.post(cluster + "/v1/plan", headers={**AUTH, "X-Request-Timeout-Ms": "soon"}, files=multipart({}, {}))
+    assert r.status_code == 400 and r.json()["error"]["field"] == "X-Request-Timeout-Ms"
+    r = httpx.get(cluster + "/v1/model", headers={**AUTH, "X-Request-ID": "trip-9"})
+    assert r.status_code == 200 and r.headers.get_list("x-request-id") == ["trip-9"]
+    assert r.headers["x-planner-replica"] in ids and r.json()["startup"]["self_check"]["ok"]
+    r = httpx.get(cluster + "/v2/health/ready")
+    assert r.status_code == 200 and r.json() == {"ready": True, "status": "ready"}
+    assert httpx.delete(cluster + "/v1/vehicles/nobody", headers=AUTH).status_code == 404
+
+
+@pytest.mark.slow
+def test_a_streaming_vehicle_stays_on_its_replica_and_vehicles_spread(cluster, settings, images):
+    deploy(settings, replicas=2)
+    ids = wait_replicas(2)
+    vehicles = spread(ids, 4)
+    seen = {v: [] for v in vehicles}
+    with ThreadPoolExecutor(4) as pool:
+        for t in range(8):
+            answers = list(pool.map(lambda v: tick(cluster, images, v, t), vehicles))
+            for v, r in zip(vehicles, answers):
+                assert r.status_code == 200, r.text
+                body = r.json()
+                assert body["history_frames"] == min(t + 1, 4) and body["history_reset"] == (t == 0)
+                seen[v].append(r.headers["x-planner-replica"])
+    for v in vehicles:
+        assert set(seen[v]) == {rendezvous_rank(v, sorted(ids))[0]}  # all 8 ticks on its owner
+    assert {s[0] for s in seen.values()} == ids  # the 8 vehicles use both replicas
+    for v in vehicles:
+        assert httpx.delete(f"{cluster}/v1/vehicles/{v}", headers=AUTH).status_code == 204  # found where it lives
+
+
+@pytest.mark.slow
+def test_metrics_of_every_replica_reach_one_scrape(cluster, settings, images):
+    deploy(settings, replicas=2)
+    ids = wait_replicas(2)
+    for s in range(6):
+        assert plan(cluster, images, s).status_code == 200
+    deadline = time.monotonic() + 30
+    while True:  # a replica's series are as fresh as its last push (0.5 s here)
+        r = httpx.get(cluster + "/metrics", headers=AUTH)
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
+        lines = r.text.splitlines()
+        built = {rid for rid in ids if any(x.startswith("planner_build_info{") and f'replica="{rid}"' in x
+                                           for x in lines)}
+        plans = sum(float(x.rsplit(" ", 1)[1]) for x in lines
+                    if x.startswith('planner_requests_total{code="200",handler="/v1/plan",method="POST"'))
+        if built == ids and plans == 6:
+            break
+        assert time.monotonic() < deadline, (built, plans)
+        time.sleep(0.5)
+    assert r.text.count("# TYPE planner_request_duration_seconds histogram") == 1
+    assert httpx.get(cluster + "/metrics").status_code == 401  # the app's auth still guards it
+
+
+@pytest.mark.slow
+def test_a_killed_replica_moves_its_vehicles_with_a_reset_and_fails_only_its_inflight(cluster, settings, images):
+    """8 vehicles stream back to back (one request each in flight at any time); one replica's actor is killed. Its
+    in-flight requests (at most one per vehicle) are answered 503 not_ready + Retry-After, every other answer is
+    200, and a vehicle's history restarts exactly when it changed replica."""
+    deploy(settings, replicas=2)
+    ids = wait_replicas(2)
+    vehicles = spread(ids, 4)
+    victim = sorted(ids)[0]
+    log, stop = {v: [] for v in vehicles}, threading.Event()
+
+    def stream(v):
+        t = 0
+        while not stop.is_set():
+            sent = time.monotonic()
+            log[v].append((sent, tick(cluster, images, v, t)))
+            t += 1
+
+    with ThreadPoolExecutor(8) as pool:
+        streams = [pool.submit(stream, v) for v in vehicles]
+        _wait(lambda: all(len(x) >= 2 for x in log.values()), 60, "the vehicles did not start")
+        killed = time.monotonic()
+        ray.kill(ray.get_actor(f"SERVE_REPLICA::{APP_NAME}#planner#{victim}", namespace="serve"), no_restart=True)
+        _wait(lambda: all(any(sent > killed + 1 and r.status_code == 200 for sent, r in x) for x in log.values()),
+              60, "not every vehicle was served after the kill")
+        stop.set()
+        for f in streams:
+            f.result()
+    lost = 0
+    for v in vehicles:
+        last = None  # the replica of the vehicle's last plan
+        owner = log[v][0][1].headers["x-planner-replica"]
+        for sent, r in log[v]:
+            if r.status_code != 200:  # the request that was on the dead replica when it died
+                assert owner == victim and sent < killed + 1, (v, r.status_code, r.text)
+                assert r.status_code == 503 and r.json()["error"]["code"] == "not_ready"
+                assert r.headers["retry-after"] == "1"
+                lost += 1
+                continue
+            where, body = r.headers["x-planner-replica"], r.json()
+            assert body["history_reset"] == (where != last), (v, where, last, body)
+            assert where != victim or sent < killed + 1
+            last = where
+        assert sum(r.status_code != 200 for _, r in log[v]) <= 1  # one request in flight per vehicle
+        if owner == victim:
+            assert last != victim  # moved on, with a reset (checked above)
+    assert 1 <= lost <= 4
+    assert (ids - {victim}) <= replicas()
+
+
+@pytest.mark.slow
+def test_autoscaling_up_and_down_under_load_answers_no_5xx_and_keeps_sessions(cluster, settings, images):
+    """1 -> 2 -> 1 replicas, autoscaled on ongoing requests, while vehicles stream and plans arrive: every answer
+    is 200, and a vehicle's history restarts exactly when it changed replica."""
+    quick = {"min_replicas": 1, "max_replicas": 2, "initial_replicas": 1, "target_ongoing_requests": 1,
+             "upscale_delay_s": 0.5, "downscale_delay_s": 2, "look_back_period_s": 2, "metrics_interval_s": 0.5}
+    serve.run(build(settings, metrics_push_s=0.5, autoscale=(1, 2), autoscaling_config=quick), name=APP_NAME,
+              route_prefix="/")
+    wait_replicas(1)
+    vehicles = [f"van-{i}" for i in range(4)]
+    log, loaded, streaming = [], threading.Event(), threading.Event()
+    loaded.set()
+    streaming.set()
+
+    def stream(v):
+        t = 0
+        while streaming.is_set():
+            r = tick(cluster, images, v, t)
+            log.append((v, r.status_code, r.headers.get("x-planner-replica"),
+                        r.json() if r.status_code == 200 else r.text))
+            t += 1
+            if not loaded.is_set():
+                time.sleep(1.0)  # light traffic once the plan load is gone
+
+    def planning():
+        codes = []
+        while loaded.is_set():
+            codes.append(plan(cluster, images, len(codes)).status_code)
+        return codes
+
+    with ThreadPoolExecutor(8) as pool:
+        streams = [pool.submit(stream, v) for v in vehicles]
+        planners = [pool.submit(planning) for _ in range(3)]
+        try:
+            _wait(lambda: len(replicas()) == 2, 120, "no scale-up to 2 replicas under load")
+            _wait(lambda: len({e[2] for e in log}) == 2, 60, "the added replica got no vehicle")
+            loaded.clear()
+            plan_codes = [c for f in planners for c in f.result()]
+            _wait(lambda: len(replicas()) == 1, 120, "no scale-down to 1 replica")
+            n = len(log)
+            _wait(lambda: len(log) >= n + 8, 60, "no ticks after the scale-down")
+        finally:
+            loaded.clear()
+            streaming.clear()
+            for f in streams:
+                f.result()
+    assert plan_codes and set(plan_codes) == {200}, sorted(set(plan_codes))
+    bad = [entry for entry in log if entry[1] != 200]
+    assert not bad, bad[:3]
+    last = {}
+    for v, _, where, body in log:
+        if v in last:
+            assert body["history_reset"] == (where != last[v]), (v, where, last[v], body)
+        last[v] = where
+    assert len(set(last.values())) == 1  # every vehicle ended on the one replica left
+
+
+def _wait(condition, timeout: float, why: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, why
+        time.sleep(0.2)
