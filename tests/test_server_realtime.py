@@ -244,6 +244,68 @@ def test_a_connection_that_does_not_finish_its_headers_is_closed_with_408(srv, r
     assert httpx.get(srv.url + "/v2/health/ready").status_code == 200
 
 
+def uploading(srv, head: bytes) -> socket.socket:
+    """A connection that has sent `head` and sends its body slowly: a small send buffer, so the kernel cannot
+    hold the body on the client's behalf and what the server does with it shows."""
+    sock = connect(srv)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 16384)
+    sock.sendall(head)
+    return sock
+
+
+def test_a_body_refused_by_its_declared_length_is_drained_so_the_client_reads_the_413_not_a_reset(srv, rt):
+    size = srv.rt.settings.max_body_bytes + 500_000  # over the limit: refused from Content-Length at once
+    sock = uploading(srv, f"POST /v1/plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                          f"Content-Length: {size}\r\n\r\n".encode())
+    sock.sendall(b"x" * size)  # a server that closes while the body still arrives resets it: EPIPE / ECONNRESET
+    status, headers, payload = read_response(sock)
+    assert status == 413 and json.loads(payload)["error"]["code"] == "payload_too_large"
+    assert headers["connection"] == "close"
+    assert sock.recv(1) == b""  # a FIN after the answer, never a reset
+    sock.close()
+
+
+def test_an_upload_past_its_deadline_is_answered_and_its_rest_drained(srv, rt, images):
+    head, body = raw_request("/v1/plan", {"ego_states": EGO}, images, headers={"X-Request-Timeout-Ms": "300"})
+    sock = uploading(srv, head + body[:100])
+    time.sleep(0.5)  # the deadline passes during the upload: 503 deadline, the connection closes
+    sock.sendall(body[100:] + b"y" * 1_000_000)  # a client that sends on (and more) is drained, not reset
+    status, _, payload = read_response(sock)
+    assert status == 503 and json.loads(payload)["error"]["code"] == "deadline"
+    assert sock.recv(1) == b""
+    sock.close()
+
+
+@pytest.mark.parametrize("path, headers, status", [
+    ("/v1/plan", {"X-Request-ID": "not valid"}, 400), ("/v2/models/nope/infer", {}, 404)])
+def test_an_answer_before_the_body_keeps_the_connection_for_the_next_request(srv, rt, images, path, headers,
+                                                                            status):
+    head, body = raw_request(path, {"ego_states": EGO}, images, headers=headers)
+    sock = uploading(srv, head)
+    got, answer_headers, _ = read_response(sock)  # from the head alone, before the body is read
+    assert got == status and "connection" not in answer_headers
+    sock.sendall(body)  # discarded as it arrives
+    time.sleep(2 * srv.rt.settings.header_timeout_s)  # idle: the keep-alive timer's, not the header timer's
+    sock.sendall(b"GET /v2/health/live HTTP/1.1\r\nHost: x\r\n\r\n")
+    status, _, payload = read_response(sock)
+    assert status == 200 and json.loads(payload) == {"live": True}
+    sock.close()
+
+
+def test_a_body_that_still_arrives_after_its_answer_is_discarded_for_a_bounded_time(srv, rt):
+    sock = uploading(srv, b"POST /v2/models/nope/infer HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                          b"Transfer-Encoding: chunked\r\n\r\n")
+    status, _, _ = read_response(sock)
+    assert status == 404
+    t0 = time.monotonic()
+    with pytest.raises(OSError):  # a chunk every 50 ms, without end: the server closes, the next sends fail
+        while time.monotonic() - t0 < 10:
+            sock.sendall(b"1\r\nx\r\n")
+            time.sleep(0.05)
+    assert time.monotonic() - t0 < 4 * srv.rt.settings.header_timeout_s  # linger_s: the header timeout
+    sock.close()
+
+
 def test_many_tiny_parts_or_a_huge_part_header_are_refused_while_parsing(srv, rt, images):
     parts = multipart({"ego_states": EGO}, images) + [(f"x{i}", ("x", b"1", "image/jpeg")) for i in range(500)]
     r = post(srv, "/v1/plan", files=parts)

@@ -230,7 +230,8 @@ class ServiceMiddleware:
             if declared is not None and declared.isdigit() and int(declared) > limit:
                 state["failure_reason"] = "payload_too_large"
                 return await _send_error(send_wrapper, path, 413, PayloadTooLarge.code,
-                                         f"request body of {int(declared)} bytes exceeds the {limit}-byte limit")
+                                         f"request body of {int(declared)} bytes exceeds the {limit}-byte limit",
+                                         close=True)
             await self.app(scope, receive, send_wrapper)
         except asyncio.CancelledError:
             if self.rt.status == "draining":  # uvicorn's graceful shutdown timed out and cut this request off
@@ -258,11 +259,15 @@ def _reason(code: int) -> str:
     return _REASONS.get(code) or ("internal" if code >= 500 else "invalid_input")
 
 
-async def _send_error(send, path: str, status: int, code: str, message: str, **detail) -> None:
+async def _send_error(send, path: str, status: int, code: str, message: str, close: bool = False,
+                      **detail) -> None:
+    """An error answer before the app saw the request. `close`: a body over the limit is not worth discarding, the
+    connection closes (transport.py lingers so that the client reads this answer); otherwise the unread body is
+    discarded as it arrives and the connection carries the next request."""
     body = json.dumps(error_body(code, message, path, **detail)).encode()
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
     await send({"type": "http.response.start", "status": status,
-                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                            (b"connection", b"close")]})
+                "headers": headers + [(b"connection", b"close")] * close})
     await send({"type": "http.response.body", "body": body})
 
 

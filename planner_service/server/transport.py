@@ -1,13 +1,24 @@
-"""The HTTP server's connection limits: uvicorn's settings plus a header timeout uvicorn does not have.
+"""The HTTP server's connection limits: uvicorn's settings plus what its h11 protocol does not bound.
 
 uvicorn bounds the size of a request head (`h11_max_incomplete_event_size`: larger closes with 400), idle
 keep-alive connections (`timeout_keep_alive`) and connections plus running requests (`limit_concurrency`:
-beyond it a request is answered 503), but not the time a client may take to send its request line and
-headers: a slowloris client trickling one header byte at a time would hold its connection forever.
-`header_timeout_protocol(seconds)` is uvicorn's h11 protocol with that timer: from the connection's start, and
-from the first byte of every later request on it, the head must be complete within `seconds`, else the
-connection is answered 408 and closed (and `on_timeout()` called: the metrics count it). The body's time is the
-app's (bounded by the request's deadline).
+beyond it a request is answered 503). `http_protocol(...)` is uvicorn's h11 protocol with three more bounds:
+
+- Header time. From the connection's start, and from the first byte of every later request on it, the head
+  must be complete within `header_timeout_s`, else the connection is answered 408 and closed (and
+  `on_timeout()` called: the metrics count it). A slowloris client trickling one header byte at a time cannot
+  hold its connection. An idle connection between requests is uvicorn's keep-alive timer's, never this one's.
+- Answered before the body. A request answered before its body has arrived (a refusal from its headers: 401,
+  404, admission's 503) keeps its connection: uvicorn discards the rest of the body as it arrives, without
+  buffering it, for at most `linger_s` and `linger_bytes`; a body that takes longer or is larger has its
+  connection closed.
+- Closing while the client still sends. Closing a socket whose peer is still sending makes the kernel answer
+  with a reset, and a reset can destroy the answer before the client has read it (the client then sees
+  ECONNRESET or EPIPE instead of its 413 or 503). So when a connection is closed while a request's body or head
+  is still arriving (413 for a declared length over the limit, an upload past its deadline, 408, a malformed
+  head), the server sends its answer and a FIN, then reads and discards what still arrives until the client
+  closes its side, `linger_s` passes or `linger_bytes` have come (a lingering close, as nginx and Apache do).
+  Nothing discarded is buffered or parsed. The body's own time is the app's (bounded by the request's deadline).
 """
 
 from __future__ import annotations
@@ -20,28 +31,112 @@ import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
 
-def header_timeout_protocol(seconds: float, on_timeout: Callable[[], None] | None = None) -> type[H11Protocol]:
-    class HeaderTimeoutH11Protocol(H11Protocol):
+class _ClosingTransport:
+    """The connection's transport as uvicorn's request cycle sees it: its `close()` asks the protocol, which
+    lingers while the client is still sending; everything else is the transport's own."""
+
+    def __init__(self, transport, protocol):
+        self._transport, self._protocol = transport, protocol
+
+    def close(self) -> None:
+        self._protocol.close_connection()
+
+    def is_closing(self) -> bool:
+        return self._protocol.lingering or self._transport.is_closing()
+
+    def __getattr__(self, name):
+        return getattr(self._transport, name)
+
+
+def http_protocol(header_timeout_s: float, linger_s: float, linger_bytes: int,
+                  on_timeout: Callable[[], None] | None = None) -> type[H11Protocol]:
+    class ServiceH11Protocol(H11Protocol):
         _header_timer = None
+        _linger_timer = None  # the bound on discarding a body after its answer, or on a lingering close
+        _discard_left = 0
+        lingering = False
 
         def connection_made(self, transport) -> None:
-            super().connection_made(transport)
+            self._raw = transport
+            super().connection_made(_ClosingTransport(transport, self))
             self._arm()
 
         def data_received(self, data: bytes) -> None:
+            if self.lingering:  # closing: what still arrives is dropped unparsed
+                self._discard_left -= len(data)
+                if self._discard_left < 0:
+                    self._close_now()
+                return
+            discarding = self._linger_timer is not None
             super().data_received(data)
-            if self.conn.their_state is h11.IDLE:  # the head of a request is still incomplete
-                if self._header_timer is None:
-                    self._arm()
+            if discarding:
+                self._discard_left -= len(data)
+                if self.conn.their_state is not h11.SEND_BODY:
+                    self._cancel_linger()  # the body ended: the connection carries the next request
+                elif self._discard_left < 0:
+                    self._close_now()
+                    return
+            if self.conn.their_state is h11.IDLE:
+                if self._partial():  # a request's head has begun and is still incomplete
+                    if self._header_timer is None:
+                        self._arm()
+                elif self.conn.our_state is h11.IDLE and self.timeout_keep_alive_task is None:
+                    # Idle between requests (a discarded body just ended; uvicorn cancelled its keep-alive
+                    # timer when the data came): the keep-alive timer bounds the wait for the next request.
+                    self.timeout_keep_alive_task = self.loop.call_later(self.timeout_keep_alive,
+                                                                        self.timeout_keep_alive_handler)
             else:
                 self._disarm()
 
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            if self.conn.their_state is h11.SEND_BODY and not self.transport.is_closing():
+                # Answered before its body arrived: uvicorn discards the rest as it comes, within bounds.
+                self._discard_left = linger_bytes
+                self._linger_timer = self.loop.call_later(linger_s, self._close_now)
+
+        def close_connection(self) -> None:
+            """uvicorn's close: a lingering close while the client may still be sending, else at once."""
+            still_sending = self.conn.their_state in (h11.SEND_BODY, h11.ERROR) or self._partial()
+            if self.lingering or not still_sending or self._raw.is_closing() or not self._raw.can_write_eof():
+                self._close_now()
+                return
+            self.lingering = True
+            self._disarm()
+            self._cancel_linger()
+            if self.timeout_keep_alive_task is not None:
+                self.timeout_keep_alive_task.cancel()
+                self.timeout_keep_alive_task = None
+            self._discard_left = linger_bytes
+            self._linger_timer = self.loop.call_later(linger_s, self._close_now)
+            self._raw.write_eof()  # the FIN follows the answer; reading goes on
+            self.flow.resume_reading()
+
+        def shutdown(self) -> None:
+            if self._linger_timer is not None:  # discarding or lingering when the server stops: closed at once
+                self._close_now()
+                return
+            super().shutdown()
+
+        def eof_received(self) -> None:
+            return None  # the client closed its side: the transport closes (after the answer is written)
+
         def connection_lost(self, exc) -> None:
             self._disarm()
+            self._cancel_linger()
             super().connection_lost(exc)
 
+        def _close_now(self) -> None:
+            self._cancel_linger()
+            self._raw.close()
+
+        def _cancel_linger(self) -> None:
+            if self._linger_timer is not None:
+                self._linger_timer.cancel()
+                self._linger_timer = None
+
         def _arm(self) -> None:
-            self._header_timer = self.loop.call_later(seconds, self._header_timeout)
+            self._header_timer = self.loop.call_later(header_timeout_s, self._header_timeout)
 
         def _disarm(self) -> None:
             if self._header_timer is not None:
@@ -52,11 +147,11 @@ def header_timeout_protocol(seconds: float, on_timeout: Callable[[], None] | Non
             self._header_timer = None
             if self.transport.is_closing() or self.conn.their_state is not h11.IDLE:
                 return
-            if self.conn.our_state is h11.IDLE and self.conn.their_state is h11.IDLE and not self._partial():
-                self.transport.close()  # idle between requests: uvicorn's keep-alive timer's case, just close
+            if self.conn.our_state is h11.IDLE and not self._partial():
+                self.transport.close()  # a connection that never sent a byte
                 return
             body = json.dumps({"error": {"code": "request_timeout", "message":
-                                         f"request headers not received within {seconds:g} s"}}).encode()
+                                         f"request headers not received within {header_timeout_s:g} s"}}).encode()
             self.transport.write(b"HTTP/1.1 408 Request Timeout\r\ncontent-type: application/json\r\n"
                                  b"connection: close\r\ncontent-length: " + str(len(body)).encode() + b"\r\n\r\n"
                                  + body)
@@ -67,15 +162,18 @@ def header_timeout_protocol(seconds: float, on_timeout: Callable[[], None] | Non
         def _partial(self) -> bool:
             return bool(self.conn.trailing_data[0])
 
-    return HeaderTimeoutH11Protocol
+    return ServiceH11Protocol
 
 
 def uvicorn_config(app, settings, **overrides) -> uvicorn.Config:
-    """The uvicorn config of `settings`' limits (serve() and the tests start servers through it)."""
+    """The uvicorn config of `settings`' limits (serve() and the tests start servers through it). A body answered
+    before it arrived may take `header_timeout_s` and `max_body_bytes` more to be discarded."""
+    protocol = http_protocol(settings.header_timeout_s, linger_s=settings.header_timeout_s,
+                             linger_bytes=2 * settings.max_body_bytes, on_timeout=_timeout_counter(app))
     kw = dict(host=settings.host, port=settings.port, log_level=settings.log_level, access_log=False,
               timeout_graceful_shutdown=settings.drain_timeout_s, timeout_keep_alive=settings.keep_alive_timeout_s,
               limit_concurrency=settings.max_connections, h11_max_incomplete_event_size=settings.max_header_bytes,
-              http=header_timeout_protocol(settings.header_timeout_s, _timeout_counter(app)))
+              http=protocol)
     return uvicorn.Config(app, **{**kw, **overrides})
 
 
