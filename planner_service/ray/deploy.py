@@ -86,14 +86,14 @@ def run(settings: Settings, *, replicas: int | None = None, autoscale: tuple[int
         os.environ.setdefault(PROXY_CALLBACK_ENV, PROXY_CALLBACK)  # read by the proxy this cluster starts
     ray.init(address=address, include_dashboard=False if address is None else None)
     stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):  # after ray.init, which installs its own
+        signal.signal(sig, lambda *_: stop.set())
     try:
         serve.start(http_options={"host": settings.host, "port": settings.port})
         serve.run(build(settings, replicas=replicas, autoscale=autoscale, cpus_per_replica=cpus_per_replica),
                   name=APP_NAME, route_prefix="/")
         log.info("serving on http://%s:%d through Ray Serve (%s)", settings.host, settings.port,
                  f"autoscale {autoscale[0]}..{autoscale[1]}" if autoscale else f"{replicas or 1} replicas")
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
         stop.wait()
         log.info("draining: the replicas finish their in-flight and queued plans")
         serve.delete(APP_NAME)

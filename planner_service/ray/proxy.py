@@ -70,16 +70,19 @@ class ReplicaLossMiddleware:
                 await self.app(scope, receive, send_wrapper)
         except asyncio.TimeoutError:
             if not state["started"]:
-                body = {"ready": False, "live": False, "status": "no_replica"}
-                await _send_json(send, 503, body)
+                await _unavailable(send, path, "no replica answered")
             return
         if not state["started"]:  # Ray's proxy sent nothing: the replica died mid-request
             await _unavailable(send, path, "the replica serving this request stopped")
 
 
 async def _unavailable(send, path: str, why: str) -> None:
-    await _send_json(send, 503, error_body("not_ready", f"{why}; retry (another replica will serve it)", path),
-                     [(b"retry-after", str(RETRY_AFTER_S).encode())])
+    """503 + Retry-After; a health probe gets its own body shape (`ready`/`live` false, status `no_replica`)."""
+    if path.startswith("/v2/health/"):
+        body = {path.rsplit("/", 1)[-1]: False, "status": "no_replica"}
+    else:
+        body = error_body("not_ready", f"{why}; retry (another replica will serve it)", path)
+    await _send_json(send, 503, body, [(b"retry-after", str(RETRY_AFTER_S).encode())])
 
 
 async def _send_json(send, status: int, body: dict, headers=()) -> None:

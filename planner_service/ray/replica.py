@@ -32,6 +32,7 @@ from planner_service.server.settings import Settings
 log = logging.getLogger(__name__)
 
 _STARTING = ("loading", "warming")
+HUB_TIMEOUT_S = 2.0  # a handle call waits for a hub replica; at shutdown there may be none
 
 
 class ReplicaApp:
@@ -88,7 +89,8 @@ class ReplicaApp:
     async def _push_metrics(self) -> None:
         while True:
             try:
-                self.others = await self.hub.exchange.remote(self.name, self.rt.metrics.render())
+                self.others = await asyncio.wait_for(self.hub.exchange.remote(self.name, self.rt.metrics.render()),
+                                                     HUB_TIMEOUT_S)
             except Exception:  # noqa: BLE001 - metrics never take the replica down; the next push retries
                 log.warning("metrics push to the hub failed", exc_info=True)
             await asyncio.sleep(self.push_s)
@@ -99,7 +101,7 @@ class ReplicaApp:
         self._pusher.cancel()
         self._pusher = None
         try:
-            await self.hub.forget.remote(self.name)
+            await asyncio.wait_for(self.hub.forget.remote(self.name), HUB_TIMEOUT_S)  # the hub may be gone
         except Exception:  # noqa: BLE001 - the hub drops a silent replica after its stale time anyway
             log.warning("could not remove this replica's metrics from the hub", exc_info=True)
 
