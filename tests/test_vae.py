@@ -8,8 +8,9 @@ import torch
 import torch.nn.functional as F
 
 from planner_service.config import VAEConfig
-from planner_service.model.vae import (AvgDown3D, CausalConv3d, DupUp3D, FeatureCache, WanVAE, patchify,
-                                       unpatchify)
+from planner_service.model import vae as vae_module
+from planner_service.model.vae import (AvgDown3D, AttentionBlock, CausalConv3d, DupUp3D, FeatureCache, WanVAE,
+                                       patchify, rms_norm, rms_norm_rows, unpatchify)
 
 FIXTURE = Path(__file__).parent / "fixtures" / "wan22_vae_keys.json"
 TINY = VAEConfig(dim=8, dec_dim=8)
@@ -135,6 +136,36 @@ def test_wide_bf16_causal_conv_on_cpu_matches_float32_reference():
     half = conv.to(torch.bfloat16)
     out = torch.cat([half(x[:, :, :1].bfloat16(), cache), half(x[:, :, 1:].bfloat16(), cache)], 2).float()
     assert (out - ref).abs().max() / ref.abs().max() < 0.02
+
+
+@pytest.mark.parametrize("silu,prefix_frames,batch", [(True, 2, 1), (False, 0, 2), (True, 1, 2)])
+def test_row_blocked_norm_is_bitwise_the_reference_norm(monkeypatch, silu, prefix_frames, batch):
+    monkeypatch.setattr(vae_module, "NORM_BLOCK", 7 * 24)  # 24 channels: 7 rows a block, a ragged last block
+    torch.manual_seed(0)
+    cl = torch.channels_last_3d
+    x = torch.randn(batch, 24, 3, 5, 6).bfloat16().contiguous(memory_format=cl)
+    g = torch.rand(24, 1, 1, 1) + 0.5
+    prefix = torch.randn(batch, 24, prefix_frames, 5, 6).bfloat16() if prefix_frames else None
+    out = rms_norm_rows(x, g, silu, prefix)
+    assert out.is_contiguous(memory_format=cl)
+    assert torch.equal(out, rms_norm(x, g, silu, prefix))
+    assert torch.equal(rms_norm_rows(x.contiguous(), g, silu, prefix), rms_norm(x.contiguous(), g, silu, prefix))
+
+
+def test_attention_block_equals_single_head_attention_over_each_frame():
+    torch.manual_seed(0)
+    blk = AttentionBlock(16).eval()
+    with torch.no_grad():
+        blk.norm.gamma.uniform_(0.5, 1.5)
+    x = torch.randn(2, 16, 3, 4, 5)
+    y = x.transpose(1, 2).reshape(6, 16, 4, 5)  # (B*T, C, H, W)
+    n = y / y.norm(dim=1, keepdim=True).clamp_min(1e-12) * 16**0.5 * blk.norm.gamma
+    q, k, v = blk.to_qkv(n).flatten(2).transpose(1, 2).chunk(3, dim=-1)  # each (B*T, HW, C)
+    a = torch.softmax(q @ k.transpose(1, 2) / 16**0.5, dim=-1) @ v
+    ref = x + blk.proj(a.transpose(1, 2).reshape(6, 16, 4, 5)).reshape(2, 3, 16, 4, 5).transpose(1, 2)
+    with torch.no_grad():
+        torch.testing.assert_close(blk(x), ref, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(blk(x.contiguous(memory_format=torch.channels_last_3d)), ref, rtol=1e-5, atol=1e-5)
 
 
 def test_latent_0_equals_encoding_frame_0_alone(vae):

@@ -20,9 +20,11 @@ Conventions:
   weights: the same sums without moving time into the batch axis.
 - Where a causal conv's output frame sees only leading zero frames in some taps (the first chunk), those taps
   are skipped: the same sum without multiplying zeros, a third of the first frame's conv work.
-- Speed (benchmarks/vae.py): 16-bit weights run with channels_last_3d activations end to end; each RMS_norm +
-  SiLU writes the next conv's input with its cached frames already in front (no separate cat); the last chunk
-  does not refill the cache; `compile_norms()` fuses the norms into single kernels with torch.compile.
+- Speed (benchmarks/vae.py, benchmarks/vae_ab.py): 16-bit weights run with channels_last_3d activations end to
+  end; each RMS_norm + SiLU runs over L2-sized blocks of pixel rows (`rms_norm_rows`) and writes the next conv's
+  input with its cached frames already in front (no separate cat); the attention block's 1x1 convs run as
+  linears on the channels-last token view, so SDPA takes its flash kernel; the last chunk does not refill the
+  cache; `compile_norms()` fuses the norms into single kernels with torch.compile.
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ CACHE_FRAMES = 2  # a k_t = 3 causal conv needs the last 2 input frames of the p
 # oneDNN's 16-bit 3x3x3 conv kernels run at ~0.2 TFLOP/s with >= 512 input channels on 28x336 frames (the
 # encoder's last stages, the decoder), ~8x below one (1, 3, 3) conv per time tap; narrower layers are fine.
 SPLIT_TAPS_CHANNELS = 512
+# Rows x channels per block of the eager RMS_norm: its float32 temporaries (1 MiB) stay in a core's L2.
+NORM_BLOCK = 1 << 18
 PATCH = 2  # the 2x2 space-to-depth before the encoder / after the decoder
 
 
@@ -110,8 +114,9 @@ class CausalConv3d(nn.Conv3d):
 def rms_norm(x: torch.Tensor, g: torch.Tensor, silu: bool, prefix: torch.Tensor | None = None) -> torch.Tensor:
     """x / max(||x||_2 over channels, 1e-12) * g, then SiLU if asked; math in float32, result in x's dtype.
 
-    g is the float32 per-channel factor gamma * sqrt(C). `prefix` (B, C, p, H, W) is prepended in time
-    (a causal conv's cached frames). A free function, so `WanVAE.compile_norms` can fuse it into one kernel.
+    g is the float32 per-channel factor gamma * sqrt(C) (C, 1, 1, 1). `prefix` (B, C, p, H, W) is prepended in
+    time (a causal conv's cached frames). The reference form: whole-tensor float32 temporaries; the one that
+    `WanVAE.compile_norms` fuses into a single kernel.
     """
     norm = torch.linalg.vector_norm(x, dim=1, keepdim=True, dtype=torch.float32).clamp_min_(1e-12)
     y = (x / norm).mul_(g)  # float32 by promotion
@@ -121,18 +126,53 @@ def rms_norm(x: torch.Tensor, g: torch.Tensor, silu: bool, prefix: torch.Tensor 
     return y if prefix is None else torch.cat([prefix, y], 2)
 
 
+def rms_norm_rows(x: torch.Tensor, g: torch.Tensor, silu: bool, prefix: torch.Tensor | None = None) -> torch.Tensor:
+    """`rms_norm` with the same float32 ops in the same order (bitwise equal), run over blocks of pixel rows.
+
+    For a channels-last x, (B, T, H, W, C) is contiguous, so each block of NORM_BLOCK rows x C channels is one
+    slice; its float32 temporaries stay in L2 instead of making five round trips through memory, and the
+    result is written straight into the conv input after the prefix frames (no cat). Other layouts take
+    `rms_norm`.
+    """
+    if x.ndim != 5 or x.device.type != "cpu" or not x.permute(0, 2, 3, 4, 1).is_contiguous():
+        return rms_norm(x, g, silu, prefix)
+    b, c, t, h, w = x.shape
+    rows = x.permute(0, 2, 3, 4, 1)  # (B, T, H, W, C)
+    p = 0 if prefix is None else prefix.shape[2]
+    out = torch.empty((b, c, p + t, h, w), dtype=x.dtype, device=x.device, memory_format=torch.channels_last_3d)
+    if p:
+        out[:, :, :p].copy_(prefix)
+    out_rows = out.permute(0, 2, 3, 4, 1)  # (B, p + T, H, W, C), contiguous
+    g = g.reshape(1, c)
+    step = max(1, NORM_BLOCK // c)
+    n = min(step, t * h * w)
+    tmp = torch.empty((n, c), dtype=torch.float32, device=x.device)
+    norm = torch.empty((n, 1), dtype=torch.float32, device=x.device)
+    for i in range(b):
+        src, dst = rows[i].reshape(-1, c), out_rows[i, p:].reshape(-1, c)  # (T*H*W, C) views
+        for s in range(0, src.shape[0], step):
+            xb = src[s:s + step]
+            k = xb.shape[0]
+            nb = torch.linalg.vector_norm(xb, dim=1, keepdim=True, dtype=torch.float32, out=norm[:k]).clamp_min_(1e-12)
+            y = torch.div(xb, nb, out=tmp[:k]).mul_(g)
+            if silu:
+                F.silu(y, inplace=True)
+            dst[s:s + step].copy_(y)
+    return out
+
+
 class RMSNorm(nn.Module):
     """Official RMS_norm: y = x / max(||x||_2 over channels, 1e-12) * sqrt(C) * gamma (no bias); + optional SiLU.
 
     gamma is (C, 1, 1, 1) for 5-D input, (C, 1, 1) in the attention block (`images=True`), as the official keys.
-    `impl` is `rms_norm` or its compiled form.
+    `impl` is `rms_norm_rows` (eager), or the compiled `rms_norm`.
     """
 
     def __init__(self, dim: int, images: bool = False):
         super().__init__()
         self.scale = dim**0.5
         self.gamma = nn.Parameter(torch.ones(dim, 1, 1) if images else torch.ones(dim, 1, 1, 1))
-        self.impl = rms_norm
+        self.impl = rms_norm_rows
 
     def forward(self, x: torch.Tensor, silu: bool = False, prefix: torch.Tensor | None = None) -> torch.Tensor:
         return self.impl(x, self.gamma.float() * self.scale, silu, prefix)
@@ -167,13 +207,15 @@ class AttentionBlock(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, c, t, h, w = x.shape
-        y = x.transpose(1, 2).reshape(b * t, c, h, w)  # (B*T, C, H, W)
-        qkv = self.to_qkv(self.norm(y)).reshape(b * t, 1, 3 * c, h * w).transpose(-1, -2)  # (B*T, 1, HW, 3C)
+        y = self.norm.impl(x, (self.norm.gamma.float() * self.norm.scale).view(c, 1, 1, 1), False)
+        # The 1x1 convs as linears over (B*T, 1, HW, C) tokens, a view of channels-last activations: q, k, v keep
+        # a unit last stride, which SDPA's flash kernel needs (a strided head dim falls back to the math path).
+        tokens = y.permute(0, 2, 3, 4, 1).reshape(b * t, 1, h * w, c)  # (B*T, 1, HW, C)
+        qkv = F.linear(tokens, self.to_qkv.weight.view(3 * c, c), self.to_qkv.bias)  # (B*T, 1, HW, 3C)
         q, k, v = qkv.chunk(3, dim=-1)  # each (B*T, 1, HW, C)
         y = F.scaled_dot_product_attention(q, k, v)  # (B*T, 1, HW, C)
-        y = y.squeeze(1).transpose(1, 2).reshape(b * t, c, h, w)
-        y = self.proj(y).reshape(b, t, c, h, w).transpose(1, 2)  # (B, C, T, H, W)
-        return x + y
+        y = F.linear(y, self.proj.weight.view(c, c), self.proj.bias)
+        return x + y.view(b, t, h, w, c).permute(0, 4, 1, 2, 3)  # (B, C, T, H, W)
 
 
 class AvgDown3D(nn.Module):
