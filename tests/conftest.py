@@ -1,7 +1,15 @@
+import socket
+import threading
+import time
+
 import pytest
 import torch
+import uvicorn
 
 from planner_service.checkpoint import make_demo_checkpoint
+from planner_service.server.app import create_app
+from planner_service.server.settings import Settings
+from planner_service.server.transport import uvicorn_config
 
 
 @pytest.fixture(autouse=True)
@@ -16,3 +24,57 @@ def ckpt(tmp_path_factory):
     path = tmp_path_factory.mktemp("ckpt") / "tiny"
     make_demo_checkpoint(path, preset="tiny", seed=0)
     return path
+
+
+class Served:
+    """An app served by uvicorn (the service's own config) on a free loopback port, in a thread."""
+
+    def __init__(self, app):
+        self.app, self.rt = app, app.state.runtime
+        sock = socket.socket()
+        sock.bind(("127.0.0.1", 0))
+        self.port = sock.getsockname()[1]
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.server = uvicorn.Server(uvicorn_config(app, self.rt.settings, log_level="warning"))
+        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [sock]}, daemon=True)
+        self.thread.start()
+        deadline = time.monotonic() + 30
+        while not self.server.started:
+            assert time.monotonic() < deadline and self.thread.is_alive(), "server did not start"
+            time.sleep(0.01)
+
+    def wait_ready(self, timeout=60):
+        deadline = time.monotonic() + timeout
+        while self.rt.status != "ready":
+            assert time.monotonic() < deadline and self.rt.status != "failed", self.rt.status
+            time.sleep(0.02)
+
+    def stop(self):
+        self.server.should_exit = True
+        self.thread.join(30)
+
+
+@pytest.fixture(scope="module")
+def serve(ckpt):
+    """serve(**settings) -> a running server, by default on the tiny checkpoint with one warm-up plan and a 10 s
+    default deadline (a loaded test machine must not turn plans into 503s); ready unless `ready=False`. Every
+    server is stopped when the module's tests are done; a test may stop its own earlier."""
+    started = []
+
+    def start(*, planner_factory=None, ready=True, **settings) -> Served:
+        settings = {"checkpoint": ckpt, "warmup_iters": 1, "default_timeout_ms": 10_000, **settings}
+        s = Served(create_app(Settings(**settings), planner_factory))
+        started.append(s)
+        if ready:
+            s.wait_ready()
+        return s
+
+    yield start
+    for s in started:
+        s.stop()
+
+
+@pytest.fixture(scope="module")
+def served(serve):
+    """The module's server with serve()'s defaults; a module that needs other limits overrides this fixture."""
+    return serve()

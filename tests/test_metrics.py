@@ -5,14 +5,11 @@ and platform collectors and the build info."""
 import platform
 
 import httpx
-import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from planner_service import __version__
-from planner_service.server.app import create_app
 from planner_service.server.metrics import FAILURE_REASONS
-from planner_service.server.settings import Settings
-from test_server import EGO, Served, multipart, sample_images
+from test_server import EGO, multipart, sample_images
 
 W, H = 130, 74
 
@@ -37,14 +34,6 @@ FAMILIES = {
     "planner_service_time_estimate_seconds": ("gauge", {"part"}),
     "planner_model_info": ("gauge", {"name", "version", "sha256", "trained"}),
 }
-
-
-@pytest.fixture(scope="module")
-def served(ckpt):
-    s = Served(create_app(Settings(checkpoint=ckpt, warmup_iters=1, default_timeout_ms=10_000)))
-    s.wait_ready()
-    yield s
-    s.stop()
 
 
 def families(served) -> dict:

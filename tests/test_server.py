@@ -14,44 +14,14 @@ from concurrent.futures import ThreadPoolExecutor
 import httpx
 import numpy as np
 import pytest
-import uvicorn
 from pydantic import SecretStr
 
 from planner_service.client import PlannerClient, PlannerError, sample_ego_states, sample_images
 from planner_service.config import CAMERAS
 from planner_service.planner import Planner
-from planner_service.server.app import create_app
-from planner_service.server.settings import Settings
-from planner_service.server.transport import uvicorn_config
 
 W, H = 130, 74  # covers the tiny preset's 65x37 resize
 EGO = sample_ego_states()
-
-
-class Served:
-    def __init__(self, app):
-        self.app, self.rt = app, app.state.runtime
-        sock = socket.socket()
-        sock.bind(("127.0.0.1", 0))
-        self.url = f"http://127.0.0.1:{sock.getsockname()[1]}"
-        self.port = sock.getsockname()[1]
-        self.server = uvicorn.Server(uvicorn_config(app, self.rt.settings, log_level="warning"))
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [sock]}, daemon=True)
-        self.thread.start()
-        deadline = time.monotonic() + 30
-        while not self.server.started:
-            assert time.monotonic() < deadline and self.thread.is_alive(), "server did not start"
-            time.sleep(0.01)
-
-    def wait_ready(self, timeout=60):
-        deadline = time.monotonic() + timeout
-        while self.rt.status != "ready":
-            assert time.monotonic() < deadline and self.rt.status != "failed", self.rt.status
-            time.sleep(0.02)
-
-    def stop(self):
-        self.server.should_exit = True
-        self.thread.join(30)
 
 
 class GatedPlanner:
@@ -74,13 +44,8 @@ class GatedPlanner:
 
 
 @pytest.fixture(scope="module")
-def served(ckpt):
-    s = Served(create_app(Settings(checkpoint=ckpt, warmup_iters=1, max_body_bytes=1_000_000, max_batch_size=4,
-                                   max_queue_delay_ms=2.0, max_queue_size=64,
-                                   default_timeout_ms=10_000)))  # a loaded test machine must not turn into 503s
-    s.wait_ready()
-    yield s
-    s.stop()
+def served(serve):
+    return serve(max_body_bytes=1_000_000, max_batch_size=4, max_queue_delay_ms=2.0, max_queue_size=64)
 
 
 @pytest.fixture(scope="module")
@@ -391,7 +356,7 @@ def test_openapi_documents_the_response_models_and_both_body_forms(served):
 # -- execution: readiness, queue bound, deadlines, drain --------------------------------------------------
 
 @pytest.fixture()
-def gated(ckpt):
+def gated(serve, ckpt):
     """A server whose load waits for `load_gate` and whose planner computes only when `planner.gate` is open."""
     load_gate = threading.Event()
     box = {}
@@ -401,9 +366,7 @@ def gated(ckpt):
         box["planner"] = GatedPlanner(Planner.from_checkpoint(ckpt))
         return box["planner"]
 
-    s = Served(create_app(Settings(checkpoint=ckpt, warmup_iters=1, max_queue_size=1, retry_after_s=2,
-                                   default_timeout_ms=10_000),
-                          planner_factory=factory))
+    s = serve(planner_factory=factory, ready=False, max_queue_size=1, retry_after_s=2)
     s.load_gate, s.box = load_gate, box
     yield s
     load_gate.set()
@@ -425,7 +388,7 @@ def test_ready_only_after_load_warm_up_and_self_check_and_503_while_draining(gat
         assert c.plan(images, EGO, seed=1).seed == 1  # accepted work still completes while draining
 
 
-def test_a_checkpoint_that_fails_verification_leaves_the_server_unready_and_not_live(ckpt, tmp_path):
+def test_a_checkpoint_that_fails_verification_leaves_the_server_unready_and_not_live(serve, ckpt, tmp_path):
     import shutil
 
     bad = tmp_path / "bad"
@@ -435,7 +398,7 @@ def test_a_checkpoint_that_fails_verification_leaves_the_server_unready_and_not_
         last = f.read(1)
         f.seek(-1, 2)
         f.write(bytes([last[0] ^ 1]))
-    s = Served(create_app(Settings(checkpoint=bad, warmup_iters=0)))
+    s = serve(checkpoint=bad, warmup_iters=0, ready=False)
     try:
         deadline = time.monotonic() + 30
         while s.rt.status != "failed":
@@ -562,15 +525,14 @@ def test_a_drain_that_times_out_exits_non_zero(ckpt, images):
 
 # -- the engine setting ---------------------------------------------------------------------------------------
 
-def test_model_card_of_a_planner_built_in_memory_is_served(images):
+def test_model_card_of_a_planner_built_in_memory_is_served(serve, images):
     from planner_service.config import preset
     from planner_service.model.sv_wam import SVWAM, init_weights
 
     cfg = preset("tiny")
     planner = Planner(init_weights(SVWAM(cfg, branches=("action",)), 0), cfg)
-    s = Served(create_app(Settings(warmup_iters=0, default_timeout_ms=10_000), planner_factory=lambda: planner))
+    s = serve(checkpoint=None, warmup_iters=0, planner_factory=lambda: planner)
     try:
-        s.wait_ready()
         with PlannerClient(s.url) as c:
             m = c.model()
             r = c.plan(images, EGO, seed=3)
@@ -580,8 +542,8 @@ def test_model_card_of_a_planner_built_in_memory_is_served(images):
         s.stop()
 
 
-def test_engine_cuda_graph_on_a_cpu_fails_start_up_clearly(ckpt, caplog):
-    s = Served(create_app(Settings(checkpoint=ckpt, warmup_iters=0, engine="cuda-graph")))
+def test_engine_cuda_graph_on_a_cpu_fails_start_up_clearly(serve, caplog):
+    s = serve(warmup_iters=0, engine="cuda-graph", ready=False)
     try:
         deadline = time.monotonic() + 30
         while s.rt.status != "failed":
@@ -594,8 +556,8 @@ def test_engine_cuda_graph_on_a_cpu_fails_start_up_clearly(ckpt, caplog):
 
 
 @pytest.mark.slow
-def test_engine_compile_serves_the_eager_trajectories_within_the_self_check_tolerance(ckpt, images, served):
-    s = Served(create_app(Settings(checkpoint=ckpt, warmup_iters=1, engine="compile", default_timeout_ms=10_000)))
+def test_engine_compile_serves_the_eager_trajectories_within_the_self_check_tolerance(serve, images, served):
+    s = serve(engine="compile", ready=False)
     try:
         s.wait_ready(timeout=600)  # warm-up compiles every graph size
         with PlannerClient(s.url) as c, PlannerClient(served.url) as eager:

@@ -10,22 +10,11 @@ import pytest
 
 from planner_service.client import PlannerClient, sample_ego_states, sample_images
 from planner_service.config import CAMERAS
-from planner_service.server.app import create_app
-from planner_service.server.settings import Settings
-from test_server import Served
 
 http = pytest.importorskip("tritonclient.http")
 
 W, H = 130, 74
 EGO = sample_ego_states()
-
-
-@pytest.fixture(scope="module")
-def served(ckpt):
-    s = Served(create_app(Settings(checkpoint=ckpt, warmup_iters=1, default_timeout_ms=10_000)))
-    s.wait_ready()
-    yield s
-    s.stop()
 
 
 @pytest.fixture(scope="module")

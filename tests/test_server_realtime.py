@@ -19,9 +19,7 @@ from pydantic import SecretStr
 
 from planner_service.client import sample_images
 from planner_service.planner import Planner
-from planner_service.server.app import create_app
-from planner_service.server.settings import Settings
-from test_server import EGO, H, W, Served, _metric, current, multipart
+from test_server import EGO, H, W, _metric, current, multipart
 
 STAGE_TIMEOUT_S = 30
 
@@ -58,18 +56,15 @@ class HookedPlanner:
 
 
 @pytest.fixture(scope="module")
-def srv(ckpt):
+def srv(serve, ckpt):
     box = {}
 
     def factory():
         box["planner"] = HookedPlanner(Planner.from_checkpoint(ckpt))
         return box["planner"]
 
-    s = Served(create_app(Settings(checkpoint=ckpt, warmup_iters=1, default_timeout_ms=10_000, max_queue_size=8,
-                                   header_timeout_s=0.5, max_inflight_bodies=4, max_body_bytes=2_000_000,
-                                   max_inflight_body_bytes=8_000_000, retry_after_s=2),
-                          planner_factory=factory))
-    s.wait_ready()
+    s = serve(planner_factory=factory, max_queue_size=8, header_timeout_s=0.5, max_inflight_bodies=4,
+              max_body_bytes=2_000_000, max_inflight_body_bytes=8_000_000, retry_after_s=2)
     s.planner = box["planner"]
     yield s
     s.planner.gate.set()
