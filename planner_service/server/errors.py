@@ -77,20 +77,30 @@ class SessionLimit(ServiceError):
     status, code, reason = 503, "session_limit", "session_limit"
 
 
-class DeadlineExpired(ServiceError):
-    """The deadline passed; `stage` says where the request was then (metrics only, not in the body)."""
+class DeadlineError(ServiceError):
+    """A 503 about the request's deadline; `stage` says where the request was when it was refused (the label of
+    `planner_deadline_exceeded_total`, never in the body)."""
 
-    status, code, reason = 503, "deadline", "deadline"
+    status, stage = 503, "admission"
+
+    def __init__(self, message: str, stage: str | None = None, headers: dict[str, str] | None = None):
+        super().__init__(message, headers=headers)
+        self.stage = stage or self.stage
+
+
+class DeadlineExpired(DeadlineError):
+    """The deadline passed at `stage`: upload, decode, queue, vis_enc, prefix or step."""
+
+    code, reason = "deadline", "deadline"
 
     def __init__(self, message: str = "Request timeout expired", stage: str = "queue", headers=None):
-        super().__init__(message, headers=headers)
-        self.stage = stage
+        super().__init__(message, stage, headers)
 
 
-class DeadlineUnmeetable(ServiceError):
+class DeadlineUnmeetable(DeadlineError):
     """Admission: the measured service time and the work ahead say the deadline cannot be met."""
 
-    status, code, reason = 503, "deadline_unmeetable", "admission"
+    code, reason = "deadline_unmeetable", "admission"
 
 
 class Busy(ServiceError):
@@ -126,10 +136,8 @@ def error_response(exc: ServiceError, path: str = "") -> JSONResponse:
 def install_error_handlers(app: FastAPI) -> None:
     async def on_service_error(request: Request, exc: ServiceError) -> JSONResponse:
         request.state.failure_reason = exc.reason
-        if isinstance(exc, DeadlineExpired):
+        if isinstance(exc, DeadlineError):
             request.state.deadline_stage = exc.stage
-        elif isinstance(exc, DeadlineUnmeetable):
-            request.state.deadline_stage = "admission"
         if exc.status >= 500 and exc.reason == "internal":
             log.error("internal error on %s: %s", request.url.path, exc.message)
         return error_response(exc, request.url.path)
