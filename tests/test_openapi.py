@@ -14,9 +14,6 @@ import pytest
 from pydantic import SecretStr
 
 from planner_service.config import CAMERAS
-from planner_service.server.app import create_app
-from planner_service.server.settings import Settings
-from test_server import Served
 
 TOKEN = "contract-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -24,13 +21,8 @@ TESTS = Path(__file__).resolve().parent
 
 
 @pytest.fixture(scope="module")
-def served(ckpt):
-    # A long keep-alive: schemathesis reuses its connections, and a loaded machine must not race their idle close.
-    s = Served(create_app(Settings(checkpoint=ckpt, warmup_iters=1, default_timeout_ms=10_000, max_queue_size=64,
-                                   keep_alive_timeout_s=120, api_token=SecretStr(TOKEN))))
-    s.wait_ready()
-    yield s
-    s.stop()
+def served(serve):
+    return serve(max_queue_size=64, api_token=SecretStr(TOKEN))
 
 
 @pytest.fixture(scope="module")
@@ -118,25 +110,21 @@ def test_image_parts_are_named_properties_and_ego_states_has_its_length(spec):
 
 
 @pytest.mark.slow
-@pytest.mark.slow
-@pytest.mark.skipif(os.environ.get("PLANNER_SCHEMATHESIS") != "1",
-                    reason="set PLANNER_SCHEMATHESIS=1: a failure under a loaded machine is still unexplained")
 def test_schemathesis_finds_no_failure_of_any_check(served, tmp_path):
     """`schemathesis run` with every check (status codes, content types, headers, response schemas, positive and
-    negative data, auth, methods, stateful links) against the live service: no failure."""
+    negative data, auth, methods, stateful links) against the live service: every operation tested, every case
+    answered (no transport error: a refusal before the body is read still reaches the client) and no failure."""
     pytest.importorskip("schemathesis")
     env = {**os.environ, "SCHEMATHESIS_HOOKS": "schemathesis_hooks",
            "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
     cmd = [sys.executable, "-m", "schemathesis.cli", "--config-file", str(TESTS / "schemathesis.toml"), "run",
-           served.url + "/openapi.json", "-H", f"Authorization: Bearer {TOKEN}", "--max-examples", "25",
+           served.url + "/openapi.json", "-H", f"Authorization: Bearer {TOKEN}", "--max-examples", "20",
            "--no-color", "--seed", "1"]
-    run = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    run = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
     tail = run.stdout[-4000:]
-    # No check may fail. A transport error (a connection reset under a loaded machine, seen once in many runs and
-    # not yet explained) is reported by schemathesis as an error, not a check failure; at most one is tolerated.
-    assert "Failures:" not in run.stdout and "unique failure" not in run.stdout, tail
-    cases = re.search(r"(\d+) generated, (\d+) passed(?:, (\d+) errored)?", run.stdout)
-    assert cases and int(cases.group(1)) > 500, tail
-    assert cases.group(1) == cases.group(2) and int(cases.group(3) or 0) <= 1, tail
-    assert run.returncode == 0 or cases.group(3), tail
-    print(cases.group(0))
+    assert run.returncode == 0 and "No issues found" in run.stdout, tail
+    operations = re.search(r"Selected: (\d+)/(\d+)\s+Tested: (\d+)", run.stdout)
+    assert operations and operations.group(1) == operations.group(2) == operations.group(3), tail
+    cases = re.search(r"(\d+) generated, (\d+) passed(, \d+ errored)?", run.stdout)
+    assert cases and int(cases.group(1)) > 500 and cases.group(1) == cases.group(2) and not cases.group(3), tail
+    print(cases.group(0), operations.group(0).split()[-1], "operations")
