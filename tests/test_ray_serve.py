@@ -6,6 +6,7 @@ The single-process reference is the same app (`create_app`) served in this proce
 
 import json
 import os
+import shutil
 import socket
 import threading
 import time
@@ -406,3 +407,23 @@ def _wait(condition, timeout: float, why: str) -> None:
     while not condition():
         assert time.monotonic() < deadline, why
         time.sleep(0.2)
+
+
+@pytest.mark.slow
+def test_a_replica_whose_checkpoint_fails_verification_never_takes_traffic(cluster, settings, ckpt, tmp_path):
+    bad = tmp_path / "tampered"
+    shutil.copytree(ckpt, bad)
+    weights = bad / "model.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one flipped byte: the manifest's SHA-256 no longer matches
+    weights.write_bytes(bytes(data))
+    tampered = Settings(**{**settings.model_dump(exclude_unset=True), "checkpoint": bad})
+    serve.delete(APP_NAME)
+    with pytest.raises(RuntimeError):  # Ray gives up on the deployment: no replica ever became ready
+        serve.run(build(tampered, replicas=1, max_constructor_retry_count=1), name=APP_NAME, route_prefix="/")
+    assert not replicas()
+    r = httpx.get(cluster + "/v2/health/ready", timeout=10)
+    assert r.status_code == 503 and r.json() == {"ready": False, "status": "no_replica"}
+    r = httpx.post(cluster + "/v1/plan", headers=AUTH, timeout=10)
+    assert r.status_code == 503 and r.json()["error"]["code"] == "not_ready" and r.headers["retry-after"] == "1"
+    assert "x-planner-replica" not in r.headers  # the serving layer's answer, in the service's error format
