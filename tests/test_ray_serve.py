@@ -7,6 +7,7 @@ The single-process reference is the same app (`create_app`) served in this proce
 import json
 import os
 import shutil
+import signal
 import socket
 import threading
 import time
@@ -20,15 +21,15 @@ from pydantic import SecretStr
 
 from planner_service.client import sample_ego_states, sample_images
 from planner_service.config import CAMERAS
-from planner_service.ray.router import rendezvous_rank, vehicle_id
 from planner_service.server.settings import Settings
 
-ray = pytest.importorskip("ray")
+ray = pytest.importorskip("ray")  # the ray extra (in dev)
 from ray import serve  # noqa: E402
 
 from planner_service.ray.deploy import (  # noqa: E402
     APP_NAME, PROXY_CALLBACK, PROXY_CALLBACK_ENV, app_builder, build, parse_autoscale, replica_options)
 from planner_service.ray.metrics import merge  # noqa: E402
+from planner_service.ray.router import rendezvous_rank, vehicle_id  # noqa: E402
 
 W, H = 130, 74  # covers the tiny preset's 65x37 resize
 EGO = sample_ego_states()
@@ -125,7 +126,9 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def cluster():
-    previous = os.environ.get(PROXY_CALLBACK_ENV)
+    """A local Ray cluster with Serve's proxy on a free port; afterwards the process is as before (Ray leaves a
+    SIGTERM handler and a few environment variables behind)."""
+    env, handlers = dict(os.environ), {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
     os.environ[PROXY_CALLBACK_ENV] = PROXY_CALLBACK  # read by the proxy the cluster starts
     ray.init(num_cpus=8, include_dashboard=False, log_to_driver=False)
     port = _free_port()
@@ -135,10 +138,10 @@ def cluster():
     finally:
         serve.shutdown()
         ray.shutdown()
-        if previous is None:
-            os.environ.pop(PROXY_CALLBACK_ENV, None)
-        else:
-            os.environ[PROXY_CALLBACK_ENV] = previous
+        os.environ.clear()
+        os.environ.update(env)
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
 
 
 @pytest.fixture(scope="module")
