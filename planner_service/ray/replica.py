@@ -62,7 +62,7 @@ class ReplicaApp:
                 held["body"] += message.get("body", b"")
                 if message.get("more_body"):
                     return
-                body = merge({self.name: held["body"], **self.others})
+                body = await asyncio.to_thread(merge, {self.name: held["body"], **self.others})  # off the loop
                 headers = [(k, v) for k, v in held["start"]["headers"] if k.lower() != b"content-length"]
                 await send({**held["start"], "headers": [*headers, (b"content-length", str(len(body)).encode())]})
                 message = {"type": "http.response.body", "body": body}
