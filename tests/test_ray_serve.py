@@ -249,8 +249,12 @@ def test_the_api_answers_through_the_proxy_as_it_does_alone(cluster, settings, i
     r = httpx.get(cluster + "/v1/model", headers={**AUTH, "X-Request-ID": "trip-9"})
     assert r.status_code == 200 and r.headers.get_list("x-request-id") == ["trip-9"]
     assert r.headers["x-planner-replica"] in ids and r.json()["startup"]["self_check"]["ok"]
+    name = r.json()["name"]
     r = httpx.get(cluster + "/v2/health/ready")
     assert r.status_code == 200 and r.json() == {"ready": True, "status": "ready"}
+    assert httpx.get(f"{cluster}/v2/models/{name}/ready", headers=AUTH).json() == {"name": name, "ready": True}
+    assert httpx.get(f"{cluster}/v2/models/nope", headers=AUTH).status_code == 404
+    assert "/v1/vehicles/{vehicle_id}/plan" in httpx.get(cluster + "/openapi.json", headers=AUTH).json()["paths"]
     assert httpx.delete(cluster + "/v1/vehicles/nobody", headers=AUTH).status_code == 404
 
 
