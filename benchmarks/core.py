@@ -8,7 +8,9 @@ What it measures, per dtype, in one run on one device (seeded random weights; la
 - the prefix pass's achieved FLOP/s (`planner_service.bench.work.prefix_flops`: reference/wan22.md section 4's count
   for the work the prefix actually does) as a fraction of a matmul peak measured in the same run;
 - one action step's time against its floor: the bytes it must read (block weights except the cached text K/V
-  projections, plus the prefix K/V cache) over a copy bandwidth measured in the same run.
+  projections, plus the prefix K/V cache) over a copy bandwidth measured in the same run;
+- with --qkv-ab (eager engine), the engine's fused q/k/v GEMM (`WanDiT.fuse_qkv`, on by default) against three
+  separate GEMMs: prefix and step timed in interleaved rounds, fusion toggled between them, on the same model.
 Warm-up (and compilation) is excluded; times are read on the planner's stage clock. The last line printed is
 one JSON object; results are written with --save (or --out DIR).
 
@@ -19,8 +21,10 @@ one JSON object; results are written with --save (or --out DIR).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
+import statistics
 import sys
 from pathlib import Path
 
@@ -41,8 +45,26 @@ log = logging.getLogger("bench.core")
 
 
 @torch.inference_mode()
+def interleaved(variants: dict, device: str, rounds: int) -> dict[str, list[float]]:
+    """variants: name -> (set-up, fn). Each round sets up and times every variant once, order alternating, so a
+    shared machine slows every variant alike; one untimed call after each set-up."""
+    out: dict[str, list[float]] = {k: [] for k in variants}
+    names = list(variants)
+    for r in range(rounds):
+        for k in names if r % 2 == 0 else names[::-1]:
+            setup, fn = variants[k]
+            setup()
+            out[k] += time_ms(fn, device, 1, 1)
+    return out
+
+
+def ratio_of_rounds(a: list[float], b: list[float]) -> float:
+    """Median over rounds of a / b."""
+    return statistics.median(x / y for x, y in zip(a, b))
+
+
 def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup: int, iters: int,
-                engine_mode: str = "eager") -> dict:
+                engine_mode: str = "eager", qkv_ab: bool = False) -> dict:
     name = dtype_name(name)
     model = build_model(cfg, torch_dtype(name), torch.device(device), ("action", "video") if joint else ("action",))
     x = cfg.dummy_inputs(batch=1, seed=0, device=device)
@@ -86,6 +108,15 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
     out["step_floor_ms"] = nbytes / bw * 1e3
     out["step_over_floor"] = out["step_ms"]["median"] / out["step_floor_ms"]
     out["step_gflop"] = step_flops(cfg) / 1e9
+    if qkv_ab and engine_mode == "eager":
+        fuse = lambda on: (lambda: model.dit.fuse_qkv(on))  # noqa: E731
+        ab = interleaved({"prefix fused": (fuse(True), prefix), "prefix unfused": (fuse(False), prefix),
+                          "step fused": (fuse(True), step), "step unfused": (fuse(False), step)},
+                         device, max(iters, 5))
+        model.dit.fuse_qkv(True)
+        out["qkv_ab"] = {k: stats(v) for k, v in ab.items()}
+        out["qkv_ab"]["prefix_speedup"] = ratio_of_rounds(ab["prefix unfused"], ab["prefix fused"])
+        out["qkv_ab"]["step_speedup"] = ratio_of_rounds(ab["step unfused"], ab["step fused"])
     med = lambda k: out[k]["median"]  # noqa: E731
     out["speedup_cached_vs_recompute"] = med("core_gen_recompute_ms") / med("core_gen_cached_ms")
     if joint:
@@ -95,7 +126,7 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
 
 def markdown(cfg: PlannerConfig, device: str, results: list[dict]) -> str:
     lines = [f"# Core generation, preset `{cfg.name}` on {device_name(device)}", "",
-             f"Prefix {cfg.prefix_tokens} tokens, {cfg.action_tokens} action tokens, {cfg.num_steps} Euler steps, "
+             f"DiT {cfg.dit.num_layers} layers of width {cfg.dit.dim}; prefix {cfg.prefix_tokens} tokens, {cfg.action_tokens} action tokens, {cfg.num_steps} Euler steps, "
              "batch 1. Median (std) ms; ratios measured in the same run.", ""]
     rows = []
     for r in results:
@@ -114,6 +145,15 @@ def markdown(cfg: PlannerConfig, device: str, results: list[dict]) -> str:
              f"{r['step_over_floor']:.2f}x"] for r in results]
     lines.append(md_table(["dtype", "prefix TFLOP", "achieved TFLOP/s", "matmul peak TFLOP/s", "fraction",
                            "step MB read", "copy GB/s", "step floor ms", "step / floor"], rows))
+    ab = [r for r in results if "qkv_ab" in r]
+    if ab:
+        lines += ["", "Fused q/k/v GEMM (the engine's default) vs three GEMMs, interleaved rounds on the same model "
+                  "(median ms; speedup = median over rounds of unfused / fused):", ""]
+        rows = [[r["dtype"], f"{q['prefix fused']['median']:.1f}", f"{q['prefix unfused']['median']:.1f}",
+                 f"{q['prefix_speedup']:.3f}x", f"{q['step fused']['median']:.2f}", f"{q['step unfused']['median']:.2f}",
+                 f"{q['step_speedup']:.3f}x", q["prefix fused"]["n"]] for r in ab for q in [r["qkv_ab"]]]
+        lines.append(md_table(["dtype", "prefix fused", "prefix unfused", "prefix speedup", "step fused",
+                               "step unfused", "step speedup", "rounds"], rows))
     return "\n".join(lines)
 
 
@@ -126,15 +166,21 @@ def main(argv=None) -> dict:
     p.add_argument("--iters", type=int, default=5)
     p.add_argument("--no-joint", action="store_true", help="skip the joint path (no video branch is built)")
     p.add_argument("--engine", default="eager", choices=ENGINES, help="engine of the cached path")
+    p.add_argument("--qkv-ab", action="store_true", help="also time fused vs separate q/k/v GEMMs (eager)")
+    p.add_argument("--layers", type=int, default=None, help="override the preset's DiT layers (per-layer ratios "
+                   "at full widths; figures then describe that many layers)")
     add_output_flags(p)
     p.add_argument("--name", default=None, help="result file name (default core-<device>-<preset>)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     cfg = preset(args.preset)
+    if args.layers:
+        cfg = cfg.replace(dit=dataclasses.replace(cfg.dit, num_layers=args.layers))
     results = []
     for name in args.dtypes.split(","):
         log.info("preset %s dtype %s on %s", cfg.name, name, args.device)
-        results.append(bench_dtype(cfg, name, args.device, not args.no_joint, args.warmup, args.iters, args.engine))
+        results.append(bench_dtype(cfg, name, args.device, not args.no_joint, args.warmup, args.iters, args.engine,
+                                   args.qkv_ab))
         log.info(json.dumps(results[-1]))
     payload = {"preset": cfg.name, "device": device_name(args.device), "results": results}
     name = args.name or f"core-{device_slug(args.device)}-{cfg.name}"

@@ -204,3 +204,24 @@ def test_official_named_state_dict_loads_unchanged():
     lat, ctx = torch.randn(1, TINY.in_dim, 1, 4, 4), torch.randn(1, 2, TINY.text_dim)
     t = torch.tensor([10.0])
     assert torch.equal(dst.forward_video(lat, t, ctx), src.forward_video(lat, t, ctx))
+
+
+@torch.no_grad()
+def test_fused_qkv_keeps_the_official_state_dict_and_the_official_forward():
+    model = tiny_dit(seed=5)
+    lat = torch.randn(1, TINY.in_dim, 2, 4, 6)
+    t = torch.full((1, 12), 600.0)
+    t[:, :6] = 0.0
+    ctx = torch.randn(1, 5, TINY.text_dim)
+    keys = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    want = reference_forward(model, lat, t, ctx, pad_to=12)
+    model.fuse_qkv()
+    attn = model.blocks[0].self_attn
+    assert attn.k.weight.data_ptr() == attn.qkv_weight[TINY.dim:].data_ptr()  # views: no second copy
+    assert {k: tuple(v.shape) for k, v in model.state_dict().items()} == keys
+    assert (model.forward_video(lat, t, ctx) - want).abs().max() < 1e-5
+    other = tiny_dit(seed=6)
+    model.load_state_dict(other.state_dict())  # writes through the views into the fused matrix
+    assert (model.forward_video(lat, t, ctx) - other.forward_video(lat, t, ctx)).abs().max() < 1e-5
+    model.fuse_qkv(False)
+    assert attn.qkv_weight is None and attn.k.weight.data_ptr() != attn.q.weight.data_ptr()

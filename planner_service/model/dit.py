@@ -101,6 +101,25 @@ class SelfAttention(nn.Module):
         self.q, self.k, self.v, self.o = (nn.Linear(d, d) for _ in range(4))
         self.norm_q = RMSNorm(d, cfg.eps)
         self.norm_k = RMSNorm(d, cfg.eps)
+        # With `fuse_qkv`, one (3D, D) matrix whose row blocks are q, k, v (non-persistent: never saved).
+        self.register_buffer("qkv_weight", None, persistent=False)
+        self.register_buffer("qkv_bias", None, persistent=False)
+
+    def fuse_qkv(self, on: bool = True) -> None:
+        """Run q, k and v as one (3D, D) GEMM: the three weights (biases) are copied once into one matrix and
+        become views of its row blocks, so memory is unchanged and the state dict keeps the official keys and
+        shapes (a state dict of a fused model shares storage between them: clone before saving). A later
+        `load_state_dict` (no assign) writes through the views. `on=False` gives each its own storage back."""
+        lin = (self.q, self.k, self.v)
+        if not on:
+            for m in lin:
+                m.weight.data, m.bias.data = m.weight.data.clone(), m.bias.data.clone()
+            self.qkv_weight = self.qkv_bias = None
+            return
+        self.qkv_weight = torch.cat([m.weight.data for m in lin])  # (3D, D)
+        self.qkv_bias = torch.cat([m.bias.data for m in lin])  # (3D,)
+        for m, w, b in zip(lin, self.qkv_weight.chunk(3), self.qkv_bias.chunk(3)):
+            m.weight.data, m.bias.data = w, b
 
     def heads(self, x: Tensor) -> Tensor:
         return x.unflatten(-1, (self.num_heads, -1))  # (B, L, D) -> (B, L, H, Dh)
@@ -108,9 +127,13 @@ class SelfAttention(nn.Module):
     def qkv(self, h: Tensor, rope: Tensor | None, need_q: bool = True):
         """q, k, v as (B, H, L, Dh) in the weight dtype; RoPE on q and k when given (None: identity)."""
         dtype = self.v.weight.dtype
-        k = self.heads(self.norm_k(linear(self.k, h)))
-        q = self.heads(self.norm_q(linear(self.q, h))) if need_q else None
-        v = self.heads(linear(self.v, h))
+        if self.qkv_weight is not None and need_q:
+            q, k, v = F.linear(h.to(dtype), self.qkv_weight, self.qkv_bias).chunk(3, dim=-1)  # (B, L, D) each
+            q, k, v = self.heads(self.norm_q(q)), self.heads(self.norm_k(k)), self.heads(v)
+        else:
+            k = self.heads(self.norm_k(linear(self.k, h)))
+            q = self.heads(self.norm_q(linear(self.q, h))) if need_q else None
+            v = self.heads(linear(self.v, h))
         if rope is not None:
             k = apply_rope(k, rope)
             q = apply_rope(q, rope) if need_q else None
@@ -250,6 +273,11 @@ class WanDiT(nn.Module):
         context = F.pad(context, (0, 0, 0, self.cfg.text_len - n))
         te = self.text_embedding
         return linear(te[2], te[1](linear(te[0], context))).float()  # (B, text_len, D)
+
+    def fuse_qkv(self, on: bool = True) -> None:
+        """Every block's self-attention q, k, v as one GEMM (`SelfAttention.fuse_qkv`); for serving."""
+        for block in self.blocks:
+            block.self_attn.fuse_qkv(on)
 
     def text_kv(self, context: Tensor) -> list[tuple[Tensor, Tensor]]:
         """Per-layer cross-attention K/V for a text context; computed once per prompt."""

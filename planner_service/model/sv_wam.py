@@ -353,9 +353,12 @@ def init_weights(model: nn.Module, seed: int = 0, std_scale: float = 1.0) -> nn.
 
 def cast_for_inference(model: SVWAM, dtype: torch.dtype) -> SVWAM:
     """Cast parameters to dtype except the ones `keep_fp32` names (fp32 modulation/residual, as official)."""
+    fused = model.dit.blocks[0].self_attn.qkv_weight is not None
     for name, p in model.named_parameters():
         if p.is_floating_point():
             p.data = p.data.to(torch.float32 if keep_fp32(name) else dtype)
+    if fused:
+        model.dit.fuse_qkv()  # the casts gave q, k, v their own storage: fuse the cast weights again
     model._prepared = None
     return model
 
