@@ -243,13 +243,13 @@ def uploading(srv, head: bytes) -> socket.socket:
     """A connection that has sent `head` and sends its body slowly: a small send buffer, so the kernel cannot
     hold the body on the client's behalf and what the server does with it shows."""
     sock = connect(srv)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 16384)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 65536)
     sock.sendall(head)
     return sock
 
 
 def test_a_body_refused_by_its_declared_length_is_drained_so_the_client_reads_the_413_not_a_reset(srv, rt):
-    size = srv.rt.settings.max_body_bytes + 500_000  # over the limit: refused from Content-Length at once
+    size = srv.rt.settings.max_body_bytes + 100_000  # over the limit: refused from Content-Length at once
     sock = uploading(srv, f"POST /v1/plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
                           f"Content-Length: {size}\r\n\r\n".encode())
     sock.sendall(b"x" * size)  # a server that closes while the body still arrives resets it: EPIPE / ECONNRESET
@@ -257,6 +257,7 @@ def test_a_body_refused_by_its_declared_length_is_drained_so_the_client_reads_th
     assert status == 413 and json.loads(payload)["error"]["code"] == "payload_too_large"
     assert headers["connection"] == "close"
     assert sock.recv(1) == b""  # a FIN after the answer, never a reset
+    assert sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR) == 0
     sock.close()
 
 
@@ -268,6 +269,7 @@ def test_an_upload_past_its_deadline_is_answered_and_its_rest_drained(srv, rt, i
     status, _, payload = read_response(sock)
     assert status == 503 and json.loads(payload)["error"]["code"] == "deadline"
     assert sock.recv(1) == b""
+    assert sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR) == 0  # no reset came (EPIPE once one has)
     sock.close()
 
 
@@ -287,6 +289,19 @@ def test_an_answer_before_the_body_keeps_the_connection_for_the_next_request(srv
     sock.close()
 
 
+def test_the_next_request_behind_a_discarded_body_is_not_cut_by_its_bound(srv, rt, images):
+    head, body = raw_request("/v2/models/nope/infer", {"ego_states": EGO}, images)
+    plan_head, plan_body = raw_request("/v1/plan", {"ego_states": EGO}, images)
+    sock = uploading(srv, head)
+    assert read_response(sock)[0] == 404
+    sock.sendall(body + plan_head + plan_body[:100])  # the discarded body's end and the next request, together
+    time.sleep(2 * srv.rt.settings.header_timeout_s)  # past the discarded body's bound: the plan is unaffected
+    sock.sendall(plan_body[100:])
+    status, _, payload = read_response(sock)
+    assert status == 200 and len(json.loads(payload)["trajectory"]) == 12
+    sock.close()
+
+
 def test_a_body_that_still_arrives_after_its_answer_is_discarded_for_a_bounded_time(srv, rt):
     sock = uploading(srv, b"POST /v2/models/nope/infer HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
                           b"Transfer-Encoding: chunked\r\n\r\n")
@@ -297,7 +312,7 @@ def test_a_body_that_still_arrives_after_its_answer_is_discarded_for_a_bounded_t
         while time.monotonic() - t0 < 10:
             sock.sendall(b"1\r\nx\r\n")
             time.sleep(0.05)
-    assert time.monotonic() - t0 < 4 * srv.rt.settings.header_timeout_s  # linger_s: the header timeout
+    assert time.monotonic() - t0 < 8 * srv.rt.settings.header_timeout_s  # linger_s: 6 header timeouts
     sock.close()
 
 

@@ -10,15 +10,15 @@ beyond it a request is answered 503). `http_protocol(...)` is uvicorn's h11 prot
   hold its connection. An idle connection between requests is uvicorn's keep-alive timer's, never this one's.
 - Answered before the body. A request answered before its body has arrived (a refusal from its headers: 401,
   404, admission's 503) keeps its connection: uvicorn discards the rest of the body as it arrives, without
-  buffering it, for at most `linger_s` and `linger_bytes`; a body that takes longer or is larger has its
-  connection closed.
+  buffering it, for at most `linger_s` in all, `linger_idle_s` without a byte and `linger_bytes`; a body that
+  takes longer, stalls or is larger has its connection closed.
 - Closing while the client still sends. Closing a socket whose peer is still sending makes the kernel answer
   with a reset, and a reset can destroy the answer before the client has read it (the client then sees
   ECONNRESET or EPIPE instead of its 413 or 503). So when a connection is closed while a request's body or head
   is still arriving (413 for a declared length over the limit, an upload past its deadline, 408, a malformed
   head), the server sends its answer and a FIN, then reads and discards what still arrives until the client
-  closes its side, `linger_s` passes or `linger_bytes` have come (a lingering close, as nginx and Apache do).
-  Nothing discarded is buffered or parsed. The body's own time is the app's (bounded by the request's deadline).
+  closes its side or the same bounds are reached (a lingering close, as nginx and Apache do). Nothing discarded
+  is buffered or parsed. The body's own time is the app's (bounded by the request's deadline).
 """
 
 from __future__ import annotations
@@ -48,12 +48,14 @@ class _ClosingTransport:
         return getattr(self._transport, name)
 
 
-def http_protocol(header_timeout_s: float, linger_s: float, linger_bytes: int,
+def http_protocol(header_timeout_s: float, linger_s: float, linger_idle_s: float, linger_bytes: int,
                   on_timeout: Callable[[], None] | None = None) -> type[H11Protocol]:
     class ServiceH11Protocol(H11Protocol):
         _header_timer = None
-        _linger_timer = None  # the bound on discarding a body after its answer, or on a lingering close
+        _linger_timer = None  # the time bound on discarding a body after its answer, or on a lingering close
+        _discarding = None  # the request cycle whose body is discarded after its answer
         _discard_left = 0
+        _linger_end = _last_data = 0.0
         lingering = False
 
         def connection_made(self, transport) -> None:
@@ -63,15 +65,17 @@ def http_protocol(header_timeout_s: float, linger_s: float, linger_bytes: int,
 
         def data_received(self, data: bytes) -> None:
             if self.lingering:  # closing: what still arrives is dropped unparsed
+                self._last_data = self.loop.time()
                 self._discard_left -= len(data)
                 if self._discard_left < 0:
                     self._close_now()
                 return
-            discarding = self._linger_timer is not None
+            discarding = self._discarding
             super().data_received(data)
-            if discarding:
+            if discarding is not None:
+                self._last_data = self.loop.time()
                 self._discard_left -= len(data)
-                if self.conn.their_state is not h11.SEND_BODY:
+                if self.cycle is not discarding or self.conn.their_state is not h11.SEND_BODY:
                     self._cancel_linger()  # the body ended: the connection carries the next request
                 elif self._discard_left < 0:
                     self._close_now()
@@ -90,10 +94,13 @@ def http_protocol(header_timeout_s: float, linger_s: float, linger_bytes: int,
 
         def on_response_complete(self) -> None:
             super().on_response_complete()
-            if self.conn.their_state is h11.SEND_BODY and not self.transport.is_closing():
+            if self.transport.is_closing():  # closed, or lingering (its own bounds)
+                return
+            self._cancel_linger()
+            if self.conn.their_state is h11.SEND_BODY:
                 # Answered before its body arrived: uvicorn discards the rest as it comes, within bounds.
-                self._discard_left = linger_bytes
-                self._linger_timer = self.loop.call_later(linger_s, self._close_now)
+                self._discarding = self.cycle
+                self._bound_linger()
 
         def close_connection(self) -> None:
             """uvicorn's close: a lingering close while the client may still be sending, else at once."""
@@ -107,8 +114,7 @@ def http_protocol(header_timeout_s: float, linger_s: float, linger_bytes: int,
             if self.timeout_keep_alive_task is not None:
                 self.timeout_keep_alive_task.cancel()
                 self.timeout_keep_alive_task = None
-            self._discard_left = linger_bytes
-            self._linger_timer = self.loop.call_later(linger_s, self._close_now)
+            self._bound_linger()
             self._raw.write_eof()  # the FIN follows the answer; reading goes on
             self.flow.resume_reading()
 
@@ -126,11 +132,25 @@ def http_protocol(header_timeout_s: float, linger_s: float, linger_bytes: int,
             self._cancel_linger()
             super().connection_lost(exc)
 
+        def _bound_linger(self) -> None:
+            """What still arrives may take `linger_s` in all, `linger_idle_s` without a byte, `linger_bytes`."""
+            now = self.loop.time()
+            self._discard_left, self._linger_end, self._last_data = linger_bytes, now + linger_s, now
+            self._linger_timer = self.loop.call_at(now + min(linger_s, linger_idle_s), self._linger_check)
+
+        def _linger_check(self) -> None:
+            end = min(self._linger_end, self._last_data + linger_idle_s)
+            if self.loop.time() >= end:
+                self._close_now()
+            else:
+                self._linger_timer = self.loop.call_at(end, self._linger_check)
+
         def _close_now(self) -> None:
             self._cancel_linger()
             self._raw.close()
 
         def _cancel_linger(self) -> None:
+            self._discarding = None
             if self._linger_timer is not None:
                 self._linger_timer.cancel()
                 self._linger_timer = None
@@ -166,10 +186,12 @@ def http_protocol(header_timeout_s: float, linger_s: float, linger_bytes: int,
 
 
 def uvicorn_config(app, settings, **overrides) -> uvicorn.Config:
-    """The uvicorn config of `settings`' limits (serve() and the tests start servers through it). A body answered
-    before it arrived may take `header_timeout_s` and `max_body_bytes` more to be discarded."""
-    protocol = http_protocol(settings.header_timeout_s, linger_s=settings.header_timeout_s,
-                             linger_bytes=2 * settings.max_body_bytes, on_timeout=_timeout_counter(app))
+    """The uvicorn config of `settings`' limits (serve() and the tests start servers through it). What arrives
+    after an answer is discarded for at most 6 x `header_timeout_s` in all, `header_timeout_s` without a byte
+    and 2 x `max_body_bytes` (a client whose body is over the limit can still send it and read its 413)."""
+    s = settings
+    protocol = http_protocol(s.header_timeout_s, linger_s=6 * s.header_timeout_s, linger_idle_s=s.header_timeout_s,
+                             linger_bytes=2 * s.max_body_bytes, on_timeout=_timeout_counter(app))
     kw = dict(host=settings.host, port=settings.port, log_level=settings.log_level, access_log=False,
               timeout_graceful_shutdown=settings.drain_timeout_s, timeout_keep_alive=settings.keep_alive_timeout_s,
               limit_concurrency=settings.max_connections, h11_max_incomplete_event_size=settings.max_header_bytes,
