@@ -239,6 +239,23 @@ def test_a_connection_that_does_not_finish_its_headers_is_closed_with_408(srv, r
     assert httpx.get(srv.url + "/v2/health/ready").status_code == 200
 
 
+def test_a_request_that_is_not_valid_http_is_a_json_400_and_its_connection_closed(srv, rt):
+    before = _metric(metrics(srv), 'planner_request_failures_total{reason="malformed_request"}')
+    for head in (b"GET /v1/model HTTP/1.1\r\nHost: x\r\nRequest ID: 1\r\n\r\n",  # a space in a name
+                 b"POST /v1/plan HTTP/1.1\r\nHost: x\r\nContent-Length: twelve\r\n\r\n{}",
+                 b"GET /v2 HTTP/1.1\r\nHost: x\r\nRequest ID: 1\r\n\r\n"):
+        sock = connect(srv)
+        sock.sendall(head)
+        status, headers, payload = read_response(sock)
+        assert status == 400 and headers["content-type"] == "application/json" and closed(sock)
+        error = json.loads(payload)["error"]
+        if head.startswith(b"GET /v2 "):  # the Open Inference Protocol's error body
+            assert isinstance(error, str) and "not valid HTTP" in error
+        else:
+            assert error["code"] == "malformed_request"
+    assert _metric(metrics(srv), 'planner_request_failures_total{reason="malformed_request"}') == before + 3
+
+
 def uploading(srv, head: bytes) -> socket.socket:
     """A connection that has sent `head` and sends its body slowly: a small send buffer, so the kernel cannot
     hold the body on the client's behalf and what the server does with it shows."""

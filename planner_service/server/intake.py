@@ -85,8 +85,9 @@ class PlanIntake:
 
     async def __aenter__(self) -> "PlanIntake":
         rt = self.rt
-        # A refusal here leaves the body unread: uvicorn discards it as it arrives (nothing is buffered) and the
-        # connection stays usable, so the client reads its 503 instead of a reset while it is still sending.
+        # A refusal here leaves the body unread: uvicorn discards it as it arrives (nothing is buffered, within
+        # transport.py's bounds) and the connection stays usable, so the client reads its 503 instead of a reset
+        # while it is still sending.
         if rt.worker.queued >= rt.worker.max_queue_size:  # full now: known before the upload and the decode
             raise QueueFull(f"the inference queue is full ({rt.worker.queued} waiting)",
                             headers={"Retry-After": str(rt.settings.retry_after_s)})

@@ -30,6 +30,8 @@ import h11
 import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
+from planner_service.server.errors import error_body
+
 
 class _ClosingTransport:
     """The connection's transport as uvicorn's request cycle sees it: its `close()` asks the protocol, which
@@ -49,13 +51,15 @@ class _ClosingTransport:
 
 
 def http_protocol(header_timeout_s: float, linger_s: float, linger_idle_s: float, linger_bytes: int,
-                  on_timeout: Callable[[], None] | None = None) -> type[H11Protocol]:
+                  on_timeout: Callable[[], None] | None = None,
+                  on_malformed: Callable[[], None] | None = None) -> type[H11Protocol]:
     class ServiceH11Protocol(H11Protocol):
         _header_timer = None
         _linger_timer = None  # the time bound on discarding a body after its answer, or on a lingering close
         _discarding = None  # the request cycle whose body is discarded after its answer
         _discard_left = 0
         _linger_end = _last_data = 0.0
+        _head = b""  # the first bytes of the request being received (its request line, for a 400's body)
         lingering = False
 
         def connection_made(self, transport) -> None:
@@ -70,6 +74,8 @@ def http_protocol(header_timeout_s: float, linger_s: float, linger_idle_s: float
                 if self._discard_left < 0:
                     self._close_now()
                 return
+            if self.conn.their_state is h11.IDLE and not self._partial():
+                self._head = data[:256]
             discarding = self._discarding
             super().data_received(data)
             if discarding is not None:
@@ -163,6 +169,21 @@ def http_protocol(header_timeout_s: float, linger_s: float, linger_idle_s: float
                 self._header_timer.cancel()
                 self._header_timer = None
 
+        def send_400_response(self, msg: str) -> None:
+            """A request h11 cannot parse (a header byte HTTP forbids, a bad Content-Length): a JSON 400 as every
+            other refusal, then the connection closes (lingering: the client may still be sending)."""
+            target = (self._head.split(b" ", 2)[1:2] or [b""])[0]
+            path = target.partition(b"?")[0].decode("latin-1")  # the error body's form (/v2: the protocol's)
+            body = error_body("malformed_request", "the request line or headers are not valid HTTP/1.1", path)
+            self._reply_and_close(b"400 Bad Request", json.dumps(body).encode())
+            if on_malformed is not None:
+                on_malformed()
+
+        def _reply_and_close(self, status: bytes, body: bytes) -> None:
+            self.transport.write(b"HTTP/1.1 " + status + b"\r\ncontent-type: application/json\r\nconnection: close"
+                                 b"\r\ncontent-length: " + str(len(body)).encode() + b"\r\n\r\n" + body)
+            self.transport.close()
+
         def _header_timeout(self) -> None:
             self._header_timer = None
             if self.transport.is_closing() or self.conn.their_state is not h11.IDLE:
@@ -172,10 +193,7 @@ def http_protocol(header_timeout_s: float, linger_s: float, linger_idle_s: float
                 return
             body = json.dumps({"error": {"code": "request_timeout", "message":
                                          f"request headers not received within {header_timeout_s:g} s"}}).encode()
-            self.transport.write(b"HTTP/1.1 408 Request Timeout\r\ncontent-type: application/json\r\n"
-                                 b"connection: close\r\ncontent-length: " + str(len(body)).encode() + b"\r\n\r\n"
-                                 + body)
-            self.transport.close()
+            self._reply_and_close(b"408 Request Timeout", body)
             if on_timeout is not None:
                 on_timeout()
 
@@ -191,7 +209,8 @@ def uvicorn_config(app, settings, **overrides) -> uvicorn.Config:
     and 2 x `max_body_bytes` (a client whose body is over the limit can still send it and read its 413)."""
     s = settings
     protocol = http_protocol(s.header_timeout_s, linger_s=6 * s.header_timeout_s, linger_idle_s=s.header_timeout_s,
-                             linger_bytes=2 * s.max_body_bytes, on_timeout=_timeout_counter(app))
+                             linger_bytes=2 * s.max_body_bytes, on_timeout=_failure_counter(app, "request_timeout"),
+                             on_malformed=_failure_counter(app, "malformed_request"))
     kw = dict(host=settings.host, port=settings.port, log_level=settings.log_level, access_log=False,
               timeout_graceful_shutdown=settings.drain_timeout_s, timeout_keep_alive=settings.keep_alive_timeout_s,
               limit_concurrency=settings.max_connections, h11_max_incomplete_event_size=settings.max_header_bytes,
@@ -199,8 +218,8 @@ def uvicorn_config(app, settings, **overrides) -> uvicorn.Config:
     return uvicorn.Config(app, **{**kw, **overrides})
 
 
-def _timeout_counter(app) -> Callable[[], None] | None:
+def _failure_counter(app, reason: str) -> Callable[[], None] | None:
     runtime = getattr(getattr(app, "state", None), "runtime", None)
     if runtime is None:
         return None
-    return lambda: runtime.metrics.failures.labels("request_timeout").inc()
+    return lambda: runtime.metrics.failures.labels(reason).inc()
