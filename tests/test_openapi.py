@@ -118,7 +118,7 @@ def test_schemathesis_finds_no_failure_of_any_check(served, tmp_path):
     env = {**os.environ, "SCHEMATHESIS_HOOKS": "schemathesis_hooks",
            "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
     cmd = [sys.executable, "-m", "schemathesis.cli", "--config-file", str(TESTS / "schemathesis.toml"), "run",
-           served.url + "/openapi.json", "-H", f"Authorization: Bearer {TOKEN}", "--max-examples", "20",
+           served.url + "/openapi.json", "-H", f"Authorization: Bearer {TOKEN}", "--max-examples", "25",
            "--no-color", "--seed", "1"]
     run = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
     tail = run.stdout[-4000:]
