@@ -19,6 +19,9 @@ beyond it a request is answered 503). `http_protocol(...)` is uvicorn's h11 prot
   head), the server sends its answer and a FIN, then reads and discards what still arrives until the client
   closes its side or the same bounds are reached (a lingering close, as nginx and Apache do). Nothing discarded
   is buffered or parsed. The body's own time is the app's (bounded by the request's deadline).
+
+A request that is not valid HTTP/1.1 gets the service's JSON 400 (uvicorn's own is text/plain), counted as
+`malformed_request` (`on_malformed()`).
 """
 
 from __future__ import annotations
