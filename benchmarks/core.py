@@ -9,8 +9,9 @@ What it measures, per dtype, in one run on one device (seeded random weights; la
   for the work the prefix actually does) as a fraction of a matmul peak measured in the same run;
 - one action step's time against its floor: the bytes it must read (block weights except the cached text K/V
   projections, plus the prefix K/V cache) over a copy bandwidth measured in the same run;
-- with --qkv-ab (eager engine), the engine's fused q/k/v GEMM (`WanDiT.fuse_qkv`, on by default) against three
-  separate GEMMs: prefix and step timed in interleaved rounds, fusion toggled between them, on the same model.
+- with --fusion-ab (eager engine), the engine's load-time fusions (on by default) one by one: none, the fused
+  q/k/v GEMM (`WanDiT.fuse_qkv`), and the FFN GELU inside its GEMM as well (`WanDiT.fuse_gelu`): prefix and
+  step timed in interleaved rounds, fusions toggled between them, on the same model.
 Warm-up (and compilation) is excluded; times are read on the planner's stage clock. The last line printed is
 one JSON object; results are written with --save (or --out DIR).
 
@@ -64,7 +65,7 @@ def ratio_of_rounds(a: list[float], b: list[float]) -> float:
 
 
 def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup: int, iters: int,
-                engine_mode: str = "eager", qkv_ab: bool = False) -> dict:
+                engine_mode: str = "eager", fusion_ab: bool = False) -> dict:
     name = dtype_name(name)
     model = build_model(cfg, torch_dtype(name), torch.device(device), ("action", "video") if joint else ("action",))
     x = cfg.dummy_inputs(batch=1, seed=0, device=device)
@@ -108,15 +109,16 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
     out["step_floor_ms"] = nbytes / bw * 1e3
     out["step_over_floor"] = out["step_ms"]["median"] / out["step_floor_ms"]
     out["step_gflop"] = step_flops(cfg) / 1e9
-    if qkv_ab and engine_mode == "eager":
-        fuse = lambda on: (lambda: model.dit.fuse_qkv(on))  # noqa: E731
-        ab = interleaved({"prefix fused": (fuse(True), prefix), "prefix unfused": (fuse(False), prefix),
-                          "step fused": (fuse(True), step), "step unfused": (fuse(False), step)},
-                         device, max(iters, 5))
-        model.dit.fuse_qkv(True)
-        out["qkv_ab"] = {k: stats(v) for k, v in ab.items()}
-        out["qkv_ab"]["prefix_speedup"] = ratio_of_rounds(ab["prefix unfused"], ab["prefix fused"])
-        out["qkv_ab"]["step_speedup"] = ratio_of_rounds(ab["step unfused"], ab["step fused"])
+    if fusion_ab and engine_mode == "eager":
+        def fuse(qkv: bool, gelu: bool):
+            return lambda: (model.dit.fuse_qkv(qkv), model.dit.fuse_gelu(gelu))
+        forms = {"none": fuse(False, False), "qkv": fuse(True, False), "qkv+gelu": fuse(True, True)}
+        ab = interleaved({f"{part} {k}": (f, fn) for part, fn in (("prefix", prefix), ("step", step))
+                          for k, f in forms.items()}, device, max(iters, 5))
+        fuse(True, True)()
+        out["fusion_ab"] = {k: stats(v) for k, v in ab.items()}
+        out["fusion_ab"]["speedup_vs_none"] = {f"{part} {k}": ratio_of_rounds(ab[f"{part} none"], ab[f"{part} {k}"])
+                                               for part in ("prefix", "step") for k in forms}
     med = lambda k: out[k]["median"]  # noqa: E731
     out["speedup_cached_vs_recompute"] = med("core_gen_recompute_ms") / med("core_gen_cached_ms")
     if joint:
@@ -145,15 +147,15 @@ def markdown(cfg: PlannerConfig, device: str, results: list[dict]) -> str:
              f"{r['step_over_floor']:.2f}x"] for r in results]
     lines.append(md_table(["dtype", "prefix TFLOP", "achieved TFLOP/s", "matmul peak TFLOP/s", "fraction",
                            "step MB read", "copy GB/s", "step floor ms", "step / floor"], rows))
-    ab = [r for r in results if "qkv_ab" in r]
+    ab = [r for r in results if "fusion_ab" in r]
     if ab:
-        lines += ["", "Fused q/k/v GEMM (the engine's default) vs three GEMMs, interleaved rounds on the same model "
-                  "(median ms; speedup = median over rounds of unfused / fused):", ""]
-        rows = [[r["dtype"], f"{q['prefix fused']['median']:.1f}", f"{q['prefix unfused']['median']:.1f}",
-                 f"{q['prefix_speedup']:.3f}x", f"{q['step fused']['median']:.2f}", f"{q['step unfused']['median']:.2f}",
-                 f"{q['step_speedup']:.3f}x", q["prefix fused"]["n"]] for r in ab for q in [r["qkv_ab"]]]
-        lines.append(md_table(["dtype", "prefix fused", "prefix unfused", "prefix speedup", "step fused",
-                               "step unfused", "step speedup", "rounds"], rows))
+        lines += ["", "Load-time fusions (the engine's default: qkv+gelu) one by one, interleaved rounds on the same "
+                  "model (median ms; speedup = median over rounds of none / this):", ""]
+        rows = [[r["dtype"], k, f"{q[f'prefix {k}']['median']:.1f}", f"{q['speedup_vs_none'][f'prefix {k}']:.3f}x",
+                 f"{q[f'step {k}']['median']:.2f}", f"{q['speedup_vs_none'][f'step {k}']:.3f}x", q[f"prefix {k}"]["n"]]
+                for r in ab for q in [r["fusion_ab"]] for k in ("none", "qkv", "qkv+gelu")]
+        lines.append(md_table(["dtype", "fusions", "prefix ms", "prefix speedup", "step ms", "step speedup",
+                               "rounds"], rows))
     return "\n".join(lines)
 
 
@@ -166,7 +168,7 @@ def main(argv=None) -> dict:
     p.add_argument("--iters", type=int, default=5)
     p.add_argument("--no-joint", action="store_true", help="skip the joint path (no video branch is built)")
     p.add_argument("--engine", default="eager", choices=ENGINES, help="engine of the cached path")
-    p.add_argument("--qkv-ab", action="store_true", help="also time fused vs separate q/k/v GEMMs (eager)")
+    p.add_argument("--fusion-ab", action="store_true", help="also time the load-time fusions one by one (eager)")
     p.add_argument("--layers", type=int, default=None, help="override the preset's DiT layers (per-layer ratios "
                    "at full widths; figures then describe that many layers)")
     add_output_flags(p)
@@ -180,7 +182,7 @@ def main(argv=None) -> dict:
     for name in args.dtypes.split(","):
         log.info("preset %s dtype %s on %s", cfg.name, name, args.device)
         results.append(bench_dtype(cfg, name, args.device, not args.no_joint, args.warmup, args.iters, args.engine,
-                                   args.qkv_ab))
+                                   args.fusion_ab))
         log.info(json.dumps(results[-1]))
     payload = {"preset": cfg.name, "device": device_name(args.device), "results": results}
     name = args.name or f"core-{device_slug(args.device)}-{cfg.name}"

@@ -13,8 +13,9 @@ Modes (`config.ENGINES`, the `PLANNER_ENGINE` setting, `--engine`):
   rows hold whatever the buffers held; rows never mix), so warm-up compiles every shape that serving meets;
 - "cuda-graph": prefix + all steps captured as one CUDA graph per graph size at warm-up, replayed on the
   static buffers. CUDA only; refused with a ConfigError elsewhere.
-Load-time weight layout: the engine runs every self-attention's q, k, v as one GEMM (`WanDiT.fuse_qkv`: the
-three weights become row blocks of one matrix, official keys and shapes unchanged, nothing saved fused).
+Load-time fusions (`fuse=True`, the default): every self-attention's q, k, v as one GEMM (`WanDiT.fuse_qkv`:
+the three weights become row blocks of one matrix, official keys and shapes unchanged, nothing saved fused),
+and on CPU with bf16 weights the FFN's tanh GELU inside its first GEMM (`WanDiT.fuse_gelu`).
 
 The abort check (`check(stage)`, raising to stop) is asked before the prefix and before every step; in
 "cuda-graph" prefix and steps are one captured unit and it is asked once, before the unit ("prefix").
@@ -63,7 +64,7 @@ def graph_sizes(max_batch_size: int) -> tuple[int, ...]:
 
 
 class Engine:
-    def __init__(self, model: SVWAM, max_batch_size: int = 1, mode: str = "eager", fuse_qkv: bool = True):
+    def __init__(self, model: SVWAM, max_batch_size: int = 1, mode: str = "eager", fuse: bool = True):
         self.mode = engine_name(mode)
         if max_batch_size < 1:
             raise ConfigError(f"max_batch_size must be at least 1, got {max_batch_size}")
@@ -72,8 +73,9 @@ class Engine:
                               "(use engine 'eager' or 'compile')")
         self.model = model
         self.cfg = model.cfg
-        if fuse_qkv:
-            model.dit.fuse_qkv()  # before compiling: the graphs read the fused matrix
+        if fuse:  # before compiling: the graphs read the fused matrix
+            model.dit.fuse_qkv()
+            model.dit.fuse_gelu()
         self.max_batch_size = max_batch_size
         self.schedule = self.cfg.schedule()
         self.sizes = (max_batch_size,) if mode == "eager" else graph_sizes(max_batch_size)

@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 from planner_service.config import ConfigError, DiTConfig, preset
 from planner_service.model.dit import (
-    WanDiT, apply_rope, grid_positions, rope_inv_freqs, rope_tables, sinusoidal_embedding)
+    WanDiT, apply_rope, grid_positions, linear_gelu, rope_inv_freqs, rope_tables, sinusoidal_embedding)
 from planner_service.model.sv_wam import init_weights
 
 FIXTURES = Path(__file__).parent / "fixtures"
@@ -225,3 +225,15 @@ def test_fused_qkv_keeps_the_official_state_dict_and_the_official_forward():
     assert (model.forward_video(lat, t, ctx) - other.forward_video(lat, t, ctx)).abs().max() < 1e-5
     model.fuse_qkv(False)
     assert attn.qkv_weight is None and attn.k.weight.data_ptr() != attn.q.weight.data_ptr()
+
+
+@torch.no_grad()
+def test_fused_ffn_gelu_matches_gelu_after_the_bf16_linear():
+    torch.manual_seed(0)
+    lin = torch.nn.Linear(64, 256).bfloat16()
+    x = torch.randn(3, 12, 64)
+    want = F.gelu(lin(x.bfloat16()).float(), approximate="tanh")  # GELU of the float32-rounded-once GEMM
+    got = linear_gelu(lin, x, fused=True).float()
+    assert got.shape == want.shape
+    assert (got - want).abs().max() <= 0.01 * want.abs().max()  # bf16 rounding, one ulp
+    assert torch.equal(linear_gelu(lin.float(), x, fused=True), F.gelu(lin.float()(x), approximate="tanh"))

@@ -35,6 +35,16 @@ def linear(layer: nn.Linear, x: Tensor) -> Tensor:
     return layer(x.to(layer.weight.dtype))
 
 
+def linear_gelu(layer: nn.Linear, x: Tensor, fused: bool = False) -> Tensor:
+    """GELU(tanh)(layer(x)) in the weight dtype. fused: on CPU with bf16 weights, one oneDNN GEMM that applies the
+    GELU to its float32 accumulator (one rounding to bf16 instead of two, no second pass over the (L, ffn_dim)
+    activation); elsewhere the same two ops as unfused."""
+    w = layer.weight
+    if fused and w.device.type == "cpu" and w.dtype == torch.bfloat16 and torch.backends.mkldnn.is_available():
+        return torch.ops.mkldnn._linear_pointwise(x.to(w.dtype), w, layer.bias, "gelu", [], "tanh")
+    return F.gelu(linear(layer, x), approximate="tanh")
+
+
 def sinusoidal_embedding(timesteps: Tensor, dim: int) -> Tensor:
     """Wan's timestep sinusoid: [cos(t w_i), sin(t w_i)], w_i = 10000^(-i/half), computed in float64."""
     half = dim // 2
@@ -202,6 +212,7 @@ class Block(nn.Module):
         self.cross_attn = CrossAttention(cfg)
         self.norm2 = LayerNorm(d, eps=cfg.eps, elementwise_affine=False)
         self.ffn = nn.Sequential(nn.Linear(d, cfg.ffn_dim), nn.GELU(approximate="tanh"), nn.Linear(cfg.ffn_dim, d))
+        self.fused_gelu = False  # `WanDiT.fuse_gelu`: the FFN's GELU inside its first GEMM (see `linear_gelu`)
 
     def forward(
         self,
@@ -226,7 +237,7 @@ class Block(nn.Module):
         x = torch.addcmul(x, gate_sa, self.self_attn.out(y))
         x = x + self.cross_attn(self.norm3(x), text_kv)
         h = torch.addcmul(shift_ff, self.norm2(x), 1 + scale_ff)
-        return torch.addcmul(x, gate_ff, linear(self.ffn[2], self.ffn[1](linear(self.ffn[0], h))))
+        return torch.addcmul(x, gate_ff, linear(self.ffn[2], linear_gelu(self.ffn[0], h, self.fused_gelu)))
 
 
 class Head(nn.Module):
@@ -278,6 +289,11 @@ class WanDiT(nn.Module):
         """Every block's self-attention q, k, v as one GEMM (`SelfAttention.fuse_qkv`); for serving."""
         for block in self.blocks:
             block.self_attn.fuse_qkv(on)
+
+    def fuse_gelu(self, on: bool = True) -> None:
+        """Every block's FFN GELU inside its first GEMM where the backend can (`linear_gelu`); for serving."""
+        for block in self.blocks:
+            block.fused_gelu = on
 
     def text_kv(self, context: Tensor) -> list[tuple[Tensor, Tensor]]:
         """Per-layer cross-attention K/V for a text context; computed once per prompt."""
