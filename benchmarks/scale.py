@@ -6,9 +6,10 @@ preset) unless --checkpoint. Per replica count (1 and 2 by default):
 - alone: a few streaming ticks one at a time (closed loop) give the replica's plan time (the model stages the
   server reports: vis_enc + core_gen + other) and the latency through the proxy;
 - open loop: N vehicles streaming at 2 Hz (vehicle v sends at t = v / (N * rate) + k / rate whatever the answers
-  did), 6 current 1080p JPEGs per tick, each with `X-Request-Timeout-Ms` (--timeout-ms). Reported: throughput
-  (200s per second), p50/p99 latency of the 200s from their scheduled send time, answers by status, and how the
-  vehicles spread over the replicas.
+  did), 6 current 1080p JPEGs per tick, each with `X-Request-Timeout-Ms` (--timeout-ms). The vehicle ids are
+  chosen so the router's hash spreads them evenly over the replicas (this measures what the replicas carry; the
+  capacity model shows how a hash places a whole fleet). Reported: throughput (200s per second), p50/p99 latency
+  of the 200s from their scheduled send time, answers by status, and the vehicles each replica served.
 The capacity model turns plan times into fleet sizes: one replica computes 1000 / plan_ms plans per second; at a
 target utilization rho (--utilization, 0.8: queueing stays well inside the 500 ms frame) it carries
 rho * 1000 / plan_ms / rate vehicles; a fleet of F vehicles needs ceil(F / that) replicas (one per GPU). Affinity
@@ -79,6 +80,30 @@ def cpu_seconds(pids: list[int]) -> tuple[float, float]:
     return busy, mine
 
 
+def balanced_ids(replicas: list[str], n: int, prefix: str) -> list[str]:
+    """`n` vehicle ids that the router's rendezvous hash spreads evenly (round robin) over `replicas`: the open
+    loop measures what the replicas carry; how a hash places a whole fleet is the capacity model's part."""
+    want = [replicas[i % len(replicas)] for i in range(n)]
+    out, i = [], 0
+    while want:
+        vid = f"{prefix}-{i}"
+        owner = rendezvous_rank(vid, replicas)[0]
+        if owner in want:
+            want.remove(owner)
+            out.append(vid)
+        i += 1
+    return out
+
+
+def planner_replicas(app: str) -> list[str]:
+    """The unique ids of the planner replica actors alive now."""
+    import ray
+
+    prefix = f"SERVE_REPLICA::{app}#planner#"
+    return sorted(a["name"][len(prefix):] for a in ray.util.list_named_actors(all_namespaces=True)
+                  if a["name"].startswith(prefix))
+
+
 def tick_body(vid: str, k: int, frames: dict, ego: dict) -> tuple[str, bytes]:
     return f"/v1/vehicles/{vid}/plan", multipart({"timestamp": 0.5 * k, "ego_state": ego}, frames)
 
@@ -100,15 +125,15 @@ def alone(url: str, frames, ego, n: int, timeout_ms: float) -> dict:
             "plan_ms_spread": [min(model), max(model)], "samples": len(model)}
 
 
-async def open_loop(url: str, vehicles: int, rate: float, duration: float, frames, ego, level: int,
-                    timeout_ms: float, pids: list[int]) -> dict:
+async def open_loop(url: str, vehicles: list[str], rate: float, duration: float, frames, ego, timeout_ms: float,
+                    pids: list[int]) -> dict:
     headers = {"content-type": f"multipart/form-data; boundary={BOUNDARY}", "x-request-timeout-ms": f"{timeout_ms:g}"}
     rows = []
     cpu0 = cpu_seconds(pids)
     async with httpx.AsyncClient(base_url=url, timeout=60,
                                  limits=httpx.Limits(max_connections=64, max_keepalive_connections=64)) as http:
         async def send(v: int, k: int, at: float):
-            path, body = tick_body(f"veh-{level}-{v}", k, frames, ego)
+            path, body = tick_body(vehicles[v], k, frames, ego)
             try:
                 r = await http.post(path, content=body, headers=headers)
                 status, replica = status_of(r), r.headers.get("x-planner-replica")
@@ -121,8 +146,8 @@ async def open_loop(url: str, vehicles: int, rate: float, duration: float, frame
         t0 = time.perf_counter() + 0.05
         tasks = []
         for k in range(n):
-            for v in range(vehicles):
-                at = t0 + k / rate + v / (vehicles * rate)
+            for v in range(len(vehicles)):
+                at = t0 + k / rate + v / (len(vehicles) * rate)
                 await asyncio.sleep(max(0.0, at - time.perf_counter()))
                 tasks.append(asyncio.create_task(send(v, k, at)))
         await asyncio.gather(*tasks)
@@ -133,11 +158,11 @@ async def open_loop(url: str, vehicles: int, rate: float, duration: float, frame
     for r in rows:
         codes[str(r["status"])] = codes.get(str(r["status"]), 0) + 1
     spread: dict[str, int] = {}
-    for v in range(vehicles):
+    for v in range(len(vehicles)):
         where = {r["replica"] for r in rows if r["vehicle"] == v and r["replica"]}
         for w in where:
             spread[w] = spread.get(w, 0) + 1
-    return {"vehicles": vehicles, "rate_hz": rate, "offered_rps": vehicles * rate, "requests": len(rows),
+    return {"vehicles": len(vehicles), "rate_hz": rate, "offered_rps": len(vehicles) * rate, "requests": len(rows),
             "throughput_rps": len(ok) / wall, "ok_fraction": len(ok) / max(1, len(rows)), "codes": codes,
             "latency_ms": {"p50": pct(ok, 0.5), "p99": pct(ok, 0.99), "max": max(ok, default=float("nan"))},
             "vehicles_per_replica": sorted(spread.values(), reverse=True),
@@ -211,10 +236,11 @@ def main() -> None:
             print(f"{n} replica(s): ready in {start_s:.0f} s; alone: plan {probe['plan_ms_p50']:.0f} ms, "
                   f"through the proxy {probe['latency_ms_p50']:.0f} ms", flush=True)
             levels = []
+            live = planner_replicas(APP_NAME)
             for v in args.vehicles:
                 level += 1
-                r = asyncio.run(open_loop(url, v, args.rate, args.duration, frames, ego, level, args.timeout_ms,
-                                          tree_pids(os.getpid())))
+                r = asyncio.run(open_loop(url, balanced_ids(live, v, f"veh-{level}"), args.rate, args.duration,
+                                          frames, ego, args.timeout_ms, tree_pids(os.getpid())))
                 levels.append(r)
                 print(f"  {v} vehicles x {args.rate:g} Hz: {r['throughput_rps']:.2f} plans/s, p50 "
                       f"{r['latency_ms']['p50']:.0f} ms, p99 {r['latency_ms']['p99']:.0f} ms, ok "
@@ -257,7 +283,8 @@ def main() -> None:
           f"Local Ray cluster, Serve's proxy, the vehicle-affinity router; {args.cpus_per_replica:g} core per replica "
           f"(its torch threads); checkpoint `{model['name']}` ({model['dtype']}). Open-loop streaming vehicles at "
           f"{args.rate:g} Hz, 6 x 1080p JPEG per tick, {args.duration:g} s per level, X-Request-Timeout-Ms "
-          f"{args.timeout_ms:g}. Latency of the 200s from each tick's scheduled send time. The machine is shared: "
+          f"{args.timeout_ms:g}; vehicle ids spread evenly over the replicas by the router's hash. Latency of the 200s "
+          "from each tick's scheduled send time. The machine is shared: "
           "other CPU = cores' worth used by processes outside this benchmark meanwhile.\n\n"
           f"One tick at a time:\n\n{alone_table}\n\nOpen loop:\n\n{table}\n\n"
           f"## Capacity model\n\nA replica (one GPU, batch 1) computes 1000 / plan_ms plans/s, so it carries "
