@@ -220,7 +220,6 @@ def main() -> None:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     url = f"http://127.0.0.1:{port}"
-    pids = tree_pids(os.getpid())
     settings = Settings(**({"checkpoint": args.checkpoint} if args.checkpoint else {}))
     runs, level = [], 0
     try:
@@ -231,7 +230,6 @@ def main() -> None:
                       route_prefix="/")
             start_s = time.perf_counter() - t
             model = httpx.get(url + "/v1/model").json()
-            pids = tree_pids(os.getpid())
             probe = alone(url, frames, ego, args.probe, args.timeout_ms)
             print(f"{n} replica(s): ready in {start_s:.0f} s; alone: plan {probe['plan_ms_p50']:.0f} ms, "
                   f"through the proxy {probe['latency_ms_p50']:.0f} ms", flush=True)
@@ -279,7 +277,8 @@ def main() -> None:
          c["vehicles_per_replica"], c["replicas_fluid"], c["replicas"] or "none (under one vehicle)",
          c.get("hashed_max_vehicles_on_one_replica", "-"), c.get("hashed_vehicles_on_overloaded_replicas", "-")]
         for name, c in model_rows.items()])
-    md = (f"# Scale-out on Ray Serve: replicas of the {payload['preset']} preset on this CPU ({os.cpu_count()} cores)\n\n"
+    md = (f"# Scale-out on Ray Serve: replicas of the {payload['preset']} preset on this CPU "
+          f"({os.cpu_count()} cores)\n\n"
           f"Local Ray cluster, Serve's proxy, the vehicle-affinity router; {args.cpus_per_replica:g} core per replica "
           f"(its torch threads); checkpoint `{model['name']}` ({model['dtype']}). Open-loop streaming vehicles at "
           f"{args.rate:g} Hz, 6 x 1080p JPEG per tick, {args.duration:g} s per level, X-Request-Timeout-Ms "
@@ -288,9 +287,9 @@ def main() -> None:
           "other CPU = cores' worth used by processes outside this benchmark meanwhile.\n\n"
           f"One tick at a time:\n\n{alone_table}\n\nOpen loop:\n\n{table}\n\n"
           f"## Capacity model\n\nA replica (one GPU, batch 1) computes 1000 / plan_ms plans/s, so it carries "
-          f"plans/s / {args.rate:g} Hz vehicles at 100% busy; planned at utilization rho = {args.utilization:g} (queueing "
-          f"stays inside the frame) it takes floor(rho x that) whole vehicles, since a vehicle's ticks all go to its "
-          f"replica. Replicas for {args.fleet} vehicles: fluid = ceil({args.fleet} / (rho x vehicles at 100%)), the "
+          f"plans/s / {args.rate:g} Hz vehicles at 100% busy; planned at utilization rho = {args.utilization:g} "
+          "(queueing stays inside the frame) it takes floor(rho x that) whole vehicles, since a vehicle's ticks all "
+          f"go to its replica. Replicas for {args.fleet} vehicles: fluid = ceil({args.fleet} / (rho x vehicles at 100%)), the "
           "floor if vehicles could be split; whole = ceil(fleet / whole vehicles per replica), the floor with "
           "affinity and perfect placement. The router places vehicles by hash, not perfectly: the last two columns "
           f"hash {args.fleet} vehicle ids onto the whole-vehicle replica count with its rendezvous function. At one to "

@@ -64,7 +64,7 @@ class VehicleAffinityRouter(RequestRouter):
             pending_request.routing_context.should_backoff = True  # back off between rounds, never spin
         path = request_path(pending_request)
         vid = vehicle_id(path) if path else None
-        if vid is None:
-            return [random.sample(candidate_replicas, len(candidate_replicas))]  # lowest queue length wins, ties at random
+        if vid is None:  # one round of all of them: the lowest queue length wins, ties at random
+            return [random.sample(candidate_replicas, len(candidate_replicas))]
         by_id = {r.replica_id.unique_id: r for r in candidate_replicas}
         return [[by_id[rendezvous_rank(vid, list(by_id))[0]]]]
