@@ -329,7 +329,7 @@ def test_a_body_that_still_arrives_after_its_answer_is_discarded_for_a_bounded_t
         while time.monotonic() - t0 < 10:
             sock.sendall(b"1\r\nx\r\n")
             time.sleep(0.05)
-    assert time.monotonic() - t0 < 8 * srv.rt.settings.header_timeout_s  # linger_s: 6 header timeouts
+    assert time.monotonic() - t0 < 4 * srv.rt.settings.header_timeout_s  # linger_s: 2 header timeouts
     sock.close()
 
 

@@ -15,10 +15,11 @@ beyond it a request is answered 503). `http_protocol(...)` is uvicorn's h11 prot
 - Closing while the client still sends. Closing a socket whose peer is still sending makes the kernel answer
   with a reset, and a reset can destroy the answer before the client has read it (the client then sees
   ECONNRESET or EPIPE instead of its 413 or 503). So when a connection is closed while a request's body or head
-  is still arriving (413 for a declared length over the limit, an upload past its deadline, 408, a malformed
-  head), the server sends its answer and a FIN, then reads and discards what still arrives until the client
-  closes its side or the same bounds are reached (a lingering close, as nginx and Apache do). Nothing discarded
-  is buffered or parsed. The body's own time is the app's (bounded by the request's deadline).
+  is still arriving (413 for a declared length over the limit, an upload past its deadline, a malformed head;
+  not a 408, whose client had its time), the server sends its answer and a FIN, then reads and discards what
+  still arrives until the client closes its side or the same bounds are reached (a lingering close, as nginx
+  and Apache do). Nothing discarded is buffered or parsed. The body's own time is the app's (bounded by the
+  request's deadline).
 
 A request that is not valid HTTP/1.1 gets the service's JSON 400 (uvicorn's own is text/plain), counted as
 `malformed_request` (`on_malformed()`).
@@ -182,10 +183,13 @@ def http_protocol(header_timeout_s: float, linger_s: float, linger_idle_s: float
             if on_malformed is not None:
                 on_malformed()
 
-        def _reply_and_close(self, status: bytes, body: bytes) -> None:
+        def _reply_and_close(self, status: bytes, body: bytes, linger: bool = True) -> None:
             self.transport.write(b"HTTP/1.1 " + status + b"\r\ncontent-type: application/json\r\nconnection: close"
                                  b"\r\ncontent-length: " + str(len(body)).encode() + b"\r\n\r\n" + body)
-            self.transport.close()
+            if linger:
+                self.transport.close()
+            else:
+                self._close_now()
 
         def _header_timeout(self) -> None:
             self._header_timer = None
@@ -196,7 +200,7 @@ def http_protocol(header_timeout_s: float, linger_s: float, linger_idle_s: float
                 return
             body = json.dumps({"error": {"code": "request_timeout", "message":
                                          f"request headers not received within {header_timeout_s:g} s"}}).encode()
-            self._reply_and_close(b"408 Request Timeout", body)
+            self._reply_and_close(b"408 Request Timeout", body, linger=False)  # slowloris: no more time
             if on_timeout is not None:
                 on_timeout()
 
@@ -208,10 +212,10 @@ def http_protocol(header_timeout_s: float, linger_s: float, linger_idle_s: float
 
 def uvicorn_config(app, settings, **overrides) -> uvicorn.Config:
     """The uvicorn config of `settings`' limits (serve() and the tests start servers through it). What arrives
-    after an answer is discarded for at most 6 x `header_timeout_s` in all, `header_timeout_s` without a byte
+    after an answer is discarded for at most 2 x `header_timeout_s` in all, `header_timeout_s` without a byte
     and 2 x `max_body_bytes` (a client whose body is over the limit can still send it and read its 413)."""
     s = settings
-    protocol = http_protocol(s.header_timeout_s, linger_s=6 * s.header_timeout_s, linger_idle_s=s.header_timeout_s,
+    protocol = http_protocol(s.header_timeout_s, linger_s=2 * s.header_timeout_s, linger_idle_s=s.header_timeout_s,
                              linger_bytes=2 * s.max_body_bytes, on_timeout=_failure_counter(app, "request_timeout"),
                              on_malformed=_failure_counter(app, "malformed_request"))
     kw = dict(host=settings.host, port=settings.port, log_level=settings.log_level, access_log=False,
