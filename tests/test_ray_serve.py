@@ -417,6 +417,27 @@ def _wait(condition, timeout: float, why: str) -> None:
 
 
 @pytest.mark.slow
+def test_a_stopped_replica_finishes_its_inflight_and_queued_plans(cluster, settings, images):
+    """Deleting the application drains its replica as SIGTERM does: the plans it holds (one computing, the rest in
+    the worker's queue) are all answered 200."""
+    deploy(settings, replicas=1)
+    (rid,) = wait_replicas(1)
+    def timed(seed):
+        r = plan(cluster, images, seed)
+        return r, time.monotonic()
+
+    with ThreadPoolExecutor(12) as pool:
+        futures = [pool.submit(timed, s) for s in range(12)]
+        time.sleep(0.3)  # all 12 are at the replica: one computing, the others queued
+        stopping = time.monotonic()
+        serve.delete(APP_NAME)  # returns once the replica has stopped
+        answers = [f.result() for f in futures]
+    assert [r.status_code for r, _ in answers] == [200] * 12, [r.text for r, _ in answers if r.status_code != 200]
+    assert {r.headers["x-planner-replica"] for r, _ in answers} == {rid} and not replicas()
+    assert sum(done > stopping for _, done in answers) >= 2  # answered while the replica drained
+
+
+@pytest.mark.slow
 def test_a_replica_whose_checkpoint_fails_verification_never_takes_traffic(cluster, settings, ckpt, tmp_path):
     bad = tmp_path / "tampered"
     shutil.copytree(ckpt, bad)
@@ -428,7 +449,7 @@ def test_a_replica_whose_checkpoint_fails_verification_never_takes_traffic(clust
     serve.delete(APP_NAME)
     with pytest.raises(RuntimeError):  # Ray gives up on the deployment: no replica ever became ready
         serve.run(build(tampered, replicas=1, max_constructor_retry_count=1), name=APP_NAME, route_prefix="/")
-    assert not replicas()
+    _wait(lambda: not replicas(), 30, "the failed replica's actor is still there")
     r = httpx.get(cluster + "/v2/health/ready", timeout=10)
     assert r.status_code == 503 and r.json() == {"ready": False, "status": "no_replica"}
     r = httpx.post(cluster + "/v1/plan", headers=AUTH, timeout=10)
