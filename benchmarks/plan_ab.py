@@ -33,14 +33,24 @@ def checkout(rev: str) -> Path:
     archive = subprocess.run(["git", "archive", rev, "planner_service", "benchmarks"], cwd=ROOT, check=True,
                              capture_output=True).stdout
     subprocess.run(["tar", "-x", "-C", str(folder)], input=archive, check=True)
+    for shared in ("weights",):  # relative paths in the flags (weights/demo) work on both sides
+        if (ROOT / shared).exists():
+            (folder / shared).symlink_to(ROOT / shared)
     return folder
 
 
 def bench(root: Path, flags: list[str]) -> dict:
-    """One harness run from `root` (its planner_service first on the path); the stage stats of the action path."""
+    """One harness run from `root` (cwd and PYTHONPATH, so its planner_service is the one imported: `-m` puts
+    the cwd first on sys.path); the stage stats of the action path."""
     env = {**os.environ, "PYTHONPATH": str(root)}
-    out = subprocess.run([sys.executable, "-m", "planner_service.cli", "bench", "--paths", "action", *flags],
-                         cwd=ROOT, env=env, check=True, capture_output=True, text=True).stdout
+    code = ("import sys, planner_service; print('planner_service from', planner_service.__file__, file=sys.stderr); "
+            "from planner_service.bench.cli import main; main(sys.argv[1:])")
+    proc = subprocess.run([sys.executable, "-c", code, "--paths", "action", *flags], cwd=root, env=env, check=True,
+                          capture_output=True, text=True)
+    imported = next(line for line in proc.stderr.splitlines() if line.startswith("planner_service from"))
+    if not imported.split(" from ", 1)[1].startswith(str(root)):
+        raise SystemExit(f"expected planner_service under {root}, got {imported}")
+    out = proc.stdout
     result = json.loads(out.strip().splitlines()[-1])
     return {"stages": result["paths"]["action"]["stages"], "floor": result["paths"]["action"]["floor"],
             "ceilings": result["ceilings"], "source": result.get("source")}

@@ -13,9 +13,10 @@ Modes (`config.ENGINES`, the `PLANNER_ENGINE` setting, `--engine`):
   rows hold whatever the buffers held; rows never mix), so warm-up compiles every shape that serving meets;
 - "cuda-graph": prefix + all steps captured as one CUDA graph per graph size at warm-up, replayed on the
   static buffers. CUDA only; refused with a ConfigError elsewhere.
-Load-time fusions (`fuse=True`, the default): every self-attention's q, k, v as one GEMM (`WanDiT.fuse_qkv`:
-the three weights become row blocks of one matrix, official keys and shapes unchanged, nothing saved fused),
-and on CPU with bf16 weights the FFN's tanh GELU inside its first GEMM (`WanDiT.fuse_gelu`).
+Load-time fusions (`fuse=True`, the default) for 16-bit weights, where they pay (benchmarks/core.py
+--fusion-ab; float32 steps measured ~6% slower fused): every self-attention's q, k, v as one GEMM
+(`WanDiT.fuse_qkv`: the three weights become row blocks of one matrix, official keys and shapes unchanged,
+nothing saved fused), and on CPU with bf16 weights the FFN's tanh GELU inside its first GEMM (`WanDiT.fuse_gelu`).
 
 The abort check (`check(stage)`, raising to stop) is asked before the prefix and before every step; in
 "cuda-graph" prefix and steps are one captured unit and it is asked once, before the unit ("prefix").
@@ -73,7 +74,7 @@ class Engine:
                               "(use engine 'eager' or 'compile')")
         self.model = model
         self.cfg = model.cfg
-        if fuse:  # before compiling: the graphs read the fused matrix
+        if fuse and model.compute_dtype != torch.float32:  # before compiling: the graphs read the fused matrix
             model.dit.fuse_qkv()
             model.dit.fuse_gelu()
         self.max_batch_size = max_batch_size
