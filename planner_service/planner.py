@@ -34,6 +34,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from planner_service.allocator import retain_freed_memory
 from planner_service.clock import StageClock
 from planner_service.config import SELF_CHECK_TOLERANCE, ConfigError, PlannerConfig, self_check_tolerance
 from planner_service.engine import Engine, action_noise
@@ -66,6 +67,7 @@ class Planner:
     def __init__(self, model, cfg: PlannerConfig, info=None, *, engine: str = "eager", max_batch_size: int = 1):
         """model: a prepared-or-not SVWAM (any branches); info: checkpoint.CheckpointInfo, or None for a model
         built in memory (its card then names it after the preset, with a digest of its weights)."""
+        retain_freed_memory()  # every planning process reuses freed host memory (planner_service.allocator)
         self.model = model.eval()
         self.cfg = cfg
         self.info = info
