@@ -114,6 +114,8 @@ def main(argv=None) -> dict:
     cols = ["plan", "rss_mib", "allocated_mib", "reserved_mib", "allocations"]
     rows = [[s["plan"], *(f"{s[c]:.1f}" if isinstance(s.get(c), float) else s.get(c, "-") for c in cols[1:])]
             for s in samples]
+    stride = max(1, len(rows) // 20)  # about 20 rows in the table, the last sample always among them
+    shown = rows[::stride] + ([rows[-1]] if (len(rows) - 1) % stride else [])
     md = "\n".join([
         f"# Memory over {args.plans} plans: `{payload['model']}` ({payload['dtype']}, engine {payload['engine']}, "
         f"batch {args.batch}) on {payload['device']}", "",
@@ -123,7 +125,7 @@ def main(argv=None) -> dict:
         f"{max(ys):.1f} MiB; peak {payload['rss_peak_first_half_mib']:.1f} MiB in the first half of the run, "
         f"{payload['rss_peak_second_half_mib']:.1f} MiB in the second; last minus first "
         f"{payload['rss_growth_mib']:+.1f} MiB. Median plan {payload['median_total_ms']:.1f} ms.",
-        "", md_table(cols, rows[::max(1, len(rows) // 20)] + ([rows[-1]] if (len(rows) - 1) % max(1, len(rows) // 20) else []))])
+        "", md_table(cols, shown)])
     write_results(f"plan-memory-{device_slug(planner.device)}-{planner.cfg.name}-{planner.engine.mode}", payload, md,
                   args)
     print(md)

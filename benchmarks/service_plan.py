@@ -71,14 +71,15 @@ def _ratio_interval(a: list[float], b: list[float], draws: int = 2000, seed: int
 @contextmanager
 def running_service(args, checkpoint: str):
     """A `planner-service serve` subprocess, ready; yields its client and model card."""
-    cmd = [sys.executable, "-m", "planner_service.cli", "serve", "--checkpoint", checkpoint, "--port", str(_port()),
+    port = _port()
+    cmd = [sys.executable, "-m", "planner_service.cli", "serve", "--checkpoint", checkpoint, "--port", str(port),
            "--device", args.device, "--log-level", "warning", "--default-timeout-ms", "60000"]
     if args.dtype:
         cmd += ["--dtype", args.dtype]
     env = {**os.environ, "PLANNER_ENGINE": args.engine, "PLANNER_MAX_TIMEOUT_MS": "600000"}
     proc = subprocess.Popen(cmd, env=env)
     try:
-        with PlannerClient(f"http://127.0.0.1:{cmd[cmd.index('--port') + 1]}", timeout=600) as c:
+        with PlannerClient(f"http://127.0.0.1:{port}", timeout=600) as c:
             deadline = time.monotonic() + args.start_timeout_s
             while True:
                 try:
@@ -110,9 +111,10 @@ def measure(args, checkpoint: str) -> dict:
             return client.plan(images, ego, seed=i, timeout_ms=600000).timing_ms.model_dump()
 
         for i in range(args.warmup + args.requests):
-            order = (service_plan, lambda _: pipes.action()) if i % 2 == 0 else (lambda _: pipes.action(), service_plan)
-            first, second = order[0](i), order[1](i)
-            s, b = (first, second) if i % 2 == 0 else (second, first)
+            if i % 2 == 0:  # the order alternates, so neither side is always first
+                s, b = service_plan(i), pipes.action()
+            else:
+                b, s = pipes.action(), service_plan(i)
             if i >= args.warmup:
                 service_runs.append(s)
                 bench_runs.append(b)
