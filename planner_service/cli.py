@@ -205,7 +205,8 @@ def _train_demo(args: argparse.Namespace) -> int:
                      seed=args.seed, data_seed=args.seed, checkpoint_every=args.checkpoint_every,
                      threads=args.threads, warmup=min(100, max(1, args.steps // 10)))
     last = run(args.out, tc, data=args.data, episodes=args.episodes, samples_per_episode=args.samples_per_episode,
-               video_share=args.video_share, progress_bar=not args.no_progress)
+               video_share=args.video_share, perturbed_share=args.perturbed_share, jobs=args.jobs,
+               progress_bar=not args.no_progress)
     print(f"wrote {last}")
     return 0
 
@@ -321,6 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=200, help="training episodes to render when making the data")
     p.add_argument("--samples-per-episode", type=int, default=12)
     p.add_argument("--video-share", type=float, default=0.125, help="share of samples with future latents")
+    p.add_argument("--perturbed-share", type=float, default=0.5,
+                   help="share of episodes recorded with the disturbed expert (off-centre states, clean labels)")
+    p.add_argument("--jobs", type=int, default=1, help="processes rendering and encoding the data (1 thread each)")
     p.add_argument("--checkpoint-every", type=int, default=500)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--no-progress", action="store_true")

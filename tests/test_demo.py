@@ -12,7 +12,7 @@ import torch
 from planner_service.config import preset
 from planner_service.demo.cameras import Scene, rig, render_views, view_rig
 from planner_service.demo.data import sample_at, targets
-from planner_service.demo.world import Frame, World, expert_episode
+from planner_service.demo.world import Frame, World, expert_episode, expert_future, perturbed_episode
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_actions
 
 TINY = preset("tiny")
@@ -65,8 +65,34 @@ def test_the_rear_camera_sees_what_is_behind():
     assert "rear" in changed and not changed & {"front", "front_left", "front_right"}
 
 
-def test_expert_actions_integrate_to_its_poses_and_survive_normalization():
-    ep = expert_episode(11, 30)
+def test_perturbed_episodes_leave_the_lane_centre_and_label_the_clean_experts_recovery():
+    a, b = perturbed_episode(3, 16, 12), perturbed_episode(3, 16, 12)
+    assert [f.ego for f in a.frames] == [f.ego for f in b.frames]
+    assert [f.ego for f in a.futures[9]] == [f.ego for f in b.futures[9]]
+    clean = expert_episode(3, 16)
+    off = [abs(f.d - a.road.lane_offset(a.road.lane_of(f.d))) for f in a.frames]
+    assert max(off) > 0.3  # the disturbance moves the ego off the centre the clean expert keeps
+    assert max(abs(f.d - g.d) for f, g in zip(a.frames, clean.frames)) > 0.3
+    # a label is the expert's own drive from that state: the first recorded tick equals the clean episode's future
+    assert [f.ego for f in a.futures[0]] == [f.ego for f in clean.frames[1:13]]
+
+
+def test_expert_future_leaves_the_world_untouched_and_is_what_the_expert_then_drives():
+    w = World(4)
+    for _ in range(5):
+        w.advance()
+    before, t = w.frame(), w.t
+    future = expert_future(w, 6)
+    assert w.frame().ego == before.ego and w.t == t
+    driven = [w.advance() for _ in range(6)]
+    assert [f.ego for f in driven] == [f.ego for f in future]
+    assert [f.command for f in driven] == [f.command for f in future]
+
+
+@pytest.mark.parametrize("episode", [expert_episode(11, 30), perturbed_episode(11, 18, 12)],
+                         ids=["expert", "perturbed"])
+def test_expert_actions_integrate_to_its_poses_and_survive_normalization(episode):
+    ep = episode
     for k in (3, 10, 15):
         poses, actions = targets(ep, k)
         got = integrate_se2(torch.from_numpy(actions)).numpy()

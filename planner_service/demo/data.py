@@ -6,7 +6,8 @@ A sample at 2 Hz tick k of an expert episode (`planner_service.demo.world`):
 - `ego_states`: (history, 8) raw `[c_left, c_straight, c_right, c_unknown, vx, vy, ax, ay]` per tick, each in
   that tick's own rear-axle frame (vy = 0: the car does not slip; ay = v^2 kappa);
 - `poses`: (12, 3) the expert's rear-axle poses at ticks k+1 .. k+12 (0.5 s apart) in tick k's rear-axle frame
-  (x forward, y left, heading), `actions` (12, 3) the per-step SE(2) increments (dx, dy, dpsi), each in the
+  (x forward, y left, heading; in a perturbed episode the clean expert's from tick k's disturbed state,
+  `world.expert_future`), `actions` (12, 3) the per-step SE(2) increments (dx, dy, dpsi), each in the
   frame of the pose it starts from, so `geometry.integrate_se2(actions) == poses`; `actions_norm` normalized
   with the paper's constants (`geometry.normalize_actions`);
 - `future`: uint8 (future_frames, view_h, mosaic_w, 3), ticks k+1 .. k+12: the video branch's supervision.
@@ -31,7 +32,7 @@ import torch
 
 from planner_service.config import PlannerConfig
 from planner_service.demo.cameras import Scene, render_mosaic, view_rig
-from planner_service.demo.world import COMMANDS, Episode, expert_episode
+from planner_service.demo.world import COMMANDS, Episode, expert_episode, perturbed_episode
 from planner_service.geometry import normalize_actions, normalize_state
 
 log = logging.getLogger(__name__)
@@ -54,9 +55,14 @@ def ego_state(frame) -> np.ndarray:
     return np.array([*onehot, frame.v, 0.0, frame.a, frame.v * frame.v * frame.kappa], dtype=np.float32)
 
 
+def future_frames(ep: Episode, k: int, horizon: int = HORIZON) -> list:
+    """The expert's ticks after k: recorded ones, or (a perturbed episode) the clean expert's from tick k."""
+    return ep.futures[k][:horizon] if ep.futures is not None else ep.frames[k + 1:k + 1 + horizon]
+
+
 def targets(ep: Episode, k: int, horizon: int = HORIZON) -> tuple[np.ndarray, np.ndarray]:
-    """(poses (H, 3) in tick k's frame, actions (H, 3) per-step increments) of the ticks after k."""
-    world = np.array([f.ego for f in ep.frames[k:k + horizon + 1]])  # (H+1, 3)
+    """(poses (H, 3) in tick k's frame, actions (H, 3) per-step increments) of the expert's ticks after k."""
+    world = np.array([f.ego for f in [ep.frames[k], *future_frames(ep, k, horizon)]])  # (H+1, 3)
     poses = relative_pose(world[0], world[1:])
     actions = relative_pose(world[:-1], world[1:])
     return poses.astype(np.float32), actions.astype(np.float32)
@@ -66,10 +72,9 @@ def sample_at(ep: Episode, k: int, cfg: PlannerConfig, mosaics: list[np.ndarray]
               with_future: bool = False) -> dict:
     """The sample at tick k (needs ticks k-history+1 .. k+12); mosaics: the episode's rendered ticks (or None)."""
     n = cfg.history
+    scene, cams = Scene(ep.road), view_rig(cfg)
     if mosaics is None:
-        scene, cams = Scene(ep.road), view_rig(cfg)
-        hi = k + 1 + (cfg.future_frames if with_future else 0)
-        mosaics = [None] * (k - n + 1) + [render_mosaic(f, scene, cams) for f in ep.frames[k - n + 1:hi]]
+        mosaics = [None] * (k - n + 1) + [render_mosaic(f, scene, cams) for f in ep.frames[k - n + 1:k + 1]]
     poses, actions = targets(ep, k)
     out = {
         "mosaics": np.stack(mosaics[k - n + 1:k + 1]),
@@ -78,9 +83,10 @@ def sample_at(ep: Episode, k: int, cfg: PlannerConfig, mosaics: list[np.ndarray]
         "actions": actions,
         "actions_norm": normalize_actions(actions, cfg).numpy(),
         "command": ep.frames[k].command,
+        "lateral_offset": float(ep.frames[k].d - ep.road.lane_offset(ep.road.lane_of(ep.frames[k].d))),
     }
     if with_future:
-        out["future"] = np.stack(mosaics[k + 1:k + 1 + cfg.future_frames])
+        out["future"] = np.stack([render_mosaic(f, scene, cams) for f in future_frames(ep, k, cfg.future_frames)])
     return out
 
 
@@ -92,27 +98,35 @@ def clip_tensor(frames: np.ndarray) -> torch.Tensor:
 
 
 def build_dataset(out: str | Path, vae, cfg: PlannerConfig, seeds: list[int], samples_per_episode: int = 20,
-                  video_share: float = 0.25, lane_change_prob: float = 0.5, log_every: int = 20) -> dict:
+                  video_share: float = 0.25, lane_change_prob: float = 0.5, perturbed_share: float = 0.0,
+                  log_every: int = 20) -> dict:
     """Episodes of the expert for `seeds`, rendered and encoded by the (fixed) `vae`, into `out`/shard-*.pt.
 
     Each episode gives `samples_per_episode` samples at consecutive ticks; a `video_share` of them (every
-    round(1 / video_share)-th) also get future latents. Returns the meta dict (also written to meta.json)."""
+    round(1 / video_share)-th) also get future latents. A `perturbed_share` of the episodes (drawn per seed) are
+    recorded with the disturbed expert (`world.perturbed_episode`): off-centre histories, the clean expert's
+    recovering futures as labels. Returns the meta dict (also written to meta.json)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    n, fut = cfg.history, cfg.future_frames
+    n = cfg.history
     every = max(1, round(1 / video_share)) if video_share > 0 else 0
     scene_cams = view_rig(cfg)
-    t0, count, n_video = time.time(), 0, 0
+    t0, count, n_video, n_perturbed = time.time(), 0, 0, 0
     for si, seed in enumerate(seeds):
-        ep = expert_episode(seed, n - 1 + samples_per_episode + HORIZON, lane_change_prob)
+        perturbed = bool(np.random.default_rng([seed, 2]).random() < perturbed_share)
+        if perturbed:
+            ep = perturbed_episode(seed, n - 1 + samples_per_episode, HORIZON, lane_change_prob)
+        else:
+            ep = expert_episode(seed, n - 1 + samples_per_episode + HORIZON, lane_change_prob)
+        n_perturbed += int(perturbed)
         scene = Scene(ep.road)
-        mosaics = [render_mosaic(f, scene, scene_cams) for f in ep.frames]
+        mosaics = [render_mosaic(f, scene, scene_cams) for f in ep.frames[:n - 1 + samples_per_episode]]
         rec = {k: [] for k in ("state", "actions", "z_ref", "z_fut", "has_fut", "command", "seed", "tick")}
         for j in range(samples_per_episode):
             k = n - 1 + j
-            s = sample_at(ep, k, cfg, mosaics)
             video = every > 0 and (count % every == 0)
-            frames = np.stack(mosaics[k - n + 1:k + 1 + (fut if video else 0)])
+            s = sample_at(ep, k, cfg, mosaics, with_future=video)
+            frames = np.concatenate([s["mosaics"], s["future"]]) if video else s["mosaics"]
             with torch.inference_mode():
                 z = vae.encode(clip_tensor(frames))[0]  # (z_dim, F, h, w)
             rec["state"].append(normalize_state(s["ego_states"], cfg))
@@ -131,6 +145,7 @@ def build_dataset(out: str | Path, vae, cfg: PlannerConfig, seeds: list[int], sa
             "z_fut": [z for z in rec["z_fut"]],
             "has_fut": torch.tensor(rec["has_fut"]), "command": torch.tensor(rec["command"]),
             "seed": torch.tensor(rec["seed"]), "tick": torch.tensor(rec["tick"]),
+            "perturbed": torch.tensor([perturbed] * len(rec["seed"])),
         }
         torch.save(shard, out / f"shard-{seed:06d}.pt")
         if (si + 1) % log_every == 0 or si + 1 == len(seeds):
@@ -139,7 +154,8 @@ def build_dataset(out: str | Path, vae, cfg: PlannerConfig, seeds: list[int], sa
                      n_video, dt, dt / max(count, 1))
     meta = {"seeds": [int(s) for s in seeds], "samples": count, "video_samples": n_video,
             "samples_per_episode": samples_per_episode, "lane_change_prob": lane_change_prob,
-            "video_share": video_share, "seconds": round(time.time() - t0, 1)}
+            "video_share": video_share, "perturbed_share": perturbed_share,
+            "perturbed_episodes": n_perturbed, "seconds": round(time.time() - t0, 1)}
     (out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
     return meta
 

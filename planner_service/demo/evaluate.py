@@ -9,7 +9,9 @@ NAVSIM poses (4 s) and over all 12 (6 s), metres, in the current rear-axle frame
   yaw rate ay / v as well (a state-only baseline that knows the road's curvature under the car);
 - `cameras_blanked`: every view black; `side_rear_blanked` (lane-change scenes, command left/right): all but
   the front view black, the same scenes with all views beside it;
-- the step ablation: 1, 2, 4, 10 Euler steps on the same prefix and noise.
+- the step ablation: 1, 2, 4, 10 Euler steps on the same prefix and noise;
+- disturbed histories (`open_loop_perturbed`): the same held-out seeds recorded with the disturbed expert, the
+  clean expert's recovery from there as the truth: where the plan must read the lane offset from the cameras.
 Plus the joint masked path (both branches, [S, V_ref, A_t, V_fut_t] under the mask, actions and future
 latents denoised together) against the stripped cached path on the trained weights.
 
@@ -40,7 +42,7 @@ import torch
 from planner_service.config import CAMERAS, self_check_tolerance
 from planner_service.demo.cameras import Scene, render_mosaic, view_rig
 from planner_service.demo.data import ego_state, sample_at, split_seeds, targets
-from planner_service.demo.world import A_MAX, A_MIN, FRAME_DT, SUBSTEPS, World, expert_episode
+from planner_service.demo.world import A_MAX, A_MIN, FRAME_DT, SUBSTEPS, World, expert_episode, perturbed_episode
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
 
 log = logging.getLogger(__name__)
@@ -103,14 +105,15 @@ class ModelRunner:
         return out
 
 
-def scenes(count: int, cfg, rng_seed: int = 0) -> list[dict]:
-    """Held-out scenes: (seed, tick) with the sample and its rendered variants."""
+def scenes(count: int, cfg, rng_seed: int = 0, perturbed: bool = False) -> list[dict]:
+    """Held-out scenes: (seed, tick) with the sample and its rendered variants. perturbed: the disturbed
+    expert's history (off the lane centre, as under a tracker) with the clean expert's future as the truth."""
     rng = np.random.default_rng(rng_seed)
     out = []
     cams = view_rig(cfg)
     for seed in split_seeds("eval", count):
         k = int(rng.integers(cfg.history - 1, cfg.history - 1 + 24))
-        ep = expert_episode(seed, k + 13)
+        ep = perturbed_episode(seed, k + 1, 12) if perturbed else expert_episode(seed, k + 13)
         scene = Scene(ep.road)
         frames = ep.frames[k - cfg.history + 1:k + 1]
         mosaics = [render_mosaic(f, scene, cams) for f in frames]
@@ -120,6 +123,42 @@ def scenes(count: int, cfg, rng_seed: int = 0) -> list[dict]:
             item["front_only"] = np.stack([render_mosaic(f, scene, cams, blank=set(SIDE_REAR)) for f in frames])
         out.append(item)
     return out
+
+
+def _metrics(pred: np.ndarray, target: np.ndarray, cfg) -> dict:
+    a8, f8 = ade_fde(pred, target, cfg.navsim_poses)
+    a12, f12 = ade_fde(pred, target, cfg.action_tokens)
+    return {"ade_4s": a8, "fde_4s": f8, "ade_6s": a12, "fde_6s": f12}
+
+
+def open_loop_perturbed(runner: ModelRunner, count: int, batch: int = 8) -> dict:
+    """The held-out seeds again with the disturbed expert's history: does the plan steer back to the lane
+    centre (which only the cameras show), against blanked cameras and the state-only baselines."""
+    cfg = runner.cfg
+    items = scenes(count, cfg, rng_seed=2, perturbed=True)
+    gt = np.stack([it["sample"]["poses"] for it in items])
+    ego = np.stack([it["sample"]["ego_states"] for it in items])
+    blank_z = runner.encode(np.zeros((1, cfg.history, cfg.view_height, cfg.mosaic_width, 3), np.uint8))
+    model, blank = [], []
+    for i in range(0, len(items), batch):
+        part = items[i:i + batch]
+        seeds = [it["seed"] for it in part]
+        zs = torch.cat([runner.encode(it["sample"]["mosaics"][None]) for it in part])
+        model.append(runner.sample(ego[i:i + batch], zs, seeds, [cfg.num_steps])[cfg.num_steps])
+        blank.append(runner.sample(ego[i:i + batch], blank_z.expand(len(part), *blank_z.shape[1:]), seeds,
+                                   [cfg.num_steps])[cfg.num_steps])
+    times = runner.planner.times
+    offsets = [abs(it["sample"]["lateral_offset"]) for it in items]
+    return {
+        "scenes": len(items), "median_abs_lane_offset_m": float(np.median(offsets)),
+        "methods": {
+            "model": _metrics(np.concatenate(model), gt, cfg),
+            "constant_velocity": _metrics(np.stack([constant_velocity(e[-1], times) for e in ego]), gt, cfg),
+            "constant_velocity_yaw_rate": _metrics(
+                np.stack([constant_velocity(e[-1], times, yaw_rate=True) for e in ego]), gt, cfg),
+            "cameras_blanked": _metrics(np.concatenate(blank), gt, cfg),
+        },
+    }
 
 
 def open_loop(runner: ModelRunner, count: int, steps: list[int], batch: int = 8) -> dict:
@@ -157,9 +196,7 @@ def open_loop(runner: ModelRunner, count: int, steps: list[int], batch: int = 8)
     cvy = np.stack([constant_velocity(e[-1], times, yaw_rate=True) for e in ego])
 
     def metrics(pred, target):
-        a8, f8 = ade_fde(pred, target, cfg.navsim_poses)
-        a12, f12 = ade_fde(pred, target, cfg.action_tokens)
-        return {"ade_4s": a8, "fde_4s": f8, "ade_6s": a12, "fde_6s": f12}
+        return _metrics(pred, target, cfg)
 
     n0 = cfg.num_steps
     table = {
@@ -329,9 +366,8 @@ def _model_episodes(ckpt: str, seeds: list[int], seconds: float, expert_progress
 def encoder_probe(data_dirs, cfg, max_samples: int = 1200, ridge: float = 10.0, seed: int = 0) -> dict:
     """How much of the road the fixed random VAE encoder keeps: a linear ridge probe from the front view's slot
     of the last reference latent frame (as DESIGN.md section 8) to quantities the planner needs, R^2 on a
-    held-out fifth of the samples (split by episode). Labels are re-simulated from each sample's (seed, tick)."""
-    from planner_service.demo.world import expert_episode as episode
-
+    held-out fifth of the samples (split by episode). Labels are re-simulated from each sample's (seed, tick), with
+    the disturbed expert for the perturbed episodes."""
     feats, labels, groups = [], [], []
     front = list(cfg.cameras).index("front")
     _, lw = cfg.latent_hw
@@ -344,7 +380,8 @@ def encoder_probe(data_dirs, cfg, max_samples: int = 1200, ridge: float = 10.0, 
                 continue
             seed_ = int(sh["seed"][0])
             ticks = sh["tick"].tolist()
-            ep = episode(seed_, max(ticks) + 13)
+            perturbed = bool(sh.get("perturbed", torch.zeros(1, dtype=torch.bool))[0])
+            ep = perturbed_episode(seed_, max(ticks) + 1, 12) if perturbed else expert_episode(seed_, max(ticks) + 13)
             for i, k in enumerate(ticks):
                 f = ep.frames[k]
                 lane_c = float(ep.road.lane_offset(ep.road.lane_of(f.d)))
@@ -417,6 +454,8 @@ def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds:
         log.info("encoder probe: %s", out["encoder_probe"])
     out["open_loop"] = open_loop(runner, scenes_n, list(steps), batch)
     log.info("open loop: %s", json.dumps(out["open_loop"]["methods"]))
+    out["open_loop_perturbed"] = open_loop_perturbed(runner, scenes_n, batch)
+    log.info("open loop, disturbed histories: %s", json.dumps(out["open_loop_perturbed"]["methods"]))
     if joint_scenes:
         out["joint_vs_cached"] = joint_vs_cached(ckpt, runner, joint_scenes)
         log.info("joint vs cached: %s", out["joint_vs_cached"])
@@ -438,9 +477,11 @@ def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds:
     out["closed_loop_seconds"] = seconds
     out["seconds"] = round(time.time() - t0, 1)
     ol = out["open_loop"]["methods"]
+    olp = out["open_loop_perturbed"]["methods"]
     out["goals"] = {
         "ade_4s_at_most_half_of_constant_velocity": ol["model"]["ade_4s"] <= 0.5 * ol["constant_velocity"]["ade_4s"],
-        "cameras_blanked_worse": ol["cameras_blanked"]["ade_4s"] > 1.2 * ol["model"]["ade_4s"],
+        "cameras_blanked_worse": (ol["cameras_blanked"]["ade_4s"] > 1.2 * ol["model"]["ade_4s"]
+                                  and olp["cameras_blanked"]["ade_4s"] > 1.2 * olp["model"]["ade_4s"]),
         "closed_loop_failures_at_most_5_percent": cl["model"]["failure_rate"] <= 0.05,
     }
     return out
@@ -463,6 +504,14 @@ def markdown(res: dict) -> str:
                   "| method | ADE 4 s | FDE 4 s | ADE 6 s | FDE 6 s |", "|---|---:|---:|---:|---:|"]
         for name in ("model", "side_rear_blanked", "constant_velocity"):
             m = lc[name]
+            lines.append(f"| {name} | {m['ade_4s']:.2f} | {m['fde_4s']:.2f} | {m['ade_6s']:.2f} | {m['fde_6s']:.2f} |")
+    if "open_loop_perturbed" in res:
+        op = res["open_loop_perturbed"]
+        lines += ["", f"Disturbed histories: the same held-out seeds recorded with the disturbed expert (median "
+                      f"|lane offset| {op['median_abs_lane_offset_m']:.2f} m at the current tick), the clean expert's "
+                      f"recovering future as the truth, {op['scenes']} scenes", "",
+                  "| method | ADE 4 s | FDE 4 s | ADE 6 s | FDE 6 s |", "|---|---:|---:|---:|---:|"]
+        for name, m in op["methods"].items():
             lines.append(f"| {name} | {m['ade_4s']:.2f} | {m['fde_4s']:.2f} | {m['ade_6s']:.2f} | {m['fde_6s']:.2f} |")
     lines += ["", "Euler steps (same prefix and noise):", "", "| steps | ADE 4 s | FDE 4 s | ADE 6 s | FDE 6 s |",
               "|---:|---:|---:|---:|---:|"]

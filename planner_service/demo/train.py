@@ -335,21 +335,46 @@ def encoder_model(cfg: PlannerConfig, seed: int = 0) -> SVWAM:
     return cast_for_inference(model, torch_dtype(cfg.dtype)).eval()
 
 
-def run(out: str | Path, tc: TrainConfig, data: list[str] | None = None, episodes: int = 200,
-        samples_per_episode: int = 12, video_share: float = 0.125, progress_bar: bool = True) -> Path:
-    """`planner-service train-demo`: make the latent dataset under out/data (training seeds) unless `data`
-    names prepared ones, then train; returns the last checkpoint."""
+def _dataset_part(args: tuple) -> dict:
+    """One worker's share of the data (one thread): build_dataset over its seeds."""
+    out, preset_name, seed, seeds, kwargs = args
     from planner_service.config import preset
-    from planner_service.demo.data import build_dataset, split_seeds
+    from planner_service.demo.data import build_dataset
+
+    torch.set_num_threads(1)
+    cfg = preset(preset_name)
+    return build_dataset(out, encoder_model(cfg, seed).vae, cfg, seeds, **kwargs)
+
+
+def make_data(out: str | Path, preset_name: str, seed: int, seeds: list[int], jobs: int = 1, **kwargs) -> list[str]:
+    """The latent dataset for `seeds` under out/part-i (i < jobs; one process each, seeds dealt round-robin),
+    unless already made; returns the part folders."""
+    out = Path(out)
+    parts = [out / f"part-{i}" for i in range(max(1, jobs))]
+    todo = [(str(p), preset_name, seed, seeds[i::len(parts)], kwargs) for i, p in enumerate(parts)
+            if not (p / "meta.json").exists()]
+    if len(todo) == 1:
+        _dataset_part(todo[0])
+    elif todo:
+        import multiprocessing
+
+        with multiprocessing.get_context("spawn").Pool(len(todo)) as pool:
+            pool.map(_dataset_part, todo)
+    return [str(p) for p in parts]
+
+
+def run(out: str | Path, tc: TrainConfig, data: list[str] | None = None, episodes: int = 200,
+        samples_per_episode: int = 12, video_share: float = 0.125, perturbed_share: float = 0.5, jobs: int = 1,
+        progress_bar: bool = True) -> Path:
+    """`planner-service train-demo`: make the latent dataset under out/data (training seeds, `jobs` processes)
+    unless `data` names prepared ones, then train; returns the last checkpoint."""
+    from planner_service.demo.data import split_seeds
 
     out = Path(out)
     if not data:
-        cfg = preset(tc.preset)
-        d = out / "data"
-        if not (d / "meta.json").exists():
-            build_dataset(d, encoder_model(cfg, tc.seed).vae, cfg, split_seeds("train", episodes),
-                          samples_per_episode=samples_per_episode, video_share=video_share)
-        data = [str(d)]
+        data = make_data(out / "data", tc.preset, tc.seed, split_seeds("train", episodes), jobs,
+                         samples_per_episode=samples_per_episode, video_share=video_share,
+                         perturbed_share=perturbed_share)
     return train(tc, data, out, progress_bar=progress_bar)
 
 

@@ -14,12 +14,18 @@ the side and rear cameras show). The command is derived from the route (the lane
 derives its command from the route): `left`/`right` while the route's lane differs from the ego's, otherwise
 `straight`.
 
+Data: the expert as it drives (`expert_episode`), or disturbed (`perturbed_episode`): pulses added to its controls
+push the ego off the lane centre as a tracker following a model's plan does, and every tick is labelled with the
+clean expert's own next ticks from that state (`expert_future`, on a copy of the world): the recovery a planner
+must learn, which only the cameras can tell it is needed (the ego state does not hold the lane offset).
+
 Everything is seeded (`numpy.random.default_rng(seed)`) and deterministic. The world does not know cameras,
 the model or torch.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 
@@ -401,9 +407,12 @@ def rects_overlap(a: np.ndarray, b: np.ndarray) -> bool:
 
 @dataclass
 class Episode:
+    """Recorded ticks; `futures[k]` (perturbed episodes): the expert's own next ticks from tick k's state."""
+
     seed: int
     road: Road
     frames: list[Frame] = field(default_factory=list)
+    futures: list[list[Frame]] | None = None
 
 
 def expert_episode(seed: int, frames: int, lane_change_prob: float = 0.5) -> Episode:
@@ -412,4 +421,57 @@ def expert_episode(seed: int, frames: int, lane_change_prob: float = 0.5) -> Epi
     ep = Episode(seed, w.road, [w.frame()])
     for _ in range(frames - 1):
         ep.frames.append(w.advance())
+    return ep
+
+
+@dataclass(frozen=True)
+class Perturbation:
+    """Disturbances added to the expert's controls while recording (the behaviour policy of the data): pulses
+    of constant lateral acceleration and of acceleration, each lasting `pulse_s`, `gap_s` apart. The expert's
+    feedback fights them, so the recorded ego drifts off the lane centre and back, as a tracker following a
+    model's plan does; the labels are the expert's own futures from those states (`perturbed_episode`)."""
+
+    lat_accel: float = 1.5  # m/s^2, the largest |v^2 kappa| of a steering pulse
+    accel: float = 1.0  # m/s^2, the largest acceleration offset of a speed pulse
+    pulse_s: tuple[float, float] = (0.5, 2.5)
+    gap_s: tuple[float, float] = (0.5, 3.0)
+
+
+class Disturbed:
+    """controls_fn for `World.advance`: the expert's (curvature, acceleration) plus the current pulse."""
+
+    def __init__(self, rng: np.random.Generator, p: Perturbation):
+        self.rng, self.p = rng, p
+        self.steps_left = int(rng.uniform(*p.gap_s) / SIM_DT)
+        self.active = False
+        self.lat, self.acc = 0.0, 0.0
+
+    def __call__(self, world: World) -> tuple[float, float]:
+        kappa, a = world.expert_controls()
+        if self.steps_left <= 0:
+            self.active = not self.active
+            p = self.p
+            self.steps_left = int(self.rng.uniform(*(p.pulse_s if self.active else p.gap_s)) / SIM_DT)
+            self.lat = float(self.rng.uniform(-p.lat_accel, p.lat_accel)) if self.active else 0.0
+            self.acc = float(self.rng.uniform(-p.accel, p.accel)) if self.active else 0.0
+        self.steps_left -= 1
+        v = max(world.ego.v, 3.0)
+        return kappa + self.lat / (v * v), a + self.acc
+
+
+def expert_future(world: World, ticks: int) -> list[Frame]:
+    """The expert's next `ticks` 2 Hz ticks from the world's current state, on a copy (the world is untouched)."""
+    fork = copy.deepcopy(world)
+    return [fork.advance() for _ in range(ticks)]
+
+
+def perturbed_episode(seed: int, frames: int, horizon: int, lane_change_prob: float = 0.5,
+                      perturbation: Perturbation = Perturbation()) -> Episode:
+    """`frames` ticks of the disturbed expert, with the clean expert's `horizon` ticks ahead of every tick."""
+    w = World(seed, lane_change_prob)
+    dist = Disturbed(np.random.default_rng([seed, 1]), perturbation)
+    ep = Episode(seed, w.road, [w.frame()], futures=[expert_future(w, horizon)])
+    for _ in range(frames - 1):
+        ep.frames.append(w.advance(dist))
+        ep.futures.append(expert_future(w, horizon))
     return ep
