@@ -180,6 +180,11 @@ def test_a_train_demo_checkpoint_loads_strips_and_serves(tmp_path, capsys):
     info = verify_checkpoint(ckpt)
     assert info.trained is True and info.branches == ("action", "video")
     assert read_config(ckpt)["training"]["steps"] == 3
+    # training continues from a checkpoint: every tensor of it loads into the trainer's model (strictly)
+    assert main(["train-demo", str(tmp_path / "more"), "--preset", "tiny", "--steps", "1", "--data",
+                 str(out / "data" / "part-0"), "--batch", "2", "--draws", "2", "--init", str(ckpt),
+                 "--no-progress"]) == 0
+    assert read_config(tmp_path / "more" / "latest")["training"]["init"] == str(ckpt)
     from planner_service.demo.train import export_checkpoint
 
     exported = verify_checkpoint(export_checkpoint(ckpt, tmp_path / "bf16"))

@@ -65,6 +65,7 @@ class TrainConfig:
     checkpoint_every: int = 500
     threads: int | None = None
     autocast: bool = True
+    init: str | None = None  # start from this checkpoint's weights (both branches) instead of the seeded init
 
 
 def flow_times(n: int, shift: float, g: torch.Generator) -> Tensor:
@@ -248,6 +249,12 @@ def train(tc: TrainConfig, data_dirs, out: str | Path, progress_bar: bool = True
     log.info("dataset: %d samples, %d with future latents", len(data), len(data.fut_index))
     torch.manual_seed(tc.seed)
     model = build_model(tc, cfg).train()
+    if tc.init:
+        from planner_service.checkpoint import read_state_dict
+
+        sd, _ = read_state_dict(tc.init, ("action", "video"), "cpu", dtype=torch.float32)
+        model.load_state_dict({k: v.clone() for k, v in sd.items()})
+        log.info("weights from %s", tc.init)
     opt = make_optimizer(model, tc)
     params = dict((n, p) for n, p in model.named_parameters() if not n.startswith("vae."))
     ema = {n: p.detach().clone() for n, p in params.items()} if tc.ema > 0 else None
