@@ -220,3 +220,19 @@ def test_the_embedded_default_is_the_trained_demo_and_verifies():
     assert info.trained is True and info.config.name == "demo" and info.weights_dtype == "bfloat16"
     training = read_config(path)["training"]
     assert training["preset"] == "demo" and training["step"] > 0
+
+
+def test_state_dropout_zeroes_only_the_lateral_acceleration_of_the_dropped_samples():
+    from planner_service.demo.train import AY, drop_lateral_state
+    from planner_service.geometry import normalize_state
+
+    raw = torch.tensor([[0, 1, 0, 0, 10.0, 0, 0.5, 1.2]]).repeat(64, 4, 1)  # (64, history, 8)
+    state = normalize_state(raw, DEMO)
+    out = drop_lateral_state(state, DEMO, 0.5, torch.Generator().manual_seed(0))
+    zero = normalize_state(torch.zeros(1, 8), DEMO)[0, AY]
+    dropped = (out[:, :, AY] == zero).all(1)
+    assert 10 < int(dropped.sum()) < 54  # about half, every history tick of a dropped sample
+    assert torch.equal(out[~dropped], state[~dropped])
+    keep = [i for i in range(8) if i != AY]
+    assert torch.equal(out[:, :, keep], state[:, :, keep])
+    assert torch.equal(drop_lateral_state(state, DEMO, 0.0, torch.Generator()), state)

@@ -66,6 +66,7 @@ class TrainConfig:
     threads: int | None = None
     autocast: bool = True
     init: str | None = None  # start from this checkpoint's weights (both branches) instead of the seeded init
+    state_dropout: float = 0.0  # share of samples whose lateral-acceleration history reads zero (see below)
 
 
 def flow_times(n: int, shift: float, g: torch.Generator) -> Tensor:
@@ -186,6 +187,26 @@ def flow_loss(model: SVWAM, batch: dict, draws: int, g: torch.Generator, video_w
     return loss, parts
 
 
+def drop_lateral_state(state: Tensor, cfg: PlannerConfig, share: float, g: torch.Generator) -> Tensor:
+    """state (B, history, 8) normalized with a `share` of its samples' lateral acceleration ay (v^2 kappa, the
+    path curvature the car is on) set to the normalized value of zero, in every history tick. Past-motion
+    dropout as in ChauffeurNet: the current curvature alone predicts most of a lane-keeping plan, so a model
+    that always sees it copies it and never learns to read the road (measured on this world: with every camera
+    blanked the plan did not change); on the dropped samples only the cameras tell where the lane goes."""
+    from planner_service.geometry import normalize_state
+
+    drop = torch.rand(state.shape[0], generator=g) < share
+    if not drop.any():
+        return state
+    zero = normalize_state(torch.zeros(1, cfg.state_dim), cfg)[0, AY]
+    state = state.clone()
+    state[drop, :, AY] = zero
+    return state
+
+
+AY = 7  # the ego state's lateral acceleration column: [c_left, c_straight, c_right, c_unknown, vx, vy, ax, ay]
+
+
 def build_model(tc: TrainConfig, cfg: PlannerConfig) -> SVWAM:
     with torch.device("meta"):
         model = SVWAM(cfg, branches=("action", "video"))
@@ -281,6 +302,8 @@ def train(tc: TrainConfig, data_dirs, out: str | Path, progress_bar: bool = True
             perm, pos = torch.randperm(len(data), generator=g), 0
         batch = data.batch(perm[pos:pos + tc.batch])
         pos += tc.batch
+        if tc.state_dropout > 0:
+            batch["state"] = drop_lateral_state(batch["state"], cfg, tc.state_dropout, g)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=tc.autocast):
             loss, parts = flow_loss(model, batch, tc.draws, g)
         loss.backward()
