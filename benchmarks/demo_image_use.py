@@ -1,0 +1,144 @@
+"""Does a demo checkpoint read its cameras? The action velocity's sensitivity to the images, and where the action
+queries look.
+
+On held-out-by-nothing training samples of a latent dataset (`planner_service.demo.data`; the question is what the
+network does with an input, not how well it generalizes), at the sampler's second flow time and fixed noise:
+- the mean absolute change of the action velocity, relative to its mean magnitude, when each sample gets another
+  sample's reference latents (`images_swapped`), all-zero latents (`images_zeroed`), or another sample's ego
+  state (`states_swapped`). A planner that reads the road changes its plan with the road: `images_swapped`
+  near zero while `images_zeroed` is large means it uses only what every image has in common;
+- per DiT block, the attention mass of the action queries on the state tokens, the image tokens and the action
+  tokens, and the largest weight one image token gets (uniform attention over the image tokens is 1 / their
+  count: weights near that average the view away).
+
+    python -m benchmarks.demo_image_use weights/demo --data runs/data/perturbed/part-0 --save --name demo-image-use-cpu
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+
+import torch
+import torch.nn.functional as F
+
+from benchmarks.common import add_output_flags, md_table, write_results
+from planner_service.config import WAN_TIME_SCALE
+from planner_service.model.dit import rope_tables
+
+log = logging.getLogger("benchmarks.demo_image_use")
+
+
+def load(ckpt: str):
+    from planner_service.checkpoint import read_config, read_state_dict
+    from planner_service.demo.train import TrainConfig, build_model
+
+    cfg = read_config(ckpt)["planner"].replace(dtype="float32")
+    model = build_model(TrainConfig(preset=cfg.name), cfg).eval()
+    sd, info = read_state_dict(ckpt, ("action", "video"), "cpu", dtype=torch.float32)
+    model.load_state_dict({k: v.clone() for k, v in sd.items()})
+    return model, info
+
+
+@torch.no_grad()
+def velocity_and_attention(model, state, z_ref, a_t, t: float) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """The training forward of the action branch (`train.joint_forward`, one draw, no video) that also returns each
+    block's action-query attention weights (B, H, A, L_prefix + A)."""
+    from planner_service.demo.train import _block, _positions
+
+    cfg, dit, sv = model.cfg, model.dit, model.sv
+    b = state.shape[0]
+    text_kv = dit.text_kv(sv.prompt_context[None])
+    _, e0_0 = dit.embed_time(torch.zeros(1))
+    e_t, e0_t = dit.embed_time(torch.full((b,), WAN_TIME_SCALE * t))
+    rope = rope_tables(cfg.dit, _positions(cfg, False))
+    groups = [model.embed_prefix(state, z_ref), model.embed_suffix(a_t)]
+    weights = []
+
+    def attend(qkv):
+        (qp, kp, vp), (qa, ka, va) = qkv
+        k, v = torch.cat([kp, ka], 2), torch.cat([vp, va], 2)
+        w = torch.softmax((qa @ k.transpose(-1, -2)) * qa.shape[-1] ** -0.5, -1)  # (B, H, A, Lp + A)
+        weights.append(w)
+        return [F.scaled_dot_product_attention(qp, kp, vp), w @ v]
+
+    for block, kv in zip(dit.blocks, text_kv):
+        groups = _block(block, groups, [e0_0[:, None], e0_t[:, None]], [rope[:cfg.prefix_tokens], None], kv, attend)
+    return sv.action_head(groups[1], e_t[:, None]), weights
+
+
+def measure(ckpt: str, data_dirs: list[str], samples: int, seed: int = 0) -> dict:
+    from planner_service.demo.data import LatentDataset
+
+    model, info = load(ckpt)
+    cfg = model.cfg
+    data = LatentDataset(data_dirs)
+    idx = torch.linspace(0, len(data) - 1, samples).long()  # spread over the dataset's episodes
+    batch = data.batch(idx)
+    state, z = batch["state"], batch["z_ref"]
+    g = torch.Generator().manual_seed(seed)
+    a_t = torch.randn(samples, cfg.action_tokens, cfg.action_dim, generator=g)
+    t = cfg.schedule()[1]
+    other = torch.roll(torch.arange(samples), 1)  # every sample's neighbour in the spread: another episode
+    v, weights = velocity_and_attention(model, state, z, a_t, t)
+    scale = float(v.abs().mean())
+
+    def change(state_, z_):
+        return float((velocity_and_attention(model, state_, z_, a_t, t)[0] - v).abs().mean()) / scale
+
+    n_state, n_img = cfg.history, cfg.prefix_tokens - cfg.history
+    blocks = []
+    for i, w in enumerate(weights):
+        blocks.append({"block": i, "state_mass": float(w[..., :n_state].sum(-1).mean()),
+                       "image_mass": float(w[..., n_state:cfg.prefix_tokens].sum(-1).mean()),
+                       "action_mass": float(w[..., cfg.prefix_tokens:].sum(-1).mean()),
+                       "max_image_token_weight": float(w[..., n_state:cfg.prefix_tokens].amax(-1).mean())})
+    return {"checkpoint": {"path": ckpt, "name": info.name, "sha256": info.sha256, "version": info.version},
+            "samples": samples, "flow_time": t, "velocity_mean_abs": scale,
+            "relative_change": {"images_swapped": change(state, z[other]),
+                                "images_zeroed": change(state, torch.zeros_like(z)),
+                                "states_swapped": change(state[other], z)},
+            "uniform_image_weight": 1.0 / n_img, "attention": blocks}
+
+
+def markdown(results: list[dict], data_dirs: list[str]) -> str:
+    lines = ["# Does the demo checkpoint read its cameras?", "",
+             f"Data: {', '.join(data_dirs)}; {results[0]['samples']} samples spread over it, flow time "
+             f"{results[0]['flow_time']:.4f} (the sampler's second), fixed noise. Relative change of the action "
+             "velocity when the input part is replaced by another sample's (or zeros):", ""]
+    lines.append(md_table(["checkpoint", "images swapped", "images zeroed", "states swapped"],
+                      [[f"{r['checkpoint']['name']} v{r['checkpoint']['version']} ({r['checkpoint']['path']})",
+                        f"{r['relative_change']['images_swapped']:.4f}", f"{r['relative_change']['images_zeroed']:.3f}",
+                        f"{r['relative_change']['states_swapped']:.3f}"] for r in results]))
+    for r in results:
+        lines += ["", f"Action-query attention of `{r['checkpoint']['path']}` (uniform over the image tokens: "
+                      f"{r['uniform_image_weight']:.5f} each):", ""]
+        lines.append(md_table(["block", "on state", "on images", "on actions", "max on one image token"],
+                          [[b["block"], f"{b['state_mass']:.3f}", f"{b['image_mass']:.3f}", f"{b['action_mass']:.3f}",
+                            f"{b['max_image_token_weight']:.4f}"] for b in r["attention"]]))
+    return "\n".join(lines) + "\n"
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("checkpoints", nargs="+")
+    p.add_argument("--data", nargs="+", required=True, help="latent dataset folders (shard-*.pt)")
+    p.add_argument("--samples", type=int, default=48)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--name", default="demo-image-use-cpu")
+    add_output_flags(p)
+    args = p.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    results = [measure(c, args.data, args.samples) for c in args.checkpoints]
+    text = markdown(results, args.data)
+    write_results(args.name, {"data": args.data, "results": results}, text, args)
+    print(text)
+    print(json.dumps([{"checkpoint": r["checkpoint"]["path"], **r["relative_change"]} for r in results]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
