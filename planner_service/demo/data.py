@@ -22,6 +22,7 @@ Stored bf16 in `.pt` shards, with `meta.json` (seeds, counts, the VAE checkpoint
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
@@ -32,7 +33,7 @@ import torch
 
 from planner_service.config import PlannerConfig
 from planner_service.demo.cameras import Scene, render_mosaic, view_rig
-from planner_service.demo.world import COMMANDS, Episode, expert_episode, perturbed_episode
+from planner_service.demo.world import COMMANDS, Episode, Perturbation, expert_episode, perturbed_episode
 from planner_service.geometry import normalize_actions, normalize_state
 
 log = logging.getLogger(__name__)
@@ -99,7 +100,7 @@ def clip_tensor(frames: np.ndarray) -> torch.Tensor:
 
 def build_dataset(out: str | Path, vae, cfg: PlannerConfig, seeds: list[int], samples_per_episode: int = 20,
                   video_share: float = 0.25, lane_change_prob: float = 0.5, perturbed_share: float = 0.0,
-                  log_every: int = 20) -> dict:
+                  perturbation: Perturbation = Perturbation(), log_every: int = 20) -> dict:
     """Episodes of the expert for `seeds`, rendered and encoded by the (fixed) `vae`, into `out`/shard-*.pt.
 
     Each episode gives `samples_per_episode` samples at consecutive ticks; a `video_share` of them (every
@@ -115,7 +116,7 @@ def build_dataset(out: str | Path, vae, cfg: PlannerConfig, seeds: list[int], sa
     for si, seed in enumerate(seeds):
         perturbed = bool(np.random.default_rng([seed, 2]).random() < perturbed_share)
         if perturbed:
-            ep = perturbed_episode(seed, n - 1 + samples_per_episode, HORIZON, lane_change_prob)
+            ep = perturbed_episode(seed, n - 1 + samples_per_episode, HORIZON, lane_change_prob, perturbation)
         else:
             ep = expert_episode(seed, n - 1 + samples_per_episode + HORIZON, lane_change_prob)
         n_perturbed += int(perturbed)
@@ -155,6 +156,7 @@ def build_dataset(out: str | Path, vae, cfg: PlannerConfig, seeds: list[int], sa
     meta = {"seeds": [int(s) for s in seeds], "samples": count, "video_samples": n_video,
             "samples_per_episode": samples_per_episode, "lane_change_prob": lane_change_prob,
             "video_share": video_share, "perturbed_share": perturbed_share,
+            "perturbation": dataclasses.asdict(perturbation),
             "perturbed_episodes": n_perturbed, "seconds": round(time.time() - t0, 1)}
     (out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
     return meta
