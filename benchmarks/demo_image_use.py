@@ -108,11 +108,11 @@ def markdown(results: list[dict], data_dirs: list[str]) -> str:
              f"{results[0]['flow_time']:.4f} (the sampler's second), fixed noise. Relative change of the action "
              "velocity when the input part is replaced by another sample's (or zeros):", ""]
     lines.append(md_table(["checkpoint", "images swapped", "images zeroed", "states swapped"],
-                      [[f"{r['checkpoint']['name']} v{r['checkpoint']['version']} ({r['checkpoint']['path']})",
+                      [[r["label"],
                         f"{r['relative_change']['images_swapped']:.4f}", f"{r['relative_change']['images_zeroed']:.3f}",
                         f"{r['relative_change']['states_swapped']:.3f}"] for r in results]))
     for r in results:
-        lines += ["", f"Action-query attention of `{r['checkpoint']['path']}` (uniform over the image tokens: "
+        lines += ["", f"Action-query attention of {r['label']} (uniform over the image tokens: "
                       f"{r['uniform_image_weight']:.5f} each):", ""]
         lines.append(md_table(["block", "on state", "on images", "on actions", "max on one image token"],
                           [[b["block"], f"{b['state_mass']:.3f}", f"{b['image_mass']:.3f}", f"{b['action_mass']:.3f}",
@@ -125,6 +125,7 @@ def main() -> int:
     p.add_argument("checkpoints", nargs="+")
     p.add_argument("--data", nargs="+", required=True, help="latent dataset folders (shard-*.pt)")
     p.add_argument("--samples", type=int, default=48)
+    p.add_argument("--labels", nargs="*", default=None, help="a name per checkpoint for the tables (default: path)")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--name", default="demo-image-use-cpu")
     add_output_flags(p)
@@ -132,7 +133,11 @@ def main() -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     if args.threads:
         torch.set_num_threads(args.threads)
+    labels = args.labels or []
     results = [measure(c, args.data, args.samples) for c in args.checkpoints]
+    for i, r in enumerate(results):
+        ck = r["checkpoint"]
+        r["label"] = labels[i] if i < len(labels) else f"`{ck['path']}` (v{ck['version']}, sha256 {ck['sha256'][:12]})"
     text = markdown(results, args.data)
     write_results(args.name, {"data": args.data, "results": results}, text, args)
     print(text)

@@ -236,3 +236,20 @@ def test_state_dropout_zeroes_only_the_lateral_acceleration_of_the_dropped_sampl
     keep = [i for i in range(8) if i != AY]
     assert torch.equal(out[:, :, keep], state[:, :, keep])
     assert torch.equal(drop_lateral_state(state, DEMO, 0.0, torch.Generator()), state)
+
+
+def test_the_image_use_benchmarks_forward_is_the_training_forward_and_its_weights_are_distributions():
+    from benchmarks.demo_image_use import velocity_and_attention
+    from planner_service.demo.train import joint_forward
+
+    model = _tiny_model().eval()
+    x = TINY.dummy_inputs(batch=2, seed=3)
+    t = TINY.schedule()[1]
+    with torch.no_grad():
+        ref, _ = joint_forward(model, x["state"], x["z_ref"], x["a_t"][:, None], torch.full((2, 1), t))
+    v, weights = velocity_and_attention(model, x["state"], x["z_ref"], x["a_t"], t)
+    assert (v - ref[:, 0]).abs().max() < 1e-5
+    assert len(weights) == TINY.dit.num_layers
+    for w in weights:
+        assert w.shape[-1] == TINY.prefix_tokens + TINY.action_tokens
+        assert torch.allclose(w.sum(-1), torch.ones(()), atol=1e-5)
