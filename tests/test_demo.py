@@ -253,3 +253,14 @@ def test_the_image_use_benchmarks_forward_is_the_training_forward_and_its_weight
     for w in weights:
         assert w.shape[-1] == TINY.prefix_tokens + TINY.action_tokens
         assert torch.allclose(w.sum(-1), torch.ones(()), atol=1e-5)
+
+
+def test_training_times_follow_the_samplers_schedule_or_the_chosen_shift():
+    from planner_service.demo.train import flow_times
+
+    g = torch.Generator().manual_seed(0)
+    t5, t50 = flow_times(20000, DEMO.flow_shift, g), flow_times(20000, 50.0, g)
+    assert ((t5 >= 0) & (t5 <= 1)).all() and ((t50 >= 0) & (t50 <= 1)).all()
+    # shift a maps u = 1/2 to a / (a + 1): the sampler's midpoint (5/6 at a = 5) splits its draws in half
+    assert abs(float((t5 > DEMO.schedule()[1]).float().mean()) - 0.5) < 0.02
+    assert float((t50 > 0.9).float().mean()) > 0.8

@@ -67,6 +67,7 @@ class TrainConfig:
     autocast: bool = True
     init: str | None = None  # start from this checkpoint's weights (both branches) instead of the seeded init
     state_dropout: float = 0.0  # share of samples whose lateral-acceleration history reads zero (see below)
+    t_shift: float | None = None  # the t distribution's shift (None: the sampler's, cfg.flow_shift)
 
 
 def flow_times(n: int, shift: float, g: torch.Generator) -> Tensor:
@@ -162,11 +163,13 @@ def joint_forward(model: SVWAM, state: Tensor, z_ref: Tensor, a_t: Tensor, t: Te
 
 
 def flow_loss(model: SVWAM, batch: dict, draws: int, g: torch.Generator, video_weight: float = 0.0,
-              with_video: bool = False) -> tuple[Tensor, dict]:
-    """The section-8 loss on one batch (normalized states/actions, latents); returns (loss, parts)."""
+              with_video: bool = False, t_shift: float | None = None) -> tuple[Tensor, dict]:
+    """The section-8 loss on one batch (normalized states/actions, latents); returns (loss, parts). t_shift:
+    the t distribution's shift (None: the sampler's); a larger one puts more of the draws near t = 1, where the
+    velocity target is all conditional mean (v = eps - A_0 with eps = A_t)."""
     a0 = batch["actions"]  # (B, A, 3)
     b = a0.shape[0]
-    shift = model.cfg.flow_shift
+    shift = model.cfg.flow_shift if t_shift is None else t_shift
     t = flow_times(b * draws, shift, g).view(b, draws)
     eps = torch.randn(b, draws, *a0.shape[1:], generator=g)
     a_t = (1 - t)[..., None, None] * a0[:, None] + t[..., None, None] * eps
@@ -187,12 +190,16 @@ def flow_loss(model: SVWAM, batch: dict, draws: int, g: torch.Generator, video_w
     return loss, parts
 
 
+AY = 7  # the ego state's lateral acceleration column: [c_left, c_straight, c_right, c_unknown, vx, vy, ax, ay]
+
+
 def drop_lateral_state(state: Tensor, cfg: PlannerConfig, share: float, g: torch.Generator) -> Tensor:
     """state (B, history, 8) normalized with a `share` of its samples' lateral acceleration ay (v^2 kappa, the
     path curvature the car is on) set to the normalized value of zero, in every history tick. Past-motion
     dropout as in ChauffeurNet: the current curvature alone predicts most of a lane-keeping plan, so a model
     that always sees it copies it and never learns to read the road (measured on this world: with every camera
-    blanked the plan did not change); on the dropped samples only the cameras tell where the lane goes."""
+    blanked the plan did not change); on the dropped samples only the cameras tell where the lane goes. (811
+    steps of it did not yet make the demo preset read its cameras: benchmarks/results/demo-image-use-cpu.md.)"""
     from planner_service.geometry import normalize_state
 
     drop = torch.rand(state.shape[0], generator=g) < share
@@ -202,9 +209,6 @@ def drop_lateral_state(state: Tensor, cfg: PlannerConfig, share: float, g: torch
     state = state.clone()
     state[drop, :, AY] = zero
     return state
-
-
-AY = 7  # the ego state's lateral acceleration column: [c_left, c_straight, c_right, c_unknown, vx, vy, ax, ay]
 
 
 def build_model(tc: TrainConfig, cfg: PlannerConfig) -> SVWAM:
@@ -305,7 +309,7 @@ def train(tc: TrainConfig, data_dirs, out: str | Path, progress_bar: bool = True
         if tc.state_dropout > 0:
             batch["state"] = drop_lateral_state(batch["state"], cfg, tc.state_dropout, g)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=tc.autocast):
-            loss, parts = flow_loss(model, batch, tc.draws, g)
+            loss, parts = flow_loss(model, batch, tc.draws, g, t_shift=tc.t_shift)
         loss.backward()
         if vperm is not None and tc.video_every and step % tc.video_every == 0 and tc.video_weight > 0:
             if vpos + tc.video_batch > len(vperm):
