@@ -382,11 +382,13 @@ def test_autoscaling_up_and_down_under_load_answers_no_5xx_and_keeps_sessions(cl
             codes.append(plan(cluster, images, len(codes)).status_code)
         return codes
 
-    with ThreadPoolExecutor(8) as pool:
+    with ThreadPoolExecutor(10) as pool:
         streams = [pool.submit(stream, v) for v in vehicles]
         planners = [pool.submit(planning) for _ in range(3)]
         try:
             _wait(lambda: len(replicas()) == 2, 120, "no scale-up to 2 replicas under load")
+            # the four vans may all hash to the first replica (1 in 8): two more vehicles, one owned by each replica
+            streams += [pool.submit(stream, v) for v in spread(replicas(), 1)]
             _wait(lambda: len({e[2] for e in log}) == 2, 60, "the added replica got no vehicle")
             loaded.clear()
             plan_codes = [c for f in planners for c in f.result()]
