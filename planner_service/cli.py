@@ -323,7 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=200, help="training episodes to render when making the data")
     p.add_argument("--samples-per-episode", type=int, default=12)
     p.add_argument("--video-share", type=float, default=0.125, help="share of samples with future latents")
-    p.add_argument("--perturbed-share", type=float, default=0.5,
+    p.add_argument("--perturbed-share", type=float, default=0.0,
                    help="share of episodes recorded with the disturbed expert (off-centre states, clean labels)")
     p.add_argument("--jobs", type=int, default=1, help="processes rendering and encoding the data (1 thread each)")
     p.add_argument("--checkpoint-every", type=int, default=500)

@@ -264,3 +264,21 @@ def test_training_times_follow_the_samplers_schedule_or_the_chosen_shift():
     # shift a maps u = 1/2 to a / (a + 1): the sampler's midpoint (5/6 at a = 5) splits its draws in half
     assert abs(float((t5 > DEMO.schedule()[1]).float().mean()) - 0.5) < 0.02
     assert float((t50 > 0.9).float().mean()) > 0.8
+
+
+def test_a_perturbed_dataset_holds_the_clean_experts_labels_of_the_disturbed_states(tmp_path):
+    from planner_service.demo.data import LatentDataset, build_dataset
+    from planner_service.demo.train import encoder_model
+
+    meta = build_dataset(tmp_path, encoder_model(TINY).vae, TINY, [21], samples_per_episode=2, video_share=0.5,
+                         perturbed_share=1.0)
+    assert meta["perturbed_episodes"] == 1 and meta["samples"] == 2 and meta["video_samples"] == 1
+    shard = torch.load(tmp_path / "shard-000021.pt", weights_only=True)
+    assert shard["perturbed"].all()
+    ep = perturbed_episode(21, TINY.history + 1, 12)
+    for i, k in enumerate(shard["tick"].tolist()):
+        _, actions = targets(ep, k)
+        assert torch.allclose(shard["actions"][i], normalize_actions(actions, TINY).float(), atol=1e-6)
+    data = LatentDataset(tmp_path)
+    assert len(data) == 2 and len(data.fut_index) == 1
+    assert data.z_fut.shape[2] == TINY.fut_latent_frames

@@ -398,7 +398,7 @@ def make_data(out: str | Path, preset_name: str, seed: int, seeds: list[int], jo
 
 
 def run(out: str | Path, tc: TrainConfig, data: list[str] | None = None, episodes: int = 200,
-        samples_per_episode: int = 12, video_share: float = 0.125, perturbed_share: float = 0.5, jobs: int = 1,
+        samples_per_episode: int = 12, video_share: float = 0.125, perturbed_share: float = 0.0, jobs: int = 1,
         progress_bar: bool = True) -> Path:
     """`planner-service train-demo`: make the latent dataset under out/data (training seeds, `jobs` processes)
     unless `data` names prepared ones, then train; returns the last checkpoint."""
