@@ -31,14 +31,12 @@ log = logging.getLogger("benchmarks.demo_image_use")
 
 
 def load(ckpt: str):
-    from planner_service.checkpoint import read_config, read_state_dict
-    from planner_service.demo.train import TrainConfig, build_model
+    from planner_service.checkpoint import read_config
+    from planner_service.demo.train import TrainConfig, build_model, load_weights
 
     cfg = read_config(ckpt)["planner"].replace(dtype="float32")
     model = build_model(TrainConfig(preset=cfg.name), cfg).eval()
-    sd, info = read_state_dict(ckpt, ("action", "video"), "cpu", dtype=torch.float32)
-    model.load_state_dict({k: v.clone() for k, v in sd.items()})
-    return model, info
+    return model, load_weights(model, ckpt)
 
 
 @torch.no_grad()

@@ -73,7 +73,8 @@ def sample_at(ep: Episode, k: int, cfg: PlannerConfig, mosaics: list[np.ndarray]
               with_future: bool = False) -> dict:
     """The sample at tick k (needs ticks k-history+1 .. k+12); mosaics: the episode's rendered ticks (or None)."""
     n = cfg.history
-    scene, cams = Scene(ep.road), view_rig(cfg)
+    if mosaics is None or with_future:
+        scene, cams = Scene(ep.road), view_rig(cfg)
     if mosaics is None:
         mosaics = [None] * (k - n + 1) + [render_mosaic(f, scene, cams) for f in ep.frames[k - n + 1:k + 1]]
     poses, actions = targets(ep, k)

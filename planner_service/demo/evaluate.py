@@ -131,88 +131,77 @@ def _metrics(pred: np.ndarray, target: np.ndarray, cfg) -> dict:
     return {"ade_4s": a8, "fde_4s": f8, "ade_6s": a12, "fde_6s": f12}
 
 
-def open_loop_perturbed(runner: ModelRunner, count: int, batch: int = 8) -> dict:
-    """The held-out seeds again with the disturbed expert's history: does the plan steer back to the lane
-    centre (which only the cameras show), against blanked cameras and the state-only baselines."""
+def _plans(runner: ModelRunner, items: list[dict], ego: np.ndarray, steps: list[int], batch: int
+           ) -> tuple[dict[int, np.ndarray], np.ndarray]:
+    """({steps: poses (N, 12, 3)} of the scenes' plans, poses (N, 12, 3) with every camera black), batched, each
+    scene's seeded noise; the blanked plans at the default step count."""
     cfg = runner.cfg
-    items = scenes(count, cfg, rng_seed=2, perturbed=True)
-    gt = np.stack([it["sample"]["poses"] for it in items])
-    ego = np.stack([it["sample"]["ego_states"] for it in items])
+    n0 = cfg.num_steps
     blank_z = runner.encode(np.zeros((1, cfg.history, cfg.view_height, cfg.mosaic_width, 3), np.uint8))
-    model, blank = [], []
-    for i in range(0, len(items), batch):
-        part = items[i:i + batch]
-        seeds = [it["seed"] for it in part]
-        zs = torch.cat([runner.encode(it["sample"]["mosaics"][None]) for it in part])
-        model.append(runner.sample(ego[i:i + batch], zs, seeds, [cfg.num_steps])[cfg.num_steps])
-        blank.append(runner.sample(ego[i:i + batch], blank_z.expand(len(part), *blank_z.shape[1:]), seeds,
-                                   [cfg.num_steps])[cfg.num_steps])
-    times = runner.planner.times
-    offsets = [abs(it["sample"]["lateral_offset"]) for it in items]
-    return {
-        "scenes": len(items), "median_abs_lane_offset_m": float(np.median(offsets)),
-        "methods": {
-            "model": _metrics(np.concatenate(model), gt, cfg),
-            "constant_velocity": _metrics(np.stack([constant_velocity(e[-1], times) for e in ego]), gt, cfg),
-            "constant_velocity_yaw_rate": _metrics(
-                np.stack([constant_velocity(e[-1], times, yaw_rate=True) for e in ego]), gt, cfg),
-            "cameras_blanked": _metrics(np.concatenate(blank), gt, cfg),
-        },
-    }
-
-
-def open_loop(runner: ModelRunner, count: int, steps: list[int], batch: int = 8) -> dict:
-    cfg = runner.cfg
-    t0 = time.time()
-    items = scenes(count, cfg)
-    render_s = time.time() - t0
-    times = runner.planner.times
-    gt = np.stack([it["sample"]["poses"] for it in items])
-    ego = np.stack([it["sample"]["ego_states"] for it in items])
-    preds = {n: [] for n in steps}
-    blank = []
-    lc_full, lc_front = [], []
-    blank_z = runner.encode(np.zeros((1, cfg.history, cfg.view_height, cfg.mosaic_width, 3), np.uint8))
-    t1 = time.time()
+    preds, blank = {n: [] for n in steps}, []
     for i in range(0, len(items), batch):
         part = items[i:i + batch]
         seeds = [it["seed"] for it in part]
         zs = torch.cat([runner.encode(it["sample"]["mosaics"][None]) for it in part])
         e = ego[i:i + batch]
-        res = runner.sample(e, zs, seeds, steps)
-        for n in steps:
-            preds[n].append(res[n])
-        blank.append(runner.sample(e, blank_z.expand(len(part), *blank_z.shape[1:]), seeds,
-                                   [cfg.num_steps])[cfg.num_steps])
-        for j, it in enumerate(part):
-            if it["lane_change"]:
-                z = runner.encode(it["front_only"][None])
-                lc_front.append(runner.sample(e[j:j + 1], z, [it["seed"]], [cfg.num_steps])[cfg.num_steps][0])
-                lc_full.append(i + j)
+        for n, poses in runner.sample(e, zs, seeds, steps).items():
+            preds[n].append(poses)
+        blank.append(runner.sample(e, blank_z.expand(len(part), *blank_z.shape[1:]), seeds, [n0])[n0])
+    return {n: np.concatenate(v) for n, v in preds.items()}, np.concatenate(blank)
+
+
+def _methods(model: np.ndarray, blank: np.ndarray, ego: np.ndarray, gt: np.ndarray, runner: ModelRunner) -> dict:
+    """The open-loop table: the model, the two state-only baselines and the model with its cameras blanked."""
+    cfg, times = runner.cfg, runner.planner.times
+    return {
+        "model": _metrics(model, gt, cfg),
+        "constant_velocity": _metrics(np.stack([constant_velocity(e[-1], times) for e in ego]), gt, cfg),
+        "constant_velocity_yaw_rate": _metrics(
+            np.stack([constant_velocity(e[-1], times, yaw_rate=True) for e in ego]), gt, cfg),
+        "cameras_blanked": _metrics(blank, gt, cfg),
+    }
+
+
+def open_loop_perturbed(runner: ModelRunner, count: int, batch: int = 8) -> dict:
+    """The held-out seeds again with the disturbed expert's history: does the plan steer back to the lane
+    centre (which only the cameras show), against blanked cameras and the state-only baselines."""
+    n0 = runner.cfg.num_steps
+    items = scenes(count, runner.cfg, rng_seed=2, perturbed=True)
+    gt = np.stack([it["sample"]["poses"] for it in items])
+    ego = np.stack([it["sample"]["ego_states"] for it in items])
+    preds, blank = _plans(runner, items, ego, [n0], batch)
+    offsets = [abs(it["sample"]["lateral_offset"]) for it in items]
+    return {"scenes": len(items), "median_abs_lane_offset_m": float(np.median(offsets)),
+            "methods": _methods(preds[n0], blank, ego, gt, runner)}
+
+
+def open_loop(runner: ModelRunner, count: int, steps: list[int], batch: int = 8) -> dict:
+    cfg = runner.cfg
+    n0 = cfg.num_steps
+    t0 = time.time()
+    items = scenes(count, cfg)
+    render_s = time.time() - t0
+    gt = np.stack([it["sample"]["poses"] for it in items])
+    ego = np.stack([it["sample"]["ego_states"] for it in items])
+    t1 = time.time()
+    preds, blank = _plans(runner, items, ego, steps, batch)
+    lc_full = [i for i, it in enumerate(items) if it["lane_change"]]
+    lc_front = [runner.sample(ego[i:i + 1], runner.encode(items[i]["front_only"][None]), [items[i]["seed"]],
+                              [n0])[n0][0] for i in lc_full]
     model_s = time.time() - t1
-    preds = {n: np.concatenate(v) for n, v in preds.items()}
-    blank = np.concatenate(blank)
-    cv = np.stack([constant_velocity(e[-1], times) for e in ego])
-    cvy = np.stack([constant_velocity(e[-1], times, yaw_rate=True) for e in ego])
 
     def metrics(pred, target):
         return _metrics(pred, target, cfg)
 
-    n0 = cfg.num_steps
-    table = {
-        "model": metrics(preds[n0], gt),
-        "constant_velocity": metrics(cv, gt),
-        "constant_velocity_yaw_rate": metrics(cvy, gt),
-        "cameras_blanked": metrics(blank, gt),
-    }
     lc = {"scenes": len(lc_full)}
     if lc_full:
         idx = np.array(lc_full)
+        cv = np.stack([constant_velocity(e[-1], runner.planner.times) for e in ego[idx]])
         lc.update({"model": metrics(preds[n0][idx], gt[idx]), "side_rear_blanked": metrics(np.stack(lc_front), gt[idx]),
-                   "constant_velocity": metrics(cv[idx], gt[idx])})
+                   "constant_velocity": metrics(cv, gt[idx])})
     return {
         "scenes": len(items), "seeds": [items[0]["seed"], items[-1]["seed"]], "steps_default": n0,
-        "methods": table, "lane_change": lc,
+        "methods": _methods(preds[n0], blank, ego, gt, runner), "lane_change": lc,
         "step_ablation": {str(n): metrics(preds[n], gt) for n in steps},
         "commands": {c: int(sum(it["sample"]["command"] == c for it in items)) for c in ("left", "straight", "right")},
         "seconds": {"render": round(render_s, 1), "model": round(model_s, 1)},

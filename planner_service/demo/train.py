@@ -67,7 +67,7 @@ class TrainConfig:
     autocast: bool = True
     init: str | None = None  # start from this checkpoint's weights (both branches) instead of the seeded init
     state_dropout: float = 0.0  # share of samples whose lateral-acceleration history reads zero (see below)
-    t_shift: float | None = None  # the t distribution's shift (None: the sampler's, cfg.flow_shift)
+    t_shift: float | None = None  # the action draws' t distribution shift (None: the sampler's, cfg.flow_shift)
 
 
 def flow_times(n: int, shift: float, g: torch.Generator) -> Tensor:
@@ -219,8 +219,14 @@ def build_model(tc: TrainConfig, cfg: PlannerConfig) -> SVWAM:
     return model
 
 
-def trainable(model: SVWAM) -> list[torch.nn.Parameter]:
-    return [p for n, p in model.named_parameters() if not n.startswith("vae.")]
+def load_weights(model: SVWAM, ckpt: str | Path):
+    """Every tensor of a checkpoint (both branches, verified) into the training model in float32, strictly;
+    returns its CheckpointInfo."""
+    from planner_service.checkpoint import read_state_dict
+
+    sd, info = read_state_dict(ckpt, ("action", "video"), "cpu", dtype=torch.float32)
+    model.load_state_dict({k: v.clone() for k, v in sd.items()})  # owned copies, not views of the mapped file
+    return info
 
 
 def make_optimizer(model: SVWAM, tc: TrainConfig) -> torch.optim.Optimizer:
@@ -275,10 +281,7 @@ def train(tc: TrainConfig, data_dirs, out: str | Path, progress_bar: bool = True
     torch.manual_seed(tc.seed)
     model = build_model(tc, cfg).train()
     if tc.init:
-        from planner_service.checkpoint import read_state_dict
-
-        sd, _ = read_state_dict(tc.init, ("action", "video"), "cpu", dtype=torch.float32)
-        model.load_state_dict({k: v.clone() for k, v in sd.items()})
+        load_weights(model, tc.init)
         log.info("weights from %s", tc.init)
     opt = make_optimizer(model, tc)
     params = dict((n, p) for n, p in model.named_parameters() if not n.startswith("vae."))
