@@ -10,7 +10,8 @@ What it measures, per dtype, in one run on one device (seeded random weights; la
 - one action step's time against its floor: the bytes it must read (block weights except the cached text K/V
   projections, plus the prefix K/V cache) over a copy bandwidth measured in the same run;
 - with --fusion-ab (eager engine), the engine's load-time fusions (on by default) one by one: none, the fused
-  q/k/v GEMM (`WanDiT.fuse_qkv`), and the FFN GELU inside its GEMM as well (`WanDiT.fuse_gelu`): prefix and
+  q/k/v GEMM (`WanDiT.fuse_qkv`), the FFN GELU inside its GEMM as well (`WanDiT.fuse_gelu`), and the other block
+  weights packed in oneDNN's layout as well (`WanDiT.pack_weights`, bf16 on CPU): prefix and
   step timed in interleaved rounds, fusions toggled between them, on the same model.
 Warm-up (and compilation) is excluded; times are read on the planner's stage clock. The last line printed is
 one JSON object; results are written with --save (or --out DIR).
@@ -110,12 +111,14 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
     out["step_over_floor"] = out["step_ms"]["median"] / out["step_floor_ms"]
     out["step_gflop"] = step_flops(cfg) / 1e9
     if fusion_ab and engine_mode == "eager":
-        def fuse(qkv: bool, gelu: bool):
-            return lambda: (model.dit.fuse_qkv(qkv), model.dit.fuse_gelu(gelu))
-        forms = {"none": fuse(False, False), "qkv": fuse(True, False), "qkv+gelu": fuse(True, True)}
+        def fuse(qkv: bool, gelu: bool, pack: bool = False):
+            return lambda: (model.dit.pack_weights(False), model.dit.fuse_qkv(qkv), model.dit.fuse_gelu(gelu),
+                            model.dit.pack_weights(pack))
+        forms = {"none": fuse(False, False), "qkv": fuse(True, False), "qkv+gelu": fuse(True, True),
+                 "qkv+gelu+pack": fuse(True, True, True)}
         ab = interleaved({f"{part} {k}": (f, fn) for part, fn in (("prefix", prefix), ("step", step))
                           for k, f in forms.items()}, device, max(iters, 5))
-        fuse(True, True)()
+        fuse(True, True, True)()
         out["fusion_ab"] = {k: stats(v) for k, v in ab.items()}
         out["fusion_ab"]["speedup_vs_none"] = {f"{part} {k}": ratio_of_rounds(ab[f"{part} none"], ab[f"{part} {k}"])
                                                for part in ("prefix", "step") for k in forms}

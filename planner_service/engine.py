@@ -16,7 +16,9 @@ Modes (`config.ENGINES`, the `PLANNER_ENGINE` setting, `--engine`):
 Load-time fusions (`fuse=True`, the default) for 16-bit weights, where they pay (benchmarks/core.py
 --fusion-ab; float32 steps measured ~6% slower fused): every self-attention's q, k, v as one GEMM
 (`WanDiT.fuse_qkv`: the three weights become row blocks of one matrix, official keys and shapes unchanged,
-nothing saved fused), and on CPU with bf16 weights the FFN's tanh GELU inside its first GEMM (`WanDiT.fuse_gelu`).
+nothing saved fused), and on CPU with bf16 weights the FFN's tanh GELU inside its first GEMM (`WanDiT.fuse_gelu`)
+and, for the eager engine, every other block weight in oneDNN's blocked layout, packed once in place of the dense
+matrix (`WanDiT.pack_weights`: 12-row GEMMs no longer reorder their weight at every call).
 
 The abort check (`check(stage)`, raising to stop) is asked before the prefix and before every step; in
 "cuda-graph" prefix and steps are one captured unit and it is asked once, before the unit ("prefix").
@@ -77,6 +79,8 @@ class Engine:
         if fuse and model.compute_dtype != torch.float32:  # before compiling: the graphs read the fused matrix
             model.dit.fuse_qkv()
             model.dit.fuse_gelu()
+            if self.mode == "eager":
+                model.dit.pack_weights()  # bf16 on CPU only; the compiled graphs take dense weights
         self.max_batch_size = max_batch_size
         self.schedule = self.cfg.schedule()
         self.sizes = (max_batch_size,) if mode == "eager" else graph_sizes(max_batch_size)

@@ -8,8 +8,8 @@ generation (`planner_service.engine`: prefix pass into the preallocated K/V cach
 Timings use the paper's vocabulary (DESIGN.md section 6, `config.STAGES`), milliseconds per batch, on the
 project's one stage clock (`planner_service.clock.StageClock`: CUDA events on a GPU, read after one
 synchronize at the end):
-- vis_enc: reference clip build (uint8 -> device -> [-1, 1]) + VAE encode; the patch embedding of the latents
-  runs inside the prefix pass and is counted in core_gen;
+- vis_enc: reference clip build (uint8 -> device -> patchified [-1, 1], `preprocess.reference_patches`) + VAE
+  encode; the patch embedding of the latents runs inside the prefix pass and is counted in core_gen;
 - core_gen: prefix pass + the Euler steps (the engine);
 - other: packing the requests into one batch, state normalization, noise, transfers, action denormalization
   and SE(2);
@@ -39,7 +39,7 @@ from planner_service.clock import StageClock
 from planner_service.config import SELF_CHECK_TOLERANCE, ConfigError, PlannerConfig, self_check_tolerance
 from planner_service.engine import Engine, action_noise
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
-from planner_service.preprocess import reference_clip
+from planner_service.preprocess import reference_patches
 
 log = logging.getLogger(__name__)
 
@@ -115,8 +115,9 @@ class Planner:
         noise = action_noise(cfg, seeds, dev)  # (B, A, 3) at t = 1
         clock.mark("other")
         check("vis_enc")
-        clip = reference_clip(mosaics, device=dev)  # (B, 3, 1 + T, H, W) in [-1, 1]
-        z_ref = self.model.vae.encode(clip)  # (B, z_dim, ref_latent_frames, h, w)
+        vae = self.model.vae
+        clip = reference_patches(mosaics, vae.dtype, device=dev)  # (B, 12, 1 + T, H/2, W/2): the clip patchified
+        z_ref = vae.encode_patches(clip)  # (B, z_dim, ref_latent_frames, h, w)
         del clip  # free the large buffers inside the stage that made them, so their cost is counted there
         clock.mark("vis_enc")
         a0 = self.engine.generate(state, z_ref, noise, check)  # (B, A, 3) normalized, t = 0
@@ -207,7 +208,7 @@ def weights_digest(model: torch.nn.Module) -> str:
     """SHA-256 over the names, dtypes, shapes and bytes of every parameter and buffer (an in-memory model's id)."""
     h = hashlib.sha256()
     for name, t in sorted({**dict(model.named_parameters()), **dict(model.named_buffers())}.items()):
-        t = t.detach().contiguous().cpu()
+        t = (t.to_dense() if t.is_mkldnn else t).detach().contiguous().cpu()  # a packed weight: its plain matrix
         h.update(f"{name}:{t.dtype}:{tuple(t.shape)};".encode())
         h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
     return h.hexdigest()

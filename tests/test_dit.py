@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from planner_service.config import ConfigError, DiTConfig, preset
 from planner_service.model.dit import (
@@ -237,3 +238,20 @@ def test_fused_ffn_gelu_matches_gelu_after_the_bf16_linear():
     assert got.shape == want.shape
     assert (got - want).abs().max() <= 0.01 * want.abs().max()  # bf16 rounding, one ulp
     assert torch.equal(linear_gelu(lin.float(), x, fused=True), F.gelu(lin.float()(x), approximate="tanh"))
+
+
+def test_a_packed_linear_gives_bitwise_the_dense_output_and_unpacks_to_the_same_matrix():
+    from planner_service.model.dit import linear, linear_gelu, pack_linear
+
+    layer = nn.Linear(64, 96).to(torch.bfloat16)
+    dense = layer.weight.detach().clone()
+    x = torch.randn(2, 12, 64)
+    want, want_gelu = linear(layer, x), linear_gelu(layer, x, fused=True)
+    pack_linear(layer)
+    assert layer.weight.is_mkldnn and tuple(layer.weight.shape) == (96, 64)
+    assert torch.equal(linear(layer, x), want) and torch.equal(linear_gelu(layer, x, fused=True), want_gelu)
+    pack_linear(layer, False)
+    assert not layer.weight.is_mkldnn and torch.equal(layer.weight, dense)
+    fp32 = nn.Linear(8, 8)
+    pack_linear(fp32)
+    assert not fp32.weight.is_mkldnn  # float32 weights stay dense

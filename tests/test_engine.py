@@ -119,3 +119,26 @@ def test_compiled_engine_serves_trajectories_equal_to_eager(ckpt):
     seen = []
     compiled.plan(mosaics[:1], ego[:1], [0], abort=lambda s: seen.append(s) and False)
     assert seen == ["vis_enc", "prefix"] + ["step"] * compiled.cfg.num_steps  # the steps stay separate calls
+
+
+def test_packed_block_weights_give_bitwise_the_dense_engines_plan_and_keep_the_weights_identity():
+    """bf16 on CPU: the eager engine packs every block Linear but the fused q/k/v matrix (no second copy)."""
+    from planner_service.bench.paths import build_model
+    from planner_service.planner import weights_digest
+
+    model = build_model(CFG, torch.bfloat16, torch.device("cpu"), ("action",))
+    x = CFG.dummy_inputs(batch=2, seed=5)
+    dense = Engine(model, max_batch_size=2, fuse=False)
+    model.dit.fuse_qkv()
+    model.dit.fuse_gelu()
+    digest = weights_digest(model)
+    want = dense.generate(x["state"], x["z_ref"], x["a_t"])
+    packed = Engine(model, max_batch_size=2)  # fuses (already fused) and packs
+    block = model.dit.blocks[0]
+    assert block.ffn[0].weight.is_mkldnn and block.cross_attn.o.weight.is_mkldnn
+    assert not block.self_attn.qkv_weight.is_mkldnn and not block.self_attn.q.weight.is_mkldnn
+    assert tuple(block.ffn[0].weight.shape) == (CFG.dit.ffn_dim, CFG.dit.dim)
+    assert torch.equal(packed.generate(x["state"], x["z_ref"], x["a_t"]), want)
+    assert weights_digest(model) == digest  # a packed weight is digested as its plain matrix
+    model.dit.pack_weights(False)
+    assert not block.ffn[0].weight.is_mkldnn and weights_digest(model) == digest

@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from planner_service.config import preset
+from planner_service.model.vae import patchify
 from planner_service.preprocess import (
-    MAX_PIXELS, InputError, decode_camera_set, decode_frames, decode_view, mosaic, reference_clip)
+    MAX_PIXELS, InputError, decode_camera_set, decode_frames, decode_view, mosaic, reference_clip, reference_patches)
 
 TINY = preset("tiny")  # views 64x32, resize 65x37
 
@@ -189,6 +190,24 @@ def test_reference_clip_refuses_float_or_channel_first_input():
         reference_clip(np.zeros((4, 8, 8, 3), np.float32))
     with pytest.raises(ValueError, match="uint8"):
         reference_clip(np.zeros((4, 3, 8, 8), np.uint8))
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])
+def test_reference_patches_are_the_patchified_reference_clip_bitwise_in_the_encoders_layout(dtype):
+    m = np.random.default_rng(0).integers(0, 256, (2, 4, 32, 96, 3), dtype=np.uint8)  # every byte value occurs
+    m[0, 0, :16, :16] = np.arange(256, dtype=np.uint8).reshape(16, 16, 1)
+    got = reference_patches(m, dtype)
+    want = patchify(reference_clip(m)).to(dtype)  # (B, 12, 1 + T, H/2, W/2)
+    assert got.shape == want.shape == (2, 12, 5, 16, 48) and got.dtype == dtype
+    assert torch.equal(got, want)
+    assert got.is_contiguous(memory_format=torch.channels_last_3d)
+
+
+def test_reference_patches_refuse_float_input_and_odd_sizes():
+    with pytest.raises(ValueError, match="uint8"):
+        reference_patches(np.zeros((1, 4, 8, 8, 3), np.float32), torch.float32)
+    with pytest.raises(ValueError, match="even"):
+        reference_patches(np.zeros((1, 4, 7, 8, 3), np.uint8), torch.float32)
 
 
 # -- refusals -------------------------------------------------------------------------------------------------

@@ -30,9 +30,18 @@ from torch import Tensor, nn
 from planner_service.config import DiTConfig, require
 
 
+# The row count oneDNN's weight layout is chosen for: an action step's 12 rows (the prefix's 1180 rows run as
+# fast on it; benchmarks/core.py --fusion-ab measures both).
+PACK_ROWS = 12
+
+
 def linear(layer: nn.Linear, x: Tensor) -> Tensor:
-    """Run a Linear in its weight dtype (bf16 weights get bf16 inputs; fp32 weights fp32 inputs)."""
-    return layer(x.to(layer.weight.dtype))
+    """Run a Linear in its weight dtype (bf16 weights get bf16 inputs; fp32 weights fp32 inputs); a packed
+    weight (`pack_linear`) runs as oneDNN's GEMM on its blocked layout."""
+    w = layer.weight
+    if w.is_mkldnn:
+        return torch.ops.mkldnn._linear_pointwise(x.to(w.dtype), w, layer.bias, "none", [], "")
+    return layer(x.to(w.dtype))
 
 
 def linear_gelu(layer: nn.Linear, x: Tensor, fused: bool = False) -> Tensor:
@@ -43,6 +52,25 @@ def linear_gelu(layer: nn.Linear, x: Tensor, fused: bool = False) -> Tensor:
     if fused and w.device.type == "cpu" and w.dtype == torch.bfloat16 and torch.backends.mkldnn.is_available():
         return torch.ops.mkldnn._linear_pointwise(x.to(w.dtype), w, layer.bias, "gelu", [], "tanh")
     return F.gelu(linear(layer, x), approximate="tanh")
+
+
+def can_pack(weight: Tensor) -> bool:
+    """Whether `pack_linear` applies: a bf16 weight on a CPU with oneDNN."""
+    return weight.device.type == "cpu" and weight.dtype == torch.bfloat16 and torch.backends.mkldnn.is_available()
+
+
+@torch.no_grad()
+def pack_linear(layer: nn.Linear, on: bool = True) -> None:
+    """Hold a Linear's bf16 CPU weight in oneDNN's blocked layout, reordered once here instead of inside every
+    GEMM call (at 12 rows that reorder costs as much as the product): bitwise the same outputs, in place of the
+    dense weight (no second copy). The parameter keeps its name, shape and dtype; `.to_dense()` gives the plain
+    matrix back, as `on=False` does. Only `linear`/`linear_gelu` can run a packed layer (not `layer(x)`)."""
+    w = layer.weight
+    if on and not w.is_mkldnn and can_pack(w):
+        layer.weight = nn.Parameter(torch.ops.mkldnn._reorder_linear_weight(w.detach(), PACK_ROWS),
+                                    requires_grad=False)
+    elif not on and w.is_mkldnn:
+        layer.weight = nn.Parameter(w.to_dense(), requires_grad=False)
 
 
 def sinusoidal_embedding(timesteps: Tensor, dim: int) -> Tensor:
@@ -121,6 +149,8 @@ class SelfAttention(nn.Module):
         shapes (a state dict of a fused model shares storage between them: clone before saving). A later
         `load_state_dict` (no assign) writes through the views. `on=False` gives each its own storage back."""
         lin = (self.q, self.k, self.v)
+        for m in lin:
+            pack_linear(m, False)  # the fused matrix is dense (`WanDiT.pack_weights`)
         if not on:
             for m in lin:
                 m.weight.data, m.bias.data = m.weight.data.clone(), m.bias.data.clone()
@@ -294,6 +324,18 @@ class WanDiT(nn.Module):
         """Every block's FFN GELU inside its first GEMM where the backend can (`linear_gelu`); for serving."""
         for block in self.blocks:
             block.fused_gelu = on
+
+    def pack_weights(self, on: bool = True) -> None:
+        """Every block Linear's bf16 weight in oneDNN's layout (`pack_linear`), for serving on CPU; the fused
+        q/k/v matrix stays dense (its three parameters are views of it, and packing it would need a second copy)."""
+        for block in self.blocks:
+            attn = block.self_attn
+            layers = [attn.o, block.cross_attn.q, block.cross_attn.k, block.cross_attn.v, block.cross_attn.o,
+                      block.ffn[0], block.ffn[2]]
+            if attn.qkv_weight is None:
+                layers += [attn.q, attn.k, attn.v]
+            for layer in layers:
+                pack_linear(layer, on)
 
     def text_kv(self, context: Tensor) -> list[tuple[Tensor, Tensor]]:
         """Per-layer cross-attention K/V for a text context; computed once per prompt."""

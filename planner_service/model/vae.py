@@ -492,14 +492,27 @@ class WanVAE(nn.Module):
             self._stats[device] = (mean.view(1, -1, 1, 1, 1), inv_std.view(1, -1, 1, 1, 1))
         return self._stats[device]
 
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.encoder.conv1.weight.dtype
+
     @torch.no_grad()
     def encode(self, video: torch.Tensor) -> torch.Tensor:
         """video (B, 3, T = 1+4k, H, W) in [-1, 1] -> normalized latents float32 (B, z_dim, 1+k, H/16, W/16)."""
         self._check_video(video)
+        return self.encode_patches(patchify(video.to(self.dtype)))  # (B, 12, T, H/2, W/2)
+
+    @torch.no_grad()
+    def encode_patches(self, x: torch.Tensor) -> torch.Tensor:
+        """`encode` from the patchified clip (B, 12, T = 1+4k, H/2, W/2) in the VAE's dtype (any layout), as
+        `patchify` orders it (`preprocess.reference_patches` builds it straight from uint8 frames)."""
         tau = self.cfg.temporal_stride
-        weight = self.encoder.conv1.weight
-        x = patchify(video.to(weight.dtype))  # (B, 12, T, H/2, W/2)
-        x = x.contiguous(memory_format=self.activation_format(weight.dtype))
+        cell = self.cfg.spatial_stride // PATCH
+        require(x.ndim == 5 and x.shape[1] == 3 * PATCH**2 and (x.shape[2] - 1) % tau == 0
+                and x.shape[3] % cell == 0 and x.shape[4] % cell == 0,
+                f"patches must be (B, {3 * PATCH**2}, 1 + {tau}k, H/2, W/2) with H/2, W/2 multiples of {cell}, "
+                f"got {tuple(x.shape)}")
+        x = x.to(self.dtype).contiguous(memory_format=self.activation_format(self.dtype))
         t = x.shape[2]
         cache = FeatureCache()
         # Frame 0 alone, then chunks of `tau` frames, all through one cache (wan22.md 2.4).
@@ -513,7 +526,7 @@ class WanVAE(nn.Module):
         mu = self.conv1(out)[:, :self.cfg.z_dim]
         mean, inv_std = self.latent_stats(mu.device)
         z = (mu.float() - mean) * inv_std
-        require(z.shape[2] == 1 + (video.shape[2] - 1) // tau, f"a clip of 1 + {tau}k frames gives 1 + k latents")
+        require(z.shape[2] == 1 + (t - 1) // tau, f"a clip of 1 + {tau}k frames gives 1 + k latents")
         return z.contiguous()
 
     @torch.no_grad()
