@@ -152,11 +152,11 @@ def markdown(cfg: PlannerConfig, device: str, results: list[dict]) -> str:
                            "step MB read", "copy GB/s", "step floor ms", "step / floor"], rows))
     ab = [r for r in results if "fusion_ab" in r]
     if ab:
-        lines += ["", "Load-time fusions (the engine's default: qkv+gelu) one by one, interleaved rounds on the same "
-                  "model (median ms; speedup = median over rounds of none / this):", ""]
+        lines += ["", "Load-time fusions (the eager engine's default on CPU bf16: qkv+gelu+pack) one by one, interleaved "
+                  "rounds on the same model (median ms; speedup = median over rounds of none / this):", ""]
         rows = [[r["dtype"], k, f"{q[f'prefix {k}']['median']:.1f}", f"{q['speedup_vs_none'][f'prefix {k}']:.3f}x",
                  f"{q[f'step {k}']['median']:.2f}", f"{q['speedup_vs_none'][f'step {k}']:.3f}x", q[f"prefix {k}"]["n"]]
-                for r in ab for q in [r["fusion_ab"]] for k in ("none", "qkv", "qkv+gelu")]
+                for r in ab for q in [r["fusion_ab"]] for k in ("none", "qkv", "qkv+gelu", "qkv+gelu+pack")]
         lines.append(md_table(["dtype", "fusions", "prefix ms", "prefix speedup", "step ms", "step speedup",
                                "rounds"], rows))
     return "\n".join(lines)
