@@ -2,10 +2,9 @@
 
 The question (issue: keep the demo's random encoder fixed or train it): do the reference latents the planner reads
 hold what driving needs? What it measures, in one run on this CPU:
-- the demo VAE (encoder and decoder, from the embedded default's seeded init) trained for --minutes as an
-  autoencoder: L1 reconstruction of 5-frame clips (the planner's reference clip, frame 0 repeated) cropped from
-  six-view mosaics of the disturbed expert's episodes (training seeds), AdamW, float32 (oneDNN's bf16 conv3d
-  backward is not used: it corrupted the heap in a trial here);
+- the demo VAE trained for --minutes as an autoencoder (`planner_service.demo.autoencoder.train`: L1
+  reconstruction of 5-frame clips cropped from six-view mosaics of the disturbed expert's episodes, training
+  seeds);
 - for the fixed and the trained encoder, on the same held-out samples (training-split seeds the VAE never saw):
   the reconstruction L1 of whole mosaic clips, and a linear ridge probe (`evaluate.encoder_probe`'s targets:
   curvature 10-40 m ahead, the lateral offset in the lane, the expert's lateral position at 4 s) from the front
@@ -27,118 +26,18 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import add_output_flags, device_name, md_table, write_results  # noqa: E402
 
 from planner_service.config import preset  # noqa: E402
-from planner_service.demo.cameras import Scene, render_mosaic, view_rig  # noqa: E402
-from planner_service.demo.data import split_seeds, targets  # noqa: E402
-from planner_service.demo.train import encoder_model  # noqa: E402
-from planner_service.demo.world import perturbed_episode  # noqa: E402
-from planner_service.model.vae import RMSNorm, FeatureCache, WanVAE, patchify, unpatchify  # noqa: E402
+from planner_service.demo import autoencoder  # noqa: E402
+from planner_service.demo.data import split_seeds  # noqa: E402
+from planner_service.model.vae import WanVAE  # noqa: E402
 from planner_service.preprocess import reference_clip, reference_patches  # noqa: E402
 
 log = logging.getLogger("bench.demo_vae")
 PROBE_NAMES = ("curvature_10_40m_ahead", "lateral_offset_in_lane", "expert_lateral_position_at_4s")
-
-
-def norm_for_training(x, g, silu, prefix=None):
-    """The VAE's RMS_norm (+ SiLU) without in-place ops, so autograd can differentiate it."""
-    y = x.float() / torch.linalg.vector_norm(x, dim=1, keepdim=True, dtype=torch.float32).clamp_min(1e-12) * g
-    y = (F.silu(y) if silu else y).to(x.dtype)
-    return y if prefix is None else torch.cat([prefix, y], 2)
-
-
-def encode_mu(vae: WanVAE, video: torch.Tensor) -> torch.Tensor:
-    """`WanVAE.encode` with gradients and without the latent normalization: video (B, 3, 1+4k, H, W) -> mu."""
-    x = patchify(video)
-    cache, t, tau = FeatureCache(), x.shape[2], vae.cfg.temporal_stride
-    starts = list(range(1, t, tau))
-    cache.final = not starts
-    outs = [vae.encoder(x[:, :, :1], cache)]
-    for s in starts:
-        cache.final = s == starts[-1]
-        outs.append(vae.encoder(x[:, :, s:s + tau], cache))
-    return vae.conv1(torch.cat(outs, 2))[:, :vae.cfg.z_dim]  # (B, z_dim, 1+k, H/16, W/16)
-
-
-def decode_mu(vae: WanVAE, mu: torch.Tensor) -> torch.Tensor:
-    """`WanVAE.decode` with gradients, from unnormalized latents, unclamped."""
-    x = vae.conv2(mu)
-    cache, outs = FeatureCache(), []
-    for i in range(x.shape[2]):
-        cache.final = i == x.shape[2] - 1
-        outs.append(vae.decoder(x[:, :, i:i + 1], cache, first_chunk=i == 0))
-    return unpatchify(torch.cat(outs, 2))
-
-
-def samples(cfg, seeds: list[int], ticks: list[int]) -> list[dict]:
-    """Mosaic histories and probe labels at `ticks` of the disturbed expert's episodes for `seeds`."""
-    out, cams, n = [], view_rig(cfg), cfg.history
-    for seed in seeds:
-        ep = perturbed_episode(seed, max(ticks) + 1, 12)
-        scene = Scene(ep.road)
-        frames = {}
-        for k in ticks:
-            for j in range(k - n + 1, k + 1):
-                if j not in frames:
-                    frames[j] = render_mosaic(ep.frames[j], scene, cams)
-            f = ep.frames[k]
-            lane_c = float(ep.road.lane_offset(ep.road.lane_of(f.d)))
-            ahead = float(np.mean(ep.road.curvature_at(f.s + np.arange(10.0, 40.0, 2.0))))
-            poses, _ = targets(ep, k)
-            out.append({"mosaics": np.stack([frames[j] for j in range(k - n + 1, k + 1)]), "seed": seed,
-                        "labels": [ahead * 100, f.d - lane_c, float(poses[7, 1])]})
-    return out
-
-
-def seeded_vae(cfg) -> WanVAE:
-    """The embedded default's seeded VAE in float32: its encoder (the fixed one every demo checkpoint serves) and
-    the decoder the same seed gives a model with the video branch."""
-    from planner_service.model.sv_wam import SVWAM, init_weights
-
-    with torch.device("meta"):
-        joint = SVWAM(cfg, branches=("action", "video"))
-    vae = init_weights(joint, 0).vae.float()
-    vae.load_state_dict({k: v.float() for k, v in encoder_model(cfg, 0).vae.state_dict().items()}, strict=False)
-    return vae.eval()
-
-
-def train_vae(cfg, data: list[dict], minutes: float, batch: int, crop: tuple[int, int], lr: float,
-              seed: int) -> tuple[WanVAE, list[dict]]:
-    vae = seeded_vae(cfg).train()
-    for m in vae.modules():
-        if isinstance(m, RMSNorm):
-            m.impl = norm_for_training
-    opt = torch.optim.AdamW(vae.parameters(), lr=lr, weight_decay=0.0)
-    g = torch.Generator().manual_seed(seed)
-    ch, cw = crop
-    history, t0, step = [], time.time(), 0
-    while time.time() - t0 < minutes * 60:
-        idx = torch.randint(len(data), (batch,), generator=g).tolist()
-        clips = []
-        for i in idx:
-            m = data[i]["mosaics"]  # (T, H, W, 3)
-            y = int(torch.randint(0, (m.shape[1] - ch) // 16 + 1, (1,), generator=g)) * 16
-            x = int(torch.randint(0, (m.shape[2] - cw) // 16 + 1, (1,), generator=g)) * 16
-            clips.append(reference_clip(np.ascontiguousarray(m[None, :, y:y + ch, x:x + cw]))[0])
-        video = torch.stack(clips)  # (B, 3, 1 + T, ch, cw)
-        rec = decode_mu(vae, encode_mu(vae, video))
-        loss = (rec - video).abs().mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(vae.parameters(), 1.0)
-        opt.step()
-        step += 1
-        if step % 20 == 0 or step == 1:
-            history.append({"step": step, "l1": round(float(loss), 4), "seconds": round(time.time() - t0, 1)})
-            log.info("step %d l1 %.4f %.0f s", step, float(loss), time.time() - t0)
-    for m in vae.modules():
-        if isinstance(m, RMSNorm):
-            m.impl = type(m)(1).impl  # back to the serving kernel
-    return vae.eval(), history
 
 
 @torch.inference_mode()
@@ -207,15 +106,15 @@ def main(argv=None) -> dict:
     ch, cw = (int(v) for v in args.crop.split("x"))
     seeds = split_seeds("train", args.train_episodes + args.probe_episodes)
     t0 = time.time()
-    train_data = samples(cfg, seeds[:args.train_episodes], list(range(3, 40, 3)))
-    probe_data = samples(cfg, seeds[args.train_episodes:], [9, 21, 33])
+    train_data = autoencoder.mosaic_histories(cfg, seeds[:args.train_episodes], list(range(3, 40, 3)))
+    probe_data = autoencoder.mosaic_histories(cfg, seeds[args.train_episodes:], [9, 21, 33])
     log.info("rendered %d + %d samples in %.0f s", len(train_data), len(probe_data), time.time() - t0)
-    fixed = seeded_vae(cfg)
+    fixed = autoencoder.seeded_vae(cfg)
     result = {"device": device_name("cpu"), "argv": list(argv if argv is not None else sys.argv[1:]),
               "args": {"lr": args.lr, "batch": args.batch, "crop": args.crop, "minutes": args.minutes}}
     result["fixed"] = measure(fixed, cfg, probe_data)
     log.info("fixed: %s", result["fixed"])
-    vae, history = train_vae(cfg, train_data, args.minutes, args.batch, (ch, cw), args.lr, args.seed)
+    vae, history = autoencoder.train(cfg, train_data, args.minutes, args.batch, (ch, cw), args.lr, args.seed)
     result["training"] = {"history": history, "train_samples": len(train_data),
                           "train_episodes": args.train_episodes}
     result["trained"] = measure(vae, cfg, probe_data)

@@ -204,10 +204,10 @@ def _train_demo(args: argparse.Namespace) -> int:
                      draws=args.draws, video_weight=args.video_weight, video_every=args.video_every, lr=args.lr,
                      seed=args.seed, data_seed=args.seed, checkpoint_every=args.checkpoint_every,
                      threads=args.threads, warmup=min(100, max(1, args.steps // 10)), init=args.init,
-                     state_dropout=args.state_dropout, t_shift=args.t_shift)
+                     state_dropout=args.state_dropout, t_shift=args.t_shift, vae=args.vae)
     last = run(args.out, tc, data=args.data, episodes=args.episodes, samples_per_episode=args.samples_per_episode,
                video_share=args.video_share, perturbed_share=args.perturbed_share, jobs=args.jobs,
-               progress_bar=not args.no_progress)
+               progress_bar=not args.no_progress, vae_minutes=args.vae_minutes, vae_steps=args.vae_steps)
     print(f"wrote {last}")
     return 0
 
@@ -333,6 +333,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--t-shift", type=float, default=None,
                    help="shift of the training t distribution t = a u / (1 + (a - 1) u) (default: the sampler's)")
     p.add_argument("--init", default=None, metavar="CKPT", help="continue from this checkpoint's weights (both branches)")
+    p.add_argument("--vae-minutes", type=float, default=0.0,
+                   help="first train the demo VAE as an autoencoder this long into OUT/vae.pt (0: the seeded encoder)")
+    p.add_argument("--vae-steps", type=int, default=None, help="stop the VAE training after this many steps")
+    p.add_argument("--vae", default=None, metavar="FILE", help="a trained demo VAE (OUT/vae.pt of a run) to train on")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(handler=_train_demo)
 

@@ -14,6 +14,7 @@ from planner_service.demo.cameras import Scene, rig, render_views, view_rig
 from planner_service.demo.data import sample_at, targets
 from planner_service.demo.world import Frame, World, expert_episode, expert_future, perturbed_episode
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_actions
+from planner_service.preprocess import reference_clip
 
 TINY = preset("tiny")
 DEMO = preset("demo")
@@ -282,3 +283,43 @@ def test_a_perturbed_dataset_holds_the_clean_experts_labels_of_the_disturbed_sta
     data = LatentDataset(tmp_path)
     assert len(data) == 2 and len(data.fut_index) == 1
     assert data.z_fut.shape[2] == TINY.fut_latent_frames
+
+
+def test_the_demo_vae_trained_as_an_autoencoder_reconstructs_better_and_its_statistics_round_trip(tmp_path):
+    from planner_service.demo import autoencoder
+
+    data = autoencoder.mosaic_histories(TINY, [3, 4], [3, 6])
+    vae, history = autoencoder.train(TINY, data, minutes=5, batch=4, max_steps=40, seed=1)
+    assert history[0]["step"] == 1 and history[-1]["step"] == 40
+    assert history[-1]["l1"] < 0.7 * history[0]["l1"]
+    mean, std = autoencoder.latent_stats(vae, data)
+    assert len(mean) == len(std) == TINY.vae.z_dim and min(std) > 0
+    path = autoencoder.save(vae, mean, std, tmp_path / "vae.pt", history)
+    cfg, sd = autoencoder.load(path, TINY)
+    assert cfg.vae.latents_mean == tuple(mean) and cfg.vae.latents_std == tuple(std)
+    assert all(torch.equal(sd[k], v.float()) for k, v in vae.state_dict().items())
+    with torch.no_grad():  # the served encode normalizes with the calibrated statistics
+        z = type(vae)(cfg.vae).eval()
+        z.load_state_dict(sd)
+        clip = reference_clip(data[0]["mosaics"][None])
+        mu = autoencoder.encode_mu(z, clip)
+        want = (mu - torch.tensor(mean).view(1, -1, 1, 1, 1)) / torch.tensor(std).view(1, -1, 1, 1, 1)
+        torch.testing.assert_close(z.encode(clip), want, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.slow
+def test_train_demo_with_a_trained_vae_serves_its_weights_and_statistics(tmp_path):
+    from planner_service.checkpoint import read_config, read_state_dict
+    from planner_service.cli import main
+    from planner_service.demo import autoencoder
+
+    out = tmp_path / "run"
+    assert main(["train-demo", str(out), "--preset", "tiny", "--steps", "2", "--episodes", "1",
+                 "--samples-per-episode", "2", "--batch", "2", "--draws", "2", "--vae-minutes", "1",
+                 "--vae-steps", "3", "--no-progress"]) == 0
+    cfg, sd = autoencoder.load(out / "vae.pt", TINY)
+    ckpt_cfg = read_config(out / "latest")["planner"]
+    assert ckpt_cfg.vae == cfg.vae  # the checkpoint's config carries the trained VAE's statistics
+    weights, _ = read_state_dict(out / "latest", ("action", "video"), dtype=torch.float32)
+    assert all(torch.equal(weights[f"vae.{k}"], v) for k, v in sd.items())
+    assert read_config(out / "latest")["training"]["vae"] == str(out / "vae.pt")

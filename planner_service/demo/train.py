@@ -68,6 +68,7 @@ class TrainConfig:
     init: str | None = None  # start from this checkpoint's weights (both branches) instead of the seeded init
     state_dropout: float = 0.0  # share of samples whose lateral-acceleration history reads zero (see below)
     t_shift: float | None = None  # the action draws' t distribution shift (None: the sampler's, cfg.flow_shift)
+    vae: str | None = None  # a trained demo VAE (`autoencoder.save`): its weights and latent statistics, frozen
 
 
 def flow_times(n: int, shift: float, g: torch.Generator) -> Tensor:
@@ -211,10 +212,23 @@ def drop_lateral_state(state: Tensor, cfg: PlannerConfig, share: float, g: torch
     return state
 
 
+def demo_config(tc: TrainConfig) -> PlannerConfig:
+    """The run's config: the preset's, with the trained VAE's latent statistics when `tc.vae` names one."""
+    from planner_service.config import preset
+    from planner_service.demo import autoencoder
+
+    cfg = preset(tc.preset)
+    return autoencoder.load(tc.vae, cfg)[0] if tc.vae else cfg
+
+
 def build_model(tc: TrainConfig, cfg: PlannerConfig) -> SVWAM:
     with torch.device("meta"):
         model = SVWAM(cfg, branches=("action", "video"))
     init_weights(model, tc.seed)
+    if tc.vae:
+        from planner_service.demo import autoencoder
+
+        model.vae.load_state_dict(autoencoder.load(tc.vae, cfg)[1])
     model.vae.requires_grad_(False)
     return model
 
@@ -268,14 +282,13 @@ def save(model: SVWAM, ema: dict[str, Tensor] | None, cfg: PlannerConfig, out: P
 
 def train(tc: TrainConfig, data_dirs, out: str | Path, progress_bar: bool = True) -> Path:
     """Train on the latent dataset in `data_dirs`; periodic checkpoints under out/step-N; returns the last."""
-    from planner_service.config import preset
     from planner_service.demo.data import LatentDataset
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if tc.threads:
         torch.set_num_threads(tc.threads)
-    cfg = preset(tc.preset)
+    cfg = demo_config(tc)
     data = LatentDataset(data_dirs)
     log.info("dataset: %d samples, %d with future latents", len(data), len(data.fut_index))
     torch.manual_seed(tc.seed)
@@ -361,34 +374,40 @@ def _write_history(out: Path, history: list[dict]) -> None:
             f.write(json.dumps(rec) + "\n")
 
 
-def encoder_model(cfg: PlannerConfig, seed: int = 0) -> SVWAM:
-    """The fixed VAE encoder of a run, in the config's dtype (as the planner runs it): the seeded init of `seed`."""
+def encoder_model(cfg: PlannerConfig, seed: int = 0, vae: str | None = None) -> SVWAM:
+    """The frozen VAE encoder of a run, in the config's dtype (as the planner runs it): the seeded init of `seed`,
+    or the trained demo VAE `vae` (`autoencoder.save`; cfg must carry its statistics, `demo_config`)."""
     from planner_service.config import torch_dtype
     from planner_service.model.sv_wam import cast_for_inference
 
     with torch.device("meta"):
         model = SVWAM(cfg, branches=("action",))
     init_weights(model, seed)
+    if vae:
+        from planner_service.demo import autoencoder
+
+        sd = autoencoder.load(vae, cfg)[1]
+        model.vae.load_state_dict({k: v for k, v in sd.items() if k.startswith(("encoder.", "conv1."))})
     return cast_for_inference(model, torch_dtype(cfg.dtype)).eval()
 
 
 def _dataset_part(args: tuple) -> dict:
     """One worker's share of the data (one thread): build_dataset over its seeds."""
-    out, preset_name, seed, seeds, kwargs = args
-    from planner_service.config import preset
+    out, tc, seeds, kwargs = args
     from planner_service.demo.data import build_dataset
 
     torch.set_num_threads(1)
-    cfg = preset(preset_name)
-    return build_dataset(out, encoder_model(cfg, seed).vae, cfg, seeds, **kwargs)
+    cfg = demo_config(tc)
+    return build_dataset(out, encoder_model(cfg, tc.seed, tc.vae).vae, cfg, seeds, **kwargs)
 
 
-def make_data(out: str | Path, preset_name: str, seed: int, seeds: list[int], jobs: int = 1, **kwargs) -> list[str]:
+def make_data(out: str | Path, tc: TrainConfig, seeds: list[int], jobs: int = 1, **kwargs) -> list[str]:
     """The latent dataset for `seeds` under out/part-i (i < jobs; one process each, seeds dealt round-robin),
-    unless already made; returns the part folders."""
+    encoded by the run's frozen VAE (`tc.seed`'s seeded one, or `tc.vae`), unless already made; returns the part
+    folders."""
     out = Path(out)
     parts = [out / f"part-{i}" for i in range(max(1, jobs))]
-    todo = [(str(p), preset_name, seed, seeds[i::len(parts)], kwargs) for i, p in enumerate(parts)
+    todo = [(str(p), tc, seeds[i::len(parts)], kwargs) for i, p in enumerate(parts)
             if not (p / "meta.json").exists()]
     if len(todo) == 1:
         _dataset_part(todo[0])
@@ -402,14 +421,21 @@ def make_data(out: str | Path, preset_name: str, seed: int, seeds: list[int], jo
 
 def run(out: str | Path, tc: TrainConfig, data: list[str] | None = None, episodes: int = 200,
         samples_per_episode: int = 12, video_share: float = 0.125, perturbed_share: float = 0.0, jobs: int = 1,
-        progress_bar: bool = True) -> Path:
-    """`planner-service train-demo`: make the latent dataset under out/data (training seeds, `jobs` processes)
-    unless `data` names prepared ones, then train; returns the last checkpoint."""
+        progress_bar: bool = True, vae_minutes: float = 0.0, vae_steps: int | None = None) -> Path:
+    """`planner-service train-demo`: with `vae_minutes` > 0 (and no `tc.vae`), first train the demo VAE as an
+    autoencoder into out/vae.pt (`autoencoder.make`); make the latent dataset under out/data (training seeds,
+    `jobs` processes) unless `data` names prepared ones, then train; returns the last checkpoint."""
     from planner_service.demo.data import split_seeds
 
     out = Path(out)
+    if vae_minutes > 0 and not tc.vae:
+        from planner_service.config import preset
+        from planner_service.demo import autoencoder
+
+        path = autoencoder.make(out / "vae.pt", preset(tc.preset), vae_minutes, seed=tc.seed, max_steps=vae_steps)
+        tc = dataclasses.replace(tc, vae=str(path))
     if not data:
-        data = make_data(out / "data", tc.preset, tc.seed, split_seeds("train", episodes), jobs,
+        data = make_data(out / "data", tc, split_seeds("train", episodes), jobs,
                          samples_per_episode=samples_per_episode, video_share=video_share,
                          perturbed_share=perturbed_share)
     return train(tc, data, out, progress_bar=progress_bar)
