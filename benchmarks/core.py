@@ -188,7 +188,8 @@ def main(argv=None) -> dict:
                                    args.fusion_ab))
         log.info(json.dumps(results[-1]))
     payload = {"preset": cfg.name, "device": device_name(args.device), "results": results}
-    name = args.name or f"core-{device_slug(args.device)}-{cfg.name}"
+    layers = f"-{args.layers}layers" if args.layers else ""  # never overwrite the whole model's figures
+    name = args.name or f"core-{device_slug(args.device)}-{cfg.name}{layers}"
     md = markdown(cfg, args.device, results)
     write_results(name, payload, md, args)
     print(md)
