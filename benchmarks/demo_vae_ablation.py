@@ -33,11 +33,11 @@ from common import add_output_flags, device_name, md_table, write_results  # noq
 from planner_service.config import preset  # noqa: E402
 from planner_service.demo import autoencoder  # noqa: E402
 from planner_service.demo.data import split_seeds  # noqa: E402
+from planner_service.demo.evaluate import PROBE_NAMES, ridge_r2  # noqa: E402
 from planner_service.model.vae import WanVAE  # noqa: E402
 from planner_service.preprocess import reference_clip, reference_patches  # noqa: E402
 
 log = logging.getLogger("bench.demo_vae")
-PROBE_NAMES = ("curvature_10_40m_ahead", "lateral_offset_in_lane", "expert_lateral_position_at_4s")
 
 
 @torch.inference_mode()
@@ -55,19 +55,11 @@ def measure(vae: WanVAE, cfg, data: list[dict], ridge: float = 10.0) -> dict:
             l1.append(float((served.decode(z) - video).abs().mean()))
     x = torch.stack(feats)
     y = torch.tensor([s["labels"] for s in data], dtype=torch.float64)
-    g = np.array([s["seed"] for s in data])
-    test = torch.from_numpy(np.isin(g, np.unique(g)[::5]))
-    xm, ym = x[~test].mean(0), y[~test].mean(0)
-    xtr, ytr = x[~test] - xm, y[~test] - ym
-    kernel = xtr @ xtr.T
-    alpha = torch.linalg.solve(kernel + ridge * kernel.diagonal().mean() * 1e-3 * torch.eye(len(xtr),
-                                                                                          dtype=torch.float64), ytr)
-    pred = (x[test] - xm) @ (xtr.T @ alpha) + ym
-    r2 = 1 - ((pred - y[test]) ** 2).sum(0) / ((y[test] - y[test].mean(0)) ** 2).sum(0)
+    r2, held_out = ridge_r2(x, y, np.array([s["seed"] for s in data]), ridge)
     static = x.mean(0)
     return {"recon_l1": float(np.mean(l1)), "probe_r2": dict(zip(PROBE_NAMES, [round(float(v), 3) for v in r2])),
             "spread_across_samples": float(x.std(0).mean()), "spread_static": float(static.std()),
-            "probe_samples": len(x), "probe_held_out": int(test.sum())}
+            "probe_samples": len(x), "probe_held_out": held_out}
 
 
 def markdown(r: dict) -> str:

@@ -48,15 +48,7 @@ def set_norms(vae: WanVAE, impl) -> None:
 def encode_mu(vae: WanVAE, video: torch.Tensor) -> torch.Tensor:
     """`WanVAE.encode` with gradients and without the latent normalization: video (B, 3, 1+4k, H, W) -> mu
     (B, z_dim, 1+k, H/16, W/16)."""
-    x = patchify(video.to(vae.dtype))
-    cache, t, tau = FeatureCache(), x.shape[2], vae.cfg.temporal_stride
-    starts = list(range(1, t, tau))
-    cache.final = not starts
-    outs = [vae.encoder(x[:, :, :1], cache)]
-    for s in starts:
-        cache.final = s == starts[-1]
-        outs.append(vae.encoder(x[:, :, s:s + tau], cache))
-    return vae.conv1(torch.cat(outs, 2))[:, :vae.cfg.z_dim]
+    return vae.encode_mu(patchify(video.to(vae.dtype)))
 
 
 def decode_mu(vae: WanVAE, mu: torch.Tensor) -> torch.Tensor:

@@ -382,16 +382,26 @@ def encoder_probe(data_dirs, cfg, max_samples: int = 1200, ridge: float = 10.0, 
             if len(feats) >= max_samples:
                 break
     x, y, g = torch.stack(feats).double(), torch.tensor(labels, dtype=torch.float64), np.array(groups)
-    test = torch.from_numpy(np.isin(g, np.unique(g)[::5]))
+    r2, held_out = ridge_r2(x, y, g, ridge)
+    names = PROBE_NAMES
+    return {"samples": len(x), "held_out": held_out, "r2": dict(zip(names, [round(float(v), 3) for v in r2]))}
+
+
+PROBE_NAMES = ("curvature_10_40m_ahead", "lateral_offset_in_lane", "expert_lateral_position_at_4s")
+
+
+def ridge_r2(x: torch.Tensor, y: torch.Tensor, groups: np.ndarray, ridge: float = 10.0) -> tuple[torch.Tensor, int]:
+    """Kernel ridge regression from features x (N, F) to labels y (N, K), float64; R^2 per label on every fifth
+    group (episode) held out; returns (r2 (K,), held-out count)."""
+    test = torch.from_numpy(np.isin(groups, np.unique(groups)[::5]))
     xm, ym = x[~test].mean(0), y[~test].mean(0)
     xtr, ytr = x[~test] - xm, y[~test] - ym
     kernel = xtr @ xtr.T
-    alpha = torch.linalg.solve(kernel + ridge * kernel.diagonal().mean() * 1e-3 * torch.eye(len(xtr),
-                                                                                          dtype=torch.float64), ytr)
+    eye = torch.eye(len(xtr), dtype=torch.float64)
+    alpha = torch.linalg.solve(kernel + ridge * kernel.diagonal().mean() * 1e-3 * eye, ytr)
     pred = (x[test] - xm) @ (xtr.T @ alpha) + ym
     r2 = 1 - ((pred - y[test]) ** 2).sum(0) / ((y[test] - y[test].mean(0)) ** 2).sum(0)
-    names = ["curvature_10_40m_ahead", "lateral_offset_in_lane", "expert_lateral_position_at_4s"]
-    return {"samples": len(x), "held_out": int(test.sum()), "r2": dict(zip(names, [round(float(v), 3) for v in r2]))}
+    return r2, int(test.sum())
 
 
 def renderer_fps(cfg, frames: int = 40) -> float:

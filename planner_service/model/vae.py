@@ -512,6 +512,16 @@ class WanVAE(nn.Module):
                 and x.shape[3] % cell == 0 and x.shape[4] % cell == 0,
                 f"patches must be (B, {3 * PATCH**2}, 1 + {tau}k, H/2, W/2) with H/2, W/2 multiples of {cell}, "
                 f"got {tuple(x.shape)}")
+        mu = self.encode_mu(x)
+        mean, inv_std = self.latent_stats(mu.device)
+        z = (mu.float() - mean) * inv_std
+        require(z.shape[2] == 1 + (x.shape[2] - 1) // tau, f"a clip of 1 + {tau}k frames gives 1 + k latents")
+        return z.contiguous()
+
+    def encode_mu(self, x: torch.Tensor) -> torch.Tensor:
+        """The chunked encoder on patches (B, 12, T, H/2, W/2) -> unnormalized mu (B, z_dim, 1+k, H/16, W/16), with
+        gradients when enabled (`encode_patches` is this, normalized, without them)."""
+        tau = self.cfg.temporal_stride
         x = x.to(self.dtype).contiguous(memory_format=self.activation_format(self.dtype))
         t = x.shape[2]
         cache = FeatureCache()
@@ -523,11 +533,7 @@ class WanVAE(nn.Module):
             cache.final = s == starts[-1]
             outs.append(self.encoder(x[:, :, s:s + tau], cache))
         out = torch.cat(outs, 2)  # (B, 2*z_dim, 1+k, H/16, W/16)
-        mu = self.conv1(out)[:, :self.cfg.z_dim]
-        mean, inv_std = self.latent_stats(mu.device)
-        z = (mu.float() - mean) * inv_std
-        require(z.shape[2] == 1 + (t - 1) // tau, f"a clip of 1 + {tau}k frames gives 1 + k latents")
-        return z.contiguous()
+        return self.conv1(out)[:, :self.cfg.z_dim]
 
     @torch.no_grad()
     def decode(self, z: torch.Tensor, clamp: bool = True) -> torch.Tensor:
