@@ -207,7 +207,8 @@ def _train_demo(args: argparse.Namespace) -> int:
                      state_dropout=args.state_dropout, t_shift=args.t_shift, vae=args.vae)
     last = run(args.out, tc, data=args.data, episodes=args.episodes, samples_per_episode=args.samples_per_episode,
                video_share=args.video_share, perturbed_share=args.perturbed_share, jobs=args.jobs,
-               progress_bar=not args.no_progress, vae_minutes=args.vae_minutes, vae_steps=args.vae_steps)
+               progress_bar=not args.no_progress, vae_minutes=args.vae_minutes, vae_steps=args.vae_steps,
+               dagger=args.dagger, dagger_episodes=args.dagger_episodes)
     print(f"wrote {last}")
     return 0
 
@@ -337,6 +338,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="first train the demo VAE as an autoencoder this long into OUT/vae.pt (0: the seeded encoder)")
     p.add_argument("--vae-steps", type=int, default=None, help="stop the VAE training after this many steps")
     p.add_argument("--vae", default=None, metavar="FILE", help="a trained demo VAE (OUT/vae.pt of a run) to train on")
+    p.add_argument("--dagger", default=None, metavar="CKPT",
+                   help="a DAgger round: add this planner's closed-loop rollouts, labelled by the expert, to the data")
+    p.add_argument("--dagger-episodes", type=int, default=100, help="rollout episodes of the DAgger round")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(handler=_train_demo)
 

@@ -323,3 +323,39 @@ def test_train_demo_with_a_trained_vae_serves_its_weights_and_statistics(tmp_pat
     weights, _ = read_state_dict(out / "latest", ("action", "video"), dtype=torch.float32)
     assert all(torch.equal(weights[f"vae.{k}"], v) for k, v in sd.items())
     assert read_config(out / "latest")["training"]["vae"] == str(out / "vae.pt")
+
+
+def test_a_dagger_round_records_the_models_own_states_labelled_by_the_expert(ckpt, tmp_path):
+    from planner_service.demo.data import LatentDataset, build_dataset
+    from planner_service.demo.evaluate import ModelRunner, drive_episode
+    from planner_service.demo.train import encoder_model, rollout_episodes
+
+    runner = ModelRunner(ckpt)
+    cfg = runner.cfg
+    # the expert's futures are recorded on copies: the same driving with and without them
+    plain, _, _ = drive_episode("constant_velocity", 5, cfg, 6, runner)
+    record, ep, _ = drive_episode("constant_velocity", 5, cfg, 6, runner, horizon=12)
+    assert record == plain and len(ep.futures) == len(ep.frames)
+    # the model drives: its plans move the ego, and every visited state is labelled with the expert's future
+    record, ep, mosaics = drive_episode("model", 7, cfg, 4, runner, horizon=12)
+    assert len(ep.frames) == len(ep.futures) == len(mosaics) == cfg.history + record["ticks"]
+    k = cfg.history
+    world = World(7)
+    for _ in range(k):
+        world.advance()
+    assert ep.frames[k].ego != world.frame().ego  # a model tick: not where the expert would have been
+    expert = expert_episode(7, 13)  # before the model drives, the labels are the expert's own next ticks
+    assert [f.ego for f in ep.futures[0]] == [f.ego for f in expert.frames[1:13]]
+    assert all(fut[0].t == pytest.approx(f.t + 0.5) for f, fut in zip(ep.frames, ep.futures))
+    records = []
+    meta = build_dataset(tmp_path, encoder_model(cfg).vae, cfg, [7], video_share=0.5,
+                         episode_fn=rollout_episodes(ckpt, seconds=2.0, stride=2, records=records))
+    assert len(records) == 1 and records[0]["seed"] == 7
+    shard = torch.load(tmp_path / "shard-000007.pt", weights_only=True)
+    ticks = shard["tick"].tolist()
+    assert ticks == list(range(cfg.history - 1, cfg.history + records[0]["ticks"], 2)) and meta["samples"] == len(ticks)
+    _, ep, _ = drive_episode("model", 7, cfg, 4, runner, horizon=12)
+    for i, k in enumerate(ticks):
+        _, actions = targets(ep, k)
+        assert torch.allclose(shard["actions"][i], normalize_actions(actions, cfg).float(), atol=1e-6)
+    assert len(LatentDataset(tmp_path)) == len(ticks)

@@ -99,33 +99,45 @@ def clip_tensor(frames: np.ndarray) -> torch.Tensor:
     return reference_clip(frames[None])
 
 
+def recorded_episode(seed: int, cfg: PlannerConfig, samples_per_episode: int, lane_change_prob: float = 0.5,
+                     perturbed_share: float = 0.0, perturbation: Perturbation = Perturbation()) -> tuple:
+    """The expert's episode of `seed` (disturbed for a `perturbed_share` of the seeds, drawn per seed):
+    (Episode, its rendered mosaics, the sample ticks, perturbed)."""
+    n = cfg.history
+    perturbed = bool(np.random.default_rng([seed, 2]).random() < perturbed_share)
+    if perturbed:
+        ep = perturbed_episode(seed, n - 1 + samples_per_episode, HORIZON, lane_change_prob, perturbation)
+    else:
+        ep = expert_episode(seed, n - 1 + samples_per_episode + HORIZON, lane_change_prob)
+    scene, cams = Scene(ep.road), view_rig(cfg)
+    mosaics = [render_mosaic(f, scene, cams) for f in ep.frames[:n - 1 + samples_per_episode]]
+    return ep, mosaics, list(range(n - 1, n - 1 + samples_per_episode)), perturbed
+
+
 def build_dataset(out: str | Path, vae, cfg: PlannerConfig, seeds: list[int], samples_per_episode: int = 20,
                   video_share: float = 0.25, lane_change_prob: float = 0.5, perturbed_share: float = 0.0,
-                  perturbation: Perturbation = Perturbation(), log_every: int = 20) -> dict:
+                  perturbation: Perturbation = Perturbation(), log_every: int = 20, episode_fn=None) -> dict:
     """Episodes of the expert for `seeds`, rendered and encoded by the (fixed) `vae`, into `out`/shard-*.pt.
 
     Each episode gives `samples_per_episode` samples at consecutive ticks; a `video_share` of them (every
     round(1 / video_share)-th) also get future latents. A `perturbed_share` of the episodes (drawn per seed) are
     recorded with the disturbed expert (`world.perturbed_episode`): off-centre histories, the clean expert's
-    recovering futures as labels. Returns the meta dict (also written to meta.json)."""
+    recovering futures as labels. `episode_fn(seed) -> (Episode, mosaics, ticks, perturbed)` replaces the
+    expert as the source of the episodes (a DAgger round: the states a model's plans drive into, with the
+    expert's futures as labels; `evaluate.drive_episode`). Returns the meta dict (also written to meta.json)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    n = cfg.history
     every = max(1, round(1 / video_share)) if video_share > 0 else 0
-    scene_cams = view_rig(cfg)
+    if episode_fn is None:
+        def episode_fn(seed):
+            return recorded_episode(seed, cfg, samples_per_episode, lane_change_prob, perturbed_share,
+                                    perturbation)
     t0, count, n_video, n_perturbed = time.time(), 0, 0, 0
     for si, seed in enumerate(seeds):
-        perturbed = bool(np.random.default_rng([seed, 2]).random() < perturbed_share)
-        if perturbed:
-            ep = perturbed_episode(seed, n - 1 + samples_per_episode, HORIZON, lane_change_prob, perturbation)
-        else:
-            ep = expert_episode(seed, n - 1 + samples_per_episode + HORIZON, lane_change_prob)
+        ep, mosaics, ticks, perturbed = episode_fn(seed)
         n_perturbed += int(perturbed)
-        scene = Scene(ep.road)
-        mosaics = [render_mosaic(f, scene, scene_cams) for f in ep.frames[:n - 1 + samples_per_episode]]
         rec = {k: [] for k in ("state", "actions", "z_ref", "z_fut", "has_fut", "command", "seed", "tick")}
-        for j in range(samples_per_episode):
-            k = n - 1 + j
+        for k in ticks:
             video = every > 0 and (count % every == 0)
             s = sample_at(ep, k, cfg, mosaics, with_future=video)
             frames = np.concatenate([s["mosaics"], s["future"]]) if video else s["mosaics"]
@@ -141,6 +153,8 @@ def build_dataset(out: str | Path, vae, cfg: PlannerConfig, seeds: list[int], sa
             rec["tick"].append(k)
             count += 1
             n_video += int(video)
+        if not ticks:
+            continue
         shard = {
             "state": torch.stack(rec["state"]), "actions": torch.stack(rec["actions"]),
             "z_ref": torch.stack(rec["z_ref"]),
@@ -209,6 +223,7 @@ class LatentDataset:
 
 
 def split_seeds(split: str, count: int) -> list[int]:
-    """Disjoint seed ranges: train from 0, held-out evaluation from 1_000_000 (never used in training)."""
-    base = {"train": 0, "eval": 1_000_000, "closed": 2_000_000}[split]
+    """Disjoint seed ranges: train from 0, DAgger rollouts from 500_000 (training too), held-out evaluation from
+    1_000_000 and closed loop from 2_000_000 (never used in training)."""
+    base = {"train": 0, "dagger": 500_000, "eval": 1_000_000, "closed": 2_000_000}[split]
     return list(range(base, base + count))

@@ -42,7 +42,8 @@ import torch
 from planner_service.config import CAMERAS, self_check_tolerance
 from planner_service.demo.cameras import Scene, render_mosaic, view_rig
 from planner_service.demo.data import ego_state, sample_at, split_seeds, targets
-from planner_service.demo.world import A_MAX, A_MIN, FRAME_DT, SUBSTEPS, World, expert_episode, perturbed_episode
+from planner_service.demo.world import (A_MAX, A_MIN, FRAME_DT, SUBSTEPS, Episode, World, expert_episode,
+                                        expert_future, perturbed_episode)
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
 
 log = logging.getLogger(__name__)
@@ -268,10 +269,67 @@ def tracker(plan_poses: np.ndarray, v: float) -> tuple[float, float]:
     return kappa, float(np.clip(a, A_MIN, A_MAX))
 
 
+def plan_poses(policy: str, runner: ModelRunner | None, mosaics: list, frames: list, seed: int, tick: int,
+               cfg) -> np.ndarray | None:
+    """The (12, 3) plan of `policy` at the latest recorded tick (None: the expert drives itself)."""
+    ego = np.stack([ego_state(x) for x in frames[-cfg.history:]])
+    if policy == "model":
+        z = runner.encode(np.stack(mosaics[-cfg.history:])[None])
+        return runner.sample(ego[None], z, [seed * 1000 + tick], [cfg.num_steps])[cfg.num_steps][0]
+    if policy == "constant_velocity":
+        return constant_velocity(ego[-1], runner.planner.times if runner else np.arange(1, 13) * 0.5)
+    return None
+
+
+def drive_episode(policy: str, seed: int, cfg, ticks: int, runner: ModelRunner | None = None,
+                  horizon: int = 0) -> tuple[dict, Episode, list]:
+    """One closed-loop episode: `cfg.history` ticks of the expert, then `policy` plans every tick and the
+    tracker follows the plan, until `ticks` ticks or the first collision or off-road event.
+
+    Returns (the episode's record, the recorded Episode, the rendered mosaics (model only)). With `horizon` > 0
+    the Episode also holds the clean expert's `horizon` ticks ahead of every recorded tick (`futures`): the
+    states this policy visits, labelled with the expert's recovery from each (the data of a DAgger round)."""
+    cams = view_rig(cfg)
+    w = World(seed)
+    scene = Scene(w.road)
+    ep = Episode(seed, w.road, [w.frame()], futures=[] if horizon else None)
+    for _ in range(cfg.history - 1):
+        if horizon:
+            ep.futures.append(expert_future(w, horizon))
+        ep.frames.append(w.advance())
+    frames = ep.frames
+    mosaics = [render_mosaic(f, scene, cams) for f in frames] if policy == "model" else []
+    s_start = w.ego.s
+    collided = off = False
+    kept = done = 0
+    for tick in range(ticks):
+        if horizon:
+            ep.futures.append(expert_future(w, horizon))
+        poses = plan_poses(policy, runner, mosaics, frames, seed, tick, cfg)
+        for _ in range(SUBSTEPS):
+            w.step(None if poses is None else tracker(poses, w.ego.v))
+            collided |= w.collision()
+            off |= w.off_road()
+            if collided or off:
+                break
+        frames.append(w.frame())
+        if policy == "model":
+            mosaics.append(render_mosaic(frames[-1], scene, cams))
+        done = tick + 1
+        lane_err = abs(w.ego.d - float(w.road.lane_offset(w.road.lane_of(w.ego.d))))
+        kept += int(lane_err < LANE_KEEP_M or frames[-1].command in ("left", "right"))
+        if collided or off:
+            break
+    if horizon:
+        ep.futures.append(expert_future(w, horizon))
+    record = {"seed": seed, "collision": bool(collided), "off_road": bool(off), "ticks": done,
+              "lane_keeping": kept / ticks, "progress_m": round(w.ego.s - s_start, 2)}
+    return record, ep, mosaics
+
+
 def closed_loop(policy, seeds: list[int], cfg, seconds: float = 20.0, runner: ModelRunner | None = None,
                 expert_progress: dict | None = None, deadline: float | None = None) -> dict:
     """Drive each seed's world with `policy` in {"model", "expert", "constant_velocity"}; per-episode records."""
-    cams = view_rig(cfg)
     ticks = round(seconds / FRAME_DT)
     episodes = []
     t0 = time.time()
@@ -280,43 +338,7 @@ def closed_loop(policy, seeds: list[int], cfg, seconds: float = 20.0, runner: Mo
             log.warning("closed loop (%s): time limit reached after %d of %d episodes", policy, len(episodes),
                         len(seeds))
             break
-        w = World(seed)
-        scene = Scene(w.road)
-        frames = [w.frame()]
-        for _ in range(cfg.history - 1):
-            frames.append(w.advance())
-        mosaics = [render_mosaic(f, scene, cams) for f in frames] if policy == "model" else []
-        s_start = w.ego.s
-        collided = off = False
-        kept = 0
-        done = 0
-        for tick in range(ticks):
-            f = frames[-1]
-            ego = np.stack([ego_state(x) for x in frames[-cfg.history:]])
-            if policy == "model":
-                z = runner.encode(np.stack(mosaics[-cfg.history:])[None])
-                poses = runner.sample(ego[None], z, [seed * 1000 + tick], [cfg.num_steps])[cfg.num_steps][0]
-            elif policy == "constant_velocity":
-                poses = constant_velocity(ego[-1], runner.planner.times if runner else np.arange(1, 13) * 0.5)
-            else:
-                poses = None
-            for _ in range(SUBSTEPS):
-                w.step(None if poses is None else tracker(poses, w.ego.v))
-                collided |= w.collision()
-                off |= w.off_road()
-                if collided or off:
-                    break
-            frames.append(w.frame())
-            if policy == "model":
-                mosaics.append(render_mosaic(frames[-1], scene, cams))
-            done = tick + 1
-            lane_err = abs(w.ego.d - float(w.road.lane_offset(w.road.lane_of(w.ego.d))))
-            kept += int(lane_err < LANE_KEEP_M or frames[-1].command in ("left", "right"))
-            if collided or off:
-                break
-        progress = w.ego.s - s_start
-        episodes.append({"seed": seed, "collision": bool(collided), "off_road": bool(off), "ticks": done,
-                         "lane_keeping": kept / ticks, "progress_m": round(progress, 2)})
+        episodes.append(drive_episode(policy, seed, cfg, ticks, runner)[0])
     for e in episodes:
         ref = (expert_progress or {}).get(e["seed"])
         e["progress"] = min(1.0, e["progress_m"] / ref) if ref else 1.0

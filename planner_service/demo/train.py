@@ -38,6 +38,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from planner_service.config import WAN_TIME_SCALE, PlannerConfig
+from planner_service.demo.data import HORIZON
 from planner_service.model.dit import grid_positions, rope_tables
 from planner_service.model.sv_wam import SVWAM, init_weights
 
@@ -391,20 +392,47 @@ def encoder_model(cfg: PlannerConfig, seed: int = 0, vae: str | None = None) -> 
     return cast_for_inference(model, torch_dtype(cfg.dtype)).eval()
 
 
+def rollout_episodes(ckpt: str | Path, seconds: float = 20.0, stride: int = 2, records: list | None = None):
+    """episode_fn for `data.build_dataset`: the closed-loop episode of `ckpt`'s planner on a seed (the eval's
+    loop, `evaluate.drive_episode`), every `stride`-th tick a sample labelled with the clean expert's future
+    from the state the plans drove into. Each episode's record (failure, ticks) goes to `records`."""
+    from planner_service.demo.evaluate import ModelRunner, drive_episode
+    from planner_service.demo.world import FRAME_DT
+
+    runner = ModelRunner(ckpt)
+    ticks = round(seconds / FRAME_DT)
+
+    def episode_fn(seed: int):
+        record, ep, mosaics = drive_episode("model", seed, runner.cfg, ticks, runner, horizon=HORIZON)
+        if records is not None:
+            records.append(record)
+        return ep, mosaics, list(range(runner.cfg.history - 1, len(ep.frames), stride)), False
+
+    return episode_fn
+
+
 def _dataset_part(args: tuple) -> dict:
-    """One worker's share of the data (one thread): build_dataset over its seeds."""
+    """One worker's share of the data (one thread): build_dataset over its seeds; with `policy` (a checkpoint)
+    the episodes are that planner's closed-loop rollouts (a DAgger round), their records in rollouts.json."""
     out, tc, seeds, kwargs = args
     from planner_service.demo.data import build_dataset
 
     torch.set_num_threads(1)
     cfg = demo_config(tc)
-    return build_dataset(out, encoder_model(cfg, tc.seed, tc.vae).vae, cfg, seeds, **kwargs)
+    kwargs = dict(kwargs)
+    policy, records = kwargs.pop("policy", None), []
+    if policy:
+        kwargs["episode_fn"] = rollout_episodes(policy, records=records)
+    meta = build_dataset(out, encoder_model(cfg, tc.seed, tc.vae).vae, cfg, seeds, **kwargs)
+    if policy:
+        (Path(out) / "rollouts.json").write_text(json.dumps({"policy": str(policy), "episodes": records}) + "\n")
+    return meta
 
 
 def make_data(out: str | Path, tc: TrainConfig, seeds: list[int], jobs: int = 1, **kwargs) -> list[str]:
     """The latent dataset for `seeds` under out/part-i (i < jobs; one process each, seeds dealt round-robin),
     encoded by the run's frozen VAE (`tc.seed`'s seeded one, or `tc.vae`), unless already made; returns the part
-    folders."""
+    folders. `policy=CKPT` records that planner's closed-loop rollouts instead of the expert's episodes."""
     out = Path(out)
     parts = [out / f"part-{i}" for i in range(max(1, jobs))]
     todo = [(str(p), tc, seeds[i::len(parts)], kwargs) for i, p in enumerate(parts)
@@ -421,10 +449,13 @@ def make_data(out: str | Path, tc: TrainConfig, seeds: list[int], jobs: int = 1,
 
 def run(out: str | Path, tc: TrainConfig, data: list[str] | None = None, episodes: int = 200,
         samples_per_episode: int = 12, video_share: float = 0.125, perturbed_share: float = 0.0, jobs: int = 1,
-        progress_bar: bool = True, vae_minutes: float = 0.0, vae_steps: int | None = None) -> Path:
+        progress_bar: bool = True, vae_minutes: float = 0.0, vae_steps: int | None = None,
+        dagger: str | None = None, dagger_episodes: int = 0) -> Path:
     """`planner-service train-demo`: with `vae_minutes` > 0 (and no `tc.vae`), first train the demo VAE as an
     autoencoder into out/vae.pt (`autoencoder.make`); make the latent dataset under out/data (training seeds,
-    `jobs` processes) unless `data` names prepared ones, then train; returns the last checkpoint."""
+    `jobs` processes) unless `data` names prepared ones; with `dagger` (a checkpoint), add a DAgger round's data
+    under out/dagger: that planner's closed-loop rollouts on `dagger_episodes` seeds of their own, labelled by
+    the expert; then train; returns the last checkpoint."""
     from planner_service.demo.data import split_seeds
 
     out = Path(out)
@@ -438,6 +469,9 @@ def run(out: str | Path, tc: TrainConfig, data: list[str] | None = None, episode
         data = make_data(out / "data", tc, split_seeds("train", episodes), jobs,
                          samples_per_episode=samples_per_episode, video_share=video_share,
                          perturbed_share=perturbed_share)
+    if dagger and dagger_episodes > 0:
+        data = [*data, *make_data(out / "dagger", tc, split_seeds("dagger", dagger_episodes), jobs,
+                                  video_share=video_share, policy=dagger)]
     return train(tc, data, out, progress_bar=progress_bar)
 
 
