@@ -365,7 +365,7 @@ def test_the_expert_drives_the_closed_loop_without_a_failure_and_scores_one():
     from planner_service.demo.evaluate import closed_loop
 
     res = closed_loop("expert", [3, 4], TINY, seconds=6.0)
-    assert res["episodes"] == 2 and res["failure_rate"] == 0 and res["lane_keeping"] == 1.0
+    assert res["episodes"] == 2 and res["failure_rate"] == 0 and res["lane_keeping"] == 1.0 and res["score"] == 1.0
     assert all(e["ticks"] == 12 and e["progress_m"] > 20 for e in res["per_episode"])
     cv = closed_loop("constant_velocity", [3, 4], TINY, seconds=6.0,
                      expert_progress={e["seed"]: e["progress_m"] for e in res["per_episode"]})

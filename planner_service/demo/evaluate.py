@@ -292,19 +292,22 @@ def drive_episode(policy: str, seed: int, cfg, ticks: int, runner: ModelRunner |
     cams = view_rig(cfg)
     w = World(seed)
     scene = Scene(w.road)
-    ep = Episode(seed, w.road, [w.frame()], futures=[] if horizon else None)
-    for _ in range(cfg.history - 1):
+    ep = Episode(seed, w.road, [], futures=[] if horizon else None)
+
+    def record(frame):  # the world's current tick, with the expert's future from it (on a copy)
+        ep.frames.append(frame)
         if horizon:
             ep.futures.append(expert_future(w, horizon))
-        ep.frames.append(w.advance())
+
+    record(w.frame())
+    for _ in range(cfg.history - 1):
+        record(w.advance())
     frames = ep.frames
     mosaics = [render_mosaic(f, scene, cams) for f in frames] if policy == "model" else []
     s_start = w.ego.s
     collided = off = False
     kept = done = 0
     for tick in range(ticks):
-        if horizon:
-            ep.futures.append(expert_future(w, horizon))
         poses = plan_poses(policy, runner, mosaics, frames, seed, tick, cfg)
         for _ in range(SUBSTEPS):
             w.step(None if poses is None else tracker(poses, w.ego.v))
@@ -312,7 +315,7 @@ def drive_episode(policy: str, seed: int, cfg, ticks: int, runner: ModelRunner |
             off |= w.off_road()
             if collided or off:
                 break
-        frames.append(w.frame())
+        record(w.frame())
         if policy == "model":
             mosaics.append(render_mosaic(frames[-1], scene, cams))
         done = tick + 1
@@ -320,11 +323,9 @@ def drive_episode(policy: str, seed: int, cfg, ticks: int, runner: ModelRunner |
         kept += int(lane_err < LANE_KEEP_M or frames[-1].command in ("left", "right"))
         if collided or off:
             break
-    if horizon:
-        ep.futures.append(expert_future(w, horizon))
-    record = {"seed": seed, "collision": bool(collided), "off_road": bool(off), "ticks": done,
+    result = {"seed": seed, "collision": bool(collided), "off_road": bool(off), "ticks": done,
               "lane_keeping": kept / ticks, "progress_m": round(w.ego.s - s_start, 2)}
-    return record, ep, mosaics
+    return result, ep, mosaics
 
 
 def closed_loop(policy, seeds: list[int], cfg, seconds: float = 20.0, runner: ModelRunner | None = None,
