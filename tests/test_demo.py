@@ -370,3 +370,20 @@ def test_the_expert_drives_the_closed_loop_without_a_failure_and_scores_one():
     cv = closed_loop("constant_velocity", [3, 4], TINY, seconds=6.0,
                      expert_progress={e["seed"]: e["progress_m"] for e in res["per_episode"]})
     assert all(0 < e["progress"] <= 1 for e in cv["per_episode"])
+
+
+def test_the_tracker_on_the_experts_own_plans_drives_curves_and_lane_changes_without_a_failure():
+    """The closed loop's tracker is not what fails: fed the expert's 12 next poses each tick (seed 0 and 2 change
+    lanes, seed 4 has a curve of radius ~31 m), it keeps the road, the lanes and nearly the expert's progress."""
+    from planner_service.demo.evaluate import closed_loop, expert_plan
+    from planner_service.demo.world import World
+
+    seeds = [0, 2, 4]
+    expert = closed_loop("expert", seeds, TINY, seconds=20.0)
+    res = closed_loop("expert_plans", seeds, TINY, seconds=20.0,
+                      expert_progress={e["seed"]: e["progress_m"] for e in expert["per_episode"]})
+    assert res["failure_rate"] == 0 and res["lane_keeping"] == 1.0
+    assert all(e["ticks"] == 40 and e["progress"] > 0.85 for e in res["per_episode"])
+    w = World(4)
+    plan = expert_plan(w)
+    assert plan.shape == (12, 3) and plan[0, 0] > 0 and (w.ego.x, w.ego.s) == (World(4).ego.x, World(4).ego.s)

@@ -22,7 +22,8 @@ event. Per episode: collision, off-road (a footprint corner past the road edge),
 within 0.75 m of a lane centre, ticks under a lane-change command count as kept), progress (metres along the
 road over the expert's on the same seed, capped at 1) and a score in the spirit of NAVSIM's PDMS:
 NC x DAC x (5 EP + 2 LK) / 7 (no-collision and drivable-area multipliers, ego progress and lane keeping
-weighted). The expert and constant velocity run through the same loop.
+weighted). The expert, the expert's plans (its own 12 next poses each tick, through the same tracker: what
+the loop scores when the plan is right) and constant velocity run through the same loop.
 
 Timing: renderer frames per second (six views at the view size) are measured here too.
 """
@@ -41,7 +42,7 @@ import torch
 
 from planner_service.config import CAMERAS, self_check_tolerance
 from planner_service.demo.cameras import Scene, render_mosaic, view_rig
-from planner_service.demo.data import ego_state, sample_at, split_seeds, targets
+from planner_service.demo.data import ego_state, relative_pose, sample_at, split_seeds, targets
 from planner_service.demo.world import (A_MAX, A_MIN, FRAME_DT, SUBSTEPS, Episode, World, expert_episode,
                                         expert_future, perturbed_episode)
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
@@ -269,6 +270,12 @@ def tracker(plan_poses: np.ndarray, v: float) -> tuple[float, float]:
     return kappa, float(np.clip(a, A_MIN, A_MAX))
 
 
+def expert_plan(world: World, ticks: int = 12) -> np.ndarray:
+    """(ticks, 3) the clean expert's own next poses from the world's state, in the current rear-axle frame."""
+    e = world.ego
+    return relative_pose((e.x, e.y, e.heading), np.array([f.ego for f in expert_future(world, ticks)]))
+
+
 def plan_poses(policy: str, runner: ModelRunner | None, mosaics: list, frames: list, seed: int, tick: int,
                cfg) -> np.ndarray | None:
     """The (12, 3) plan of `policy` at the latest recorded tick (None: the expert drives itself)."""
@@ -308,7 +315,10 @@ def drive_episode(policy: str, seed: int, cfg, ticks: int, runner: ModelRunner |
     collided = off = False
     kept = done = 0
     for tick in range(ticks):
-        poses = plan_poses(policy, runner, mosaics, frames, seed, tick, cfg)
+        if policy == "expert_plans":
+            poses = expert_plan(w, cfg.action_tokens)
+        else:
+            poses = plan_poses(policy, runner, mosaics, frames, seed, tick, cfg)
         for _ in range(SUBSTEPS):
             w.step(None if poses is None else tracker(poses, w.ego.v))
             collided |= w.collision()
@@ -330,7 +340,9 @@ def drive_episode(policy: str, seed: int, cfg, ticks: int, runner: ModelRunner |
 
 def closed_loop(policy, seeds: list[int], cfg, seconds: float = 20.0, runner: ModelRunner | None = None,
                 expert_progress: dict | None = None, deadline: float | None = None) -> dict:
-    """Drive each seed's world with `policy` in {"model", "expert", "constant_velocity"}; per-episode records."""
+    """Drive each seed's world with `policy` in {"model", "expert", "expert_plans", "constant_velocity"} (the
+    expert's plans: its own 12 next poses through the tracker, the check that the tracker can follow a right
+    plan); per-episode records."""
     ticks = round(seconds / FRAME_DT)
     episodes = []
     t0 = time.time()
@@ -457,6 +469,7 @@ def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds:
     cl = {"expert": closed_loop("expert", seeds, cfg, seconds, runner)}
     expert_progress = {e["seed"]: e["progress_m"] for e in cl["expert"]["per_episode"]}
     cl["expert"] = closed_loop("expert", seeds, cfg, seconds, runner, expert_progress)
+    cl["expert_plans"] = closed_loop("expert_plans", seeds, cfg, seconds, runner, expert_progress)
     cl["constant_velocity"] = closed_loop("constant_velocity", seeds, cfg, seconds, runner, expert_progress)
     pool, futures = None, []
     if jobs > 1:
@@ -490,7 +503,7 @@ def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds:
         cl["model"] = closed_loop("model", seeds, cfg, seconds, runner, expert_progress, deadline)
     done = {e["seed"] for e in cl["model"]["per_episode"]}
     if len(done) < len(seeds):  # the baselines over the same episodes as the model, for a like-for-like table
-        for name in ("expert", "constant_velocity"):
+        for name in ("expert", "expert_plans", "constant_velocity"):
             cl[name] = aggregate([e for e in cl[name]["per_episode"] if e["seed"] in done], cl[name]["seconds"])
     out["closed_loop_episodes_planned"] = len(seeds)
     log.info("closed loop: model failures %.0f%% (waited %.0f s after the open loop)",
