@@ -204,7 +204,8 @@ def _train_demo(args: argparse.Namespace) -> int:
                      draws=args.draws, video_weight=args.video_weight, video_every=args.video_every, lr=args.lr,
                      seed=args.seed, data_seed=args.seed, checkpoint_every=args.checkpoint_every,
                      threads=args.threads, warmup=min(100, max(1, args.steps // 10)), init=args.init,
-                     state_dropout=args.state_dropout, t_shift=args.t_shift, vae=args.vae)
+                     state_dropout=args.state_dropout, t_shift=args.t_shift, vae=args.vae,
+                     brake_weight=args.brake_weight)
     last = run(args.out, tc, data=args.data, episodes=args.episodes, samples_per_episode=args.samples_per_episode,
                video_share=args.video_share, perturbed_share=args.perturbed_share, jobs=args.jobs,
                progress_bar=not args.no_progress, vae_minutes=args.vae_minutes, vae_steps=args.vae_steps,
@@ -331,6 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--state-dropout", type=float, default=0.0,
                    help="share of samples trained without the lateral-acceleration history (past-motion dropout)")
+    p.add_argument("--brake-weight", type=float, default=0.0,
+                   help="draw samples whose expert slows by > 1.5 m/s (1 + this) times as often (0: uniform)")
     p.add_argument("--t-shift", type=float, default=None,
                    help="shift of the training t distribution t = a u / (1 + (a - 1) u) (default: the sampler's)")
     p.add_argument("--init", default=None, metavar="CKPT", help="continue from this checkpoint's weights (both branches)")

@@ -387,3 +387,23 @@ def test_the_tracker_on_the_experts_own_plans_drives_curves_and_lane_changes_wit
     w = World(4)
     plan = expert_plan(w)
     assert plan.shape == (12, 3) and plan[0, 0] > 0 and (w.ego.x, w.ego.s) == (World(4).ego.x, World(4).ego.s)
+
+
+def test_braking_samples_are_the_slowing_ones_and_the_weighted_epoch_draws_them_that_much_more_often():
+    from planner_service.demo.train import braking, epoch_order
+
+    dt = TINY.action_dt
+
+    def actions(speeds):  # straight ahead at these per-step speeds (m/s)
+        return torch.tensor([[v * dt, 0.0, 0.0] for v in speeds], dtype=torch.float32)
+
+    cruise, brake, ease = actions([8.0] * 12), actions(np.linspace(8.0, 5.0, 12)), actions(np.linspace(8.0, 7.0, 12))
+    norm = normalize_actions(torch.stack([cruise, brake, ease]), TINY)
+    assert braking(norm, TINY).tolist() == [False, True, False]
+    data = type("Data", (), {"actions": norm.repeat_interleave(1000, dim=0), "__len__": lambda self: 3000})()
+    # 1000 samples of each kind, the braking ones at 1000..1999
+    g = torch.Generator().manual_seed(0)
+    assert torch.equal(epoch_order(data, TINY, 0.0, g).sort().values, torch.arange(3000))
+    idx = epoch_order(data, TINY, 3.0, g)
+    share = ((idx >= 1000) & (idx < 2000)).double().mean().item()
+    assert len(idx) == 3000 and abs(share - 4 / 6) < 0.03  # weight 4 against 1 + 1

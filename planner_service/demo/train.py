@@ -70,6 +70,7 @@ class TrainConfig:
     state_dropout: float = 0.0  # share of samples whose lateral-acceleration history reads zero (see below)
     t_shift: float | None = None  # the action draws' t distribution shift (None: the sampler's, cfg.flow_shift)
     vae: str | None = None  # a trained demo VAE (`autoencoder.save`): its weights and latent statistics, frozen
+    brake_weight: float = 0.0  # braking samples (`braking`) are drawn 1 + this many times as often
 
 
 def flow_times(n: int, shift: float, g: torch.Generator) -> Tensor:
@@ -213,6 +214,28 @@ def drop_lateral_state(state: Tensor, cfg: PlannerConfig, share: float, g: torch
     return state
 
 
+BRAKE_DROP = 1.5  # m/s: a sample "brakes" when the expert's speed falls by more than this within the horizon
+
+
+def braking(actions: Tensor, cfg: PlannerConfig) -> Tensor:
+    """(N,) bool: samples whose expert future (normalized actions (N, A, 3)) slows by more than BRAKE_DROP from its
+    first step's speed (per-step forward distance over action_dt) to its slowest step: behind a slower leader or
+    before a curve, the states the closed loop's collisions come from."""
+    from planner_service.geometry import denormalize_actions
+
+    v = denormalize_actions(actions.float(), cfg)[..., 0] / cfg.action_dt  # (N, A) m/s
+    return v[:, 0] - v.min(dim=1).values > BRAKE_DROP
+
+
+def epoch_order(data, cfg: PlannerConfig, brake_weight: float, g: torch.Generator) -> Tensor:
+    """One epoch's sample indices (len(data),): a permutation, or with `brake_weight` > 0 a draw with replacement
+    in which each braking sample is 1 + brake_weight times as likely as any other."""
+    if brake_weight <= 0:
+        return torch.randperm(len(data), generator=g)
+    w = 1.0 + brake_weight * braking(data.actions, cfg).double()
+    return torch.multinomial(w, len(data), replacement=True, generator=g)
+
+
 def demo_config(tc: TrainConfig) -> PlannerConfig:
     """The run's config: the preset's, with the trained VAE's latent statistics when `tc.vae` names one."""
     from planner_service.config import preset
@@ -301,7 +324,7 @@ def train(tc: TrainConfig, data_dirs, out: str | Path, progress_bar: bool = True
     params = dict((n, p) for n, p in model.named_parameters() if not n.startswith("vae."))
     ema = {n: p.detach().clone() for n, p in params.items()} if tc.ema > 0 else None
     g = torch.Generator().manual_seed(tc.data_seed)
-    perm, pos = torch.randperm(len(data), generator=g), 0
+    perm, pos = epoch_order(data, cfg, tc.brake_weight, g), 0
     vperm, vpos = (torch.randperm(len(data.fut_index), generator=g), 0) if len(data.fut_index) else (None, 0)
     t0 = time.time()
     history = []
@@ -320,7 +343,7 @@ def train(tc: TrainConfig, data_dirs, out: str | Path, progress_bar: bool = True
         for group in opt.param_groups:
             group["lr"] = lr
         if pos + tc.batch > len(data):
-            perm, pos = torch.randperm(len(data), generator=g), 0
+            perm, pos = epoch_order(data, cfg, tc.brake_weight, g), 0
         batch = data.batch(perm[pos:pos + tc.batch])
         pos += tc.batch
         if tc.state_dropout > 0:
