@@ -16,8 +16,8 @@ Modes (`config.ENGINES`, the `PLANNER_ENGINE` setting, `--engine`):
 Load-time fusions (`fuse=True`, the default) for 16-bit weights, where they pay (benchmarks/core.py
 --fusion-ab; float32 steps measured ~6% slower fused): every self-attention's q, k, v as one GEMM
 (`WanDiT.fuse_qkv`: the three weights become row blocks of one matrix, official keys and shapes unchanged,
-nothing saved fused), and on CPU with bf16 weights the FFN's tanh GELU inside its first GEMM (`WanDiT.fuse_gelu`)
-and, for the eager engine, every other block weight in oneDNN's blocked layout, packed once in place of the dense
+nothing saved fused), and for the eager engine on CPU with bf16 weights the FFN's tanh GELU inside its first GEMM
+(`WanDiT.fuse_gelu`) and every other block weight in oneDNN's blocked layout, packed once in place of the dense
 matrix (`WanDiT.pack_weights`: 12-row GEMMs no longer reorder their weight at every call).
 
 The abort check (`check(stage)`, raising to stop) is asked before the prefix and before every step; in
@@ -78,9 +78,12 @@ class Engine:
         self.cfg = model.cfg
         if fuse and model.compute_dtype != torch.float32:  # before compiling: the graphs read the fused matrix
             model.dit.fuse_qkv()
-            model.dit.fuse_gelu()
-            if self.mode == "eager":
-                model.dit.pack_weights()  # bf16 on CPU only; the compiled graphs take dense weights
+            # The oneDNN GELU post-op and packed weights (bf16 on CPU only) are eager's: inductor can lower
+            # neither, and fuses the GELU itself. A model an eager engine set up before (the benchmark's
+            # --engines runs several on one model, one after the other) is set back to the plain form.
+            eager = self.mode == "eager"
+            model.dit.fuse_gelu(on=eager)
+            model.dit.pack_weights(on=eager)
         self.max_batch_size = max_batch_size
         self.schedule = self.cfg.schedule()
         self.sizes = (max_batch_size,) if mode == "eager" else graph_sizes(max_batch_size)

@@ -142,3 +142,23 @@ def test_packed_block_weights_give_bitwise_the_dense_engines_plan_and_keep_the_w
     assert weights_digest(model) == digest  # a packed weight is digested as its plain matrix
     model.dit.pack_weights(False)
     assert not block.ffn[0].weight.is_mkldnn and weights_digest(model) == digest
+
+
+@pytest.mark.slow
+def test_the_compiled_engine_runs_bf16_on_cpu_after_an_eager_engine_set_up_the_same_model():
+    """The eager engine's oneDNN forms (GELU post-op, packed weights) are its own: a compiled engine built next on
+    the same bf16 model (the benchmark's --engines) sets them back and matches eager within bf16 rounding."""
+    from planner_service.bench.paths import build_model
+
+    model = build_model(CFG, torch.bfloat16, torch.device("cpu"), ("action",))
+    x = CFG.dummy_inputs(batch=1, seed=6)
+    want = Engine(model).generate(x["state"], x["z_ref"], x["a_t"])
+    block = model.dit.blocks[0]
+    assert block.ffn[0].weight.is_mkldnn and block.fused_gelu
+    compiled = Engine(model, mode="compile")
+    assert not block.ffn[0].weight.is_mkldnn and not block.fused_gelu
+    got = compiled.generate(x["state"], x["z_ref"], x["a_t"])
+    assert torch.isfinite(got).all()
+    assert (got - want).abs().max() <= 0.05 * want.abs().max()
+    Engine(model)  # and back: eager packs again
+    assert block.ffn[0].weight.is_mkldnn and block.fused_gelu
