@@ -3,6 +3,7 @@ train-demo checkpoint that loads, strips and serves."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -182,10 +183,13 @@ def test_a_train_demo_checkpoint_loads_strips_and_serves(tmp_path, capsys):
     assert info.trained is True and info.branches == ("action", "video")
     assert read_config(ckpt)["training"]["steps"] == 3
     # training continues from a checkpoint: every tensor of it loads into the trainer's model (strictly)
+    # (with one following scene added to the given data: its own folder, recorded as such)
     assert main(["train-demo", str(tmp_path / "more"), "--preset", "tiny", "--steps", "1", "--data",
                  str(out / "data" / "part-0"), "--batch", "2", "--draws", "2", "--init", str(ckpt),
-                 "--no-progress"]) == 0
+                 "--leader-episodes", "1", "--samples-per-episode", "2", "--no-progress"]) == 0
     assert read_config(tmp_path / "more" / "latest")["training"]["init"] == str(ckpt)
+    follow = json.loads((tmp_path / "more" / "follow" / "part-0" / "meta.json").read_text())
+    assert follow["slow_leader"] is True and follow["seeds"] == [600_000] and follow["samples"] == 2
     from planner_service.demo.train import export_checkpoint
 
     exported = verify_checkpoint(export_checkpoint(ckpt, tmp_path / "bf16"))
@@ -407,3 +411,26 @@ def test_braking_samples_are_the_slowing_ones_and_the_weighted_epoch_draws_them_
     idx = epoch_order(data, TINY, 3.0, g)
     share = ((idx >= 1000) & (idx < 2000)).double().mean().item()
     assert len(idx) == 3000 and abs(share - 4 / 6) < 0.03  # weight 4 against 1 + 1
+
+
+def test_a_following_scene_adds_one_slower_vehicle_ahead_and_the_expert_brakes_behind_it_safely():
+    from planner_service.demo.data import relative_pose
+
+    for seed in range(600_000, 600_008):
+        plain, follow = World(seed), World(seed, slow_leader=True)
+        assert plain.road is not follow.road and np.array_equal(plain.road.k, follow.road.k)
+        assert follow.ego == plain.ego and follow.route == plain.route  # the rest of the seed's world is unchanged
+        lead = follow.cars[-1]
+        assert lead.lane == follow.ego_lane and 25 <= lead.s - follow.ego.s <= 55 and lead.v < 0.71 * follow.ego.v
+        assert not any(c.lane == lead.lane and 0 < abs(c.s - lead.s) < 14 for c in follow.cars[:-1])
+        v0, gaps = follow.ego.v, []
+        for _ in range(30):
+            f = follow.advance()
+            assert not follow.collision() and not follow.off_road()
+            rel = relative_pose(np.array(f.ego), f.cars)
+            gaps.append(min([x for x, y, _ in rel if x > 0 and abs(y) < 1.8], default=np.inf))
+        assert min(gaps) < 30  # it closes up ...
+        if follow.route.lane is None:  # ... and, where it stays in the lane, ends slower than it started
+            assert follow.ego.v < v0
+    a, b = World(600_001, slow_leader=True), World(600_001, slow_leader=True)
+    assert [(c.s, c.v, c.lane) for c in a.cars] == [(c.s, c.v, c.lane) for c in b.cars]

@@ -100,15 +100,16 @@ def clip_tensor(frames: np.ndarray) -> torch.Tensor:
 
 
 def recorded_episode(seed: int, cfg: PlannerConfig, samples_per_episode: int, lane_change_prob: float = 0.5,
-                     perturbed_share: float = 0.0, perturbation: Perturbation = Perturbation()) -> tuple:
-    """The expert's episode of `seed` (disturbed for a `perturbed_share` of the seeds, drawn per seed):
-    (Episode, its rendered mosaics, the sample ticks, perturbed)."""
+                     perturbed_share: float = 0.0, perturbation: Perturbation = Perturbation(),
+                     slow_leader: bool = False) -> tuple:
+    """The expert's episode of `seed` (disturbed for a `perturbed_share` of the seeds, drawn per seed; with
+    `slow_leader`, the world's following scene, clean): (Episode, its rendered mosaics, the sample ticks, perturbed)."""
     n = cfg.history
-    perturbed = bool(np.random.default_rng([seed, 2]).random() < perturbed_share)
+    perturbed = not slow_leader and bool(np.random.default_rng([seed, 2]).random() < perturbed_share)
     if perturbed:
         ep = perturbed_episode(seed, n - 1 + samples_per_episode, HORIZON, lane_change_prob, perturbation)
     else:
-        ep = expert_episode(seed, n - 1 + samples_per_episode + HORIZON, lane_change_prob)
+        ep = expert_episode(seed, n - 1 + samples_per_episode + HORIZON, lane_change_prob, slow_leader)
     scene, cams = Scene(ep.road), view_rig(cfg)
     mosaics = [render_mosaic(f, scene, cams) for f in ep.frames[:n - 1 + samples_per_episode]]
     return ep, mosaics, list(range(n - 1, n - 1 + samples_per_episode)), perturbed
@@ -116,7 +117,8 @@ def recorded_episode(seed: int, cfg: PlannerConfig, samples_per_episode: int, la
 
 def build_dataset(out: str | Path, vae, cfg: PlannerConfig, seeds: list[int], samples_per_episode: int = 20,
                   video_share: float = 0.25, lane_change_prob: float = 0.5, perturbed_share: float = 0.0,
-                  perturbation: Perturbation = Perturbation(), log_every: int = 20, episode_fn=None) -> dict:
+                  perturbation: Perturbation = Perturbation(), log_every: int = 20, episode_fn=None,
+                  slow_leader: bool = False) -> dict:
     """Episodes of the expert for `seeds`, rendered and encoded by the (fixed) `vae`, into `out`/shard-*.pt.
 
     Each episode gives `samples_per_episode` samples at consecutive ticks; a `video_share` of them (every
@@ -124,14 +126,15 @@ def build_dataset(out: str | Path, vae, cfg: PlannerConfig, seeds: list[int], sa
     recorded with the disturbed expert (`world.perturbed_episode`): off-centre histories, the clean expert's
     recovering futures as labels. `episode_fn(seed) -> (Episode, mosaics, ticks, perturbed)` replaces the
     expert as the source of the episodes (a DAgger round: the states a model's plans drive into, with the
-    expert's futures as labels; `evaluate.drive_episode`). Returns the meta dict (also written to meta.json)."""
+    expert's futures as labels; `evaluate.drive_episode`). `slow_leader`: the world's following scene (a slower
+    vehicle ahead in the ego's lane, `World`). Returns the meta dict (also written to meta.json)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     every = max(1, round(1 / video_share)) if video_share > 0 else 0
     if episode_fn is None:
         def episode_fn(seed):
             return recorded_episode(seed, cfg, samples_per_episode, lane_change_prob, perturbed_share,
-                                    perturbation)
+                                    perturbation, slow_leader)
     t0, count, n_video, n_perturbed = time.time(), 0, 0, 0
     for si, seed in enumerate(seeds):
         ep, mosaics, ticks, perturbed = episode_fn(seed)
@@ -170,7 +173,7 @@ def build_dataset(out: str | Path, vae, cfg: PlannerConfig, seeds: list[int], sa
                      n_video, dt, dt / max(count, 1))
     meta = {"seeds": [int(s) for s in seeds], "samples": count, "video_samples": n_video,
             "samples_per_episode": samples_per_episode, "lane_change_prob": lane_change_prob,
-            "video_share": video_share, "perturbed_share": perturbed_share,
+            "video_share": video_share, "perturbed_share": perturbed_share, "slow_leader": slow_leader,
             "perturbation": dataclasses.asdict(perturbation),
             "perturbed_episodes": n_perturbed, "seconds": round(time.time() - t0, 1)}
     (out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
@@ -223,7 +226,7 @@ class LatentDataset:
 
 
 def split_seeds(split: str, count: int) -> list[int]:
-    """Disjoint seed ranges: train from 0, DAgger rollouts from 500_000 (training too), held-out evaluation from
-    1_000_000 and closed loop from 2_000_000 (never used in training)."""
-    base = {"train": 0, "dagger": 500_000, "eval": 1_000_000, "closed": 2_000_000}[split]
+    """Disjoint seed ranges: train from 0, DAgger rollouts from 500_000 and following scenes from 600_000 (training
+    too), held-out evaluation from 1_000_000 and closed loop from 2_000_000 (never used in training)."""
+    base = {"train": 0, "dagger": 500_000, "follow": 600_000, "eval": 1_000_000, "closed": 2_000_000}[split]
     return list(range(base, base + count))

@@ -198,7 +198,7 @@ class World:
     """One episode: road, traffic, ego, route. `step(controls=None)` advances one 0.1 s physics step with the
     expert in control, or with the given (curvature, acceleration) of a tracker; `advance` one 2 Hz tick."""
 
-    def __init__(self, seed: int, lane_change_prob: float = 0.5):
+    def __init__(self, seed: int, lane_change_prob: float = 0.5, slow_leader: bool = False):
         rng = np.random.default_rng(seed)
         self.seed = seed
         self.road = random_road(rng)
@@ -241,8 +241,21 @@ class World:
                 self.cars.append(Car(c_s, self.route.lane, max(v, 3.0), max(v, 3.0) + 1.0,
                                      palette[int(rng.integers(0, len(palette)))],
                                      float(r.lane_offset(self.route.lane))))
+        if slow_leader:
+            self._add_slow_leader(np.random.default_rng([seed, 3]), lane, s0, palette)
         self.lane_change_started: float | None = None
         self.route_done = False
+
+    def _add_slow_leader(self, rng: np.random.Generator, lane: int, s0: float, palette: list) -> None:
+        """A vehicle 25-55 m ahead in the ego's lane at 35-70% of its speed, keeping that speed: the ego must
+        close up and brake behind it (a following scene; the default world has one within 30 m in ~13% of its
+        ticks). Its own generator, so the rest of the seed's world is unchanged; other vehicles in the lane
+        within 14 m of it are removed."""
+        c_s = s0 + float(rng.uniform(25.0, 55.0))
+        v = max(2.0, self.ego.v * float(rng.uniform(0.35, 0.7)))
+        self.cars = [c for c in self.cars if not (c.lane == lane and abs(c.s - c_s) < 14)]
+        self.cars.append(Car(c_s, lane, v, v, palette[int(rng.integers(0, len(palette)))],
+                             float(self.road.lane_offset(lane))))
 
     # -- queries ---------------------------------------------------------------------------------------
     def command(self) -> str:
@@ -415,9 +428,9 @@ class Episode:
     futures: list[list[Frame]] | None = None
 
 
-def expert_episode(seed: int, frames: int, lane_change_prob: float = 0.5) -> Episode:
+def expert_episode(seed: int, frames: int, lane_change_prob: float = 0.5, slow_leader: bool = False) -> Episode:
     """The expert driving `frames` 2 Hz ticks from t = 0 (frame 0 is the start state)."""
-    w = World(seed, lane_change_prob)
+    w = World(seed, lane_change_prob, slow_leader)
     ep = Episode(seed, w.road, [w.frame()])
     for _ in range(frames - 1):
         ep.frames.append(w.advance())
