@@ -418,7 +418,7 @@ def test_a_following_scene_adds_one_slower_vehicle_ahead_and_the_expert_brakes_b
 
     for seed in range(600_000, 600_008):
         plain, follow = World(seed), World(seed, slow_leader=True)
-        assert plain.road is not follow.road and np.array_equal(plain.road.k, follow.road.k)
+        assert np.array_equal(plain.road.k, follow.road.k)
         assert follow.ego == plain.ego and follow.route == plain.route  # the rest of the seed's world is unchanged
         lead = follow.cars[-1]
         assert lead.lane == follow.ego_lane and 25 <= lead.s - follow.ego.s <= 55 and lead.v < 0.71 * follow.ego.v

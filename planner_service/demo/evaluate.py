@@ -276,9 +276,11 @@ def expert_plan(world: World, ticks: int = 12) -> np.ndarray:
     return relative_pose((e.x, e.y, e.heading), np.array([f.ego for f in expert_future(world, ticks)]))
 
 
-def plan_poses(policy: str, runner: ModelRunner | None, mosaics: list, frames: list, seed: int, tick: int,
-               cfg) -> np.ndarray | None:
+def plan_poses(policy: str, runner: ModelRunner | None, world: World, mosaics: list, frames: list, seed: int,
+               tick: int, cfg) -> np.ndarray | None:
     """The (12, 3) plan of `policy` at the latest recorded tick (None: the expert drives itself)."""
+    if policy == "expert_plans":
+        return expert_plan(world, cfg.action_tokens)
     ego = np.stack([ego_state(x) for x in frames[-cfg.history:]])
     if policy == "model":
         z = runner.encode(np.stack(mosaics[-cfg.history:])[None])
@@ -315,10 +317,7 @@ def drive_episode(policy: str, seed: int, cfg, ticks: int, runner: ModelRunner |
     collided = off = False
     kept = done = 0
     for tick in range(ticks):
-        if policy == "expert_plans":
-            poses = expert_plan(w, cfg.action_tokens)
-        else:
-            poses = plan_poses(policy, runner, mosaics, frames, seed, tick, cfg)
+        poses = plan_poses(policy, runner, w, mosaics, frames, seed, tick, cfg)
         for _ in range(SUBSTEPS):
             w.step(None if poses is None else tracker(poses, w.ego.v))
             collided |= w.collision()
