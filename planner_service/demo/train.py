@@ -138,6 +138,8 @@ def joint_forward(model: SVWAM, state: Tensor, z_ref: Tensor, a_t: Tensor, t: Te
         ropes.append(rope[lp:])
 
     half = torch.is_autocast_enabled("cpu") or torch.is_autocast_enabled(dev.type)
+    own_draw = torch.block_diag(*[torch.ones(n_a, n_a, dtype=torch.bool)] * k)  # (K*A, K*A)
+    draw_mask = torch.cat([torch.ones(k * n_a, lp, dtype=torch.bool), own_draw], 1).to(dev)  # (K*A, Lp + K*A)
 
     def attend(qkv):
         if half:  # SDPA is not on autocast's list: run it in bf16 too (the fused CPU kernel accumulates in fp32)
@@ -145,9 +147,15 @@ def joint_forward(model: SVWAM, state: Tensor, z_ref: Tensor, a_t: Tensor, t: Te
         (qp, kp, vp), (qa, ka, va) = qkv[0], qkv[1]
         h, dh = qp.shape[1], qp.shape[3]
         yp = F.scaled_dot_product_attention(qp, kp, vp)  # prefix sees the prefix
-        kpe = kp[:, None].expand(b, k, h, lp, dh).reshape(b * k, h, lp, dh)
-        vpe = vp[:, None].expand(b, k, h, lp, dh).reshape(b * k, h, lp, dh)
-        ya = F.scaled_dot_product_attention(qa, torch.cat([kpe, ka], 2), torch.cat([vpe, va], 2))  # + own draw
+
+        def draws_as_rows(x):  # (B*K, H, A, dh) -> (B, H, K*A, dh): a sample's draws share one prefix
+            return x.view(b, k, h, n_a, dh).transpose(1, 2).reshape(b, h, k * n_a, dh)
+
+        # The K draws' queries in one attention over [prefix, all K draws] with each draw's own block unmasked:
+        # the prefix K/V is read once per sample, never copied K times (4x faster forward + backward here).
+        ya = F.scaled_dot_product_attention(draws_as_rows(qa), torch.cat([kp, draws_as_rows(ka)], 2),
+                                            torch.cat([vp, draws_as_rows(va)], 2), attn_mask=draw_mask)
+        ya = ya.view(b, h, k, n_a, dh).transpose(1, 2).reshape(b * k, h, n_a, dh)
         out = [yp, ya]
         if with_video:
             qf, kf, vf = qkv[2]
