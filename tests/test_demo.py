@@ -434,3 +434,18 @@ def test_a_following_scene_adds_one_slower_vehicle_ahead_and_the_expert_brakes_b
             assert follow.ego.v < v0
     a, b = World(600_001, slow_leader=True), World(600_001, slow_leader=True)
     assert [(c.s, c.v, c.lane) for c in a.cars] == [(c.s, c.v, c.lane) for c in b.cars]
+
+
+def test_eval_demo_checks_joint_against_cached_on_two_branches_and_says_so_when_stripped(ckpt, tmp_path):
+    from planner_service.checkpoint import strip_checkpoint
+    from planner_service.demo.evaluate import evaluate, markdown
+
+    kw = dict(scenes_n=2, episodes=1, seconds=1.0, steps=[2], joint_scenes=1, batch=2)
+    full = evaluate(ckpt, **kw)
+    assert full["joint_vs_cached"]["within_tolerance"] and "joint_vs_cached_skipped" not in full
+    strip_checkpoint(ckpt, tmp_path / "deploy")
+    deploy = evaluate(tmp_path / "deploy", **kw)
+    assert "joint_vs_cached" not in deploy and "action branch" in deploy["joint_vs_cached_skipped"]
+    assert "max pose difference" in markdown(full) and "not run (the checkpoint holds only" in markdown(deploy)
+    # the same planner on the same scenes: the stripped checkpoint plans what the full one does
+    assert deploy["open_loop"]["methods"] == full["open_loop"]["methods"]

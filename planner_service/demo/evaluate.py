@@ -490,9 +490,12 @@ def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds:
     log.info("open loop: %s", json.dumps(out["open_loop"]["methods"]))
     out["open_loop_perturbed"] = open_loop_perturbed(runner, scenes_n, batch)
     log.info("open loop, disturbed histories: %s", json.dumps(out["open_loop_perturbed"]["methods"]))
-    if joint_scenes:
+    if joint_scenes and "video" in info.branches:
         out["joint_vs_cached"] = joint_vs_cached(ckpt, runner, joint_scenes)
         log.info("joint vs cached: %s", out["joint_vs_cached"])
+    elif joint_scenes:  # a deploy checkpoint: the joint form needs the video branch it was stripped of
+        out["joint_vs_cached_skipped"] = "the checkpoint holds only the action branch"
+        log.info("joint vs cached: skipped (%s)", out["joint_vs_cached_skipped"])
     t1 = time.time()
     if pool is not None:
         per_episode = sorted((e for f in futures for e in f.result()), key=lambda e: e["seed"])
@@ -557,6 +560,8 @@ def markdown(res: dict) -> str:
                       f"stripped cached path, {j['scenes']} scenes: max pose difference {j['max_abs_pose_diff_m']:.4f} m, "
                       f"max relative velocity difference {j['max_rel_velocity_diff']:.2e} (the self-check tolerance of these weights, "
                       f"{j['self_check_tolerance']:.0e}: {'within' if j['within_tolerance'] else 'NOT within'})."]
+    elif "joint_vs_cached_skipped" in res:
+        lines += ["", f"Joint masked path vs the stripped cached path: not run ({res['joint_vs_cached_skipped']})."]
     cl = res["closed_loop"]
     planned = res.get("closed_loop_episodes_planned", cl["model"]["episodes"])
     ran = "" if planned == cl["model"]["episodes"] else f" (of {planned} planned: the time limit stopped the rest)"
