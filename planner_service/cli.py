@@ -209,7 +209,8 @@ def _train_demo(args: argparse.Namespace) -> int:
     last = run(args.out, tc, data=args.data, episodes=args.episodes, samples_per_episode=args.samples_per_episode,
                video_share=args.video_share, perturbed_share=args.perturbed_share, jobs=args.jobs,
                progress_bar=not args.no_progress, vae_minutes=args.vae_minutes, vae_steps=args.vae_steps,
-               dagger=args.dagger, dagger_episodes=args.dagger_episodes, leader_episodes=args.leader_episodes)
+               dagger=args.dagger, dagger_episodes=args.dagger_episodes, dagger_skip=args.dagger_skip,
+               leader_episodes=args.leader_episodes)
     print(f"wrote {last}")
     return 0
 
@@ -344,6 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dagger", default=None, metavar="CKPT",
                    help="a DAgger round: add this planner's closed-loop rollouts, labelled by the expert, to the data")
     p.add_argument("--dagger-episodes", type=int, default=100, help="rollout episodes of the DAgger round")
+    p.add_argument("--dagger-skip", type=int, default=0, metavar="N",
+                   help="start after the first N DAgger seeds (the roads earlier rounds drove)")
     p.add_argument("--leader-episodes", type=int, default=0,
                    help="add this many following scenes of the expert (a slower vehicle ahead in its lane) to the data")
     p.add_argument("--no-progress", action="store_true")

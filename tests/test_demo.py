@@ -449,3 +449,15 @@ def test_eval_demo_checks_joint_against_cached_on_two_branches_and_says_so_when_
     assert "max pose difference" in markdown(full) and "not run (the checkpoint holds only" in markdown(deploy)
     # the same planner on the same scenes: the stripped checkpoint plans what the full one does
     assert deploy["open_loop"]["methods"] == full["open_loop"]["methods"]
+
+
+def test_seed_splits_are_disjoint_and_a_later_dagger_round_can_start_on_new_roads():
+    from planner_service.config import ConfigError
+    from planner_service.demo.data import split_seeds
+
+    splits = [set(split_seeds(s, 1000)) for s in ("train", "dagger", "follow", "eval", "closed")]
+    assert sum(map(len, splits)) == len(set().union(*splits))
+    assert split_seeds("dagger", 3, skip=60) == [500_060, 500_061, 500_062]
+    assert not set(split_seeds("dagger", 60)) & set(split_seeds("dagger", 60, skip=60))
+    with pytest.raises(ConfigError):
+        split_seeds("dagger", 10, skip=99_995)  # would run into the following scenes' seeds

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from planner_service.config import PlannerConfig
+from planner_service.config import PlannerConfig, require
 from planner_service.demo.cameras import Scene, render_mosaic, view_rig
 from planner_service.demo.world import COMMANDS, Episode, Perturbation, expert_episode, perturbed_episode
 from planner_service.geometry import normalize_actions, normalize_state
@@ -225,8 +225,12 @@ class LatentDataset:
                 "z_fut": self.z_fut[idx].float()}
 
 
-def split_seeds(split: str, count: int) -> list[int]:
+def split_seeds(split: str, count: int, skip: int = 0) -> list[int]:
     """Disjoint seed ranges: train from 0, DAgger rollouts from 500_000 and following scenes from 600_000 (training
-    too), held-out evaluation from 1_000_000 and closed loop from 2_000_000 (never used in training)."""
-    base = {"train": 0, "dagger": 500_000, "follow": 600_000, "eval": 1_000_000, "closed": 2_000_000}[split]
-    return list(range(base, base + count))
+    too), held-out evaluation from 1_000_000 and closed loop from 2_000_000 (never used in training); `skip`
+    starts that many seeds into the range."""
+    bases = {"train": 0, "dagger": 500_000, "follow": 600_000, "eval": 1_000_000, "closed": 2_000_000}
+    base = bases[split]
+    end = min([b for b in bases.values() if b > base], default=3_000_000)
+    require(skip >= 0 and base + skip + count <= end, f"{split} seeds {skip}..{skip + count} run past its range")
+    return list(range(base + skip, base + skip + count))

@@ -481,12 +481,12 @@ def make_data(out: str | Path, tc: TrainConfig, seeds: list[int], jobs: int = 1,
 def run(out: str | Path, tc: TrainConfig, data: list[str] | None = None, episodes: int = 200,
         samples_per_episode: int = 12, video_share: float = 0.125, perturbed_share: float = 0.0, jobs: int = 1,
         progress_bar: bool = True, vae_minutes: float = 0.0, vae_steps: int | None = None,
-        dagger: str | None = None, dagger_episodes: int = 0, leader_episodes: int = 0) -> Path:
+        dagger: str | None = None, dagger_episodes: int = 0, dagger_skip: int = 0, leader_episodes: int = 0) -> Path:
     """`planner-service train-demo`: with `vae_minutes` > 0 (and no `tc.vae`), first train the demo VAE as an
     autoencoder into out/vae.pt (`autoencoder.make`); make the latent dataset under out/data (training seeds,
     `jobs` processes) unless `data` names prepared ones; with `dagger` (a checkpoint), add a DAgger round's data
-    under out/dagger: that planner's closed-loop rollouts on `dagger_episodes` seeds of their own, labelled by
-    the expert; with `leader_episodes`, add that many of the expert's following scenes (a slower vehicle ahead in
+    under out/dagger: that planner's closed-loop rollouts on `dagger_episodes` seeds of their own (after the first
+    `dagger_skip`, so a later round can drive new roads), labelled by the expert; with `leader_episodes`, add that many of the expert's following scenes (a slower vehicle ahead in
     its lane, `World(slow_leader=True)`) under out/follow; then train; returns the last checkpoint."""
     from planner_service.demo.data import split_seeds
 
@@ -502,7 +502,7 @@ def run(out: str | Path, tc: TrainConfig, data: list[str] | None = None, episode
                          samples_per_episode=samples_per_episode, video_share=video_share,
                          perturbed_share=perturbed_share)
     if dagger and dagger_episodes > 0:
-        data = [*data, *make_data(out / "dagger", tc, split_seeds("dagger", dagger_episodes), jobs,
+        data = [*data, *make_data(out / "dagger", tc, split_seeds("dagger", dagger_episodes, dagger_skip), jobs,
                                   video_share=video_share, policy=dagger)]
     if leader_episodes > 0:
         data = [*data, *make_data(out / "follow", tc, split_seeds("follow", leader_episodes), jobs,
