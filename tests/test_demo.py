@@ -223,8 +223,10 @@ def test_the_embedded_default_is_the_trained_demo_and_verifies():
     assert path == WEIGHTS_DIR / "demo"
     info = verify_checkpoint(path)  # every file's sha256 against the manifest
     assert info.trained is True and info.config.name == "demo" and info.weights_dtype == "bfloat16"
+    assert info.branches == ("action",)  # the deploy form: the two-branch one is rebuilt by the recipe
     training = read_config(path)["training"]
-    assert training["preset"] == "demo" and training["step"] > 0
+    assert training["preset"] == "demo" and training["step"] > 0 and training["vae"]  # the trained demo VAE
+    assert sum(f.stat().st_size for f in path.iterdir()) < 14e6  # within what the binary budget had left
 
 
 def test_state_dropout_zeroes_only_the_lateral_acceleration_of_the_dropped_samples():

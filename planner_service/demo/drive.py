@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from planner_service.config import CAMERAS
-from planner_service.demo.cameras import Scene, jpeg_views, render_views, rig
+from planner_service.demo.cameras import Scene, jpeg_views, rig
 from planner_service.demo.data import relative_pose
 from planner_service.demo.world import (CAR_LENGTH, CAR_WIDTH, FRAME_DT, LANE_WIDTH, REAR_OVERHANG,
                                         SUBSTEPS, World)
