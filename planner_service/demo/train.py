@@ -486,8 +486,9 @@ def run(out: str | Path, tc: TrainConfig, data: list[str] | None = None, episode
     autoencoder into out/vae.pt (`autoencoder.make`); make the latent dataset under out/data (training seeds,
     `jobs` processes) unless `data` names prepared ones; with `dagger` (a checkpoint), add a DAgger round's data
     under out/dagger: that planner's closed-loop rollouts on `dagger_episodes` seeds of their own (after the first
-    `dagger_skip`, so a later round can drive new roads), labelled by the expert; with `leader_episodes`, add that many of the expert's following scenes (a slower vehicle ahead in
-    its lane, `World(slow_leader=True)`) under out/follow; then train; returns the last checkpoint."""
+    `dagger_skip`, so a later round can drive new roads), labelled by the expert; with `leader_episodes`, add that
+    many of the expert's following scenes (a slower vehicle ahead in its lane, `World(slow_leader=True)`) under
+    out/follow; then train; returns the last checkpoint."""
     from planner_service.demo.data import split_seeds
 
     out = Path(out)
