@@ -36,7 +36,8 @@ import torch
 
 from planner_service.allocator import retain_freed_memory
 from planner_service.clock import StageClock
-from planner_service.config import SELF_CHECK_TOLERANCE, ConfigError, PlannerConfig, self_check_tolerance
+from planner_service.config import (
+    SELF_CHECK_TOLERANCE, ConfigError, PlannerConfig, dtype_name, self_check_tolerance, torch_dtype)
 from planner_service.engine import Engine, action_noise
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
 from planner_service.preprocess import reference_patches
@@ -44,6 +45,23 @@ from planner_service.preprocess import reference_patches
 log = logging.getLogger(__name__)
 
 IN_MEMORY_VERSION = "0"
+
+
+def serving_dtype(dtype: str | torch.dtype, device: str | torch.device) -> torch.dtype:
+    """The dtype a planner computes weights of `dtype` in on `device`: the same, or float32 where the device has
+    no native kernels for it. On a CPU without oneDNN's bf16/fp16 (AVX2 only), torch runs 16-bit convs and
+    matmuls through slow generic loops: the demo plan took 20.7 s in bf16 against 1.5 s in float32 on a 2-core
+    AVX2 CPU (benchmarks/results/dtype-cpu-avx2-demo.md). Widening is exact, so the plan is the float32 model's."""
+    dtype, device = torch_dtype(dtype), torch.device(device)
+    if dtype == torch.float32:
+        return dtype
+    if device.type == "cpu":
+        mkldnn = torch.ops.mkldnn
+        native = (mkldnn._is_mkldnn_bf16_supported() if dtype == torch.bfloat16 else mkldnn._is_mkldnn_fp16_supported())
+        return dtype if native and torch.backends.mkldnn.is_available() else torch.float32
+    if device.type == "cuda" and dtype == torch.bfloat16 and not torch.cuda.is_bf16_supported():
+        return torch.float32
+    return dtype
 
 
 class PlanAborted(Exception):
@@ -80,9 +98,17 @@ class Planner:
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "cpu", dtype: str | None = None, *,
                         engine: str = "eager", max_batch_size: int = 1) -> "Planner":
-        """Load (hash-verified, video branch stripped) onto `device` in `dtype` (None: the checkpoint's; either
-        spelling), with the engine `engine` preallocated for `max_batch_size` requests."""
-        from planner_service.checkpoint import load_checkpoint
+        """Load (hash-verified, video branch stripped) onto `device` in `dtype` (either spelling; None: the
+        checkpoint's, widened to float32 where the device has no native kernels for it, `serving_dtype`), with
+        the engine `engine` preallocated for `max_batch_size` requests."""
+        from planner_service.checkpoint import load_checkpoint, read_config
+
+        if dtype is None:
+            stored = read_config(path)["planner"].dtype
+            dtype = dtype_name(str(serving_dtype(stored, device)))
+            if dtype != dtype_name(stored):
+                log.warning("the checkpoint's weights are %s; %s has no native %s kernels, so the planner computes "
+                            "in %s (set the dtype to choose)", stored, device, stored, dtype)
 
         model, info = load_checkpoint(path, device=device, dtype=dtype, branches=("action",), verify=True,
                                       prepare=False)  # __init__ prepares

@@ -241,14 +241,15 @@ def test_fused_ffn_gelu_matches_gelu_after_the_bf16_linear():
 
 
 def test_a_packed_linear_gives_bitwise_the_dense_output_and_unpacks_to_the_same_matrix():
-    from planner_service.model.dit import linear, linear_gelu, pack_linear
+    from planner_service.model.dit import linear, linear_gelu, onednn_bf16, pack_linear
 
     layer = nn.Linear(64, 96).to(torch.bfloat16)
     dense = layer.weight.detach().clone()
     x = torch.randn(2, 12, 64)
     want, want_gelu = linear(layer, x), linear_gelu(layer, x, fused=True)
     pack_linear(layer)
-    assert layer.weight.is_mkldnn and tuple(layer.weight.shape) == (96, 64)
+    assert layer.weight.is_mkldnn == onednn_bf16()  # an AVX2-only CPU keeps it dense
+    assert tuple(layer.weight.shape) == (96, 64)
     assert torch.equal(linear(layer, x), want) and torch.equal(linear_gelu(layer, x, fused=True), want_gelu)
     pack_linear(layer, False)
     assert not layer.weight.is_mkldnn and torch.equal(layer.weight, dense)

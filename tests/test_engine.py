@@ -122,8 +122,10 @@ def test_compiled_engine_serves_trajectories_equal_to_eager(ckpt):
 
 
 def test_packed_block_weights_give_bitwise_the_dense_engines_plan_and_keep_the_weights_identity():
-    """bf16 on CPU: the eager engine packs every block Linear but the fused q/k/v matrix (no second copy)."""
+    """bf16 on CPU: the eager engine packs every block Linear but the fused q/k/v matrix (no second copy), where
+    oneDNN has native bf16; elsewhere (an AVX2-only CPU) it keeps them dense and plans the same."""
     from planner_service.bench.paths import build_model
+    from planner_service.model.dit import onednn_bf16
     from planner_service.planner import weights_digest
 
     model = build_model(CFG, torch.bfloat16, torch.device("cpu"), ("action",))
@@ -135,7 +137,7 @@ def test_packed_block_weights_give_bitwise_the_dense_engines_plan_and_keep_the_w
     want = dense.generate(x["state"], x["z_ref"], x["a_t"])
     packed = Engine(model, max_batch_size=2)  # fuses (already fused) and packs
     block = model.dit.blocks[0]
-    assert block.ffn[0].weight.is_mkldnn and block.cross_attn.o.weight.is_mkldnn
+    assert block.ffn[0].weight.is_mkldnn == block.cross_attn.o.weight.is_mkldnn == onednn_bf16()
     assert not block.self_attn.qkv_weight.is_mkldnn and not block.self_attn.q.weight.is_mkldnn
     assert tuple(block.ffn[0].weight.shape) == (CFG.dit.ffn_dim, CFG.dit.dim)
     assert torch.equal(packed.generate(x["state"], x["z_ref"], x["a_t"]), want)
@@ -149,16 +151,17 @@ def test_the_compiled_engine_runs_bf16_on_cpu_after_an_eager_engine_set_up_the_s
     """The eager engine's oneDNN forms (GELU post-op, packed weights) are its own: a compiled engine built next on
     the same bf16 model (the benchmark's --engines) sets them back and matches eager within bf16 rounding."""
     from planner_service.bench.paths import build_model
+    from planner_service.model.dit import onednn_bf16
 
     model = build_model(CFG, torch.bfloat16, torch.device("cpu"), ("action",))
     x = CFG.dummy_inputs(batch=1, seed=6)
     want = Engine(model).generate(x["state"], x["z_ref"], x["a_t"])
     block = model.dit.blocks[0]
-    assert block.ffn[0].weight.is_mkldnn and block.fused_gelu
+    assert block.ffn[0].weight.is_mkldnn == onednn_bf16() and block.fused_gelu
     compiled = Engine(model, mode="compile")
     assert not block.ffn[0].weight.is_mkldnn and not block.fused_gelu
     got = compiled.generate(x["state"], x["z_ref"], x["a_t"])
     assert torch.isfinite(got).all()
     assert (got - want).abs().max() <= 0.05 * want.abs().max()
     Engine(model)  # and back: eager packs again
-    assert block.ffn[0].weight.is_mkldnn and block.fused_gelu
+    assert block.ffn[0].weight.is_mkldnn == onednn_bf16() and block.fused_gelu

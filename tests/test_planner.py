@@ -93,6 +93,19 @@ def test_self_check_catches_a_cache_that_disagrees_with_the_masked_forward(plann
     assert report["max_rel_diff"] > 1e-3 and not report["ok"]
 
 
+def test_a_bf16_checkpoint_computes_in_bf16_only_where_the_device_has_native_bf16(tmp_path):
+    from planner_service.checkpoint import make_demo_checkpoint
+    from planner_service.planner import serving_dtype
+
+    native = torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    want = torch.bfloat16 if native else torch.float32  # an AVX2-only CPU widens to float32
+    assert serving_dtype("bfloat16", "cpu") == want and serving_dtype("float32", "cpu") == torch.float32
+    make_demo_checkpoint(tmp_path / "bf16", preset="tiny", dtype="bfloat16")
+    default = Planner.from_checkpoint(tmp_path / "bf16")
+    assert default.model.compute_dtype == want and default.card()["dtype"] == str(want).removeprefix("torch.")
+    assert Planner.from_checkpoint(tmp_path / "bf16", dtype="bfloat16").model.compute_dtype == torch.bfloat16
+
+
 def test_bfloat16_planner_plans_and_stays_close_to_float32(ckpt, planner, inputs):
     bf16 = Planner.from_checkpoint(ckpt, dtype="bfloat16")
     assert bf16.model.compute_dtype == torch.bfloat16

@@ -127,6 +127,24 @@ def test_causal_conv_as_a_sum_over_time_taps_equals_the_3d_conv():
     torch.testing.assert_close(conv._tap_sum(frames, conv.weight), ref, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("kernel, stride, padding, batch, frames", [
+    ((3, 3, 3), 1, (0, 1, 1), 1, 5),  # the residual convs
+    ((2, 3, 3), 1, (0, 1, 1), 1, 2),  # one zero tap skipped
+    ((3, 1, 1), (2, 1, 1), 0, 1, 5),  # the temporal downsample
+    ((1, 3, 3), (1, 2, 2), 0, 2, 3),  # the spatial downsample, two clips
+    ((1, 1, 1), 1, 0, 2, 4),  # a shortcut
+])
+def test_framewise_float32_conv_equals_conv3d_and_keeps_channels_last(kernel, stride, padding, batch, frames):
+    torch.manual_seed(0)
+    x = torch.randn(batch, 6, frames, 9, 10).contiguous(memory_format=torch.channels_last_3d)
+    w, b = torch.randn(5, 6, *kernel), torch.randn(5)
+    ref = F.conv3d(x, w, b, stride, padding)
+    out = vae_module.conv3d(x, w, b, stride, padding)  # one conv2d per time tap over the frames
+    assert out.shape == ref.shape and out.is_contiguous(memory_format=torch.channels_last_3d)
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(vae_module.conv3d(x.contiguous(), w, b, stride, padding), ref, rtol=1e-5, atol=1e-5)
+
+
 def test_wide_bf16_causal_conv_on_cpu_matches_float32_reference():
     torch.manual_seed(0)
     conv = CausalConv3d(512, 4, 3, padding=1)  # wide enough to take the per-tap path in bf16 on CPU
@@ -236,9 +254,15 @@ def test_decode_clamps_to_unit_range_unless_told_not_to(vae):
 
 def test_decoded_frames_depend_only_on_earlier_latents(vae):
     z = torch.randn(1, 48, 3, 2, 4)
-    full = vae.decode(z, clamp=False)
-    torch.testing.assert_close(vae.decode(z[:, :, :1], clamp=False), full[:, :, :1], rtol=0, atol=1e-6)
-    torch.testing.assert_close(vae.decode(z[:, :, :2], clamp=False), full[:, :, :5], rtol=0, atol=1e-6)
+    full = vae.decode(z, clamp=False)  # latent frames 1 + 2 -> video frames 1 + 4 + 4
+    for kept, frames in ((1, 1), (2, 5)):
+        changed = z.clone()
+        changed[:, :, kept:] = 3 * torch.randn_like(changed[:, :, kept:])
+        other = vae.decode(changed, clamp=False)
+        assert torch.equal(other[:, :, :frames], full[:, :, :frames])  # later latents never reach earlier frames
+        assert not torch.allclose(other[:, :, frames:], full[:, :, frames:], atol=1e-2)
+        # A shorter clip runs other conv shapes: the same frames within float32 rounding (not bitwise on AVX2).
+        torch.testing.assert_close(vae.decode(z[:, :, :kept], clamp=False), full[:, :, :frames], rtol=0, atol=1e-5)
 
 
 def test_bf16_encode_is_close_to_fp32(vae):

@@ -27,7 +27,7 @@ from planner_service.bench.paths import Pipelines, build_model, time_path
 from planner_service.bench.report import DECODE_CHOICE, PAPER, PATHS, markdown, plot
 from planner_service.bench.work import cfg_steps, floors, stage_work
 from planner_service.config import DTYPE_ALIASES, DTYPE_NAMES, ENGINES, ConfigError, dtype_name, preset, torch_dtype
-from planner_service.planner import Planner
+from planner_service.planner import Planner, serving_dtype
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +43,8 @@ def parser() -> argparse.ArgumentParser:
     src.add_argument("--checkpoint", default=None, help="checkpoint directory instead of random weights")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--dtype", default=None, choices=[*DTYPE_NAMES, *DTYPE_ALIASES],
-                   help="default bfloat16 where the device supports it, else float32 (a checkpoint: its own)")
+                   help="default bfloat16 (a checkpoint: its own) where the device computes it natively, else "
+                        "float32, as the planner chooses")
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--samples", type=int, default=30)
@@ -79,10 +80,9 @@ def _source_version() -> dict[str, Any]:
         return {"commit": None, "uncommitted": None}
 
 
-def _default_dtype(device: torch.device) -> str:
-    if device.type == "cuda" and not torch.cuda.is_bf16_supported():
-        return "float32"
-    return "bfloat16"
+def _default_dtype(device: torch.device, stored: str = "bfloat16") -> str:
+    """What the planner computes `stored` weights in on `device` (`serving_dtype`)."""
+    return dtype_name(str(serving_dtype(stored, device)))
 
 
 def _planner(model, engine: str, batch: int, info, result: dict) -> Planner:
@@ -119,10 +119,11 @@ def run(args: argparse.Namespace) -> dict:
     t0 = time.perf_counter()
     info = None
     if args.checkpoint:
-        from planner_service.checkpoint import load_checkpoint
+        from planner_service.checkpoint import load_checkpoint, read_config
 
-        model, info = load_checkpoint(args.checkpoint, device=device, dtype=args.dtype, branches=branches,
-                                      verify=True)
+        stored = read_config(args.checkpoint)["planner"].dtype
+        model, info = load_checkpoint(args.checkpoint, device=device, branches=branches, verify=True,
+                                      dtype=args.dtype or _default_dtype(device, stored))
         weights = f"checkpoint {info.name} ({info.sha256[:12]})"
     else:
         dtype = dtype_name(args.dtype or _default_dtype(device))

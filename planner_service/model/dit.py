@@ -21,6 +21,7 @@ Conventions:
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -35,6 +36,14 @@ from planner_service.config import DiTConfig, require
 PACK_ROWS = 12
 
 
+@functools.cache
+def onednn_bf16() -> bool:
+    """Whether oneDNN runs bf16 GEMMs natively on this CPU (AVX512-BF16/AMX, or AVX-NE-CONVERT): its blocked
+    weight layout and GEMM post-ops need it. On a CPU without it (an AVX2-only one) torch's dense bf16 matmul
+    still runs, so the packed and fused forms are simply not used there."""
+    return torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+
+
 def linear(layer: nn.Linear, x: Tensor) -> Tensor:
     """Run a Linear in its weight dtype (bf16 weights get bf16 inputs; fp32 weights fp32 inputs); a packed
     weight (`pack_linear`) runs as oneDNN's GEMM on its blocked layout."""
@@ -47,16 +56,16 @@ def linear(layer: nn.Linear, x: Tensor) -> Tensor:
 def linear_gelu(layer: nn.Linear, x: Tensor, fused: bool = False) -> Tensor:
     """GELU(tanh)(layer(x)) in the weight dtype. fused: on CPU with bf16 weights, one oneDNN GEMM that applies the
     GELU to its float32 accumulator (one rounding to bf16 instead of two, no second pass over the (L, ffn_dim)
-    activation); elsewhere the same two ops as unfused."""
+    activation) where oneDNN has native bf16 (`onednn_bf16`); elsewhere the same two ops as unfused."""
     w = layer.weight
-    if fused and w.device.type == "cpu" and w.dtype == torch.bfloat16 and torch.backends.mkldnn.is_available():
+    if fused and w.device.type == "cpu" and w.dtype == torch.bfloat16 and onednn_bf16():
         return torch.ops.mkldnn._linear_pointwise(x.to(w.dtype), w, layer.bias, "gelu", [], "tanh")
     return F.gelu(linear(layer, x), approximate="tanh")
 
 
 def can_pack(weight: Tensor) -> bool:
-    """Whether `pack_linear` applies: a bf16 weight on a CPU with oneDNN."""
-    return weight.device.type == "cpu" and weight.dtype == torch.bfloat16 and torch.backends.mkldnn.is_available()
+    """Whether `pack_linear` applies: a bf16 weight on a CPU where oneDNN has native bf16 (`onednn_bf16`)."""
+    return weight.device.type == "cpu" and weight.dtype == torch.bfloat16 and onednn_bf16()
 
 
 @torch.no_grad()

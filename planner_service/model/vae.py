@@ -79,7 +79,7 @@ class CausalConv3d(nn.Conv3d):
 
     def forward(self, x: torch.Tensor, cache: FeatureCache | None = None, norm: RMSNorm | None = None) -> torch.Tensor:
         if self.time_pad == 0:
-            return super().forward(x if norm is None else norm(x, silu=True))
+            return conv3d(x if norm is None else norm(x, silu=True), self.weight, self.bias, self.stride, self.padding)
         prev = cache.get(self) if cache is not None else None
         n_zero = self.time_pad - (0 if prev is None else prev.shape[2])
         # A single output frame's first n_zero taps see only zero padding: skip those taps instead of the zeros.
@@ -99,7 +99,7 @@ class CausalConv3d(nn.Conv3d):
         weight = self.weight if skip == 0 else self.weight[:, :, skip:]
         if weight.shape[2] > 1 and weight.shape[1] >= SPLIT_TAPS_CHANNELS and _split_taps(frames):
             return self._tap_sum(frames, weight)
-        return F.conv3d(frames, weight, self.bias, self.stride, self.padding)
+        return conv3d(frames, weight, self.bias, self.stride, self.padding)
 
     def _tap_sum(self, frames: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
         """The same conv as a float32 sum of one (1, k, k) conv per time tap, over shifted frame windows."""
@@ -109,6 +109,36 @@ class CausalConv3d(nn.Conv3d):
         for k in range(1, kt):
             out += F.conv3d(frames[:, :, k:k + t_out], weight[:, :, k:k + 1], None, padding=self.padding)
         return out.to(frames.dtype)  # (B, C_out, T_out, H, W)
+
+
+def conv3d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride=1, padding=0) -> torch.Tensor:
+    """F.conv3d (no time padding: the caller's frames already hold it). float32 on CPU runs as one 2-D conv per
+    time tap over the frames instead: torch has no fast float32 conv3d kernel on CPU (an 8-channel 3x3x3 conv
+    over 4 frames of 112x1344 takes 477 ms, the three channels-last conv2d 17 ms, on a 2-core AVX2 CPU)."""
+    if not (x.device.type == "cpu" and x.dtype == torch.float32) or torch.is_autocast_enabled("cpu"):
+        return F.conv3d(x, weight, bias, stride, padding)  # (autocast: the trainer's bf16 convs)
+    (st, sh, sw), (pt, ph, pw) = _triple(stride), _triple(padding)
+    require(pt == 0, "a frame-wise conv takes its time padding in the frames")
+    kt = weight.shape[2]
+    t_out = (x.shape[2] - kt) // st + 1
+    out = None
+    for k in range(kt):
+        taps = x[:, :, k:k + st * (t_out - 1) + 1:st]  # (B, C, T_out, H, W): the input frames of tap k
+        y = F.conv2d(_frames(taps), weight[:, :, k], bias if k == 0 else None, (sh, sw), (ph, pw))
+        out = y if out is None else out.add_(y)
+    b, (c, h, w) = x.shape[0], out.shape[1:]
+    return out.view(b, t_out, c, h, w).transpose(1, 2)  # (B, C_out, T_out, H', W'), channels-last
+
+
+def _frames(x: torch.Tensor) -> torch.Tensor:
+    """(B, C, T, H, W) -> (B*T, C, H, W) channels-last: a view of a channels-last activation's frames (for B = 1
+    or all frames; a copy otherwise)."""
+    b, c, t, h, w = x.shape
+    f = x.transpose(1, 2).reshape(b * t, c, h, w)
+    if not f.is_contiguous(memory_format=torch.channels_last):
+        return f.contiguous(memory_format=torch.channels_last)
+    # The canonical strides: one frame's batch stride can be anything, and conv2d then writes a contiguous output.
+    return f.as_strided(f.shape, (h * w * c, 1, w * c, c))
 
 
 def rms_norm(x: torch.Tensor, g: torch.Tensor, silu: bool, prefix: torch.Tensor | None = None) -> torch.Tensor:
@@ -131,10 +161,11 @@ def rms_norm_rows(x: torch.Tensor, g: torch.Tensor, silu: bool, prefix: torch.Te
 
     For a channels-last x, (B, T, H, W, C) is contiguous, so each block of NORM_BLOCK rows x C channels is one
     slice; its float32 temporaries stay in L2 instead of making five round trips through memory, and the
-    result is written straight into the conv input after the prefix frames (no cat). Other layouts take
-    `rms_norm`.
+    result is written straight into the conv input after the prefix frames (no cat). Other layouts, and calls
+    that need gradients, take `rms_norm`.
     """
-    if x.ndim != 5 or x.device.type != "cpu" or not x.permute(0, 2, 3, 4, 1).is_contiguous():
+    grad = torch.is_grad_enabled() and (x.requires_grad or g.requires_grad)  # its out= ops have no backward
+    if grad or x.ndim != 5 or x.device.type != "cpu" or not x.permute(0, 2, 3, 4, 1).is_contiguous():
         return rms_norm(x, g, silu, prefix)
     b, c, t, h, w = x.shape
     rows = x.permute(0, 2, 3, 4, 1)  # (B, T, H, W, C)
@@ -300,7 +331,7 @@ class Downsample(nn.Module):
 
     def forward(self, x: torch.Tensor, cache: FeatureCache) -> torch.Tensor:
         conv = self.resample[1]
-        x = F.conv3d(F.pad(x, (0, 1, 0, 1)), conv.weight.unsqueeze(2), conv.bias, stride=(1, 2, 2))
+        x = conv3d(F.pad(x, (0, 1, 0, 1)), conv.weight.unsqueeze(2), conv.bias, stride=(1, 2, 2))
         if self.time_conv is None:
             return x
         prev = cache.get(self)
@@ -333,7 +364,7 @@ class Upsample(nn.Module):
                 x[:, :, 0::2], x[:, :, 1::2] = y[:, :c], y[:, c:]  # (B, C, 2T, H, W)
         x = F.interpolate(x, scale_factor=(1.0, 2.0, 2.0), mode="nearest-exact")
         conv = self.resample[1]
-        return F.conv3d(x, conv.weight.unsqueeze(2), conv.bias, padding=(0, 1, 1))
+        return conv3d(x, conv.weight.unsqueeze(2), conv.bias, padding=(0, 1, 1))
 
 
 class DownBlock(nn.Module):
@@ -462,7 +493,8 @@ class WanVAE(nn.Module):
             self.decoder = Decoder(cfg)
         self._stats: dict[torch.device, tuple[torch.Tensor, torch.Tensor]] = {}
         # Activation layout; None picks channels_last_3d for 16-bit weights (oneDNN/cuDNN bf16 convs want NDHWC:
-        # 1.6x the contiguous encode on an AMX CPU) and contiguous for float32 (no gain measured there).
+        # 1.6x the contiguous encode on an AMX CPU) and on CPU (float32 runs frame-wise conv2d, see `conv3d`:
+        # the frames of a channels-last activation are a channels-last batch view), contiguous for float32 on GPU.
         self.memory_format: torch.memory_format | None = None
 
     def compile_norms(self) -> None:
@@ -477,7 +509,8 @@ class WanVAE(nn.Module):
     def activation_format(self, dtype: torch.dtype) -> torch.memory_format:
         if self.memory_format is not None:
             return self.memory_format
-        return torch.contiguous_format if dtype == torch.float32 else torch.channels_last_3d
+        return torch.contiguous_format if dtype == torch.float32 and self.conv1.weight.device.type != "cpu" \
+            else torch.channels_last_3d
 
     @property
     def has_decoder(self) -> bool:

@@ -23,7 +23,8 @@ class Settings(BaseSettings):
     # -- model -----------------------------------------------------------------------------------
     checkpoint: Path | None = Field(None, description="checkpoint directory; None = the embedded default")
     device: str = Field("cpu", description="torch device of the inference worker, e.g. cpu, cuda, cuda:1")
-    dtype: Literal["float32", "bfloat16", "float16"] | None = Field(None, description="None = the config's")
+    dtype: Literal["float32", "bfloat16", "float16"] | None = Field(
+        None, description="None = the checkpoint's, or float32 where the device has no native kernels for it")
     engine: Literal["eager", "compile", "cuda-graph"] = Field(
         "eager", description="core generation engine; a non-eager one is checked against eager at start-up")
     warmup_iters: int = Field(2, ge=0, description="full plans run before ready (allocator, kernels, caches)")
