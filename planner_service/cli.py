@@ -13,6 +13,7 @@ import json
 import os
 import sys
 
+from planner_service.allocator import retain_freed_memory
 from planner_service.config import COMMANDS, DTYPE_ALIASES, DTYPE_NAMES, ENGINES
 
 DTYPE_CHOICES = [*DTYPE_NAMES, *DTYPE_ALIASES]
@@ -393,6 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    retain_freed_memory()  # before any command starts threads (planner_service.allocator)
     try:
         status = args.handler(args)
         sys.stdout.flush()  # inside the try: a reader that closed the pipe (`| head`) is not a traceback

@@ -32,6 +32,7 @@ from fastapi import FastAPI
 from starlette.routing import Match
 
 from planner_service import __version__
+from planner_service.allocator import retain_freed_memory
 from planner_service.preprocess import DecodePool
 from planner_service.responses import model_info
 from planner_service.server import openapi as openapi_doc
@@ -273,6 +274,7 @@ async def _send_error(send, path: str, status: int, code: str, message: str, clo
 
 def create_app(settings: Settings | None = None, planner_factory: Callable | None = None) -> FastAPI:
     """The service app. `planner_factory()` -> Planner overrides loading `settings.checkpoint`."""
+    retain_freed_memory()  # before the loader, worker and decode threads exist (planner_service.allocator)
     settings = settings or Settings()
     runtime = Runtime(settings, planner_factory)
 
