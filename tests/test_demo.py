@@ -172,7 +172,7 @@ def test_one_training_step_lowers_the_loss_on_a_fixed_batch():
 def test_a_train_demo_checkpoint_loads_strips_and_serves(tmp_path, capsys):
     from planner_service.checkpoint import read_config, strip_checkpoint, verify_checkpoint
     from planner_service.cli import main
-    from planner_service.planner import Planner
+    from planner_service.planner import Planner, serving_dtype
 
     out = tmp_path / "run"
     assert main(["train-demo", str(out), "--preset", "tiny", "--steps", "3", "--episodes", "1",
@@ -182,6 +182,8 @@ def test_a_train_demo_checkpoint_loads_strips_and_serves(tmp_path, capsys):
     info = verify_checkpoint(ckpt)
     assert info.trained is True and info.branches == ("action", "video")
     assert read_config(ckpt)["training"]["steps"] == 3
+    native_bf16 = serving_dtype("bfloat16", "cpu") == torch.bfloat16
+    assert read_config(ckpt)["training"]["autocast"] is native_bf16  # float32 on an AVX2-only CPU
     # training continues from a checkpoint: every tensor of it loads into the trainer's model (strictly)
     # (with one following scene added to the given data: its own folder, recorded as such)
     assert main(["train-demo", str(tmp_path / "more"), "--preset", "tiny", "--steps", "1", "--data",

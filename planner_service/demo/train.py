@@ -17,9 +17,10 @@ action part of another joint sequence with the same prefix. Prefix compute is sh
 several noise/t draws for the price of one prefix. Video supervision runs on the samples that carry future
 latents, every `video_every`-th step (the action loss of a step does not depend on V_fut, by the mask).
 
-AdamW, bf16 autocast on CPU (fp32 master weights, the model's fp32 residual stream), gradient clipping, a
-weight EMA that the checkpoints hold; the VAE (encoder fixed; see the evaluation notes) is frozen. Periodic
-checkpoints in the project's format with both branches, `trained: true` and this training config.
+AdamW, bf16 autocast on a CPU with native bf16, float32 elsewhere (fp32 master weights, the model's fp32 residual
+stream), gradient clipping, a weight EMA that the checkpoints hold; the VAE (encoder fixed; see the evaluation
+notes) is frozen. Periodic checkpoints in the project's format with both branches, `trained: true` and this
+training config.
 """
 
 from __future__ import annotations
@@ -316,10 +317,16 @@ def train(tc: TrainConfig, data_dirs, out: str | Path, progress_bar: bool = True
     """Train on the latent dataset in `data_dirs`; periodic checkpoints under out/step-N; returns the last."""
     from planner_service.demo.data import LatentDataset
 
+    from planner_service.planner import serving_dtype
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if tc.threads:
         torch.set_num_threads(tc.threads)
+    if tc.autocast and serving_dtype("bfloat16", "cpu") != torch.bfloat16:
+        # No native bf16 on this CPU (AVX2 only): a 512x512 bf16 matmul runs at 1.3 GFLOP/s there, float32 at 144.
+        log.warning("this CPU has no native bfloat16 kernels: training in float32 (no autocast)")
+        tc = dataclasses.replace(tc, autocast=False)
     cfg = demo_config(tc)
     data = LatentDataset(data_dirs)
     log.info("dataset: %d samples, %d with future latents", len(data), len(data.fut_index))
