@@ -2,6 +2,7 @@
 
 import base64
 import json
+import logging
 import os
 import signal
 import socket
@@ -329,6 +330,17 @@ def test_metrics_are_present_and_count_requests(client, images, served):
     info = served.rt.model_info
     assert f'planner_model_info{{name="{info["name"]}",sha256="{info["sha256"]}",trained="false",' in after
     assert 'le="0.5"' in after and "veh-" not in after  # budget buckets; no vehicle ids as labels
+
+
+def test_start_up_says_when_one_plan_outlasts_the_default_deadline(serve, caplog):
+    with caplog.at_level(logging.WARNING, logger="planner_service.server.app"):
+        slow = serve(warmup_iters=2, default_timeout_ms=1.0)  # no plan fits in 1 ms
+    assert slow.rt.startup["default_deadline_fits"] is False
+    with PlannerClient(slow.url) as c:
+        assert c.model()["startup"]["default_deadline_fits"] is False
+    assert any("more than default_timeout_ms (1)" in r.getMessage() for r in caplog.records)
+    slow.stop()
+    assert serve(warmup_iters=2).rt.startup["default_deadline_fits"] is True  # 10 s
 
 
 def test_model_metadata_endpoints(client, served):

@@ -21,6 +21,7 @@ import logging
 import os
 import re
 import signal
+import statistics
 import threading
 import time
 import uuid
@@ -115,8 +116,11 @@ class Runtime:
             self.status = "warming"
             batch_sizes = tuple(sorted({1, s.max_batch_size}))
             self.startup["warmup_ms"] = planner.warm_up(s.warmup_iters, batch_sizes) if s.warmup_iters else []
-            for ms in self.startup["warmup_ms"][1:s.warmup_iters]:  # batch 1, the first (cold) run left out
+            warm_ms = self.startup["warmup_ms"][1:s.warmup_iters]  # batch 1, the first (cold) run left out
+            for ms in warm_ms:
                 self.times.record(("model", 1), ms / 1e3)
+            if warm_ms:
+                self._check_default_deadline(statistics.median(warm_ms))
             check = planner.self_check(s.self_check_tolerance)  # cached vs explicit mask; engine vs eager
             self.startup["self_check"] = check
             if not check["ok"]:
@@ -146,6 +150,17 @@ class Runtime:
             self.status = "failed"
             if self.on_fatal is not None:
                 self.on_fatal()
+
+    def _check_default_deadline(self, plan_ms: float) -> None:
+        """Say at start-up when one plan alone outlasts the default deadline (a slow device: float32 on an
+        AVX2-only CPU): requests that name no longer deadline will all be refused."""
+        s = self.settings
+        fits = plan_ms + s.response_margin_ms <= s.default_timeout_ms
+        self.startup["default_deadline_fits"] = fits
+        if not fits:
+            log.warning("one plan takes %.0f ms of model time here: more than default_timeout_ms (%.0f) less "
+                        "response_margin_ms (%.0f), so every request that names no longer deadline "
+                        "(X-Request-Timeout-Ms) will get 503", plan_ms, s.default_timeout_ms, s.response_margin_ms)
 
     def begin_drain(self) -> None:
         """SIGTERM: readiness 503 at once; queued and in-flight work still completes."""
