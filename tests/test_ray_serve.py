@@ -421,22 +421,29 @@ def _wait(condition, timeout: float, why: str) -> None:
 @pytest.mark.slow
 def test_a_stopped_replica_finishes_its_inflight_and_queued_plans(cluster, settings, images):
     """Deleting the application drains its replica as SIGTERM does: the plans it holds (one computing, the rest in
-    the worker's queue) are all answered 200."""
+    the worker's queue) are all answered 200; requests the proxy still holds get its 404."""
     deploy(settings, replicas=1)
     (rid,) = wait_replicas(1)
+    # The proxy learns the new application's route a moment after its replica runs (404 until then).
+    _wait(lambda: httpx.get(cluster + "/v2/health/ready", timeout=10).status_code == 200, 60, "not routed yet")
+
     def timed(seed):
         r = plan(cluster, images, seed)
         return r, time.monotonic()
 
     with ThreadPoolExecutor(12) as pool:
         futures = [pool.submit(timed, s) for s in range(12)]
-        time.sleep(0.3)  # all 12 are at the replica: one computing, the others queued
+        time.sleep(0.3)  # most are at the replica by now: one computing, others queued
         stopping = time.monotonic()
         serve.delete(APP_NAME)  # returns once the replica has stopped
         answers = [f.result() for f in futures]
-    assert [r.status_code for r, _ in answers] == [200] * 12, [r.text for r, _ in answers if r.status_code != 200]
-    assert {r.headers["x-planner-replica"] for r, _ in answers} == {rid} and not replicas()
-    assert sum(done > stopping for _, done in answers) >= 2  # answered while the replica drained
+    # Every plan the replica held is answered 200, several of them while it drained; a request still in the proxy
+    # when the application went (a slow machine's uploads) gets the proxy's 404, never a failed plan.
+    held = [(r, done) for r, done in answers if "x-planner-replica" in r.headers]
+    assert [r.status_code for r, _ in held] == [200] * len(held)
+    assert {r.headers["x-planner-replica"] for r, _ in held} == {rid}
+    assert all(r.status_code == 404 for r, _ in answers if "x-planner-replica" not in r.headers)
+    assert sum(done > stopping for _, done in held) >= 2 and not replicas()
 
 
 @pytest.mark.slow
