@@ -11,9 +11,10 @@ one arena, 0 faults and 1.00x (benchmarks/worker_thread.py, benchmarks/results/w
 Call it before the process starts its threads (the app and the CLI do; the Planner does too, for library use).
 Resident memory then stays at its peak after warm-up instead of rising and falling every plan.
 
-It is the same as `MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=<large> MALLOC_ARENA_MAX=1` in the environment, set from code so that
-every process that plans (the service, its Ray replicas, `planner-service bench`, the benchmarks) runs on the
-same allocator. `PLANNER_MALLOC_RETAIN=0` keeps glibc's defaults; where libc is not glibc it does nothing.
+It is the same as `MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=<large> MALLOC_ARENA_MAX=1` in the environment, set
+from code so that every process that plans (the service, its Ray replicas, `planner-service bench`, the
+benchmarks) runs on the same allocator. `PLANNER_MALLOC_RETAIN=0` keeps glibc's defaults; where libc is not glibc
+it does nothing.
 """
 
 from __future__ import annotations

@@ -40,6 +40,7 @@ from planner_service.config import (
     SELF_CHECK_TOLERANCE, ConfigError, PlannerConfig, dtype_name, self_check_tolerance, torch_dtype)
 from planner_service.engine import Engine, action_noise
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
+from planner_service.model.dit import onednn_bf16
 from planner_service.preprocess import reference_patches
 
 log = logging.getLogger(__name__)
@@ -56,11 +57,22 @@ def serving_dtype(dtype: str | torch.dtype, device: str | torch.device) -> torch
     if dtype == torch.float32:
         return dtype
     if device.type == "cpu":
-        mkldnn = torch.ops.mkldnn
-        native = (mkldnn._is_mkldnn_bf16_supported() if dtype == torch.bfloat16 else mkldnn._is_mkldnn_fp16_supported())
-        return dtype if native and torch.backends.mkldnn.is_available() else torch.float32
+        fp16 = torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_fp16_supported()
+        return dtype if (onednn_bf16() if dtype == torch.bfloat16 else fp16) else torch.float32
     if device.type == "cuda" and dtype == torch.bfloat16 and not torch.cuda.is_bf16_supported():
         return torch.float32
+    return dtype
+
+
+def checkpoint_serving_dtype(path: str | Path, device: str | torch.device) -> str:
+    """`serving_dtype` of a checkpoint's own dtype (its config), said in the log when it widens."""
+    from planner_service.checkpoint import read_config
+
+    stored = dtype_name(read_config(path)["planner"].dtype)
+    dtype = dtype_name(str(serving_dtype(stored, device)))
+    if dtype != stored:
+        log.warning("the checkpoint's weights are %s; %s has no native %s kernels, so the planner computes in %s "
+                    "(set the dtype to choose)", stored, device, stored, dtype)
     return dtype
 
 
@@ -101,16 +113,10 @@ class Planner:
         """Load (hash-verified, video branch stripped) onto `device` in `dtype` (either spelling; None: the
         checkpoint's, widened to float32 where the device has no native kernels for it, `serving_dtype`), with
         the engine `engine` preallocated for `max_batch_size` requests."""
-        from planner_service.checkpoint import load_checkpoint, read_config
+        from planner_service.checkpoint import load_checkpoint
 
-        if dtype is None:
-            stored = read_config(path)["planner"].dtype
-            dtype = dtype_name(str(serving_dtype(stored, device)))
-            if dtype != dtype_name(stored):
-                log.warning("the checkpoint's weights are %s; %s has no native %s kernels, so the planner computes "
-                            "in %s (set the dtype to choose)", stored, device, stored, dtype)
-
-        model, info = load_checkpoint(path, device=device, dtype=dtype, branches=("action",), verify=True,
+        model, info = load_checkpoint(path, device=device, dtype=dtype or checkpoint_serving_dtype(path, device),
+                                      branches=("action",), verify=True,
                                       prepare=False)  # __init__ prepares
         return cls(model, model.cfg, info, engine=engine, max_batch_size=max_batch_size)
 

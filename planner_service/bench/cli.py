@@ -27,7 +27,7 @@ from planner_service.bench.paths import Pipelines, build_model, time_path
 from planner_service.bench.report import DECODE_CHOICE, PAPER, PATHS, markdown, plot
 from planner_service.bench.work import cfg_steps, floors, stage_work
 from planner_service.config import DTYPE_ALIASES, DTYPE_NAMES, ENGINES, ConfigError, dtype_name, preset, torch_dtype
-from planner_service.planner import Planner, serving_dtype
+from planner_service.planner import Planner, checkpoint_serving_dtype, serving_dtype
 
 log = logging.getLogger(__name__)
 
@@ -80,9 +80,9 @@ def _source_version() -> dict[str, Any]:
         return {"commit": None, "uncommitted": None}
 
 
-def _default_dtype(device: torch.device, stored: str = "bfloat16") -> str:
-    """What the planner computes `stored` weights in on `device` (`serving_dtype`)."""
-    return dtype_name(str(serving_dtype(stored, device)))
+def _default_dtype(device: torch.device) -> str:
+    """What the planner computes bf16 weights in on `device` (`serving_dtype`)."""
+    return dtype_name(str(serving_dtype("bfloat16", device)))
 
 
 def _planner(model, engine: str, batch: int, info, result: dict) -> Planner:
@@ -119,11 +119,10 @@ def run(args: argparse.Namespace) -> dict:
     t0 = time.perf_counter()
     info = None
     if args.checkpoint:
-        from planner_service.checkpoint import load_checkpoint, read_config
+        from planner_service.checkpoint import load_checkpoint
 
-        stored = read_config(args.checkpoint)["planner"].dtype
         model, info = load_checkpoint(args.checkpoint, device=device, branches=branches, verify=True,
-                                      dtype=args.dtype or _default_dtype(device, stored))
+                                      dtype=args.dtype or checkpoint_serving_dtype(args.checkpoint, device))
         weights = f"checkpoint {info.name} ({info.sha256[:12]})"
     else:
         dtype = dtype_name(args.dtype or _default_dtype(device))

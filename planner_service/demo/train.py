@@ -40,7 +40,7 @@ from torch import Tensor
 
 from planner_service.config import WAN_TIME_SCALE, PlannerConfig
 from planner_service.demo.data import HORIZON
-from planner_service.model.dit import grid_positions, rope_tables
+from planner_service.model.dit import grid_positions, onednn_bf16, rope_tables
 from planner_service.model.sv_wam import SVWAM, init_weights
 
 log = logging.getLogger(__name__)
@@ -317,13 +317,11 @@ def train(tc: TrainConfig, data_dirs, out: str | Path, progress_bar: bool = True
     """Train on the latent dataset in `data_dirs`; periodic checkpoints under out/step-N; returns the last."""
     from planner_service.demo.data import LatentDataset
 
-    from planner_service.planner import serving_dtype
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if tc.threads:
         torch.set_num_threads(tc.threads)
-    if tc.autocast and serving_dtype("bfloat16", "cpu") != torch.bfloat16:
+    if tc.autocast and not onednn_bf16():
         # No native bf16 on this CPU (AVX2 only): a 512x512 bf16 matmul runs at 1.3 GFLOP/s there, float32 at 144.
         log.warning("this CPU has no native bfloat16 kernels: training in float32 (no autocast)")
         tc = dataclasses.replace(tc, autocast=False)

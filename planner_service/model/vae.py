@@ -509,8 +509,8 @@ class WanVAE(nn.Module):
     def activation_format(self, dtype: torch.dtype) -> torch.memory_format:
         if self.memory_format is not None:
             return self.memory_format
-        return torch.contiguous_format if dtype == torch.float32 and self.conv1.weight.device.type != "cpu" \
-            else torch.channels_last_3d
+        on_gpu = self.conv1.weight.device.type != "cpu"
+        return torch.contiguous_format if dtype == torch.float32 and on_gpu else torch.channels_last_3d
 
     @property
     def has_decoder(self) -> bool:
