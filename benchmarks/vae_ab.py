@@ -10,9 +10,12 @@ pure speed change), with --fp32-ref also against a float32 encode of the working
 Variants: `base` (planner_service/model/vae.py at --base, loaded as a separate module), `new` (the working
 tree), `new-refnorm` (the working tree with the whole-tensor reference RMS_norm, isolating the norm's share),
 `new-fused` (the working tree with `compile_norms()`), `new-cf` (the working tree, contiguous activations).
+With --from-mosaics each variant times the planner's Vis. Enc. instead: uint8 mosaics -> `reference_patches` (the
+base side's from preprocess.py at --base) -> `encode_patches`.
 
     python -m benchmarks.vae_ab --preset demo --rounds 9
     python -m benchmarks.vae_ab --preset wan2.2-ti2v-5b --rounds 4 --save --name vae-ab-cpu-5b
+    python -m benchmarks.vae_ab --preset demo --dtype float32 --from-mosaics --rounds 21
 """
 
 from __future__ import annotations
@@ -32,21 +35,22 @@ import torch
 
 from benchmarks.common import add_output_flags, device_name, md_table, stats, sync, write_results
 from planner_service.config import preset, torch_dtype
+from planner_service import preprocess
 from planner_service.model import vae as vae_new
 
 log = logging.getLogger("benchmarks.vae_ab")
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def module_at(rev: str):
-    """planner_service/model/vae.py as it is at git revision `rev`, imported under its own name."""
-    src = subprocess.run(["git", "show", f"{rev}:planner_service/model/vae.py"], cwd=ROOT, check=True,
+def module_at(rev: str, file: str = "planner_service/model/vae.py", name: str = "vae_base"):
+    """`file` as it is at git revision `rev`, imported under its own name."""
+    src = subprocess.run(["git", "show", f"{rev}:{file}"], cwd=ROOT, check=True,
                          capture_output=True, text=True).stdout
-    path = Path(tempfile.mkdtemp()) / "vae_base.py"
+    path = Path(tempfile.mkdtemp()) / f"{name}.py"
     path.write_text(src)
-    spec = importlib.util.spec_from_file_location("vae_base", path)
+    spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
-    sys.modules["vae_base"] = mod
+    sys.modules[name] = mod
     spec.loader.exec_module(mod)
     return mod
 
@@ -82,6 +86,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fp32-ref", action="store_true", help="also hold every variant against a float32 encode")
+    p.add_argument("--from-mosaics", action="store_true",
+                   help="time the planner's Vis. Enc.: uint8 mosaics -> reference_patches (each side's own "
+                        "preprocess.py) -> encode_patches, instead of encode on a float clip")
     p.add_argument("--name", default=None, help="results file stem (default vae-ab-<device>-<preset>)")
     add_output_flags(p)
     args = p.parse_args(argv)
@@ -92,6 +99,8 @@ def main(argv: list[str] | None = None) -> dict:
     dtype, device = torch_dtype(args.dtype), args.device
     variants = args.variants.split(",")
     base_mod = module_at(args.base) if "base" in variants else None
+    base_prep = (module_at(args.base, "planner_service/preprocess.py", "preprocess_base")
+                 if "base" in variants and args.from_mosaics else None)
     base_rev = subprocess.run(["git", "rev-parse", "--short", args.base], cwd=ROOT, capture_output=True,
                               text=True).stdout.strip()
     torch.manual_seed(args.seed)
@@ -106,18 +115,29 @@ def main(argv: list[str] | None = None) -> dict:
     del ref
     g = torch.Generator().manual_seed(args.seed)
     video = (torch.rand(1, 3, args.frames, args.height, args.width, generator=g) * 2 - 1).to(device)
+    # The planner's history: frames - 1 uint8 mosaics (B, T, H, W, 3); reference_patches repeats the oldest
+    mosaics = torch.randint(0, 256, (1, args.frames - 1, args.height, args.width, 3), generator=g,
+                            dtype=torch.uint8).numpy()
     models = {v: build(v, cfg, state, base_mod, dtype, device) for v in variants}
+
+    def encoder(v: str, m):
+        if not args.from_mosaics:
+            return lambda: m.encode(video)
+        prep = base_prep if v == "base" else preprocess
+        return lambda: m.encode_patches(prep.reference_patches(mosaics, dtype, device=device))
+
+    encode = {v: encoder(v, m) for v, m in models.items()}
     fp32 = None
     if args.fp32_ref:
         with torch.inference_mode():
-            fp32 = build("new", cfg, state, None, torch.float32, device).encode(video)
+            fp32 = encoder("new", build("new", cfg, state, None, torch.float32, device))()
 
     outs, warm = {}, {}
     with torch.inference_mode():
         for v, m in models.items():
             t0 = time.perf_counter()
             for _ in range(args.warmup):
-                outs[v] = m.encode(video)
+                outs[v] = encode[v]()
             sync(device)
             warm[v] = (time.perf_counter() - t0) * 1e3
         samples = {v: [] for v in variants}
@@ -126,7 +146,7 @@ def main(argv: list[str] | None = None) -> dict:
             for v in order:
                 sync(device)
                 t0 = time.perf_counter()
-                models[v].encode(video)
+                encode[v]()
                 sync(device)
                 samples[v].append((time.perf_counter() - t0) * 1e3)
             log.info("round %d: %s", r, {v: round(s[-1]) for v, s in samples.items()})
@@ -134,7 +154,9 @@ def main(argv: list[str] | None = None) -> dict:
     first = variants[0]
     scale = float(outs[first].abs().max())
     result = {"preset": args.preset, "vae": dataclasses.asdict(cfg),
-              "device": device_name(device), "dtype": args.dtype, "input": list(video.shape), "base": base_rev,
+              "device": device_name(device), "dtype": args.dtype, "base": base_rev,
+              "input": list(mosaics.shape) if args.from_mosaics else list(video.shape),
+              "from_mosaics": args.from_mosaics,
               "threads": torch.get_num_threads(), "rounds": args.rounds, "warmup": args.warmup, "variants": {}}
     rows = []
     for v in variants:
@@ -151,9 +173,12 @@ def main(argv: list[str] | None = None) -> dict:
                      "bitwise" if torch.equal(outs[v], outs[first]) else f"{diff:.1e}",
                      f"{result['variants'][v]['max_rel_diff_vs_fp32']:.1e}" if fp32 is not None else "-"])
     md = [f"# VAE encode A/B, preset `{args.preset}` VAE on {device_name(device)}", "",
-          f"Encode of {args.frames} x {args.height}x{args.width}, {args.dtype}, seeded random weights; variants "
+          (f"Vis. Enc. as the planner runs it (uint8 mosaics -> each side's reference_patches -> encode_patches) "
+           if args.from_mosaics else "Encode ") +
+          f"of {args.frames} x {args.height}x{args.width}, {args.dtype}, seeded random weights; variants "
           f"interleaved in {args.rounds} rounds (order alternating), {args.warmup} warm-up each excluded; "
-          f"`base` = planner_service/model/vae.py at {base_rev}. Shared 2-core machine: the median of the "
+          f"`base` = planner_service/model/vae.py{' and preprocess.py' if args.from_mosaics else ''} at "
+          f"{base_rev}. Shared 2-core machine: the median of the "
           "per-round ratios is the figure to quote.", "",
           md_table(["variant", "median ms", "min ms", "std ms", "n", f"speedup vs {first} (median of rounds)",
                     f"latents vs {first}", "latents vs float32"], rows), "",

@@ -377,32 +377,27 @@ def reference_patches(mosaics: np.ndarray | torch.Tensor, dtype: torch.dtype,
     """`patchify(reference_clip(mosaics)).to(dtype)`, bitwise, in the layout the VAE encoder reads (channels-last):
     uint8 mosaics (B, T, H, W, 3) -> (B, 12, 1 + T, H/2, W/2), channel c*4 + w_off*2 + h_off.
 
-    Without the float clip and its 7-D transposing copy (the slowest part of the demo's Vis. Enc.): two row-block
-    copies gather each 2x2 pixel group from the HWC frames as 12 bytes ordered (h_off, w_off, c), one pass scales
-    them exactly as `reference_clip` does, and on CPU a product with a 0/1 permutation matrix (exact: each output
-    is one input times 1) puts the 12 in patchify's order while writing the channels-last result."""
+    Without the float clip and its 7-D transposing copy (the slowest part of the demo's Vis. Enc.): four uint8
+    copies, one per (h_off, w_off), gather each 2x2 pixel group from the HWC frames as 12 bytes already in
+    patchify's order (c, w_off, h_off), and one pass converts and scales them exactly as `reference_clip` does,
+    writing the channels-last result."""
     x = torch.from_numpy(np.ascontiguousarray(mosaics)) if isinstance(mosaics, np.ndarray) else mosaics
     if x.dtype != torch.uint8 or x.ndim != 5 or x.shape[-1] != 3 or x.shape[2] % 2 or x.shape[3] % 2:
         raise ValueError(f"mosaics must be uint8 (B, T, H, W, 3) with even H and W, got {x.dtype} {tuple(x.shape)}")
     x = x.to(device) if device is not None else x
     b, t, h, w, _ = x.shape
     hp, wp = h // 2, w // 2
-    groups = torch.empty((b, t, hp, wp, 2, 6), dtype=torch.uint8, device=x.device)  # (.., h_off, (w_off, c))
-    rows = x.view(b, t, hp, 2, wp, 6)  # (B, T, H', h_off, W', (w_off, c))
+    groups = torch.empty((b, t, hp, wp, 3, 2, 2), dtype=torch.uint8, device=x.device)  # (.., c, w_off, h_off)
+    pixels = x.view(b, t, hp, 2, wp, 2, 3)  # (B, T, H', h_off, W', w_off, c)
     for h_off in range(2):
-        groups[:, :, :, :, h_off].copy_(rows[:, :, :, h_off])
-    scaled = groups.view(b, t, hp, wp, 12).to(torch.float32).div_(127.5).sub_(1.0)  # as reference_clip
+        for w_off in range(2):
+            groups[..., w_off, h_off].copy_(pixels[:, :, :, h_off, :, w_off])
     out = torch.empty((b, 12, 1 + t, hp, wp), dtype=dtype, device=x.device, memory_format=torch.channels_last_3d)
     cells = out.permute(0, 2, 3, 4, 1)  # (B, 1 + T, H', W', 12), contiguous
-    order = [h_off * 6 + w_off * 3 + c for c in range(3) for w_off in range(2) for h_off in range(2)]
-    if x.device.type == "cpu":
-        perm = torch.zeros(12, 12, dtype=dtype)
-        perm[order, torch.arange(12)] = 1  # (h_off, w_off, c) row -> patchify column
-        scaled = scaled.to(dtype)
-        for i in range(b):
-            torch.matmul(scaled[i].view(-1, 12), perm, out=cells[i, 1:].view(-1, 12))
-    else:  # accelerators transpose fast, and may round float32 products (TF32)
-        cells[:, 1:].copy_(scaled[..., order])
+    if dtype == torch.float32:
+        torch.div(groups.view(b, t, hp, wp, 12), 127.5, out=cells[:, 1:]).sub_(1.0)  # as reference_clip
+    else:
+        cells[:, 1:].copy_(groups.view(b, t, hp, wp, 12).to(torch.float32).div_(127.5).sub_(1.0))
     cells[:, 0].copy_(cells[:, 1])  # the causal first chunk: frame 0 again
     return out
 

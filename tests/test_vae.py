@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from planner_service.config import VAEConfig
 from planner_service.model import vae as vae_module
 from planner_service.model.vae import (AvgDown3D, AttentionBlock, CausalConv3d, DupUp3D, FeatureCache, WanVAE,
-                                       patchify, rms_norm, rms_norm_rows, unpatchify)
+                                       _pad_right_bottom, patchify, rms_norm, rms_norm_rows, unpatchify)
 
 FIXTURE = Path(__file__).parent / "fixtures" / "wan22_vae_keys.json"
 TINY = VAEConfig(dim=8, dec_dim=8)
@@ -193,18 +193,31 @@ def test_wide_bf16_causal_conv_on_cpu_matches_float32_reference():
     assert (out - ref).abs().max() / ref.abs().max() < 0.02
 
 
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])  # float32 runs in the output block itself
 @pytest.mark.parametrize("silu,prefix_frames,batch", [(True, 2, 1), (False, 0, 2), (True, 1, 2)])
-def test_row_blocked_norm_is_bitwise_the_reference_norm(monkeypatch, silu, prefix_frames, batch):
+def test_row_blocked_norm_is_bitwise_the_reference_norm(monkeypatch, silu, prefix_frames, batch, dtype):
     monkeypatch.setattr(vae_module, "NORM_BLOCK", 7 * 24)  # 24 channels: 7 rows a block, a ragged last block
     torch.manual_seed(0)
     cl = torch.channels_last_3d
-    x = torch.randn(batch, 24, 3, 5, 6).bfloat16().contiguous(memory_format=cl)
+    x = torch.randn(batch, 24, 3, 5, 6).to(dtype).contiguous(memory_format=cl)
     g = torch.rand(24, 1, 1, 1) + 0.5
-    prefix = torch.randn(batch, 24, prefix_frames, 5, 6).bfloat16() if prefix_frames else None
+    prefix = torch.randn(batch, 24, prefix_frames, 5, 6).to(dtype) if prefix_frames else None
     out = rms_norm_rows(x, g, silu, prefix)
     assert out.is_contiguous(memory_format=cl)
-    assert torch.equal(out, rms_norm(x, g, silu, prefix))
+    want = rms_norm(x, g, silu, prefix)
+    if dtype == torch.bfloat16:
+        assert torch.equal(out, want)
+    else:  # float32 SiLU's vectorized loop ends each block with a tail that rounds its last bit differently
+        torch.testing.assert_close(out, want, rtol=1e-6, atol=1e-7)
+        assert torch.equal(out, want) or silu
     assert torch.equal(rms_norm_rows(x.contiguous(), g, silu, prefix), rms_norm(x.contiguous(), g, silu, prefix))
+
+
+@pytest.mark.parametrize("layout", [torch.contiguous_format, torch.channels_last_3d])
+def test_downsample_padding_is_f_pad_in_the_inputs_layout(layout):
+    x = torch.randn(2, 8, 3, 5, 6).contiguous(memory_format=layout) + 1  # no zeros of its own
+    out = _pad_right_bottom(x)
+    assert torch.equal(out, F.pad(x, (0, 1, 0, 1))) and out.is_contiguous(memory_format=layout)
 
 
 def test_attention_block_equals_single_head_attention_over_each_frame():

@@ -241,12 +241,14 @@ def rms_norm(x: torch.Tensor, g: torch.Tensor, silu: bool, prefix: torch.Tensor 
 
 
 def rms_norm_rows(x: torch.Tensor, g: torch.Tensor, silu: bool, prefix: torch.Tensor | None = None) -> torch.Tensor:
-    """`rms_norm` with the same float32 ops in the same order (bitwise equal), run over blocks of pixel rows.
+    """`rms_norm` with the same float32 ops in the same order, run over blocks of pixel rows: bitwise equal in
+    16-bit; in float32 the SiLU's vectorized loop may round the last bit of a block's final elements differently.
 
     For a channels-last x, (B, T, H, W, C) is contiguous, so each block of NORM_BLOCK rows x C channels is one
-    slice; its float32 temporaries stay in L2 instead of making five round trips through memory, and the
-    result is written straight into the conv input after the prefix frames (no cat). Other layouts, and calls
-    that need gradients, take `rms_norm`.
+    slice; its float32 steps stay in cache instead of making five round trips through memory, and the result
+    is written straight into the conv input after the prefix frames (no cat). A float32 x's steps run in that
+    block of the output itself (no temporary, no copy); a 16-bit x's in a float32 block, rounded once into the
+    output. Other layouts, and calls that need gradients, take `rms_norm`.
     """
     grad = torch.is_grad_enabled() and (x.requires_grad or g.requires_grad)  # its out= ops have no backward
     if grad or x.ndim != 5 or x.device.type != "cpu" or not x.permute(0, 2, 3, 4, 1).is_contiguous():
@@ -261,7 +263,8 @@ def rms_norm_rows(x: torch.Tensor, g: torch.Tensor, silu: bool, prefix: torch.Te
     g = g.reshape(1, c)
     step = max(1, NORM_BLOCK // c)
     n = min(step, t * h * w)
-    tmp = torch.empty((n, c), dtype=torch.float32, device=x.device)
+    direct = x.dtype == torch.float32
+    tmp = None if direct else torch.empty((n, c), dtype=torch.float32, device=x.device)
     norm = torch.empty((n, 1), dtype=torch.float32, device=x.device)
     for i in range(b):
         src, dst = rows[i].reshape(-1, c), out_rows[i, p:].reshape(-1, c)  # (T*H*W, C) views
@@ -269,10 +272,11 @@ def rms_norm_rows(x: torch.Tensor, g: torch.Tensor, silu: bool, prefix: torch.Te
             xb = src[s:s + step]
             k = xb.shape[0]
             nb = torch.linalg.vector_norm(xb, dim=1, keepdim=True, dtype=torch.float32, out=norm[:k]).clamp_min_(1e-12)
-            y = torch.div(xb, nb, out=tmp[:k]).mul_(g)
+            y = torch.div(xb, nb, out=dst[s:s + step] if direct else tmp[:k]).mul_(g)
             if silu:
                 F.silu(y, inplace=True)
-            dst[s:s + step].copy_(y)
+            if not direct:
+                dst[s:s + step].copy_(y)
     return out
 
 
@@ -414,7 +418,7 @@ class Downsample(nn.Module):
 
     def forward(self, x: torch.Tensor, cache: FeatureCache) -> torch.Tensor:
         conv = self.resample[1]
-        x = conv3d(F.pad(x, (0, 1, 0, 1)), conv.weight.unsqueeze(2), conv.bias, stride=(1, 2, 2))
+        x = conv3d(_pad_right_bottom(x), conv.weight.unsqueeze(2), conv.bias, stride=(1, 2, 2))
         if self.time_conv is None:
             return x
         prev = cache.get(self)
@@ -685,6 +689,17 @@ class WanVAE(nn.Module):
 def _split_taps(x: torch.Tensor) -> bool:
     """Whether a causal conv on x runs as one (1, k, k) conv per time tap: 16-bit on CPU (see SPLIT_TAPS_CHANNELS)."""
     return x.device.type == "cpu" and x.dtype in (torch.bfloat16, torch.float16)
+
+
+def _pad_right_bottom(x: torch.Tensor) -> torch.Tensor:
+    """F.pad(x, (0, 1, 0, 1)) in x's layout: (B, C, T, H, W) -> (B, C, T, H + 1, W + 1), zeroing only the new row
+    and column (F.pad fills the whole tensor with zeros first, and drops channels-last)."""
+    b, c, t, h, w = x.shape
+    out = torch.empty((b, c, t, h + 1, w + 1), dtype=x.dtype, device=x.device, memory_format=_format(x))
+    out[..., :h, :w].copy_(x)
+    out[..., h, :].zero_()
+    out[..., :h, w].zero_()
+    return out
 
 
 def _format(x: torch.Tensor) -> torch.memory_format:
