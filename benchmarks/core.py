@@ -12,12 +12,17 @@ What it measures, per dtype, in one run on one device (seeded random weights; la
 - with --fusion-ab (eager engine), the engine's load-time fusions (on by default) one by one: none, the fused
   q/k/v GEMM (`WanDiT.fuse_qkv`), the FFN GELU inside its GEMM as well (`WanDiT.fuse_gelu`), and the other block
   weights packed in oneDNN's layout as well (`WanDiT.pack_weights`, bf16 on CPU): prefix and
-  step timed in interleaved rounds, fusions toggled between them, on the same model.
+  step timed in interleaved rounds, fusions toggled between them, on the same model;
+- with --batches (e.g. 1,2,4), batching across vehicles: the engine (preallocated for the largest batch) runs the
+  prefix and one step for B requests at once, every B in interleaved rounds on the same model; per B the time
+  per call, per vehicle, and the throughput against B = 1 (B x time at 1 / time at B: 2.0 means a batch of two
+  costs what one request does).
 Warm-up (and compilation) is excluded; times are read on the planner's stage clock. The last line printed is
 one JSON object; results are written with --save (or --out DIR).
 
     python benchmarks/core.py --preset small --dtypes bfloat16,float32
     python benchmarks/core.py --preset wan2.2-ti2v-5b --dtypes bfloat16 --no-joint --iters 2 --save
+    python benchmarks/core.py --preset demo --dtypes float32 --no-joint --batches 1,2,4 --iters 9
 """
 
 from __future__ import annotations
@@ -71,7 +76,7 @@ def ratio_of_rounds(a: list[float], b: list[float]) -> float:
 
 
 def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup: int, iters: int,
-                engine_mode: str = "eager", fusion_ab: bool = False) -> dict:
+                engine_mode: str = "eager", fusion_ab: bool = False, batches: tuple[int, ...] = ()) -> dict:
     name = dtype_name(name)
     model = build_model(cfg, torch_dtype(name), torch.device(device), ("action", "video") if joint else ("action",))
     x = cfg.dummy_inputs(batch=1, seed=0, device=device)
@@ -131,10 +136,44 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
         out["fusion_ab"] = {k: stats(v) for k, v in ab.items()}
         out["fusion_ab"]["speedup_vs_none"] = {f"{part} {k}": ratio_of_rounds(ab[f"{part} none"], ab[f"{part} {k}"])
                                                for part in ("prefix", "step") for k in forms}
+    if batches:
+        out["batches"] = batch_scaling(model, cfg, device, batches, max(iters, 5))
     med = lambda k: out[k]["median"]  # noqa: E731
     out["speedup_cached_vs_recompute"] = med("core_gen_recompute_ms") / med("core_gen_cached_ms")
     if joint:
         out["speedup_cached_vs_joint"] = med("core_gen_joint_ms") / med("core_gen_cached_ms")
+    return out
+
+
+def batch_scaling(model, cfg: PlannerConfig, device: str, batches: tuple[int, ...], rounds: int) -> dict:
+    """Prefix and one step for B requests at once, for every B in `batches`, interleaved rounds on one engine."""
+    top = max(batches)
+    engine = Engine(model, max_batch_size=top)
+    x = cfg.dummy_inputs(batch=top, seed=1, device=device)
+    t = cfg.schedule()[0]
+    engine.warm_up()
+
+    def calls(b: int):
+        state, z_ref, noise = x["state"][:b], x["z_ref"][:b], x["a_t"][:b]
+        return (lambda: engine.prefix(state, z_ref, engine.cache),
+                lambda: engine.velocity(engine.cache.view(b), noise, t))
+
+    variants, noop = {}, lambda: None
+    for b in batches:
+        prefix, step = calls(b)
+        variants[f"prefix B={b}"], variants[f"step B={b}"] = (noop, prefix), (noop, step)  # the cache: filled
+    times = interleaved(variants, device, rounds)
+    out = {"rounds": rounds, "by_batch": {}}
+    for b in batches:
+        row = {k: stats(times[f"{k} B={b}"]) for k in ("prefix", "step")}
+        for k in ("prefix", "step"):  # same-round ratios: B x time at B = 1 over time at B
+            row[f"{k}_throughput_vs_1"] = statistics.median(
+                b * one / many for one, many in zip(times[f"{k} B={batches[0]}"], times[f"{k} B={b}"])) \
+                if batches[0] == 1 else None
+        core = row["prefix"]["median"] + cfg.num_steps * row["step"]["median"]
+        row["core_gen_ms"], row["core_gen_ms_per_vehicle"] = core, core / b
+        out["by_batch"][str(b)] = row
+    del engine
     return out
 
 
@@ -168,6 +207,21 @@ def markdown(cfg: PlannerConfig, device: str, results: list[dict]) -> str:
                 for r in ab for q in [r["fusion_ab"]] for k in FORMS]
         lines.append(md_table(["dtype", "fusions", "prefix ms", "prefix speedup", "step ms", "step speedup",
                                "rounds"], rows))
+    scaled = [r for r in results if "batches" in r]
+    if scaled:
+        lines += ["", "Batching across vehicles: B requests in one prefix pass and one step per Euler step (interleaved "
+                  "rounds on one engine; median ms; throughput vs B = 1 = median over rounds of B x time at 1 / time "
+                  f"at B; core gen = prefix + {cfg.num_steps} steps):", ""]
+        rows = []
+        for r in scaled:
+            for b, q in r["batches"]["by_batch"].items():
+                x = lambda k: "-" if q[k] is None else f"{q[k]:.2f}x"  # noqa: E731
+                rows.append([r["dtype"], b, f"{q['prefix']['median']:.1f}", x("prefix_throughput_vs_1"),
+                             f"{q['step']['median']:.2f}", f"{q['step']['median'] / int(b):.2f}",
+                             x("step_throughput_vs_1"), f"{q['core_gen_ms']:.1f}", f"{q['core_gen_ms_per_vehicle']:.1f}",
+                             q["prefix"]["n"]])
+        lines.append(md_table(["dtype", "B", "prefix ms", "prefix throughput", "step ms", "step ms per vehicle",
+                               "step throughput", "core gen ms", "core gen ms per vehicle", "rounds"], rows))
     return "\n".join(lines)
 
 
@@ -181,6 +235,8 @@ def main(argv=None) -> dict:
     p.add_argument("--no-joint", action="store_true", help="skip the joint path (no video branch is built)")
     p.add_argument("--engine", default="eager", choices=ENGINES, help="engine of the cached path")
     p.add_argument("--fusion-ab", action="store_true", help="also time the load-time fusions one by one (eager)")
+    p.add_argument("--batches", default="", help="comma list of batch sizes to time the prefix and a step at "
+                   "(batching across vehicles), e.g. 1,2,4")
     p.add_argument("--layers", type=int, default=None, help="override the preset's DiT layers (per-layer ratios "
                    "at full widths; figures then describe that many layers)")
     add_output_flags(p)
@@ -194,7 +250,7 @@ def main(argv=None) -> dict:
     for name in args.dtypes.split(","):
         log.info("preset %s dtype %s on %s", cfg.name, name, args.device)
         results.append(bench_dtype(cfg, name, args.device, not args.no_joint, args.warmup, args.iters, args.engine,
-                                   args.fusion_ab))
+                                   args.fusion_ab, tuple(int(b) for b in args.batches.split(",") if b)))
         log.info(json.dumps(results[-1]))
     payload = {"preset": cfg.name, "device": device_name(args.device), "results": results}
     layers = f"-{args.layers}layers" if args.layers else ""  # never overwrite the whole model's figures
