@@ -8,8 +8,9 @@
 #   3. a real service plan: `planner-service serve` with PLANNER_ENGINE=cuda-graph on a 5B bf16 checkpoint,
 #      30 posted /v1/plan requests, their model stages beside the bench action path on the same checkpoint;
 #   4. the engine's load-time fusions (fused q/k/v GEMM, on by default; the GELU fusion is CPU-only) against
-#      none, prefix and step interleaved (core.py --fusion-ab), and the VAE encode against the revision before
-#      the channels-last norm/attention changes (vae_ab.py: both sides on CUDA, same weights).
+#      none, prefix and step interleaved (core.py --fusion-ab), batching across vehicles (the prefix and a step
+#      at B = 1, 2, 4: core.py --batches), and the VAE encode against the revision before the channels-last
+#      norm/attention changes (vae_ab.py: both sides on CUDA, same weights).
 # Each step has its own time limit and a failed step does not stop the next; tables are written after every path.
 #
 #   OUT=/some/dir bash benchmarks/latency_gpu.sh        # default OUT=benchmarks/results
@@ -37,7 +38,7 @@ step plan-memory-gpu 90 "$PY" benchmarks/plan_memory.py --preset wan2.2-ti2v-5b 
 step service-plan-gpu 180 "$PY" benchmarks/service_plan.py --checkpoint "$CKPT" --device cuda --dtype bfloat16 \
   --engine cuda-graph --warmup 5 --requests 30 --out "$OUT"
 step core-fusion-gpu 150 "$PY" benchmarks/core.py --preset wan2.2-ti2v-5b --device cuda --dtypes bfloat16 \
-  --no-joint --fusion-ab --iters 10 --out "$OUT" --name core-gpu-fusion
+  --no-joint --fusion-ab --batches 1,2,4 --iters 10 --out "$OUT" --name core-gpu-fusion
 step vae-ab-gpu 120 "$PY" -m benchmarks.vae_ab --preset wan2.2-ti2v-5b --device cuda --base a8447c6~1 \
   --variants base,new --rounds 10 --warmup 3 --out "$OUT" --name vae-ab-gpu
 exit $status
