@@ -173,7 +173,6 @@ def batch_scaling(model, cfg: PlannerConfig, device: str, batches: tuple[int, ..
         core = row["prefix"]["median"] + cfg.num_steps * row["step"]["median"]
         row["core_gen_ms"], row["core_gen_ms_per_vehicle"] = core, core / b
         out["by_batch"][str(b)] = row
-    del engine
     return out
 
 

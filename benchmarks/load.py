@@ -11,8 +11,11 @@ i.e. HTTP body read + parsing + JPEG decode/resize/mosaic + response shaping, fr
 the app to its response. `client_outside_model` is the same from the client's clock (adds loopback transfer,
 HTTP framing and JSON encoding/decoding).
 
-First, per endpoint, a few requests one at a time (closed loop, nothing overlaps) give the service time and the
-outside-model time alone; the goals are judged on these. If the model cannot serve one vehicle at 2 Hz, the
+First, a few requests one at a time (closed loop, nothing overlaps; the two endpoints alternate, order swapped
+every round) give each endpoint's service time and outside-model time alone; the goals are judged on these. Then
+the open-loop levels, the two endpoints' runs of each level one after the other (order swapped every level): on a
+shared machine whose speed drifts, endpoints measured in separate blocks minutes apart differ by the drift (one
+such run had the same model at 288 ms on /v1/plan and 427 ms streaming; alternated, 428 and 421 ms). If the model cannot serve one vehicle at 2 Hz, the
 open-loop levels start with one vehicle at 80% of the rate it sustains, so the error-free point is measured.
 
 Requests: /v1/plan with 24 synthetic 1920x1080 JPEGs (quality 90, ~270 KB each) and 4 ego states;
@@ -56,6 +59,7 @@ from planner_service.config import CAMERAS  # noqa: E402
 
 BOUNDARY = "loadbench0boundary"
 GOALS_MS = {"plan": 80.0, "stream": 25.0}
+ENDPOINTS = ("plan", "stream")
 BEFORE_COMPUTE, COMPUTING = ("upload", "decode", "queue"), ("vis_enc", "prefix", "step")
 
 
@@ -198,31 +202,37 @@ async def run_level(url: str, endpoint: str, vehicles: int, rate: float, duratio
     }
 
 
-def probe(url: str, endpoint: str, bodies, n: int, pids: list[int]) -> dict:
-    """Closed loop, one request at a time (nothing overlaps): the service time and the isolated outside-model time."""
+def probe(url: str, endpoints: tuple[str, ...], bodies, n: int, pids: list[int]) -> dict[str, dict]:
+    """Closed loop, one request at a time (nothing overlaps), the endpoints alternating in every round (order
+    swapped each round, so a shared machine's drift falls on both alike): per endpoint the service time and the
+    isolated outside-model time."""
     headers = {"content-type": f"multipart/form-data; boundary={BOUNDARY}", "x-request-timeout-ms": "10000"}
-    rows = []
-    cpu0, t0 = cpu_seconds(pids), time.perf_counter()
+    rows: dict[str, list] = {e: [] for e in endpoints}
+    cpu0, t_start = cpu_seconds(pids), time.perf_counter()
     with httpx.Client(base_url=url, timeout=60) as http:
-        for k in range(n + 2):  # the first two are warm-up
-            path, body = bodies(endpoint, 0, k, 0)
-            t0 = time.perf_counter()
-            r = http.post(path, content=body, headers=headers)
-            ms = (time.perf_counter() - t0) * 1e3
-            r.raise_for_status()
-            if k >= 2:
-                rows.append((ms, r.json()["timing_ms"]))
-    model = [t["vis_enc"] + t["core_gen"] + t["other"] for _, t in rows]
+        for k in range(n + 2):  # the first two rounds are warm-up
+            for endpoint in endpoints if k % 2 == 0 else endpoints[::-1]:
+                path, body = bodies(endpoint, 0, k, 0)
+                t0 = time.perf_counter()
+                r = http.post(path, content=body, headers=headers)
+                ms = (time.perf_counter() - t0) * 1e3
+                r.raise_for_status()
+                if k >= 2:
+                    rows[endpoint].append((ms, r.json()["timing_ms"]))
     (busy0, mine0), (busy1, mine1) = cpu0, cpu_seconds(pids)
-    return {
-        "endpoint": endpoint, "requests": n,
-        "other_cpu_cores": max(0.0, (busy1 - busy0) - (mine1 - mine0)) / (time.perf_counter() - t0),
-        "latency_ms_p50": statistics.median(ms for ms, _ in rows),
-        "model_ms_p50": statistics.median(model),
-        "decode_ms_p50": statistics.median(t["decode"] for _, t in rows),
-        "outside_model_ms_p50": statistics.median(t["total"] - t["queue"] - m for (_, t), m in zip(rows, model)),
-        "client_outside_model_ms_p50": statistics.median(ms - t["queue"] - m for (ms, t), m in zip(rows, model)),
-    }
+    other = max(0.0, (busy1 - busy0) - (mine1 - mine0)) / (time.perf_counter() - t_start)
+    out = {}
+    for endpoint, got in rows.items():
+        model = [t["vis_enc"] + t["core_gen"] + t["other"] for _, t in got]
+        out[endpoint] = {
+            "endpoint": endpoint, "requests": n, "other_cpu_cores": other,
+            "latency_ms_p50": statistics.median(ms for ms, _ in got),
+            "model_ms_p50": statistics.median(model),
+            "decode_ms_p50": statistics.median(t["decode"] for _, t in got),
+            "outside_model_ms_p50": statistics.median(t["total"] - t["queue"] - m for (_, t), m in zip(got, model)),
+            "client_outside_model_ms_p50": statistics.median(ms - t["queue"] - m for (ms, t), m in zip(got, model)),
+        }
+    return out
 
 
 def start_server(args, env: dict | None = None) -> tuple[subprocess.Popen, str]:
@@ -282,29 +292,34 @@ def main() -> None:
     pids = [p for p in (proc.pid if proc else args.server_pid, os.getpid()) if p]
     try:
         model = httpx.get(url + "/v1/model").json()
-        rows, probes, level = [], {}, 0
-        for endpoint in ("plan", "stream"):
-            probes[endpoint] = p = probe(url, endpoint, bodies, args.probe, pids)
+        rows, level = [], 0
+        probes = probe(url, ENDPOINTS, bodies, args.probe, pids)
+        for endpoint, p in probes.items():
             print(f"{endpoint:6s} alone: {p['latency_ms_p50']:.0f} ms, model {p['model_ms_p50']:.0f} ms, "
                   f"outside-model {p['outside_model_ms_p50']:.1f} ms, other CPU {p['other_cpu_cores']:.2f} cores",
                   flush=True)
-            # Open-loop levels at 2 Hz per vehicle; if the model cannot serve even one vehicle at 2 Hz, also the
-            # highest rate it sustains (80% of one plan at a time) so the error-free point is measured too.
-            levels = [(n, args.rate) for n in args.vehicles]
+        # Open-loop levels at 2 Hz per vehicle; if the model cannot serve even one vehicle at 2 Hz, also the
+        # highest rate it sustains (80% of one plan at a time) so the error-free point is measured too. The two
+        # endpoints' runs of a level follow each other (order swapped each level), so both see the same stretch.
+        levels = {}
+        for endpoint, p in probes.items():
+            levels[endpoint] = [(n, args.rate) for n in args.vehicles]
             capacity_hz = 1e3 / (p["model_ms_p50"] + p["decode_ms_p50"])
             if capacity_hz < args.rate:
-                levels.insert(0, (1, round(0.8 * capacity_hz, 3)))
-            for n, rate in levels:
-                level += 1
-                rows.append(asyncio.run(run_level(url, endpoint, n, rate, args.duration, bodies, args.warmup,
-                                                  level, pids, args.timeout_ms, args.late_slack_ms)))
-                r, c = rows[-1], rows[-1]["contract"]
-                print(f"{endpoint:6s} N={n} at {rate:g} Hz: p50 {r['latency_ms']['p50']:.0f} ms, p99 {r['latency_ms']['p99']:.0f} ms, "
-                      f"{r['throughput_rps']:.2f} rps, errors {r['error_rate']:.1%}, deadline met "
-                      f"{c['deadline_met_fraction']:.1%} (late 200s {c['late_200']}, admission {c['admission']}, "
-                      f"busy {c['busy']}, expired before/while computing {c['expired_before_compute']}/"
-                      f"{c['expired_computing']}), outside-model p50 {r['outside_model_ms']['p50']:.1f} ms, "
-                      f"other CPU {r['other_cpu_cores']:.2f} cores", flush=True)
+                levels[endpoint].insert(0, (1, round(0.8 * capacity_hz, 3)))
+        runs = [(e, levels[e][i]) for i in range(max(map(len, levels.values())))
+                for e in (ENDPOINTS if i % 2 == 0 else ENDPOINTS[::-1]) if i < len(levels[e])]
+        for endpoint, (n, rate) in runs:
+            level += 1
+            rows.append(asyncio.run(run_level(url, endpoint, n, rate, args.duration, bodies, args.warmup,
+                                              level, pids, args.timeout_ms, args.late_slack_ms)))
+            r, c = rows[-1], rows[-1]["contract"]
+            print(f"{endpoint:6s} N={n} at {rate:g} Hz: p50 {r['latency_ms']['p50']:.0f} ms, p99 {r['latency_ms']['p99']:.0f} ms, "
+                  f"{r['throughput_rps']:.2f} rps, errors {r['error_rate']:.1%}, deadline met "
+                  f"{c['deadline_met_fraction']:.1%} (late 200s {c['late_200']}, admission {c['admission']}, "
+                  f"busy {c['busy']}, expired before/while computing {c['expired_before_compute']}/"
+                  f"{c['expired_computing']}), outside-model p50 {r['outside_model_ms']['p50']:.1f} ms, "
+                  f"other CPU {r['other_cpu_cores']:.2f} cores", flush=True)
     finally:
         if proc is not None:
             proc.send_signal(signal.SIGTERM)
@@ -350,7 +365,8 @@ def main() -> None:
           f"Latency from each request's scheduled send time; outside-model = server total - queue - model stages "
           f"(HTTP body read + parse + decode/resize + response). Other CPU: cores' worth of CPU that other "
           f"processes used meanwhile (this machine is shared; well above 0 means the row is contended).\n\n"
-          f"One request at a time ({args.probe} after 2 warm-up):\n\n{alone}\n\nOpen loop:\n\n{table}\n\n"
+          f"One request at a time ({args.probe} after 2 warm-up, the endpoints alternating):\n\n{alone}\n\n"
+          f"Open loop (each level's two endpoint runs back to back):\n\n{table}\n\n"
           f"Real-time contract (X-Request-Timeout-Ms {args.timeout_ms:g}; late = a 200 more than "
           f"{args.late_slack_ms:g} ms after its send time plus the timeout; expired = the server's "
           f"planner_deadline_exceeded_total over the level):\n\n{contract}\n\n"

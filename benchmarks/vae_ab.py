@@ -173,7 +173,7 @@ def main(argv: list[str] | None = None) -> dict:
                      "bitwise" if torch.equal(outs[v], outs[first]) else f"{diff:.1e}",
                      f"{result['variants'][v]['max_rel_diff_vs_fp32']:.1e}" if fp32 is not None else "-"])
     md = [f"# VAE encode A/B, preset `{args.preset}` VAE on {device_name(device)}", "",
-          (f"Vis. Enc. as the planner runs it (uint8 mosaics -> each side's reference_patches -> encode_patches) "
+          ("Vis. Enc. as the planner runs it (uint8 mosaics -> each side's reference_patches -> encode_patches) "
            if args.from_mosaics else "Encode ") +
           f"of {args.frames} x {args.height}x{args.width}, {args.dtype}, seeded random weights; variants "
           f"interleaved in {args.rounds} rounds (order alternating), {args.warmup} warm-up each excluded; "
