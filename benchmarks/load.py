@@ -292,7 +292,7 @@ def main() -> None:
     pids = [p for p in (proc.pid if proc else args.server_pid, os.getpid()) if p]
     try:
         model = httpx.get(url + "/v1/model").json()
-        rows, level = [], 0
+        rows = []
         probes = probe(url, ENDPOINTS, bodies, args.probe, pids)
         for endpoint, p in probes.items():
             print(f"{endpoint:6s} alone: {p['latency_ms_p50']:.0f} ms, model {p['model_ms_p50']:.0f} ms, "
@@ -309,8 +309,7 @@ def main() -> None:
                 levels[endpoint].insert(0, (1, round(0.8 * capacity_hz, 3)))
         runs = [(e, levels[e][i]) for i in range(max(map(len, levels.values())))
                 for e in (ENDPOINTS if i % 2 == 0 else ENDPOINTS[::-1]) if i < len(levels[e])]
-        for endpoint, (n, rate) in runs:
-            level += 1
+        for level, (endpoint, (n, rate)) in enumerate(runs, 1):
             rows.append(asyncio.run(run_level(url, endpoint, n, rate, args.duration, bodies, args.warmup,
                                               level, pids, args.timeout_ms, args.late_slack_ms)))
             r, c = rows[-1], rows[-1]["contract"]
