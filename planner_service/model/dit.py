@@ -239,10 +239,11 @@ class SelfAttention(nn.Module):
 
 class CrossAttention(SelfAttention):
     def kv(self, context: Tensor) -> tuple[Tensor, Tensor]:
-        """Text keys/values (B, H, L_txt, Dh): computed once per prompt, then only read."""
+        """Text keys/values (B, H, L_txt, Dh), each head's rows contiguous: computed once per prompt, then read by
+        every query (a 12-query action step streams them from memory, faster head by head than at a stride)."""
         k = self.heads(self.norm_k(linear(self.k, context))).to(self.v.weight.dtype)
         v = self.heads(linear(self.v, context))
-        return k.transpose(1, 2), v.transpose(1, 2)
+        return k.transpose(1, 2).contiguous(), v.transpose(1, 2).contiguous()
 
     def forward(self, x: Tensor, kv: tuple[Tensor, Tensor]) -> Tensor:
         q = self.heads(self.norm_q(linear(self.q, x))).to(self.v.weight.dtype).transpose(1, 2)

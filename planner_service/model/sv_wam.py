@@ -27,10 +27,11 @@ from dataclasses import dataclass
 from typing import Callable, Sequence, TypeVar
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from planner_service.config import EQUIVALENCE_TOLERANCE, WAN_TIME_SCALE, ConfigError, PlannerConfig, preset, require
-from planner_service.model.dit import LayerNorm, WanDiT, grid_positions, rope_tables
+from planner_service.model.dit import LayerNorm, WanDiT, grid_positions, linear, rope_tables
 from planner_service.model.vae import WanVAE
 
 VIDEO_BRANCH_PREFIXES = ("dit.head.", "vae.decoder.", "vae.conv2.")
@@ -73,7 +74,9 @@ class TokenEmbedder(nn.Module):
         self.pos = nn.Parameter(torch.zeros(num_tokens, dim))
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.mlp(x.float()) + self.pos  # (B, N, in) -> (B, N, D)
+        # `linear`: a few tokens against a large float32 weight take oneDNN's small-M GEMM on CPU (`small_m_onednn`)
+        h = F.silu(linear(self.mlp[0], x.float()))
+        return linear(self.mlp[2], h) + self.pos  # (B, N, in) -> (B, N, D)
 
 
 class ActionHead(nn.Module):
