@@ -43,9 +43,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def module_at(rev: str, file: str = "planner_service/model/vae.py", name: str = "vae_base"):
-    """`file` as it is at git revision `rev`, imported under its own name."""
-    src = subprocess.run(["git", "show", f"{rev}:{file}"], cwd=ROOT, check=True,
-                         capture_output=True, text=True).stdout
+    """`file` as it is at git revision `rev` (or in the folder `rev`, a copy of the tree at some revision, where
+    there is no git history: `benchmarks/gpu_prep.sh`), imported under its own name."""
+    if Path(rev).is_dir():
+        src = (Path(rev) / file).read_text()
+    else:
+        src = subprocess.run(["git", "show", f"{rev}:{file}"], cwd=ROOT, check=True,
+                             capture_output=True, text=True).stdout
     path = Path(tempfile.mkdtemp()) / f"{name}.py"
     path.write_text(src)
     spec = importlib.util.spec_from_file_location(name, path)
@@ -74,7 +78,7 @@ def build(variant: str, cfg, state: dict, base_mod, dtype: torch.dtype, device: 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--preset", default="demo", help="planner preset whose VAE config is used")
-    p.add_argument("--base", default="HEAD", help="git revision of the base variant")
+    p.add_argument("--base", default="HEAD", help="git revision of the base variant, or a folder holding its files")
     p.add_argument("--variants", default="base,new", help="comma list of base, new, new-refnorm, new-fused, new-cf")
     p.add_argument("--dtype", default="bfloat16")
     p.add_argument("--device", default="cpu")
@@ -101,8 +105,9 @@ def main(argv: list[str] | None = None) -> dict:
     base_mod = module_at(args.base) if "base" in variants else None
     base_prep = (module_at(args.base, "planner_service/preprocess.py", "preprocess_base")
                  if "base" in variants and args.from_mosaics else None)
-    base_rev = subprocess.run(["git", "rev-parse", "--short", args.base], cwd=ROOT, capture_output=True,
-                              text=True).stdout.strip()
+    base_rev = (Path(args.base).name if Path(args.base).is_dir() else
+                subprocess.run(["git", "rev-parse", "--short", args.base], cwd=ROOT, capture_output=True,
+                               text=True).stdout.strip())
     torch.manual_seed(args.seed)
     ref = vae_new.WanVAE(cfg, decoder=False)
     with torch.no_grad():  # non-trivial gammas and biases, so every norm and bias matters

@@ -2,10 +2,14 @@
 FLOP formulas are exact and its action path is the planner's. No timing is asserted (speed lives in
 benchmarks/)."""
 
+import importlib.metadata
 import json
+import re
+from pathlib import Path
 
 import pytest
 import torch
+from packaging.requirements import Requirement
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -151,3 +155,37 @@ def test_bench_times_a_checkpoint_it_loads_with_the_compiled_engine_beside_eager
     assert result["engine_check"]["compile"]["ok"] and result["setup_s"]["engine compile"] > 0
     assert result["engine_check"]["compile"]["engine_vs_eager"]["max_rel_diff"] <= 1e-4
     assert "| compile |" in (tmp_path / "ckpt.md").read_text()
+
+
+def _shell_array(text: str, name: str) -> list[str]:
+    """The words of a bash array `NAME=(...)` (one or more lines) in a script's text."""
+    body = re.search(rf"^{name}=\(([^)]*)\)", text, re.M)
+    assert body, f"{name}=(...) not found"
+    return body.group(1).split()
+
+
+def _dist(name: str) -> str:
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def test_gpu_kit_holds_every_runtime_dependency_at_the_tested_version():
+    """benchmarks/gpu_prep.sh: its wheels and the GPU image's packages together hold every runtime dependency of
+    the package and every dependency of each wheel (the closure a `pip install --no-deps` there needs), and each
+    wheel is pinned at the version this environment runs, so a bumped dependency cannot leave the kit stale."""
+    root = Path(__file__).resolve().parents[1]
+    script = (root / "benchmarks" / "gpu_prep.sh").read_text()
+    wheels = dict(w.split("==") for w in _shell_array(script, "WHEELS"))
+    wheels = {_dist(k): v for k, v in wheels.items()}
+    held = set(wheels) | {_dist(n) for n in _shell_array(script, "IMAGE_HAS")}
+    gpu_python = {"python_version": "3.12", "python_full_version": "3.12.3", "extra": ""}
+
+    def needs(dist: str) -> set[str]:  # runtime requirements (no extras) of an installed distribution there
+        return {_dist(r.name) for r in map(Requirement, importlib.metadata.requires(dist) or [])
+                if r.marker is None or r.marker.evaluate(gpu_python)}
+
+    missing = needs("planner-service") - held
+    assert not missing, f"runtime dependencies neither on the GPU image nor in the kit: {sorted(missing)}"
+    for name, version in wheels.items():
+        tested = importlib.metadata.version(name)
+        assert tested == version, f"{name}: the kit has {version}, the tests run {tested}"
+        assert needs(name) <= held, f"{name} needs {sorted(needs(name) - held)}: not on the GPU image, not in the kit"
