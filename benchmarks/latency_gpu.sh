@@ -39,8 +39,8 @@ ENGINES="${ENGINES:-cuda-graph,compile}"  # the latency run's engines beside eag
 SAMPLES="${SAMPLES:-30}"
 WARMUP="${WARMUP:-5}"
 CKPT="${CKPT:-/tmp/planner-ckpt-$PRESET}"
-VAE_BASE=$(ls -d .gpu/base/*/ 2>/dev/null | head -1)
-VAE_BASE="${VAE_BASE:-a8447c6~1}"
+VAE_BASE="${VAE_BASE:-$(ls -d .gpu/base/*/ 2>/dev/null | head -1)}"  # the VAE A/B's base: gpu_prep.sh's copy,
+VAE_BASE="${VAE_BASE:-a8447c6~1}"                                    # else the revision (needs git history)
 mkdir -p "$RES"
 status=0
 
