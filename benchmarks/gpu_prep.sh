@@ -3,7 +3,7 @@
 #
 # Into .gpu/ (git-ignored, about 4 MB), to travel with the working tree (`carry: [".gpu"]`):
 # - wheels/: the CPython 3.12 manylinux wheels of the serving dependencies (and theirs) that the GPU image lacks, at
-#   the versions the tests run with (tests/test_bench.py holds the list to the package's dependencies). The image
+#   the versions installed in the project's venv, which the tests run with. The image
 #   holds Python 3.12 with torch (CUDA), numpy, safetensors, opencv-python-headless, prometheus-client, httpx, h11,
 #   anyio and click (IMAGE_HAS), but not FastAPI, pydantic, uvicorn or simplejpeg, so neither the harness nor the
 #   service imports there without these.
@@ -13,24 +13,27 @@
 #   bash benchmarks/gpu_prep.sh            # then run latency_gpu.sh there (its header has the command)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-PY="${PY:-python3}"
+PY="${PY:-.venv/bin/python}"  # the tested environment (`make install`): each wheel at the version installed there
 DEST=.gpu
 VAE_BASE_REV="${VAE_BASE_REV:-a8447c6~1}"
 # What the GPU image already holds of the service's runtime dependencies and theirs (the device tool's package list).
 IMAGE_HAS=(torch numpy safetensors opencv-python-headless prometheus-client httpx httpcore h11 anyio idna certifi click)
+# What it lacks (tests/test_bench.py holds this list to the package's dependencies and theirs).
 WHEELS=(
-  fastapi==0.168.1 starlette==1.10.0 annotated-doc==0.0.7 opentelemetry-api==1.46.1
-  pydantic==2.14.4 pydantic-core==2.50.5 pydantic-settings==2.16.4 python-dotenv==1.2.4
-  annotated-types==0.8.0 typing-inspection==0.4.5 typing-extensions==4.16.0
-  uvicorn==0.57.0 python-multipart==0.0.36 simplejpeg==1.9.0
+  fastapi starlette annotated-doc opentelemetry-api pydantic pydantic-core pydantic-settings python-dotenv
+  annotated-types typing-inspection typing-extensions uvicorn python-multipart simplejpeg
 )
+pins=()
+for name in "${WHEELS[@]}"; do
+  pins+=("$name==$("$PY" -c "import importlib.metadata as m, sys; print(m.version(sys.argv[1]))" "$name")")
+done
 platforms=()
 for p in manylinux_2_28_x86_64 manylinux_2_27_x86_64 manylinux_2_17_x86_64 manylinux2014_x86_64 manylinux1_x86_64; do
   platforms+=(--platform "$p")
 done
 rm -rf "$DEST" && mkdir -p "$DEST/wheels"
 "$PY" -m pip download --quiet --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
-  "${platforms[@]}" -d "$DEST/wheels" "${WHEELS[@]}"
+  "${platforms[@]}" -d "$DEST/wheels" "${pins[@]}"
 base="$DEST/base/$(git rev-parse --short "$VAE_BASE_REV")"
 for f in planner_service/model/vae.py planner_service/preprocess.py; do
   mkdir -p "$base/$(dirname "$f")"

@@ -173,26 +173,23 @@ def _dist(name: str) -> str:
     return re.sub(r"[-_.]+", "-", name).lower()
 
 
-def test_gpu_kit_holds_every_runtime_dependency_at_the_tested_version():
+def test_gpu_kit_holds_every_runtime_dependency_and_theirs():
     """benchmarks/gpu_prep.sh: its wheels and the GPU image's packages together hold every runtime dependency of
-    the package and every dependency of each wheel (the closure a `pip install --no-deps` there needs), and each
-    wheel is pinned at the version this environment runs, so a bumped dependency cannot leave the kit stale."""
-    root = Path(__file__).resolve().parents[1]
-    script = (root / "benchmarks" / "gpu_prep.sh").read_text()
-    wheels = dict(w.split("==") for w in _shell_array(script, "WHEELS"))
-    wheels = {_dist(k): v for k, v in wheels.items()}
-    held = set(wheels) | {_dist(n) for n in _shell_array(script, "IMAGE_HAS")}
+    the package and every dependency of each wheel, as installed here (the closure a `pip install --no-deps`
+    there needs; the script takes each wheel at the version installed here), so a new dependency cannot leave
+    the kit short."""
+    script = (Path(__file__).resolve().parents[1] / "benchmarks" / "gpu_prep.sh").read_text()
+    wheels = {_dist(n) for n in _shell_array(script, "WHEELS")}
+    held = wheels | {_dist(n) for n in _shell_array(script, "IMAGE_HAS")}
     gpu_python = {"python_version": "3.12", "python_full_version": "3.12.3", "extra": ""}
 
-    def needs(dist: str) -> set[str]:  # runtime requirements (no extras) of an installed distribution there
+    def needs(dist: str) -> set[str]:  # runtime requirements (no extras) of an installed distribution, there
         return {_dist(r.name) for r in map(Requirement, importlib.metadata.requires(dist) or [])
                 if r.marker is None or r.marker.evaluate(gpu_python)}
 
     missing = needs("planner-service") - held
     assert not missing, f"runtime dependencies neither on the GPU image nor in the kit: {sorted(missing)}"
-    for name, version in wheels.items():
-        tested = importlib.metadata.version(name)
-        assert tested == version, f"{name}: the kit has {version}, the tests run {tested}"
+    for name in sorted(wheels):
         assert needs(name) <= held, f"{name} needs {sorted(needs(name) - held)}: not on the GPU image, not in the kit"
 
 
