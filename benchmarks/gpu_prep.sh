@@ -3,10 +3,10 @@
 #
 # Into .gpu/ (git-ignored, about 4 MB), to travel with the working tree (`carry: [".gpu"]`):
 # - wheels/: the CPython 3.12 manylinux wheels of the serving dependencies (and theirs) that the GPU image lacks, at
-#   the versions installed in the project's venv, which the tests run with. The image
-#   holds Python 3.12 with torch (CUDA), numpy, safetensors, opencv-python-headless, prometheus-client, httpx, h11,
-#   anyio and click (IMAGE_HAS), but not FastAPI, pydantic, uvicorn or simplejpeg, so neither the harness nor the
-#   service imports there without these.
+#   the versions installed in the project's venv (`make install`), which the tests run with. The image holds
+#   Python 3.12 with torch (CUDA), numpy, safetensors, opencv-python-headless, prometheus-client, httpx, h11, anyio
+#   and click (IMAGE_HAS), but not FastAPI, pydantic, uvicorn or simplejpeg, so neither the harness nor the service
+#   imports there without these.
 # - base/<commit>/: the files `benchmarks/vae_ab.py --base` reads at that revision (the GPU script's VAE A/B).
 # `benchmarks/latency_gpu.sh` installs the wheels with pip --no-index before its first step.
 #
