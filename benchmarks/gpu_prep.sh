@@ -23,10 +23,9 @@ WHEELS=(
   fastapi starlette annotated-doc opentelemetry-api pydantic pydantic-core pydantic-settings python-dotenv
   annotated-types typing-inspection typing-extensions uvicorn python-multipart simplejpeg
 )
-pins=()
-for name in "${WHEELS[@]}"; do
-  pins+=("$name==$("$PY" -c "import importlib.metadata as m, sys; print(m.version(sys.argv[1]))" "$name")")
-done
+version='import importlib.metadata as m, sys; print("\n".join(f"{n}=={m.version(n)}" for n in sys.argv[1:]))'
+mapfile -t pins < <("$PY" -c "$version" "${WHEELS[@]}")
+[ "${#pins[@]}" -eq "${#WHEELS[@]}" ] || { echo "not every wheel is installed in $PY's environment"; exit 1; }
 platforms=()
 for p in manylinux_2_28_x86_64 manylinux_2_27_x86_64 manylinux_2_17_x86_64 manylinux2014_x86_64 manylinux1_x86_64; do
   platforms+=(--platform "$p")

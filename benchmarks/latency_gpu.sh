@@ -47,17 +47,6 @@ VAE_BASE="${VAE_BASE:-a8447c6~1}"                                    # else the 
 mkdir -p "$RES"
 status=0
 
-# The wheels only where the interpreter lacks the serving dependencies (the GPU image), not over a full venv.
-if ! "$PY" -c "import fastapi, pydantic_settings, uvicorn, simplejpeg, multipart" 2> /dev/null \
-    && ls .gpu/wheels/*.whl > /dev/null 2>&1; then
-  "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/planner-site \
-    .gpu/wheels/*.whl || { echo "== wheels failed to install"; exit 1; }
-  export PYTHONPATH="/tmp/planner-site:$PWD${PYTHONPATH:+:$PYTHONPATH}"
-else
-  export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
-fi
-nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,power.limit --format=csv > "$RES/gpu-info.csv" 2>&1 || true
-
 step() {  # step NAME SECONDS CMD...: run within the deadline, log to $RES/NAME.log, remember a failure
   local name=$1 limit=$2; shift 2
   local left=$((BUDGET_S - (SECONDS - start)))
@@ -74,6 +63,17 @@ finish() {
   if [ -n "${ARCHIVE:-}" ]; then tar czf "$ARCHIVE" -C "$RES" . && echo "== packed $RES into $ARCHIVE"; fi
   exit $status
 }
+
+# The wheels only where the interpreter lacks the serving dependencies (the GPU image), not over a full venv.
+if ! "$PY" -c "import fastapi, pydantic_settings, uvicorn, simplejpeg, multipart" 2> /dev/null \
+    && ls .gpu/wheels/*.whl > /dev/null 2>&1; then
+  "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/planner-site \
+    .gpu/wheels/*.whl || { echo "== wheels failed to install"; status=1; finish; }
+  export PYTHONPATH="/tmp/planner-site:$PWD${PYTHONPATH:+:$PYTHONPATH}"
+else
+  export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
+fi
+nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,power.limit --format=csv > "$RES/gpu-info.csv" 2>&1 || true
 
 step imports 60 "$PY" -c "import planner_service.server.app, planner_service.bench, torch; \
 print('torch', torch.__version__, 'device', torch.cuda.get_device_name() if torch.cuda.is_available() else 'cpu')"

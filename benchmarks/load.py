@@ -15,8 +15,9 @@ First, a few requests one at a time (closed loop, nothing overlaps; the two endp
 every round) give each endpoint's service time and outside-model time alone; the goals are judged on these. Then
 the open-loop levels, the two endpoints' runs of each level one after the other (order swapped every level): on a
 shared machine whose speed drifts, endpoints measured in separate blocks minutes apart differ by the drift (one
-such run had the same model at 288 ms on /v1/plan and 427 ms streaming; alternated, 428 and 421 ms). If the model cannot serve one vehicle at 2 Hz, the
-open-loop levels start with one vehicle at 80% of the rate it sustains, so the error-free point is measured.
+such run had the same model at 288 ms on /v1/plan and 427 ms streaming; alternated, 428 and 421 ms). If the model
+cannot serve one vehicle at 2 Hz, the open-loop levels start with one vehicle at 80% of the rate it sustains, so the
+error-free point is measured.
 
 Requests: /v1/plan with 24 synthetic 1920x1080 JPEGs (quality 90, ~270 KB each) and 4 ego states;
 /v1/vehicles/{id}/plan with the 6 current 1080p JPEGs, one ego state and an increasing timestamp. Bodies are

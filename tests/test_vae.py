@@ -195,7 +195,7 @@ def test_wide_bf16_causal_conv_on_cpu_matches_float32_reference():
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])  # float32 runs in the output block itself
 @pytest.mark.parametrize("silu,prefix_frames,batch", [(True, 2, 1), (False, 0, 2), (True, 1, 2)])
-def test_row_blocked_norm_is_bitwise_the_reference_norm(monkeypatch, silu, prefix_frames, batch, dtype):
+def test_row_blocked_norm_equals_the_reference_norm(monkeypatch, silu, prefix_frames, batch, dtype):
     monkeypatch.setattr(vae_module, "NORM_BLOCK", 7 * 24)  # 24 channels: 7 rows a block, a ragged last block
     torch.manual_seed(0)
     cl = torch.channels_last_3d
