@@ -46,12 +46,15 @@ from planner_service.bench.paths import build_model  # noqa: E402
 from planner_service.bench.work import prefix_flops, step_bytes, step_flops  # noqa: E402
 from planner_service.config import ENGINES, PlannerConfig, dtype_name, preset, torch_dtype  # noqa: E402
 from planner_service.engine import Engine  # noqa: E402
+from planner_service.model import cpu_gemm  # noqa: E402
 from planner_service.model import dit as dit_module  # noqa: E402
 from planner_service.model.sv_wam import euler  # noqa: E402
 
-# --fusion-ab's forms: "none" is the plain model with the small-M oneDNN GEMMs (`dit.small_m_onednn`, not a
-# fusion: always on where it applies); the first form runs those GEMMs through torch (MKL) as well.
-FORMS = ("none, torch small-M GEMMs", "none", "qkv", "gelu", "qkv+gelu", "qkv+gelu+pack")
+# --fusion-ab's forms: "none" is the plain model with the small-M GEMMs it serves with (`cpu_gemm`'s kernel on an
+# AVX2 CPU, `dit.small_m_kernel`, else oneDNN's, `dit.small_m_onednn`: not fusions, always on where they apply); the
+# first form runs those GEMMs through torch (MKL), the second through oneDNN where the kernel would run.
+FORMS = ("none, torch small-M GEMMs", "none, oneDNN small-M GEMMs", "none", "qkv", "gelu", "qkv+gelu",
+         "qkv+gelu+pack")
 
 log = logging.getLogger("bench.core")
 
@@ -121,13 +124,15 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
     out["step_over_floor"] = out["step_ms"]["median"] / out["step_floor_ms"]
     out["step_gflop"] = step_flops(cfg) / 1e9
     if fusion_ab and engine_mode == "eager":
-        def fuse(qkv: bool, gelu: bool, pack: bool = False, small_m: bool = True):
+        def fuse(qkv: bool, gelu: bool, pack: bool = False, small_m: bool = True, kernel: bool = True):
             def set_forms():
                 dit_module.SMALL_M_ONEDNN = small_m and torch.backends.mkldnn.is_available()
+                cpu_gemm.ENABLED = small_m and kernel
                 model.dit.pack_weights(False), model.dit.fuse_qkv(qkv), model.dit.fuse_gelu(gelu)
                 model.dit.pack_weights(pack)
             return set_forms
-        forms = dict(zip(FORMS, (fuse(False, False, small_m=False), fuse(False, False), fuse(True, False),
+        forms = dict(zip(FORMS, (fuse(False, False, small_m=False), fuse(False, False, kernel=False),
+                                 fuse(False, False), fuse(True, False),
                                  fuse(False, True), fuse(True, True), fuse(True, True, True))))
         ab = interleaved({f"{part} {k}": (f, fn) for part, fn in (("prefix", prefix), ("step", step))
                           for k, f in forms.items()}, device, max(iters, 5))

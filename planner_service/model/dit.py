@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from planner_service.config import DiTConfig, require
+from planner_service.model import cpu_gemm
 
 
 # The row count oneDNN's weight layout is chosen for: an action step's 12 rows (the prefix's 1180 rows run as
@@ -46,9 +47,12 @@ def onednn_bf16() -> bool:
 
 def linear(layer: nn.Linear, x: Tensor) -> Tensor:
     """Run a Linear in its weight dtype (bf16 weights get bf16 inputs; fp32 weights fp32 inputs); a packed
-    weight (`pack_linear`) runs as oneDNN's GEMM on its blocked layout, and a few rows against a large float32
-    weight on CPU (the action steps) as oneDNN's GEMM on the plain weight (`small_m_onednn`)."""
+    weight (`pack_linear`) runs as oneDNN's GEMM on its blocked layout; a few float32 rows on an AVX2 CPU (the action
+    steps) as the hand-written kernel of `cpu_gemm` (`small_m_kernel`), elsewhere against a large float32 weight on
+    CPU as oneDNN's GEMM on the plain weight (`small_m_onednn`)."""
     w = layer.weight
+    if small_m_kernel(w, x):
+        return cpu_gemm.linear(x, w, layer.bias)
     if w.is_mkldnn or small_m_onednn(w, x):
         return torch.ops.mkldnn._linear_pointwise(x.to(w.dtype), w, layer.bias, "none", [], "")
     return layer(x.to(w.dtype))
@@ -61,15 +65,29 @@ def linear(layer: nn.Linear, x: Tensor) -> Tensor:
 SMALL_M_ROWS = 64
 SMALL_M_WEIGHT = 1 << 20  # elements
 SMALL_M_ONEDNN = torch.backends.mkldnn.is_available()
+# The hand-written kernel against oneDNN's, same AVX2 CPU (benchmarks/gemm_small_m.py): 1.3-2x from 1 to 24 rows
+# at every width, 1.1x at 48, even at 64 (its time grows with the rows, oneDNN's less).
+KERNEL_ROWS = 48
+
+
+def _inference_fp32_cpu(w: Tensor, x: Tensor) -> bool:
+    return (w.device.type == "cpu" and w.dtype == torch.float32 and x.dtype == torch.float32
+            and not (torch.is_grad_enabled() and (w.requires_grad or x.requires_grad))
+            and not torch.compiler.is_compiling())
+
+
+def small_m_kernel(w: Tensor, x: Tensor) -> bool:
+    """Whether `linear` runs x @ w.T with `cpu_gemm`'s kernel: CPU float32 inference (it has no backward), at most
+    KERNEL_ROWS rows, a dense weight, and the kernel built for this CPU (`cpu_gemm.available`)."""
+    return (x.numel() <= KERNEL_ROWS * x.shape[-1] and not w.is_mkldnn and _inference_fp32_cpu(w, x)
+            and cpu_gemm.available())
 
 
 def small_m_onednn(w: Tensor, x: Tensor) -> bool:
     """Whether `linear` runs x @ w.T with oneDNN on the dense weight: CPU float32 inference (the kernel has no
     backward), at most SMALL_M_ROWS rows against a weight of at least SMALL_M_WEIGHT elements."""
-    return (SMALL_M_ONEDNN and w.device.type == "cpu" and w.dtype == torch.float32 and x.dtype == torch.float32
-            and w.numel() >= SMALL_M_WEIGHT and x.numel() <= SMALL_M_ROWS * x.shape[-1]
-            and not (torch.is_grad_enabled() and (w.requires_grad or x.requires_grad))
-            and not torch.compiler.is_compiling())
+    return (SMALL_M_ONEDNN and w.numel() >= SMALL_M_WEIGHT and x.numel() <= SMALL_M_ROWS * x.shape[-1]
+            and _inference_fp32_cpu(w, x))
 
 
 def linear_gelu(layer: nn.Linear, x: Tensor, fused: bool = False) -> Tensor:
