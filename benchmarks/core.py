@@ -46,14 +46,15 @@ from planner_service.bench.paths import build_model  # noqa: E402
 from planner_service.bench.work import prefix_flops, step_bytes, step_flops  # noqa: E402
 from planner_service.config import ENGINES, PlannerConfig, dtype_name, preset, torch_dtype  # noqa: E402
 from planner_service.engine import Engine  # noqa: E402
-from planner_service.model import cpu_gemm  # noqa: E402
+from planner_service.model import cpu_kernels  # noqa: E402
 from planner_service.model import dit as dit_module  # noqa: E402
 from planner_service.model.sv_wam import euler  # noqa: E402
 
-# --fusion-ab's forms: "none" is the plain model with the small-M GEMMs it serves with (`cpu_gemm`'s kernel on an
-# AVX2 CPU, `dit.small_m_kernel`, else oneDNN's, `dit.small_m_onednn`: not fusions, always on where they apply); the
-# first form runs those GEMMs through torch (MKL), the second through oneDNN where the kernel would run.
-FORMS = ("none, torch small-M GEMMs", "none, oneDNN small-M GEMMs", "none", "qkv", "gelu", "qkv+gelu",
+# --fusion-ab's forms: "none" is the plain model with the step kernels it serves with (on an AVX2 CPU the hand-written
+# GEMM and attention of `cpu_kernels`, `dit.small_m_kernel` and `dit.few_query_kernel`; else oneDNN's small-M GEMM,
+# `dit.small_m_onednn`: not fusions, always on where they apply); the first form runs the few-row GEMMs through torch
+# (MKL), the second the GEMMs through oneDNN and the attention through torch's, where the hand-written ones would run.
+FORMS = ("none, torch small-M GEMMs", "none, oneDNN GEMMs + torch attention", "none", "qkv", "gelu", "qkv+gelu",
          "qkv+gelu+pack")
 
 log = logging.getLogger("bench.core")
@@ -127,7 +128,7 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
         def fuse(qkv: bool, gelu: bool, pack: bool = False, small_m: bool = True, kernel: bool = True):
             def set_forms():
                 dit_module.SMALL_M_ONEDNN = small_m and torch.backends.mkldnn.is_available()
-                cpu_gemm.ENABLED = small_m and kernel
+                cpu_kernels.ENABLED = small_m and kernel
                 model.dit.pack_weights(False), model.dit.fuse_qkv(qkv), model.dit.fuse_gelu(gelu)
                 model.dit.pack_weights(pack)
             return set_forms

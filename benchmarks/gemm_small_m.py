@@ -1,5 +1,5 @@
 """An action step's float32 GEMMs on CPU, three kernels side by side: torch's `F.linear` (MKL), oneDNN's GEMM on the
-plain weight (`dit.small_m_onednn`), and the hand-written kernel (`cpu_gemm`, what `dit.linear` serves with on AVX2).
+plain weight (`dit.small_m_onednn`), and the hand-written kernel (`cpu_kernels`, what `dit.linear` serves with on AVX2).
 
 What it measures: the DiT's Linear shapes at the 5B, small and demo widths at a few rows (12: one vehicle's action
 tokens; 24 and 48: batches of 2 and 4), each weight read from memory as in a step (the calls rotate over copies
@@ -25,7 +25,7 @@ import torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import add_output_flags, device_name, matmul_peak_flops, md_table, memory_bandwidth, write_results  # noqa: E402
 
-from planner_service.model import cpu_gemm  # noqa: E402
+from planner_service.model import cpu_kernels  # noqa: E402
 
 SHAPES = {"5B": ((3072, 3072), (14336, 3072), (3072, 14336)),
           "small": ((1024, 1024), (4096, 1024), (1024, 4096)),
@@ -36,8 +36,8 @@ ROTATE_BYTES = 256 << 20  # weight copies per shape: past the 32 MiB L3, as a st
 def kernels() -> dict:
     out = {"mkl": F.linear,
            "onednn": lambda x, w, b: torch.ops.mkldnn._linear_pointwise(x, w, b, "none", [], "")}
-    if cpu_gemm.available():
-        out["kernel"] = cpu_gemm.linear
+    if cpu_kernels.available():
+        out["kernel"] = cpu_kernels.linear
     return out
 
 

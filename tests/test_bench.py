@@ -27,6 +27,7 @@ from planner_service.cli import main as cli_main
 from planner_service.config import ConfigError
 from planner_service.clock import StageClock
 from planner_service.config import preset
+from planner_service.model import cpu_kernels
 from planner_service.planner import Planner
 
 CFG = preset("tiny")
@@ -39,9 +40,14 @@ def model():
 
 
 def counted_flops(fn) -> int:
-    # The math SDPA backend is plain matmuls, which the counter sees (the fused CPU kernel it does not).
-    with sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
-        fn()
+    # The math SDPA backend is plain matmuls, which the counter sees (the fused CPU kernel it does not, nor the
+    # hand-written step kernels called through ctypes: switched off while counting).
+    enabled, cpu_kernels.ENABLED = cpu_kernels.ENABLED, False
+    try:
+        with sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
+            fn()
+    finally:
+        cpu_kernels.ENABLED = enabled
     return counter.get_total_flops()
 
 

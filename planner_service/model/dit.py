@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from planner_service.config import DiTConfig, require
-from planner_service.model import cpu_gemm
+from planner_service.model import cpu_kernels
 
 
 # The row count oneDNN's weight layout is chosen for: an action step's 12 rows (the prefix's 1180 rows run as
@@ -48,11 +48,11 @@ def onednn_bf16() -> bool:
 def linear(layer: nn.Linear, x: Tensor) -> Tensor:
     """Run a Linear in its weight dtype (bf16 weights get bf16 inputs; fp32 weights fp32 inputs); a packed
     weight (`pack_linear`) runs as oneDNN's GEMM on its blocked layout; a few float32 rows on an AVX2 CPU (the action
-    steps) as the hand-written kernel of `cpu_gemm` (`small_m_kernel`), elsewhere against a large float32 weight on
+    steps) as the hand-written kernel of `cpu_kernels` (`small_m_kernel`), elsewhere against a large float32 weight on
     CPU as oneDNN's GEMM on the plain weight (`small_m_onednn`)."""
     w = layer.weight
     if small_m_kernel(w, x):
-        return cpu_gemm.linear(x, w, layer.bias)
+        return cpu_kernels.linear(x, w, layer.bias)
     if w.is_mkldnn or small_m_onednn(w, x):
         return torch.ops.mkldnn._linear_pointwise(x.to(w.dtype), w, layer.bias, "none", [], "")
     return layer(x.to(w.dtype))
@@ -77,10 +77,18 @@ def _inference_fp32_cpu(w: Tensor, x: Tensor) -> bool:
 
 
 def small_m_kernel(w: Tensor, x: Tensor) -> bool:
-    """Whether `linear` runs x @ w.T with `cpu_gemm`'s kernel: CPU float32 inference (it has no backward), at most
-    KERNEL_ROWS rows, a dense weight, and the kernel built for this CPU (`cpu_gemm.available`)."""
+    """Whether `linear` runs x @ w.T with `cpu_kernels`'s kernel: CPU float32 inference (it has no backward), at most
+    KERNEL_ROWS rows, a dense weight, and the kernel built for this CPU (`cpu_kernels.available`)."""
     return (x.numel() <= KERNEL_ROWS * x.shape[-1] and not w.is_mkldnn and _inference_fp32_cpu(w, x)
-            and cpu_gemm.available())
+            and cpu_kernels.available())
+
+
+def few_query_kernel(q: Tensor, k: Tensor, v: Tensor) -> bool:
+    """Whether `attention` runs on `cpu_kernels`' kernel: at most KERNEL_ROWS float32 query rows on CPU (an action
+    step's), no mask, no gradients, layouts it takes, and the kernel built for this CPU."""
+    return (q.shape[2] <= KERNEL_ROWS and cpu_kernels.attention_fits(q, k, v)
+            and not (torch.is_grad_enabled() and any(t.requires_grad for t in (q, k, v)))
+            and not torch.compiler.is_compiling() and cpu_kernels.available())
 
 
 def small_m_onednn(w: Tensor, x: Tensor) -> bool:
@@ -292,6 +300,8 @@ def attention(q: Tensor | None, k: Tensor, v: Tensor, *, key_ends: tuple[tuple[i
         if q is None:
             return None
         k, v = k_buf[:, :, :end], v_buf[:, :, :end]
+    if key_ends is None and mask is None and few_query_kernel(q, k, v):
+        return cpu_kernels.attention(q, k, v)  # (B, H, Lq, Dh)
     if key_ends is None:
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, H, Lq, Dh)
     parts, q_start = [], 0

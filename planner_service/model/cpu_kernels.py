@@ -1,19 +1,21 @@
-"""The action steps' float32 GEMM on an AVX2 CPU: a few rows against a large weight, as one hand-written kernel
-(`cpu_gemm.c`), built once per machine with the system C compiler and called through ctypes.
+"""The action steps' float32 kernels on an AVX2 CPU, hand-written (`cpu_kernels.c`), built once per machine with the
+system C compiler and called through ctypes: a few rows against a large weight (`linear`), and a few query rows
+against the prefix cache or the prompt (`attention`).
 
-Why: at an action step's 12 rows, oneDNN's and MKL's float32 kernels reach ~45% of a 2-core AVX2 CPU's peak, so a
-step ran at 2.6x its weight-read floor; this kernel runs the same GEMMs 1.3-1.9x faster (benchmarks/gemm_small_m.py).
+Why: at an action step's 12 rows, oneDNN's and MKL's float32 GEMMs reach ~45% of a 2-core AVX2 CPU's peak, so a
+step ran at 2.6x its weight-read floor; the kernel runs the same GEMMs 1.3-2x faster, and the attention 1.3-1.45x
+faster than torch's flash kernel (benchmarks/gemm_small_m.py; the step A/B in benchmarks/core.py --fusion-ab).
 
-Where it is used: `dit.linear` on CPU float32 inference, few rows, a large weight, and a CPU whose best kernels are
-AVX2 (`torch.backends.cpu.get_cpu_capability()`; on AVX512 and AMX CPUs, where it was never measured, oneDNN stays).
-Where there is no C compiler, the build fails or the cache folder cannot be written, `library()` is None (logged
-once) and `linear` keeps oneDNN's GEMM: the same products to float32 rounding.
+Where they are used: `dit.linear` and `dit.attention` on CPU float32 inference with few rows
+(`dit.small_m_kernel`, `dit.few_query_kernel`), on a CPU whose best kernels are AVX2
+(`torch.backends.cpu.get_cpu_capability()`; on AVX512 and AMX CPUs, where they were never measured, oneDNN and
+torch's attention stay). Where there is no C compiler, the build fails or the cache folder cannot be written,
+`library()` is None (logged once) and the model keeps those: the same results to float32 rounding.
 
 The library lands in PLANNER_KERNEL_DIR (default `$XDG_CACHE_HOME/planner_service`, else `~/.cache/planner_service`),
 named by a digest of the source and the flags, so a changed kernel is rebuilt and a built one is loaded in
-milliseconds, with no compiler needed then. `python -m planner_service.model.cpu_gemm` builds it ahead (the Docker
-image does, then drops the compiler).
-"""
+milliseconds, with no compiler needed then. `python -m planner_service.model.cpu_kernels` builds it ahead (the Docker
+image does, then drops the compiler). Neither kernel has a backward: gradients take torch's ops."""
 
 from __future__ import annotations
 
@@ -33,10 +35,10 @@ from torch import Tensor
 
 log = logging.getLogger(__name__)
 
-SOURCE = Path(__file__).with_name("cpu_gemm.c")
+SOURCE = Path(__file__).with_name("cpu_kernels.c")
 FLAGS = ("-O3", "-mavx2", "-mfma", "-fopenmp", "-fPIC", "-shared")
 BUILD_TIMEOUT_S = 120
-# A switch for benchmarks (core.py --fusion-ab, gemm_small_m.py): False routes `dit.linear` back to oneDNN.
+# A switch for benchmarks (core.py --fusion-ab): False routes `dit.linear` and `dit.attention` back to torch's ops.
 ENABLED = True
 
 
@@ -59,7 +61,7 @@ def compiler() -> str | None:
 def library_path() -> Path:
     """Where the kernel built from this source with these flags lives (or will)."""
     digest = hashlib.sha256(SOURCE.read_bytes() + " ".join(FLAGS).encode()).hexdigest()[:16]
-    return cache_dir() / f"cpu_gemm-{digest}.so"
+    return cache_dir() / f"cpu_kernels-{digest}.so"
 
 
 def build(cc: str, path: Path) -> None:
@@ -87,19 +89,20 @@ def library() -> ctypes.CDLL | None:
         if not path.exists():
             cc = compiler()
             if cc is None:
-                log.warning("no C compiler (cc, gcc or $CC) to build %s: the action steps' GEMMs stay on oneDNN",
+                log.warning("no C compiler (cc, gcc or $CC) to build %s: the action steps stay on torch's kernels",
                             SOURCE.name)
                 return None
             build(cc, path)
         lib = ctypes.CDLL(str(path))
     except (OSError, subprocess.SubprocessError) as e:
         detail = getattr(e, "stderr", None) or e
-        log.warning("building or loading %s failed, the action steps' GEMMs stay on oneDNN: %s", path, detail)
+        log.warning("building or loading %s failed, the action steps stay on torch's kernels: %s", path, detail)
         return None
-    fn = lib.cpu_gemm_small_m
-    fn.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
-                   ctypes.c_long, ctypes.c_long, ctypes.c_long, ctypes.c_int]
-    fn.restype = None
+    ptr, long = ctypes.c_void_p, ctypes.c_long
+    lib.cpu_gemm_small_m.argtypes = [ptr, long, ptr, ptr, ptr, long, long, long, ctypes.c_int]
+    lib.cpu_gemm_small_m.restype = None
+    lib.cpu_attention_few_queries.argtypes = [*[ptr, long, long, long] * 4, *[long] * 5, ctypes.c_float, ctypes.c_int]
+    lib.cpu_attention_few_queries.restype = ctypes.c_int
     return lib
 
 
@@ -120,6 +123,29 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
     library().cpu_gemm_small_m(rows.data_ptr(), rows.stride(0), w.data_ptr(), None if b is None else b.data_ptr(),
                                y.data_ptr(), rows.shape[0], n, k, torch.get_num_threads())
     return y.view(*x.shape[:-1], n)
+
+
+def attention(q: Tensor, k: Tensor, v: Tensor) -> Tensor:
+    """softmax(q k^T / sqrt(D)) v, every key visible, for float32 CPU tensors q (B, H, M, D), k and v (B, H, L, D)
+    with contiguous rows and D % 32 == 0 (`attention_fits`); `available()` must hold. Returns (B, H, M, D) as a
+    view of a (B, M, H, D) buffer, so that the output projection's transpose(1, 2).flatten(2) copies nothing."""
+    b, h, m, d = q.shape
+    out = torch.empty(b, m, h, d, dtype=torch.float32).transpose(1, 2)  # (B, H, M, D)
+    strides = lambda t: t.stride()[:3]  # noqa: E731
+    rc = library().cpu_attention_few_queries(q.data_ptr(), *strides(q), k.data_ptr(), *strides(k), v.data_ptr(),
+                                             *strides(v), out.data_ptr(), *strides(out), b, h, m, k.shape[2], d,
+                                             d ** -0.5, torch.get_num_threads())
+    if rc != 0:
+        raise MemoryError(f"cpu_attention_few_queries: no memory for {b * h} x {m} x {k.shape[2]} scores")
+    return out
+
+
+def attention_fits(q: Tensor, k: Tensor, v: Tensor) -> bool:
+    """The layouts `attention` takes: float32 CPU, rows contiguous, the channels a multiple of 32, keys present."""
+    return (all(t.device.type == "cpu" and t.dtype == torch.float32 and t.dim() == 4 and t.stride(-1) == 1
+                for t in (q, k, v))
+            and q.shape[-1] % 32 == 0 and k.shape[2] > 0 and k.shape == v.shape
+            and k.shape[-1] == q.shape[-1] and k.shape[:2] == q.shape[:2])
 
 
 if __name__ == "__main__":  # build ahead (whatever this CPU is: the library is checked where it is loaded)

@@ -1,0 +1,172 @@
+"""The action steps' hand-written float32 CPU kernels (model/cpu_kernels.c), the few-row GEMM and the few-query
+attention: their results, their build and load, their use by `linear` and `attention`."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from planner_service.model import cpu_kernels, dit
+
+needs_kernel = pytest.mark.skipif(not cpu_kernels.available(), reason="not an AVX2 CPU, or no C compiler")
+
+
+def reference(x, w, b):
+    return F.linear(x.double(), w.double(), None if b is None else b.double())
+
+
+def test_an_avx2_cpu_with_a_compiler_gets_the_kernel():
+    # Guards the skips below: where the kernel can be built it must be, not silently fall back.
+    if cpu_kernels.supported() and cpu_kernels.compiler():
+        assert cpu_kernels.available()
+
+
+@needs_kernel
+@pytest.mark.parametrize("rows", [1, 2, 3, 4, 5, 12, 13, 48])
+@pytest.mark.parametrize("n,k", [(1, 1), (3, 7), (5, 9), (4, 8), (130, 17), (64, 2050), (1027, 1000), (260, 3000)])
+def test_the_kernel_equals_the_float64_product(rows, n, k):
+    # N tails (n % 4), K tails (k % 8), K over several 1024-wide blocks, and the 3-row tiles' leftover rows.
+    g = torch.Generator().manual_seed(rows * 10007 + n * 31 + k)
+    x, w, b = torch.randn(rows, k, generator=g), torch.randn(n, k, generator=g), torch.randn(n, generator=g)
+    for bias in (b, None):
+        ref = reference(x, w, bias)
+        err = (cpu_kernels.linear(x, w, bias).double() - ref).abs().max().item()
+        assert err <= 1e-6 * (1 + k ** 0.5 * 4), (rows, n, k, err)  # a float32 sum of k products of N(0, 1) terms
+
+
+@needs_kernel
+def test_the_kernel_takes_strided_rows_and_leading_dims():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 6, 1100, generator=g)[..., :1030]  # rows 1100 floats apart
+    w, b = torch.randn(70, 1030, generator=g), torch.randn(70, generator=g)
+    y = cpu_kernels.linear(x, w, b)
+    assert y.shape == (2, 6, 70)
+    torch.testing.assert_close(y.double(), reference(x, w, b), rtol=0, atol=1e-4)
+
+
+@needs_kernel
+def test_the_kernel_repeats_bitwise_whatever_the_thread_count():
+    # Each output is one thread's sum in a fixed order, so the number of threads cannot change a bit.
+    g = torch.Generator().manual_seed(1)
+    x, w, b = torch.randn(12, 3000, generator=g), torch.randn(515, 3000, generator=g), torch.randn(515, generator=g)
+    threads = torch.get_num_threads()
+    try:
+        outs = []
+        for t in (1, 2, 3):
+            torch.set_num_threads(t)
+            outs.append(cpu_kernels.linear(x, w, b))
+    finally:
+        torch.set_num_threads(threads)
+    assert all(torch.equal(outs[0], o) for o in outs[1:])
+
+
+@pytest.fixture
+def fresh_library(monkeypatch, tmp_path):
+    """cpu_kernels' library looked up afresh in an empty folder (and the process's own restored afterwards)."""
+    monkeypatch.setenv("PLANNER_KERNEL_DIR", str(tmp_path))
+    cpu_kernels.library.cache_clear()
+    yield tmp_path
+    monkeypatch.undo()
+    cpu_kernels.library.cache_clear()
+
+
+@needs_kernel
+def test_the_kernel_is_built_once_then_loaded(fresh_library, monkeypatch):
+    assert cpu_kernels.library() is not None
+    built = cpu_kernels.library_path()
+    assert built.parent == fresh_library and built.exists()
+    assert [p.name for p in fresh_library.iterdir()] == [built.name]  # no temporary left behind
+    cpu_kernels.library.cache_clear()
+    monkeypatch.setenv("CC", "/nonexistent/cc")  # a built library needs no compiler
+    assert cpu_kernels.library() is not None
+
+
+@needs_kernel
+def test_a_failed_build_falls_back_to_torchs_kernels_and_says_so(fresh_library, monkeypatch, caplog):
+    monkeypatch.setenv("CC", "false")  # a compiler that fails
+    with caplog.at_level(logging.WARNING, logger=cpu_kernels.__name__):
+        assert not cpu_kernels.available()
+    assert "stay on torch's kernels" in caplog.text
+    assert list(fresh_library.iterdir()) == []  # nothing half-written is left to be loaded later
+    layer = torch.nn.Linear(1024, 1024)
+    x = torch.randn(1, 12, 1024)
+    with torch.no_grad():
+        assert not dit.small_m_kernel(layer.weight, x)
+        torch.testing.assert_close(dit.linear(layer, x), F.linear(x, layer.weight, layer.bias), rtol=1e-5, atol=1e-5)
+
+
+@needs_kernel
+def test_linear_runs_few_float32_inference_rows_on_the_kernel():
+    torch.manual_seed(0)
+    layer = torch.nn.Linear(256, 300)
+    step, prefix = torch.randn(1, 12, 256), torch.randn(1, dit.KERNEL_ROWS + 1, 256)
+    with torch.no_grad():
+        assert dit.small_m_kernel(layer.weight, step)
+        assert not dit.small_m_kernel(layer.weight, prefix)
+        assert not dit.small_m_kernel(layer.weight.bfloat16(), step.bfloat16())
+        torch.testing.assert_close(dit.linear(layer, step), F.linear(step, layer.weight, layer.bias),
+                                   rtol=1e-5, atol=1e-5)
+    assert not dit.small_m_kernel(layer.weight, step)  # gradients: torch's linear (the kernel has no backward)
+    dit.linear(layer, step).sum().backward()
+    assert layer.weight.grad is not None
+
+
+def sdpa64(q, k, v):
+    return F.scaled_dot_product_attention(q.double(), k.double(), v.double())
+
+
+@needs_kernel
+@pytest.mark.parametrize("b,h,m,keys,d", [(1, 8, 12, 1192, 128), (1, 4, 12, 64, 64), (2, 3, 13, 77, 32),
+                                         (1, 2, 1, 5, 32), (1, 1, 2, 33, 96), (3, 2, 48, 31, 64)])
+def test_the_attention_kernel_equals_the_float64_softmax_attention(b, h, m, keys, d):
+    # Key counts off the 4-key tiles, the 8-lane softmax vectors and the 32-key value blocks; 1-2 leftover rows.
+    g = torch.Generator().manual_seed(b * 1000 + m * 10 + keys)
+    k_buf, v_buf = torch.randn(b, h, keys + 9, d, generator=g), torch.randn(b, h, keys + 9, d, generator=g)
+    k, v = k_buf[:, :, :keys], v_buf[:, :, :keys]  # a cache's filled rows: views with the buffer's strides
+    q = 3 * torch.randn(b, m, h, d, generator=g).transpose(1, 2)  # (B, H, M, D) view of (B, M, H, D)
+    assert cpu_kernels.attention_fits(q, k, v)
+    out = cpu_kernels.attention(q, k, v)
+    assert out.shape == (b, h, m, d) and out.transpose(1, 2).is_contiguous()
+    ref = sdpa64(q, k, v)
+    torch_err = (F.scaled_dot_product_attention(q, k, v).double() - ref).abs().max().item()
+    assert (out.double() - ref).abs().max().item() <= max(2 * torch_err, 1e-6)  # as near as torch's float32 one
+
+
+@needs_kernel
+def test_the_attention_kernel_takes_one_prompt_for_a_batch():
+    # Cross-attention expands one prompt's K/V over the batch: stride 0 along B.
+    g = torch.Generator().manual_seed(3)
+    q = torch.randn(3, 2, 12, 64, generator=g)
+    k, v = (torch.randn(1, 2, 40, 64, generator=g).expand(3, -1, -1, -1) for _ in range(2))
+    torch.testing.assert_close(cpu_kernels.attention(q, k, v).double(), sdpa64(q, k, v), rtol=0, atol=2e-6)
+
+
+def test_attention_layouts_the_kernel_does_not_take():
+    q, k = torch.randn(1, 2, 12, 64), torch.randn(1, 2, 30, 64)
+    assert cpu_kernels.attention_fits(q, k, k)
+    assert not cpu_kernels.attention_fits(q[..., :48], k[..., :48], k[..., :48])  # D % 32
+    assert not cpu_kernels.attention_fits(q.transpose(-1, -2).contiguous().transpose(-1, -2), k, k)  # strided rows
+    assert not cpu_kernels.attention_fits(q.bfloat16(), k.bfloat16(), k.bfloat16())
+    assert not cpu_kernels.attention_fits(q, k[:, :, :0], k[:, :, :0])  # no keys
+
+
+@needs_kernel
+def test_attention_runs_an_action_steps_queries_on_the_kernel_and_the_rest_on_sdpa(monkeypatch):
+    g = torch.Generator().manual_seed(4)
+    q, k, v = (torch.randn(1, 2, n, 64, generator=g) for n in (12, 40, 40))
+    calls = []
+    kernel = cpu_kernels.attention
+    monkeypatch.setattr(cpu_kernels, "attention", lambda *a: calls.append(1) or kernel(*a))
+    with torch.no_grad():
+        step = dit.attention(q, k, v)
+        assert calls == [1]
+        torch.testing.assert_close(step.double(), sdpa64(q, k, v), rtol=0, atol=2e-6)
+        dit.attention(q, k, v, mask=torch.ones(12, 40, dtype=torch.bool))  # a mask: SDPA
+        dit.attention(torch.randn(1, 2, dit.KERNEL_ROWS + 1, 64), k, v)  # prefix-sized: SDPA
+        assert calls == [1]
+    q.requires_grad_(True)
+    dit.attention(q, k, v).sum().backward()  # gradients: SDPA
+    assert calls == [1] and q.grad is not None
