@@ -79,6 +79,7 @@ def test_the_kernel_is_built_once_then_loaded(fresh_library, monkeypatch):
     built = cpu_kernels.library_path()
     assert built.parent == fresh_library and built.exists()
     assert [p.name for p in fresh_library.iterdir()] == [built.name]  # no temporary left behind
+    assert built.stat().st_mode & 0o444 == 0o444  # loadable by another user (the image's)
     cpu_kernels.library.cache_clear()
     monkeypatch.setenv("CC", "/nonexistent/cc")  # a built library needs no compiler
     assert cpu_kernels.library() is not None

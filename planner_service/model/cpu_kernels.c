@@ -42,7 +42,7 @@ static inline __m256i tail_mask(long r) {
 
 /* y[i, j] += sum over k in [k0, k1) of x[i, k] w[j, k], for 3 rows of x and 4 rows of w; meanwhile rows [r0, r1)
  * of the weight block read next (pf, rows ldw apart, k1 - k0 wide) are prefetched into L2, so that its read from
- * memory overlaps this block's FMAs (1.1-1.4x at 1024 widths and below, even at 3072). */
+ * memory overlaps this block's FMAs (12 rows: 1.05-1.12x at 3072 widths, up to 1.35x at 1024, 1.45-1.7x at 256). */
 static void tile_4x3(const float *x, long ldx, const float *w, long ldw, float *y, long ldy, long k0, long k1,
                      const float *pf, long r0, long r1) {
     const float *w0 = w, *w1 = w + ldw, *w2 = w + 2 * ldw, *w3 = w + 3 * ldw;

@@ -73,6 +73,7 @@ def build(cc: str, path: Path) -> None:
     try:
         subprocess.run([cc, *FLAGS, str(SOURCE), "-o", tmp], check=True, capture_output=True, text=True,
                        timeout=BUILD_TIMEOUT_S)
+        os.chmod(tmp, 0o755)  # readable by every user: an image builds it as root and serves as another
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
