@@ -40,6 +40,7 @@ from planner_service.config import (
     SELF_CHECK_TOLERANCE, ConfigError, PlannerConfig, dtype_name, self_check_tolerance, torch_dtype)
 from planner_service.engine import Engine, action_noise
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
+from planner_service.model import cpu_kernels
 from planner_service.model.dit import onednn_bf16
 from planner_service.preprocess import reference_patches
 
@@ -199,8 +200,15 @@ class Planner:
                 "device": str(self.device), "dtype": self.dtype_name, "branches": list(self.model.branches),
                 "parameters": sum(t.numel() for t in self.model.parameters()),
                 "engine": self.engine.mode, "max_batch_size": self.engine.max_batch_size,
+                "step_kernels": self.step_kernels(),
             }
         return dict(self._card)
+
+    def step_kernels(self) -> str:
+        """Which kernels run the action steps' few-row GEMMs and attention: the hand-written AVX2 ones of
+        `model/cpu_kernels.py` (CPU float32 on an AVX2 CPU with them built), else torch's."""
+        fp32_cpu = self.device.type == "cpu" and self.model.compute_dtype == torch.float32
+        return "cpu_kernels (avx2)" if fp32_cpu and cpu_kernels.available() else "torch"
 
     @torch.inference_mode()
     def self_check(self, tolerance: float = SELF_CHECK_TOLERANCE, seed: int = 0) -> dict:

@@ -171,3 +171,15 @@ def test_attention_runs_an_action_steps_queries_on_the_kernel_and_the_rest_on_sd
     q.requires_grad_(True)
     dit.attention(q, k, v).sum().backward()  # gradients: SDPA
     assert calls == [1] and q.grad is not None
+
+
+def test_the_model_card_says_which_kernels_run_the_steps(monkeypatch):
+    from planner_service.bench.paths import build_model
+    from planner_service.config import preset
+    from planner_service.planner import Planner
+
+    cfg = preset("tiny")
+    planner = Planner(build_model(cfg, torch.float32, torch.device("cpu"), ("action",), seed=0), cfg)
+    assert planner.card()["step_kernels"] == ("cpu_kernels (avx2)" if cpu_kernels.available() else "torch")
+    monkeypatch.setattr(cpu_kernels, "ENABLED", False)
+    assert planner.step_kernels() == "torch"
