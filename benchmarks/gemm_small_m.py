@@ -23,7 +23,8 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_output_flags, device_name, matmul_peak_flops, md_table, memory_bandwidth, write_results  # noqa: E402
+from common import (  # noqa: E402
+    add_output_flags, device_name, matmul_peak_flops, md_table, memory_bandwidth, write_results)
 
 from planner_service.model import cpu_kernels  # noqa: E402
 

@@ -65,8 +65,8 @@ def linear(layer: nn.Linear, x: Tensor) -> Tensor:
 SMALL_M_ROWS = 64
 SMALL_M_WEIGHT = 1 << 20  # elements
 SMALL_M_ONEDNN = torch.backends.mkldnn.is_available()
-# The hand-written kernel against oneDNN's, same AVX2 CPU (benchmarks/gemm_small_m.py): 1.3-2x from 1 to 24 rows
-# at every width, 1.1x at 48, even at 64 (its time grows with the rows, oneDNN's less).
+# The hand-written kernel against oneDNN's, same AVX2 CPU (benchmarks/gemm_small_m.py, the 5B and small widths):
+# 1.5-1.9x at 12 rows, 1.24-1.6x at 24, 1.05-1.36x at 48, 0.96x at 64 (its time grows with the rows, oneDNN's less).
 KERNEL_ROWS = 48
 
 

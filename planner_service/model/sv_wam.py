@@ -74,7 +74,7 @@ class TokenEmbedder(nn.Module):
         self.pos = nn.Parameter(torch.zeros(num_tokens, dim))
 
     def forward(self, x: Tensor) -> Tensor:
-        # `linear`: a few tokens against a large float32 weight take oneDNN's small-M GEMM on CPU (`small_m_onednn`)
+        # `linear`: a few float32 tokens take the step's few-row GEMM on CPU (`small_m_kernel`, `small_m_onednn`)
         h = F.silu(linear(self.mlp[0], x.float()))
         return linear(self.mlp[2], h) + self.pos  # (B, N, in) -> (B, N, D)
 
