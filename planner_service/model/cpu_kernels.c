@@ -50,36 +50,31 @@ static void tile_4x3(const float *x, long ldx, const float *w, long ldw, float *
     __m256 a00 = _mm256_setzero_ps(), a01 = a00, a02 = a00, a03 = a00;
     __m256 a10 = a00, a11 = a00, a12 = a00, a13 = a00;
     __m256 a20 = a00, a21 = a00, a22 = a00, a23 = a00;
+    /* One 8-wide step of all 12 products, its vectors read by LOAD (whole, or masked at the row's end). */
+#define STEP_4X3(LOAD) do { \
+        __m256 v0 = LOAD(w0 + k), v1 = LOAD(w1 + k), v2 = LOAD(w2 + k), v3 = LOAD(w3 + k), u = LOAD(x0 + k); \
+        a00 = _mm256_fmadd_ps(u, v0, a00); a01 = _mm256_fmadd_ps(u, v1, a01); \
+        a02 = _mm256_fmadd_ps(u, v2, a02); a03 = _mm256_fmadd_ps(u, v3, a03); \
+        u = LOAD(x1 + k); \
+        a10 = _mm256_fmadd_ps(u, v0, a10); a11 = _mm256_fmadd_ps(u, v1, a11); \
+        a12 = _mm256_fmadd_ps(u, v2, a12); a13 = _mm256_fmadd_ps(u, v3, a13); \
+        u = LOAD(x2 + k); \
+        a20 = _mm256_fmadd_ps(u, v0, a20); a21 = _mm256_fmadd_ps(u, v1, a21); \
+        a22 = _mm256_fmadd_ps(u, v2, a22); a23 = _mm256_fmadd_ps(u, v3, a23); \
+    } while (0)
+#define MASKED(ptr) _mm256_maskload_ps(ptr, m)
     long k = k0;
     for (; k + 8 <= k1; k += 8) {
         if (((k - k0) & 15) == 0)
             for (long r = r0; r < r1; r++) _mm_prefetch((const char *)(pf + r * ldw + (k - k0)), _MM_HINT_T1);
-        __m256 v0 = _mm256_loadu_ps(w0 + k), v1 = _mm256_loadu_ps(w1 + k);
-        __m256 v2 = _mm256_loadu_ps(w2 + k), v3 = _mm256_loadu_ps(w3 + k);
-        __m256 u = _mm256_loadu_ps(x0 + k);
-        a00 = _mm256_fmadd_ps(u, v0, a00); a01 = _mm256_fmadd_ps(u, v1, a01);
-        a02 = _mm256_fmadd_ps(u, v2, a02); a03 = _mm256_fmadd_ps(u, v3, a03);
-        u = _mm256_loadu_ps(x1 + k);
-        a10 = _mm256_fmadd_ps(u, v0, a10); a11 = _mm256_fmadd_ps(u, v1, a11);
-        a12 = _mm256_fmadd_ps(u, v2, a12); a13 = _mm256_fmadd_ps(u, v3, a13);
-        u = _mm256_loadu_ps(x2 + k);
-        a20 = _mm256_fmadd_ps(u, v0, a20); a21 = _mm256_fmadd_ps(u, v1, a21);
-        a22 = _mm256_fmadd_ps(u, v2, a22); a23 = _mm256_fmadd_ps(u, v3, a23);
+        STEP_4X3(_mm256_loadu_ps);
     }
     if (k < k1) {
         __m256i m = tail_mask(k1 - k);
-        __m256 v0 = _mm256_maskload_ps(w0 + k, m), v1 = _mm256_maskload_ps(w1 + k, m);
-        __m256 v2 = _mm256_maskload_ps(w2 + k, m), v3 = _mm256_maskload_ps(w3 + k, m);
-        __m256 u = _mm256_maskload_ps(x0 + k, m);
-        a00 = _mm256_fmadd_ps(u, v0, a00); a01 = _mm256_fmadd_ps(u, v1, a01);
-        a02 = _mm256_fmadd_ps(u, v2, a02); a03 = _mm256_fmadd_ps(u, v3, a03);
-        u = _mm256_maskload_ps(x1 + k, m);
-        a10 = _mm256_fmadd_ps(u, v0, a10); a11 = _mm256_fmadd_ps(u, v1, a11);
-        a12 = _mm256_fmadd_ps(u, v2, a12); a13 = _mm256_fmadd_ps(u, v3, a13);
-        u = _mm256_maskload_ps(x2 + k, m);
-        a20 = _mm256_fmadd_ps(u, v0, a20); a21 = _mm256_fmadd_ps(u, v1, a21);
-        a22 = _mm256_fmadd_ps(u, v2, a22); a23 = _mm256_fmadd_ps(u, v3, a23);
+        STEP_4X3(MASKED);
     }
+#undef MASKED
+#undef STEP_4X3
     float *y0 = y, *y1 = y + ldy, *y2 = y + 2 * ldy;
     add4(y0, hsum4(a00, a01, a02, a03));
     add4(y1, hsum4(a10, a11, a12, a13));
@@ -269,9 +264,10 @@ int cpu_attention_few_queries(const float *q, long q_sb, long q_sh, long q_sm,
         for (long l0 = 0; l0 < L; l0 += V_BLOCK) {
             long n = L - l0 < V_BLOCK ? L - l0 : V_BLOCK;
             const float *vb = vh + l0 * v_sl;
-            if (l0 + V_BLOCK < L)  /* the next block's values, into L2 meanwhile */
-                for (long l = 0; l < (L - l0 - V_BLOCK < V_BLOCK ? L - l0 - V_BLOCK : V_BLOCK); l++)
-                    for (long d = 0; d < D; d += 16) _mm_prefetch((const char *)(vb + (V_BLOCK + l) * v_sl + d), _MM_HINT_T1);
+            long next = L - l0 - V_BLOCK < V_BLOCK ? L - l0 - V_BLOCK : V_BLOCK;  /* keys in the next block */
+            for (long l = 0; l < next; l++)  /* its values, into L2 meanwhile */
+                for (long d = 0; d < D; d += 16)
+                    _mm_prefetch((const char *)(vb + (V_BLOCK + l) * v_sl + d), _MM_HINT_T1);
             for (long d0 = 0; d0 < D; d0 += 32) {
                 long i = 0;
                 for (; i + 3 <= M; i += 3) pv_3x32(s + i * L + l0, L, vb + d0, v_sl, n, oh + i * o_sm + d0, o_sm);

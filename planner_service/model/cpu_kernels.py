@@ -118,8 +118,7 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
     rows = x.reshape(-1, k)
     if rows.stride(-1) != 1:
         rows = rows.contiguous()
-    w = weight if weight.is_contiguous() else weight.contiguous()
-    b = None if bias is None else bias.contiguous()
+    w, b = weight.contiguous(), None if bias is None else bias.contiguous()  # (no copy when they already are)
     y = torch.empty(rows.shape[0], n, dtype=torch.float32)  # (M, N)
     library().cpu_gemm_small_m(rows.data_ptr(), rows.stride(0), w.data_ptr(), None if b is None else b.data_ptr(),
                                y.data_ptr(), rows.shape[0], n, k, torch.get_num_threads())
