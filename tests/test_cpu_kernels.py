@@ -183,3 +183,135 @@ def test_the_model_card_says_which_kernels_run_the_steps(monkeypatch):
     assert planner.card()["step_kernels"] == ("cpu_kernels (avx2)" if cpu_kernels.available() else "torch")
     monkeypatch.setattr(cpu_kernels, "ENABLED", False)
     assert planner.step_kernels() == "torch"
+
+
+def random_block(dim, heads, ffn, seed):
+    """A Block with every tensor drawn (norm weights near 1, modulation small), as a trained one has them."""
+    from planner_service.config import DiTConfig
+
+    torch.manual_seed(seed)
+    block = dit.Block(DiTConfig(dim=dim, ffn_dim=ffn, num_heads=heads, num_layers=1)).eval().requires_grad_(False)
+    for name, p in block.named_parameters():
+        p.copy_(1 + 0.1 * torch.randn_like(p) if "norm" in name and "weight" in name
+                else 0.2 * torch.randn_like(p) if name == "modulation" else torch.randn_like(p) / p.shape[-1] ** 0.5)
+    return block
+
+
+def block_inputs(block, b, m, e0_b, text_b, keys, seed):
+    """x (B, M, D), e0 (e0_b, 1, 6, D), a cache (B, H, keys + m + 3, Dh) filled at rows [0, keys), a prompt's K/V."""
+    g = torch.Generator().manual_seed(seed)
+    d, h = block.norm1.normalized_shape[0], block.self_attn.num_heads
+    x, e0 = torch.randn(b, m, d, generator=g), 0.5 * torch.randn(e0_b, 1, 6, d, generator=g)
+    k_buf, v_buf = (torch.randn(b, h, keys + m + 3, d // h, generator=g) for _ in range(2))
+    with torch.no_grad():
+        text_kv = block.cross_attn.kv(torch.randn(text_b, 20, d, generator=g))
+    return x, e0, k_buf, v_buf, text_kv
+
+
+def run_block(block, x, e0, k_buf, v_buf, text_kv, start):
+    return block(x, e0, None, text_kv, cache=(k_buf, v_buf, start))
+
+
+@needs_kernel
+@pytest.mark.parametrize("dim,heads,ffn,b,m,e0_b,text_b", [
+    (64, 2, 128, 1, 12, 1, 1), (256, 4, 1024, 2, 12, 1, 1), (256, 4, 1024, 2, 12, 2, 2), (96, 3, 198, 3, 5, 1, 1),
+    (128, 1, 64, 4, 12, 4, 1)])
+def test_the_block_kernel_is_the_block_to_float32_rounding(dim, heads, ffn, b, m, e0_b, text_b, monkeypatch):
+    # One call of cpu_block_step against the same block op by op on torch's float32 ops (the block computes its
+    # norms in float32, so float64 is not a form it runs in): the same output and cache rows [start, start + m) to
+    # float32 rounding, every other cache row untouched.
+    block, keys = random_block(dim, heads, ffn, seed=dim + b), 37
+    x, e0, k_buf, v_buf, text_kv = block_inputs(block, b, m, e0_b, text_b, keys, seed=m)
+    assert dit.block_kernel(block, x, e0, (k_buf, v_buf, keys), text_kv) is not None
+    kernel_k, kernel_v, torch_k, torch_v = k_buf.clone(), v_buf.clone(), k_buf.clone(), v_buf.clone()
+    with torch.no_grad():
+        out = run_block(block, x, e0, kernel_k, kernel_v, text_kv, keys)
+        monkeypatch.setattr(cpu_kernels, "ENABLED", False)
+        ref = run_block(block, x, e0, torch_k, torch_v, text_kv, keys)
+    assert out.shape == x.shape and ref.abs().mean() > 0.3  # outputs O(1): the tolerances below mean something
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+    rows = slice(keys, keys + m)
+    torch.testing.assert_close(kernel_k[:, :, rows], torch_k[:, :, rows], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(kernel_v[:, :, rows], torch_v[:, :, rows], rtol=1e-5, atol=1e-5)
+    for got, before in ((kernel_k, k_buf), (kernel_v, v_buf)):
+        assert torch.equal(got[:, :, :keys], before[:, :, :keys])
+        assert torch.equal(got[:, :, keys + m:], before[:, :, keys + m:])
+
+
+@needs_kernel
+def test_the_block_kernel_repeats_bitwise_whatever_the_thread_count():
+    block = random_block(256, 4, 1024, seed=5)
+    x, e0, k_buf, v_buf, text_kv = block_inputs(block, 2, 12, 1, 1, 50, seed=6)
+    threads = torch.get_num_threads()
+    try:
+        outs = []
+        for t in (1, 2, 3):
+            torch.set_num_threads(t)
+            with torch.no_grad():
+                outs.append(run_block(block, x, e0, k_buf.clone(), v_buf.clone(), text_kv, 50))
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
+
+
+@needs_kernel
+def test_an_action_steps_block_runs_as_one_kernel_call_and_the_rest_op_by_op(monkeypatch):
+    block = random_block(64, 2, 128, seed=7)
+    x, e0, k_buf, v_buf, text_kv = block_inputs(block, 1, 12, 1, 1, 30, seed=8)
+    calls = []
+    kernel = cpu_kernels.block_step
+    monkeypatch.setattr(cpu_kernels, "block_step", lambda *a: calls.append(1) or kernel(*a))
+    cache = (k_buf, v_buf, 30)
+    with torch.no_grad():
+        run_block(block, x, e0, k_buf, v_buf, text_kv, 30)
+        assert calls == [1]
+        block(x, e0, None, text_kv, cache=cache, kv_only=True)  # the prefix's last layer
+        block(x, e0, torch.ones(12, 16, dtype=torch.complex64), text_kv, cache=cache)  # rotated rows (the prefix)
+        big = torch.randn(1, dit.KERNEL_ROWS + 1, 64)
+        block(big, e0, None, text_kv, cache=(torch.zeros(1, 2, 100, 32),) * 2 + (0,))  # prefix-sized
+        block(x, e0, None, text_kv, mask=torch.ones(12, 12, dtype=torch.bool))  # no cache
+        monkeypatch.setattr(dit, "BLOCK_KERNEL", False)
+        run_block(block, x, e0, k_buf, v_buf, text_kv, 30)  # the benchmark's switch
+        assert calls == [1]
+    monkeypatch.setattr(dit, "BLOCK_KERNEL", True)
+    block.requires_grad_(True)
+    run_block(block, x, e0, k_buf.clone(), v_buf.clone(), text_kv, 30).sum().backward()  # gradients: op by op
+    assert calls == [1] and block.ffn[0].weight.grad is not None
+
+
+def test_block_layouts_the_kernel_does_not_take():
+    block = random_block(64, 2, 128, seed=9)
+    x, e0, k_buf, v_buf, text_kv = block_inputs(block, 2, 12, 1, 1, 30, seed=10)
+    fits = lambda **kw: cpu_kernels.block_fits(  # noqa: E731
+        kw.get("tensors", block.kernel_tensors()), kw.get("heads", 2), kw.get("x", x), kw.get("e0", e0),
+        kw.get("k", k_buf), v_buf, kw.get("start", 30), *text_kv)
+    assert fits()
+    assert not fits(heads=4)  # head channels 16: not a multiple of 32
+    assert not fits(e0=torch.randn(2, 12, 6, 64))  # a time per token (the prefix's form)
+    assert not fits(start=k_buf.shape[2] - 11)  # no room for 12 rows after start
+    assert not fits(k=k_buf[:1])  # a cache for another batch
+    assert not fits(x=x.bfloat16())
+    weights = list(block.kernel_tensors())
+    weights[1] = weights[1].t().contiguous().t()  # a strided weight
+    assert not fits(tensors=tuple(weights))
+
+
+@needs_kernel
+def test_the_cached_steps_run_every_block_on_the_kernel_and_still_equal_the_masked_joint_forward(monkeypatch):
+    from planner_service.config import preset
+    from planner_service.model.sv_wam import SVWAM, init_weights
+
+    cfg = preset("tiny")
+    with torch.device("meta"):
+        model = SVWAM(cfg)
+    model = init_weights(model, 0).eval().prepare()
+    i, t = cfg.dummy_inputs(batch=3, seed=1), cfg.schedule()[1]
+    calls = []
+    kernel = cpu_kernels.block_step
+    monkeypatch.setattr(cpu_kernels, "block_step", lambda *a: calls.append(1) or kernel(*a))
+    with torch.no_grad():
+        v_cached = model.action_velocity(model.encode_prefix(i["state"], i["z_ref"]), i["a_t"], t)
+        assert len(calls) == cfg.dit.num_layers
+        v_joint, _ = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], t, mask="tensor")
+    assert len(calls) == cfg.dit.num_layers and v_joint.abs().mean() > 0.1
+    assert (v_cached - v_joint).abs().max().item() <= 1e-5

@@ -16,6 +16,7 @@
  */
 #include <immintrin.h>
 #include <math.h>
+#include <omp.h>
 #include <stdlib.h>
 
 /* K block: a 4-row weight tile (16 KiB) stays in L1 while up to 12 input rows (48 KiB) stay in L2. */
@@ -118,22 +119,23 @@ static void tile_nx1(const float *x, const float *w, long ldw, long rows, float 
     }
 }
 
-/* y[:, n0:n0 + 4] = x w[n0:n0 + 4]^T (+ bias) over all K, for the M rows of x (ldx apart); w's rows ldw apart,
- * y's ldy apart. */
+/* y[:, n0:n0 + 4] (+)= x[:, ka:kb] w[n0:n0 + 4, ka:kb]^T for the M rows of x (ldx apart); w's rows ldw apart, y's ldy
+ * apart. From ka = 0 the tile starts at the bias (or 0); a later range adds to it. */
 static void gemm_tile(const float *x, long ldx, const float *w, long ldw, const float *bias, float *y, long ldy,
-                      long M, long N, long K, long n0) {
+                      long M, long N, long ka, long kb, long n0) {
     long rows = N - n0 < 4 ? N - n0 : 4;
     const float *wt = w + n0 * ldw;
-    for (long i = 0; i < M; i++)
-        for (long j = 0; j < rows; j++) y[i * ldy + n0 + j] = bias ? bias[n0 + j] : 0.0f;
-    for (long k0 = 0; k0 < K; k0 += K_BLOCK) {
-        long k1 = k0 + K_BLOCK < K ? k0 + K_BLOCK : K, i = 0;
+    if (ka == 0)
+        for (long i = 0; i < M; i++)
+            for (long j = 0; j < rows; j++) y[i * ldy + n0 + j] = bias ? bias[n0 + j] : 0.0f;
+    for (long k0 = ka; k0 < kb; k0 += K_BLOCK) {
+        long k1 = k0 + K_BLOCK < kb ? k0 + K_BLOCK : kb, i = 0;
         if (rows < 4) {
             for (; i < M; i++) tile_nx1(x + i * ldx, wt, ldw, rows, y + i * ldy + n0, k0, k1);
             continue;
         }
         /* The block read next: this tile's next K block, else the next tile's first (or, at the end, this one). */
-        const float *pf = k1 < K ? wt + k1 : (n0 + 8 <= N ? wt + 4 * ldw : wt + k0);
+        const float *pf = k1 < kb ? wt + k1 : (n0 + 8 <= N ? wt + 4 * ldw + ka : wt + k0);
         long groups = M / 3;
         for (long g = 0; i + 3 <= M; i += 3, g++)
             tile_4x3(x + i * ldx, ldx, wt, ldw, y + i * ldy + n0, ldy, k0, k1, pf, 4 * g / groups,
@@ -142,13 +144,43 @@ static void gemm_tile(const float *x, long ldx, const float *w, long ldw, const 
     }
 }
 
-/* y = x w^T (+ bias). x: M rows at a stride of ldx floats; w: N x K contiguous; bias: N floats or NULL; y: M x N
- * contiguous. */
+/* K columns of x per pass over a thread's tiles: the pass's M x K_chunk slice of x (at most X_CHUNK_BYTES) stays in
+ * L2 for all of them. Without it a long K (the FFN's 14336) streamed all of x from L3 once per 4 weight rows. */
+#ifndef X_CHUNK_BYTES
+#define X_CHUNK_BYTES (256 * 1024)
+#endif
+
+static long k_chunk(long M) {
+    long blocks = X_CHUNK_BYTES / ((long)sizeof(float) * M * K_BLOCK);
+    return blocks > 1 ? blocks * K_BLOCK : K_BLOCK;
+}
+
+static void gelu_span(float *y, long n);
+
+/* y = x w^T (+ bias), then GELU(tanh) in place where gelu is set. x: M rows at a stride of ldx floats; w: N x K
+ * contiguous; bias: N floats or NULL; y: M x N contiguous. Each thread takes a contiguous range of 4-row tiles and
+ * runs it chunk of K by chunk; every y element sums its K blocks in ascending order, so the result does not depend on
+ * the thread count. */
+static void gemm_small_m(const float *x, long ldx, const float *w, const float *bias, float *y,
+                         long M, long N, long K, int threads, int gelu) {
+    long tiles = (N + 3) / 4, chunk = k_chunk(M);
+    #pragma omp parallel num_threads(threads) if (threads > 1)
+    {
+        long id = omp_get_thread_num(), nt = omp_get_num_threads();
+        long t0 = tiles * id / nt, t1 = tiles * (id + 1) / nt;
+        for (long ka = 0; ka < K; ka += chunk) {
+            long kb = ka + chunk < K ? ka + chunk : K;
+            for (long t = t0; t < t1; t++) gemm_tile(x, ldx, w, K, bias, y, N, M, N, ka, kb, 4 * t);
+        }
+        long c0 = 4 * t0, c1 = 4 * t1 < N ? 4 * t1 : N;  /* this thread's columns, still in its cache */
+        if (gelu && c1 > c0)
+            for (long i = 0; i < M; i++) gelu_span(y + i * N + c0, c1 - c0);
+    }
+}
+
 void cpu_gemm_small_m(const float *x, long ldx, const float *w, const float *bias, float *y,
                       long M, long N, long K, int threads) {
-    long tiles = (N + 3) / 4;
-    #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
-    for (long t = 0; t < tiles; t++) gemm_tile(x, ldx, w, K, bias, y, N, M, N, K, 4 * t);
+    gemm_small_m(x, ldx, w, bias, y, M, N, K, threads, 0);
 }
 
 /* exp(x) for x <= 0 (a softmax's shifted scores), Cephes' expf: x = n ln2 + r, |r| <= ln2 / 2, a degree-5
@@ -257,7 +289,7 @@ int cpu_attention_few_queries(const float *q, long q_sb, long q_sh, long q_sm,
             continue;
         }
         float *inv = s + M * L;
-        for (long n0 = 0; n0 < L; n0 += 4) gemm_tile(qh, q_sm, kh, k_sl, NULL, s, L, M, L, D, n0);
+        for (long n0 = 0; n0 < L; n0 += 4) gemm_tile(qh, q_sm, kh, k_sl, NULL, s, L, M, L, 0, D, n0);
         for (long i = 0; i < M; i++) inv[i] = softmax_row(s + i * L, L, scale);
         for (long i = 0; i < M; i++)
             for (long d = 0; d < D; d++) oh[i * o_sm + d] = 0.0f;
@@ -278,5 +310,146 @@ int cpu_attention_few_queries(const float *q, long q_sb, long q_sh, long q_sm,
             for (long d = 0; d < D; d++) oh[i * o_sm + d] *= inv[i];
         free(s);
     }
+    return failed ? -1 : 0;
+}
+
+/* ---- One transformer block of an action step, in one call ----
+ *
+ * A step's block is ~10 GEMMs and attentions around ~30 small ops on 12 rows (norms, modulation, gates, copies into
+ * the cache); run one by one from Python, the small ops and the calls cost ~1 ms a block at the small preset's
+ * widths, a fifth of a step. Here they run in C between the same kernels, the same arithmetic as `dit.Block.forward`
+ * in float32 (the GELU in `dit.gelu_tanh_`'s sigmoid form). */
+
+/* GELU(tanh) in place: h sigmoid(2u), 2u = K (h + 0.044715 h^3), K = 2 sqrt(2 / pi); the sigmoid from exp(-|z|). */
+static void gelu_span(float *y, long n) {
+    const double k = 2.0 * 0.79788456080286535588;  /* 2 sqrt(2 / pi) */
+    const __m256 c0 = _mm256_set1_ps((float)k), c1 = _mm256_set1_ps((float)(0.044715 * k));
+    const __m256 one = _mm256_set1_ps(1.0f), sign = _mm256_set1_ps(-0.0f);
+    for (long j = 0; j < n; j += 8) {
+        __m256i m = tail_mask(n - j);
+        __m256 h = _mm256_maskload_ps(y + j, m);
+        __m256 z = _mm256_mul_ps(_mm256_fmadd_ps(_mm256_mul_ps(h, h), c1, c0), h);
+        __m256 e = exp_nonpositive(_mm256_or_ps(z, sign));  /* exp(-|z|) */
+        __m256 r = _mm256_div_ps(one, _mm256_add_ps(one, e));
+        __m256 sig = _mm256_blendv_ps(r, _mm256_mul_ps(e, r), z);  /* z < 0 (sign bit set): e / (1 + e) */
+        _mm256_maskstore_ps(y + j, m, _mm256_mul_ps(h, sig));
+    }
+}
+
+static inline float sum_span(const float *x, long n) {  /* n % 8 == 0 */
+    __m256 a = _mm256_setzero_ps();
+    for (long j = 0; j < n; j += 8) a = _mm256_add_ps(a, _mm256_loadu_ps(x + j));
+    return hsum(a);
+}
+
+/* y[r] = LayerNorm(x[r]) a + c over D floats (D % 8 == 0), r < R. With modulated, a = 1 + scale and c = shift of the
+ * row's batch (b = r / M; scale, shift `sb` floats apart per batch); else a, c are the norm's weight and bias. */
+static void norm_rows(const float *x, float *y, long R, long M, long D, float eps, const float *scale,
+                      const float *shift, long sb, int modulated) {
+    const __m256 one = _mm256_set1_ps(1.0f);
+    for (long r = 0; r < R; r++) {
+        const float *xr = x + r * D, *a = scale + (r / M) * sb, *c = shift + (r / M) * sb;
+        float *yr = y + r * D;
+        __m256 mean = _mm256_set1_ps(sum_span(xr, D) / D), var = _mm256_setzero_ps();
+        for (long j = 0; j < D; j += 8) {
+            __m256 d = _mm256_sub_ps(_mm256_loadu_ps(xr + j), mean);
+            var = _mm256_fmadd_ps(d, d, var);
+        }
+        __m256 inv = _mm256_set1_ps(1.0f / sqrtf(hsum(var) / D + eps));
+        for (long j = 0; j < D; j += 8) {
+            __m256 n = _mm256_mul_ps(_mm256_sub_ps(_mm256_loadu_ps(xr + j), mean), inv), aj = _mm256_loadu_ps(a + j);
+            if (modulated) aj = _mm256_add_ps(aj, one);
+            _mm256_storeu_ps(yr + j, _mm256_fmadd_ps(n, aj, _mm256_loadu_ps(c + j)));
+        }
+    }
+}
+
+/* x[r] = RMSNorm(x[r]) w in place over D floats (D % 8 == 0), r < R. */
+static void rms_rows(float *x, long R, long D, float eps, const float *w) {
+    for (long r = 0; r < R; r++) {
+        float *xr = x + r * D;
+        __m256 ss = _mm256_setzero_ps();
+        for (long j = 0; j < D; j += 8) {
+            __m256 v = _mm256_loadu_ps(xr + j);
+            ss = _mm256_fmadd_ps(v, v, ss);
+        }
+        __m256 inv = _mm256_set1_ps(1.0f / sqrtf(hsum(ss) / D + eps));
+        for (long j = 0; j < D; j += 8) {
+            __m256 v = _mm256_mul_ps(_mm256_loadu_ps(xr + j), inv);
+            _mm256_storeu_ps(xr + j, _mm256_mul_ps(v, _mm256_loadu_ps(w + j)));
+        }
+    }
+}
+
+/* x[r] += g y[r], g the row's batch's gate (`sb` floats apart per batch), or 1 where gate is NULL. */
+static void add_rows(float *x, const float *y, long R, long M, long D, const float *gate, long sb) {
+    for (long r = 0; r < R; r++) {
+        float *xr = x + r * D;
+        const float *yr = y + r * D, *g = gate ? gate + (r / M) * sb : NULL;
+        for (long j = 0; j < D; j += 8) {
+            __m256 v = _mm256_loadu_ps(yr + j), xv = _mm256_loadu_ps(xr + j);
+            _mm256_storeu_ps(xr + j, g ? _mm256_fmadd_ps(_mm256_loadu_ps(g + j), v, xv) : _mm256_add_ps(xv, v));
+        }
+    }
+}
+
+/* The block's tensors, in the order `dit.Block.kernel_tensors` lists them. */
+enum { MODULATION, SA_WQ, SA_BQ, SA_WK, SA_BK, SA_WV, SA_BV, SA_WO, SA_BO, SA_NORM_Q, SA_NORM_K, NORM3_W, NORM3_B,
+       CA_WQ, CA_BQ, CA_WO, CA_BO, CA_NORM_Q, FFN_W1, FFN_B1, FFN_W2, FFN_B2, BLOCK_TENSORS };
+
+/* x (B x M rows of D, in place) = one block's forward for M action rows per batch (`dit.Block.forward` with a cache):
+ * e0 (B x 6 x D, e0_sb floats apart per batch; 0 broadcasts one) its time projection; this layer's cache k_c, v_c
+ * (B, H, T, Dh) take the rows' keys/values at [start, start + M) and the self-attention reads [0, start + M); the
+ * prompt's keys/values t_k, t_v (B, H, Lt, Dh; a batch stride of 0 broadcasts one). Strides in floats. Returns -1
+ * where its scratch memory cannot be allocated (x is then unspecified). */
+int cpu_block_step(const float *const *t, long D, long F, long H, float eps, float *x, long B, long M,
+                   const float *e0, long e0_sb,
+                   float *k_c, long kc_sb, long kc_sh, long kc_sl, float *v_c, long vc_sb, long vc_sh, long vc_sl,
+                   long start, const float *t_k, long tk_sb, long tk_sh, long tk_sl,
+                   const float *t_v, long tv_sb, long tv_sh, long tv_sl, long Lt, int threads) {
+    long R = B * M, Dh = D / H, S = 6 * D;
+    float scale = (float)(1.0 / sqrt((double)Dh));
+    float *buf = malloc(sizeof(float) * (B * S + R * (5 * D + F)));
+    if (!buf) return -1;
+    float *mod = buf, *h = mod + B * S, *q = h + R * D, *k = q + R * D, *v = k + R * D, *o = v + R * D, *f = o + R * D;
+    for (long b = 0; b < B; b++)  /* (B, 6, D): shift_sa, scale_sa, gate_sa, shift_ff, scale_ff, gate_ff */
+        for (long j = 0; j < S; j++) mod[b * S + j] = t[MODULATION][j] + e0[b * e0_sb + j];
+    int failed = 0;
+
+    /* self-attention against the cache */
+    norm_rows(x, h, R, M, D, eps, mod + D, mod, S, 1);
+    gemm_small_m(h, D, t[SA_WQ], t[SA_BQ], q, R, D, D, threads, 0);
+    gemm_small_m(h, D, t[SA_WK], t[SA_BK], k, R, D, D, threads, 0);
+    gemm_small_m(h, D, t[SA_WV], t[SA_BV], v, R, D, D, threads, 0);
+    rms_rows(q, R, D, eps, t[SA_NORM_Q]);
+    rms_rows(k, R, D, eps, t[SA_NORM_K]);
+    for (long b = 0; b < B; b++)
+        for (long i = 0; i < M; i++)
+            for (long hd = 0; hd < H; hd++) {
+                const float *kr = k + (b * M + i) * D + hd * Dh, *vr = v + (b * M + i) * D + hd * Dh;
+                float *kd = k_c + b * kc_sb + hd * kc_sh + (start + i) * kc_sl;
+                float *vd = v_c + b * vc_sb + hd * vc_sh + (start + i) * vc_sl;
+                for (long d = 0; d < Dh; d++) kd[d] = kr[d], vd[d] = vr[d];
+            }
+    failed |= cpu_attention_few_queries(q, M * D, Dh, D, k_c, kc_sb, kc_sh, kc_sl, v_c, vc_sb, vc_sh, vc_sl,
+                                        o, M * D, Dh, D, B, H, M, start + M, Dh, scale, threads);
+    gemm_small_m(o, D, t[SA_WO], t[SA_BO], h, R, D, D, threads, 0);
+    add_rows(x, h, R, M, D, mod + 2 * D, S);
+
+    /* cross-attention to the prompt (affine LayerNorm, no modulation, no gate) */
+    norm_rows(x, h, R, M, D, eps, t[NORM3_W], t[NORM3_B], 0, 0);
+    gemm_small_m(h, D, t[CA_WQ], t[CA_BQ], q, R, D, D, threads, 0);
+    rms_rows(q, R, D, eps, t[CA_NORM_Q]);
+    failed |= cpu_attention_few_queries(q, M * D, Dh, D, t_k, tk_sb, tk_sh, tk_sl, t_v, tv_sb, tv_sh, tv_sl,
+                                        o, M * D, Dh, D, B, H, M, Lt, Dh, scale, threads);
+    gemm_small_m(o, D, t[CA_WO], t[CA_BO], h, R, D, D, threads, 0);
+    add_rows(x, h, R, M, D, NULL, 0);
+
+    /* modulated FFN */
+    norm_rows(x, h, R, M, D, eps, mod + 4 * D, mod + 3 * D, S, 1);
+    gemm_small_m(h, D, t[FFN_W1], t[FFN_B1], f, R, F, D, threads, 1);
+    gemm_small_m(f, F, t[FFN_W2], t[FFN_B2], h, R, D, F, threads, 0);
+    add_rows(x, h, R, M, D, mod + 5 * D, S);
+    free(buf);
     return failed ? -1 : 0;
 }

@@ -104,6 +104,10 @@ def library() -> ctypes.CDLL | None:
     lib.cpu_gemm_small_m.restype = None
     lib.cpu_attention_few_queries.argtypes = [*[ptr, long, long, long] * 4, *[long] * 5, ctypes.c_float, ctypes.c_int]
     lib.cpu_attention_few_queries.restype = ctypes.c_int
+    cache_strides = [ptr, long, long, long]
+    lib.cpu_block_step.argtypes = [ptr, long, long, long, ctypes.c_float, ptr, long, long, ptr, long,
+                                   *cache_strides * 2, long, *cache_strides * 2, long, ctypes.c_int]
+    lib.cpu_block_step.restype = ctypes.c_int
     return lib
 
 
@@ -146,6 +150,51 @@ def attention_fits(q: Tensor, k: Tensor, v: Tensor) -> bool:
                 for t in (q, k, v))
             and q.shape[-1] % 32 == 0 and k.shape[2] > 0 and k.shape == v.shape
             and k.shape[-1] == q.shape[-1] and k.shape[:2] == q.shape[:2])
+
+
+def block_step(tensors: tuple[Tensor, ...], heads: int, eps: float, x: Tensor, e0: Tensor, k_buf: Tensor,
+               v_buf: Tensor, start: int, text_k: Tensor, text_v: Tensor) -> Tensor:
+    """One transformer block of an action step in one call, `dit.Block.forward` with a cache: x (B, M, D) ->
+    (B, M, D) float32. tensors: the block's, in `dit.Block.kernel_tensors`' order; e0 (B|1, 1, 6, D) the time
+    projection; k_buf, v_buf (B, H, T, Dh) this layer's cache, whose rows [start, start + M) take the rows' keys and
+    values; text_k, text_v (B|1, H, Lt, Dh) the prompt's. `block_fits` and `available()` must hold. No autograd."""
+    b, m, d = x.shape
+    out = x.clone(memory_format=torch.contiguous_format)  # (B, M, D), updated in place by the kernel
+    ptrs = (ctypes.c_void_p * len(tensors))(*(t.data_ptr() for t in tensors))
+    batch_stride = lambda t: t.stride(0) if t.shape[0] > 1 else 0  # noqa: E731  (0: one for every batch row)
+    caches = [a for t in (k_buf, v_buf) for a in (t.data_ptr(), *t.stride()[:3])]
+    prompt = [a for t in (text_k, text_v) for a in (t.data_ptr(), batch_stride(t), t.stride(1), t.stride(2))]
+    rc = library().cpu_block_step(ptrs, d, tensors[BLOCK_FFN_W1].shape[0], heads, eps, out.data_ptr(), b, m,
+                                  e0.data_ptr(), batch_stride(e0), *caches, start, *prompt, text_k.shape[2],
+                                  torch.get_num_threads())
+    if rc != 0:
+        raise MemoryError(f"cpu_block_step: no memory for the scratch of {b * m} rows")
+    return out
+
+
+BLOCK_FFN_W1 = 18  # the FFN's first weight in `dit.Block.kernel_tensors` (cpu_kernels.c's FFN_W1)
+
+
+def block_fits(tensors: tuple[Tensor, ...], heads: int, x: Tensor, e0: Tensor, k_buf: Tensor, v_buf: Tensor,
+               start: int, text_k: Tensor, text_v: Tensor) -> bool:
+    """The layouts `block_step` takes: float32 CPU throughout, dense contiguous block tensors, head channels a
+    multiple of 32, e0 one (6, D) matrix per batch row, the cache and prompt with contiguous rows and the cache
+    room for the rows after start."""
+    if x.dim() != 3 or x.dtype != torch.float32 or not x.is_cpu:
+        return False
+    b, m, d = x.shape
+    dh = d // heads
+    rows_ok = lambda t, n: (t.dim() == 4 and t.dtype == torch.float32 and t.is_cpu  # noqa: E731
+                            and t.shape[0] in (1, n) and t.shape[1] == heads and t.shape[3] == dh
+                            and t.stride(-1) == 1)
+    return (d % heads == 0 and dh % 32 == 0
+            and e0.shape == (e0.shape[0], 1, 6, d) and e0.shape[0] in (1, b) and e0.stride(3) == 1
+            and e0.stride(2) == d and e0.dtype == torch.float32
+            and rows_ok(k_buf, b) and rows_ok(v_buf, b) and k_buf.shape[0] == v_buf.shape[0] == b
+            and k_buf.shape[2] == v_buf.shape[2] >= start + m
+            and rows_ok(text_k, b) and rows_ok(text_v, b) and text_k.shape[:3] == text_v.shape[:3]
+            and text_k.shape[2] > 0
+            and all(t.dtype == torch.float32 and t.is_cpu and not t.is_mkldnn and t.is_contiguous() for t in tensors))
 
 
 if __name__ == "__main__":  # build ahead (whatever this CPU is: the library is checked where it is loaded)

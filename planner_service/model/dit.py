@@ -91,6 +91,24 @@ def few_query_kernel(q: Tensor, k: Tensor, v: Tensor) -> bool:
             and not torch.compiler.is_compiling() and cpu_kernels.available())
 
 
+# A switch for benchmarks/core.py's A/B: False runs an action step's blocks op by op (still on the kernels above).
+BLOCK_KERNEL = True
+
+
+def block_kernel(block: "Block", x: Tensor, e0: Tensor, cache: tuple[Tensor, Tensor, int],
+                 text_kv: tuple[Tensor, Tensor]) -> tuple[Tensor, ...] | None:
+    """The block's tensors where `Block.forward` runs as one call of `cpu_kernels.block_step` (at most KERNEL_ROWS
+    float32 rows of an action step against the cache on CPU, no gradients, the layouts it takes, the kernels built
+    for this CPU); else None."""
+    w = block.ffn[0].weight
+    if not (BLOCK_KERNEL and x.dim() == 3 and x.shape[0] * x.shape[1] <= KERNEL_ROWS and not w.is_mkldnn
+            and _inference_fp32_cpu(w, x) and cpu_kernels.available()):
+        return None
+    tensors = block.kernel_tensors()
+    fits = cpu_kernels.block_fits(tensors, block.self_attn.num_heads, x, e0, *cache, *text_kv)
+    return tensors if fits else None
+
+
 def small_m_onednn(w: Tensor, x: Tensor) -> bool:
     """Whether `linear` runs x @ w.T with oneDNN on the dense weight: CPU float32 inference (the kernel has no
     backward), at most SMALL_M_ROWS rows against a weight of at least SMALL_M_WEIGHT elements."""
@@ -339,7 +357,11 @@ class Block(nn.Module):
         kv_only: bool = False,
     ) -> Tensor:
         """x (B, L, D) fp32; e0 (B, L or 1, 6, D) fp32 time projection; key_ends / mask / cache as `attention`
-        takes them. kv_only stops after the cache write (the prefix's last layer) and returns x unchanged."""
+        takes them. kv_only stops after the cache write (the prefix's last layer) and returns x unchanged. An action
+        step's block on an AVX2 CPU runs as one call of `cpu_kernels.block_step` (`block_kernel`)."""
+        if (cache is not None and rope is None and key_ends is None and mask is None and not kv_only
+                and (tensors := block_kernel(self, x, e0, cache, text_kv)) is not None):
+            return cpu_kernels.block_step(tensors, self.self_attn.num_heads, self.norm1.eps, x, e0, *cache, *text_kv)
         shift_sa, scale_sa, gate_sa, shift_ff, scale_ff, gate_ff = (self.modulation + e0).unbind(2)  # (B, L, D)
         h = torch.addcmul(shift_sa, self.norm1(x), 1 + scale_sa)
         q, k, v = self.self_attn.qkv(h, rope, need_q=not kv_only)
@@ -350,6 +372,14 @@ class Block(nn.Module):
         x = x + self.cross_attn(self.norm3(x), text_kv)
         h = torch.addcmul(shift_ff, self.norm2(x), 1 + scale_ff)
         return torch.addcmul(x, gate_ff, linear(self.ffn[2], linear_gelu(self.ffn[0], h, self.fused_gelu)))
+
+    def kernel_tensors(self) -> tuple[Tensor, ...]:
+        """The tensors `cpu_kernels.block_step` reads, in its order (the enum in cpu_kernels.c)."""
+        sa, ca, ffn = self.self_attn, self.cross_attn, self.ffn
+        return (self.modulation, sa.q.weight, sa.q.bias, sa.k.weight, sa.k.bias, sa.v.weight, sa.v.bias,
+                sa.o.weight, sa.o.bias, sa.norm_q.weight, sa.norm_k.weight, self.norm3.weight, self.norm3.bias,
+                ca.q.weight, ca.q.bias, ca.o.weight, ca.o.bias, ca.norm_q.weight,
+                ffn[0].weight, ffn[0].bias, ffn[2].weight, ffn[2].bias)
 
 
 class Head(nn.Module):
