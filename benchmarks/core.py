@@ -8,7 +8,8 @@ What it measures, per dtype, in one run on one device (seeded random weights; la
 - the prefix pass's achieved FLOP/s (`planner_service.bench.work.prefix_flops`: reference/wan22.md section 4's count
   for the work the prefix actually does) as a fraction of a matmul peak measured in the same run;
 - one action step's time against its floor: the bytes it must read (block weights except the cached text K/V
-  projections, plus the prefix K/V cache) over a copy bandwidth measured in the same run;
+  projections, plus the prefix K/V cache) over a copy bandwidth measured in the same run, and its FLOPs at that
+  matmul peak; the roofline floor is the higher of the two;
 - with --fusion-ab (eager engine), the engine's load-time fusions (on by default) one by one: none, the fused
   q/k/v GEMM (`WanDiT.fuse_qkv`), the FFN GELU inside its GEMM as well (`WanDiT.fuse_gelu`), and the other block
   weights packed in oneDNN's layout as well (`WanDiT.pack_weights`, bf16 on CPU): prefix and
@@ -53,9 +54,10 @@ from planner_service.model.sv_wam import euler  # noqa: E402
 # --fusion-ab's forms: "none" is the plain model with the step kernels it serves with (on an AVX2 CPU the hand-written
 # GEMM and attention of `cpu_kernels`, `dit.small_m_kernel` and `dit.few_query_kernel`; else oneDNN's small-M GEMM,
 # `dit.small_m_onednn`: not fusions, always on where they apply); the first form runs the few-row GEMMs through torch
-# (MKL), the second the GEMMs through oneDNN and the attention through torch's, where the hand-written ones would run.
-FORMS = ("none, torch small-M GEMMs", "none, oneDNN GEMMs + torch attention", "none", "qkv", "gelu", "qkv+gelu",
-         "qkv+gelu+pack")
+# (MKL), the second the GEMMs through oneDNN and the attention through torch's, where the hand-written ones would run,
+# the third the hand-written GEMM and attention op by op, without the one-call block (`dit.block_kernel`).
+FORMS = ("none, torch small-M GEMMs", "none, oneDNN GEMMs + torch attention", "none, kernels op by op", "none", "qkv",
+         "gelu", "qkv+gelu", "qkv+gelu+pack")
 
 log = logging.getLogger("bench.core")
 
@@ -124,16 +126,24 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
     out["step_floor_ms"] = nbytes / bw * 1e3
     out["step_over_floor"] = out["step_ms"]["median"] / out["step_floor_ms"]
     out["step_gflop"] = step_flops(cfg) / 1e9
+    # The step's other floor: its FLOPs at the matmul peak. Where it is the higher one (12 float32 rows on a 2-core
+    # AVX2 CPU do 6 FLOP per weight byte, about what its peak over its copy bandwidth allows), no kernel reaches the
+    # read floor; the roofline floor is the higher of the two.
+    out["step_compute_floor_ms"] = step_flops(cfg) / peak * 1e3
+    out["step_roofline_floor_ms"] = max(out["step_floor_ms"], out["step_compute_floor_ms"])
+    out["step_over_roofline_floor"] = out["step_ms"]["median"] / out["step_roofline_floor_ms"]
     if fusion_ab and engine_mode == "eager":
-        def fuse(qkv: bool, gelu: bool, pack: bool = False, small_m: bool = True, kernel: bool = True):
+        def fuse(qkv: bool, gelu: bool, pack: bool = False, small_m: bool = True, kernel: bool = True,
+                 block: bool = True):
             def set_forms():
                 dit_module.SMALL_M_ONEDNN = small_m and torch.backends.mkldnn.is_available()
                 cpu_kernels.ENABLED = small_m and kernel
+                dit_module.BLOCK_KERNEL = block
                 model.dit.pack_weights(False), model.dit.fuse_qkv(qkv), model.dit.fuse_gelu(gelu)
                 model.dit.pack_weights(pack)
             return set_forms
         forms = dict(zip(FORMS, (fuse(False, False, small_m=False), fuse(False, False, kernel=False),
-                                 fuse(False, False), fuse(True, False),
+                                 fuse(False, False, block=False), fuse(False, False), fuse(True, False),
                                  fuse(False, True), fuse(True, True), fuse(True, True, True))))
         ab = interleaved({f"{part} {k}": (f, fn) for part, fn in (("prefix", prefix), ("step", step))
                           for k, f in forms.items()}, device, max(iters, 5))
@@ -200,9 +210,11 @@ def markdown(cfg: PlannerConfig, device: str, results: list[dict]) -> str:
     rows = [[r["dtype"], f"{r['prefix_tflop']:.3f}", f"{r['prefix_achieved_tflops']:.3f}",
              f"{r['matmul_peak_tflops']:.3f}", f"{r['prefix_fraction_of_peak']:.2f}",
              f"{r['step_bytes'] / 1e6:.1f}", f"{r['bandwidth_gbs']:.1f}", f"{r['step_floor_ms']:.2f}",
-             f"{r['step_over_floor']:.2f}x"] for r in results]
+             f"{r['step_over_floor']:.2f}x", f"{r['step_compute_floor_ms']:.2f}",
+             f"{r['step_over_roofline_floor']:.2f}x"] for r in results]
     lines.append(md_table(["dtype", "prefix TFLOP", "achieved TFLOP/s", "matmul peak TFLOP/s", "fraction",
-                           "step MB read", "copy GB/s", "step floor ms", "step / floor"], rows))
+                           "step MB read", "copy GB/s", "step read floor ms", "step / read floor",
+                           "step FLOPs at peak ms", "step / roofline floor"], rows))
     ab = [r for r in results if "fusion_ab" in r]
     if ab:
         lines += ["", "Load-time fusions (the eager engine's default on CPU bf16: qkv+gelu+pack) one by one, interleaved "

@@ -213,7 +213,12 @@ static float softmax_row(float *s, long L, float scale) {
     for (int j = 0; j < 8; j++) mx = lanes[j] > mx ? lanes[j] : mx;
     for (long j = l; j < L; j++) mx = s[j] > mx ? s[j] : mx;
     __m256 vs = _mm256_set1_ps(scale), vm = _mm256_set1_ps(scale * mx), sum = _mm256_setzero_ps();
-    for (l = 0; l < L; l += 8) {
+    for (l = 0; l + 8 <= L; l += 8) {  /* whole vectors: AMD CPUs run a masked store as slow microcode */
+        __m256 p = exp_nonpositive(_mm256_fmsub_ps(_mm256_loadu_ps(s + l), vs, vm));
+        _mm256_storeu_ps(s + l, p);
+        sum = _mm256_add_ps(sum, p);
+    }
+    if (l < L) {
         __m256i m = tail_mask(L - l);
         __m256 p = exp_nonpositive(_mm256_fmsub_ps(_mm256_maskload_ps(s + l, m), vs, vm));
         p = _mm256_and_ps(p, _mm256_castsi256_ps(m));  /* lanes past L add nothing */
@@ -321,18 +326,21 @@ int cpu_attention_few_queries(const float *q, long q_sb, long q_sh, long q_sm,
  * in float32 (the GELU in `dit.gelu_tanh_`'s sigmoid form). */
 
 /* GELU(tanh) in place: h sigmoid(2u), 2u = K (h + 0.044715 h^3), K = 2 sqrt(2 / pi); the sigmoid from exp(-|z|). */
+static inline __m256 gelu8(__m256 h, __m256 c0, __m256 c1) {
+    __m256 z = _mm256_mul_ps(_mm256_fmadd_ps(_mm256_mul_ps(h, h), c1, c0), h);
+    __m256 e = exp_nonpositive(_mm256_or_ps(z, _mm256_set1_ps(-0.0f)));  /* exp(-|z|) */
+    __m256 r = _mm256_div_ps(_mm256_set1_ps(1.0f), _mm256_add_ps(_mm256_set1_ps(1.0f), e));
+    return _mm256_mul_ps(h, _mm256_blendv_ps(r, _mm256_mul_ps(e, r), z));  /* z < 0 (sign set): e / (1 + e) */
+}
+
 static void gelu_span(float *y, long n) {
     const double k = 2.0 * 0.79788456080286535588;  /* 2 sqrt(2 / pi) */
     const __m256 c0 = _mm256_set1_ps((float)k), c1 = _mm256_set1_ps((float)(0.044715 * k));
-    const __m256 one = _mm256_set1_ps(1.0f), sign = _mm256_set1_ps(-0.0f);
-    for (long j = 0; j < n; j += 8) {
+    long j = 0;
+    for (; j + 8 <= n; j += 8) _mm256_storeu_ps(y + j, gelu8(_mm256_loadu_ps(y + j), c0, c1));
+    if (j < n) {  /* masked only at the end: AMD CPUs run a masked store as slow microcode */
         __m256i m = tail_mask(n - j);
-        __m256 h = _mm256_maskload_ps(y + j, m);
-        __m256 z = _mm256_mul_ps(_mm256_fmadd_ps(_mm256_mul_ps(h, h), c1, c0), h);
-        __m256 e = exp_nonpositive(_mm256_or_ps(z, sign));  /* exp(-|z|) */
-        __m256 r = _mm256_div_ps(one, _mm256_add_ps(one, e));
-        __m256 sig = _mm256_blendv_ps(r, _mm256_mul_ps(e, r), z);  /* z < 0 (sign bit set): e / (1 + e) */
-        _mm256_maskstore_ps(y + j, m, _mm256_mul_ps(h, sig));
+        _mm256_maskstore_ps(y + j, m, gelu8(_mm256_maskload_ps(y + j, m), c0, c1));
     }
 }
 
