@@ -1,13 +1,17 @@
 """The action steps' float32 kernels on an AVX2 CPU, hand-written (`cpu_kernels.c`), built once per machine with the
-system C compiler and called through ctypes: a few rows against a large weight (`linear`), and a few query rows
-against the prefix cache or the prompt (`attention`).
+system C compiler and called through ctypes: a few rows against a large weight (`linear`), a few query rows against
+the prefix cache or the prompt (`attention`), and a whole transformer block of an action step in one call
+(`block_step`: those GEMMs and attentions with the norms, modulation, gates, cache writes and GELU between them).
 
 Why: at an action step's 12 rows, oneDNN's and MKL's float32 GEMMs reach ~45% of a 2-core AVX2 CPU's peak, so a
 step ran at 2.6x its weight-read floor; the kernel runs the same GEMMs 1.3-2x faster, and the attention 1.3-1.45x
-faster than torch's flash kernel (benchmarks/gemm_small_m.py; the step A/B in benchmarks/core.py --fusion-ab).
+faster than torch's flash kernel (benchmarks/gemm_small_m.py; the step A/B in benchmarks/core.py --fusion-ab). Run op
+by op from Python, a block's ~30 small ops and ~10 kernel calls on 12 rows then cost about as much as its arithmetic
+at the demo's widths and a fifth of a step at the small preset's; `block_step` runs them in C.
 
 Where they are used: `dit.linear` and `dit.attention` on CPU float32 inference with few rows
-(`dit.small_m_kernel`, `dit.few_query_kernel`), on a CPU whose best kernels are AVX2
+(`dit.small_m_kernel`, `dit.few_query_kernel`), and `dit.Block.forward` for an action step's block
+(`dit.block_kernel`), on a CPU whose best kernels are AVX2
 (`torch.backends.cpu.get_cpu_capability()`; on AVX512 and AMX CPUs, where they were never measured, oneDNN and
 torch's attention stay). Where there is no C compiler, the build fails or the cache folder cannot be written,
 `library()` is None (logged once) and the model keeps those: the same results to float32 rounding.
