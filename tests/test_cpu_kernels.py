@@ -315,3 +315,60 @@ def test_the_cached_steps_run_every_block_on_the_kernel_and_still_equal_the_mask
         v_joint, _ = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], t, mask="tensor")
     assert len(calls) == cfg.dit.num_layers and v_joint.abs().mean() > 0.1
     assert (v_cached - v_joint).abs().max().item() <= 1e-5
+
+
+def rms_norm64(x, g, silu):
+    y = x.double() / x.double().norm(dim=1, keepdim=True).clamp_min(1e-12) * g.double()
+    return F.silu(y) if silu else y
+
+
+@needs_kernel
+@pytest.mark.parametrize("rows,c", [(1, 8), (7, 8), (8, 8), (1003, 8), (77, 16), (9, 24), (130, 96)])
+@pytest.mark.parametrize("silu", [True, False])
+def test_the_vae_norm_kernel_equals_the_float64_norm(rows, c, silu):
+    # Row counts off the 8-row groups; a zero row (the norm's 1e-12 floor); large and tiny values for the SiLU.
+    g = torch.Generator().manual_seed(rows * 100 + c)
+    x, gamma = 10 * torch.randn(rows, c, generator=g), torch.rand(c, generator=g) + 0.5
+    x[0] = 0
+    y = torch.full_like(x, float("nan"))
+    assert cpu_kernels.rms_norm_fits(x, y, gamma)
+    cpu_kernels.rms_norm_rows(x, y, gamma, silu)
+    torch.testing.assert_close(y.double(), rms_norm64(x, gamma, silu), rtol=2e-6, atol=1e-7)
+
+
+@needs_kernel
+def test_the_vae_norm_kernel_repeats_bitwise_whatever_the_thread_count():
+    x, gamma = torch.randn(50000, 8), torch.rand(8) + 0.5
+    threads = torch.get_num_threads()
+    outs = []
+    try:
+        for t in (1, 2, 3):
+            torch.set_num_threads(t)
+            outs.append(torch.empty_like(x))
+            cpu_kernels.rms_norm_rows(x, outs[-1], gamma, True)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
+
+
+@needs_kernel
+def test_the_vaes_float32_channels_last_norm_runs_on_the_kernel_and_the_rest_on_torch(monkeypatch):
+    from planner_service.model import vae
+
+    calls = []
+    kernel = cpu_kernels.rms_norm_rows
+    monkeypatch.setattr(cpu_kernels, "rms_norm_rows", lambda *a: calls.append(1) or kernel(*a))
+    cl = torch.channels_last_3d
+    x, g = torch.randn(2, 16, 3, 4, 5).contiguous(memory_format=cl), torch.rand(16, 1, 1, 1) + 0.5
+    prefix = torch.randn(2, 16, 2, 4, 5)
+    with torch.no_grad():
+        out = vae.rms_norm_rows(x, g, True, prefix)
+        assert calls == [1, 1]  # one pass per batch row, written after the prefix frames
+        torch.testing.assert_close(out, vae.rms_norm(x, g, True, prefix), rtol=2e-6, atol=1e-7)
+        vae.rms_norm_rows(x.bfloat16(), g.bfloat16(), True)  # 16-bit: torch's blocks
+        vae.rms_norm_rows(torch.randn(1, 12, 2, 4, 5).contiguous(memory_format=cl), torch.rand(12, 1, 1, 1), True)
+        vae.rms_norm_rows(x.contiguous(), g, True)  # not channels-last: the reference norm
+        assert calls == [1, 1]
+    x.requires_grad_(True)
+    vae.rms_norm_rows(x, g, True).sum().backward()  # gradients: the reference norm
+    assert calls == [1, 1] and x.grad is not None

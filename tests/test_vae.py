@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 
 from planner_service.config import VAEConfig
+from planner_service.model import cpu_kernels
 from planner_service.model import vae as vae_module
 from planner_service.model.vae import (AvgDown3D, AttentionBlock, CausalConv3d, DupUp3D, FeatureCache, WanVAE,
                                        _pad_right_bottom, patchify, rms_norm, rms_norm_rows, unpatchify)
@@ -207,6 +208,8 @@ def test_row_blocked_norm_equals_the_reference_norm(monkeypatch, silu, prefix_fr
     want = rms_norm(x, g, silu, prefix)
     if dtype == torch.bfloat16:
         assert torch.equal(out, want)
+    elif cpu_kernels.available():  # float32 on an AVX2 CPU: the hand-written kernel's one pass, to float32 rounding
+        torch.testing.assert_close(out, want, rtol=2e-6, atol=1e-7)
     else:  # float32 SiLU's vectorized loop ends each block with a tail that rounds its last bit differently
         torch.testing.assert_close(out, want, rtol=1e-6, atol=1e-7)
         assert torch.equal(out, want) or silu

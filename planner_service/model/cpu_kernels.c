@@ -461,3 +461,55 @@ int cpu_block_step(const float *const *t, long D, long F, long H, float eps, flo
     free(buf);
     return failed ? -1 : 0;
 }
+
+/* ---- The VAE's RMS_norm (+ SiLU) over channels-last pixel rows ----
+ *
+ * y[r] = x[r] / max(||x[r]||, 1e-12) g, then SiLU where silu is set, for R rows of C channels (C % 8 == 0): one pass
+ * through memory. torch's ops for it (norm, clamp, divide, scale, SiLU) run at ~3 GB/s at the demo encoder's 8
+ * channels, each a call over a block of rows; here a row is one or a few vectors. The reciprocals (of the norm, and
+ * the sigmoid's) are rcpps + one Newton step, within 2 float32 ulps of a division. */
+
+static inline __m256 reciprocal(__m256 a) {
+    __m256 r = _mm256_rcp_ps(a);
+    return _mm256_mul_ps(r, _mm256_fnmadd_ps(a, r, _mm256_set1_ps(2.0f)));  /* r (2 - a r) */
+}
+
+static inline __m256 silu8(__m256 y) {
+    __m256 e = exp_nonpositive(_mm256_or_ps(y, _mm256_set1_ps(-0.0f)));  /* exp(-|y|) */
+    __m256 r = reciprocal(_mm256_add_ps(_mm256_set1_ps(1.0f), e));
+    return _mm256_mul_ps(y, _mm256_blendv_ps(r, _mm256_mul_ps(e, r), y));  /* y < 0: sigmoid = e / (1 + e) */
+}
+
+/* The sums of s[0..7] in one vector, in order. */
+static inline __m256 hsum8(const __m256 *s) {
+    __m256 ab = _mm256_hadd_ps(_mm256_hadd_ps(s[0], s[1]), _mm256_hadd_ps(s[2], s[3]));
+    __m256 cd = _mm256_hadd_ps(_mm256_hadd_ps(s[4], s[5]), _mm256_hadd_ps(s[6], s[7]));
+    return _mm256_add_ps(_mm256_permute2f128_ps(ab, cd, 0x20), _mm256_permute2f128_ps(ab, cd, 0x31));
+}
+
+/* Rows [r0, r0 + n) of cpu_rms_norm_rows, n <= 8: their norms reduced together, one square root and reciprocal
+ * for all of them. */
+static void rms_norm_8_rows(const float *x, float *y, long r0, long n, long C, const float *g, int silu) {
+    __m256 ss[8];
+    for (long i = 0; i < 8; i++) {
+        ss[i] = _mm256_setzero_ps();
+        for (long j = 0; i < n && j < C; j += 8) {
+            __m256 v = _mm256_loadu_ps(x + (r0 + i) * C + j);
+            ss[i] = _mm256_fmadd_ps(v, v, ss[i]);
+        }
+    }
+    __m256 inv = reciprocal(_mm256_max_ps(_mm256_sqrt_ps(hsum8(ss)), _mm256_set1_ps(1e-12f)));
+    for (long i = 0; i < n; i++) {
+        __m256 s = _mm256_permutevar8x32_ps(inv, _mm256_set1_epi32((int)i));
+        for (long j = 0; j < C; j += 8) {
+            __m256 v = _mm256_mul_ps(_mm256_mul_ps(_mm256_loadu_ps(x + (r0 + i) * C + j), s), _mm256_loadu_ps(g + j));
+            _mm256_storeu_ps(y + (r0 + i) * C + j, silu ? silu8(v) : v);
+        }
+    }
+}
+
+void cpu_rms_norm_rows(const float *x, float *y, long R, long C, const float *g, int silu, int threads) {
+    long groups = (R + 7) / 8;
+    #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1 && R * C >= 1L << 16)
+    for (long k = 0; k < groups; k++) rms_norm_8_rows(x, y, 8 * k, R - 8 * k < 8 ? R - 8 * k : 8, C, g, silu);
+}

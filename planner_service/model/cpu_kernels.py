@@ -1,7 +1,8 @@
 """The action steps' float32 kernels on an AVX2 CPU, hand-written (`cpu_kernels.c`), built once per machine with the
 system C compiler and called through ctypes: a few rows against a large weight (`linear`), a few query rows against
 the prefix cache or the prompt (`attention`), and a whole transformer block of an action step in one call
-(`block_step`: those GEMMs and attentions with the norms, modulation, gates, cache writes and GELU between them).
+(`block_step`: those GEMMs and attentions with the norms, modulation, gates, cache writes and GELU between them);
+and, for the VAE encoder, its RMS_norm + SiLU over channels-last pixel rows in one pass (`rms_norm_rows`).
 
 Why: at an action step's 12 rows, oneDNN's and MKL's float32 GEMMs reach ~45% of a 2-core AVX2 CPU's peak, so a
 step ran at 2.6x its weight-read floor; the kernel runs the same GEMMs 1.3-2x faster, and the attention 1.3-1.45x
@@ -11,7 +12,7 @@ at the demo's widths and a fifth of a step at the small preset's; `block_step` r
 
 Where they are used: `dit.linear` and `dit.attention` on CPU float32 inference with few rows
 (`dit.small_m_kernel`, `dit.few_query_kernel`), and `dit.Block.forward` for an action step's block
-(`dit.block_kernel`), on a CPU whose best kernels are AVX2
+(`dit.block_kernel`), and `vae.rms_norm_rows` on float32, on a CPU whose best kernels are AVX2
 (`torch.backends.cpu.get_cpu_capability()`; on AVX512 and AMX CPUs, where they were never measured, oneDNN and
 torch's attention stay). Where there is no C compiler, the build fails or the cache folder cannot be written,
 `library()` is None (logged once) and the model keeps those: the same results to float32 rounding.
@@ -112,6 +113,8 @@ def library() -> ctypes.CDLL | None:
     lib.cpu_block_step.argtypes = [ptr, long, long, long, ctypes.c_float, ptr, long, long, ptr, long,
                                    *cache_strides * 2, long, *cache_strides * 2, long, ctypes.c_int]
     lib.cpu_block_step.restype = ctypes.c_int
+    lib.cpu_rms_norm_rows.argtypes = [ptr, ptr, long, long, ptr, ctypes.c_int, ctypes.c_int]
+    lib.cpu_rms_norm_rows.restype = None
     return lib
 
 
@@ -199,6 +202,19 @@ def block_fits(tensors: tuple[Tensor, ...], heads: int, x: Tensor, e0: Tensor, k
             and rows_ok(text_k, b) and rows_ok(text_v, b) and text_k.shape[:3] == text_v.shape[:3]
             and text_k.shape[2] > 0
             and all(t.dtype == torch.float32 and t.is_cpu and not t.is_mkldnn and t.is_contiguous() for t in tensors))
+
+
+def rms_norm_rows(x: Tensor, y: Tensor, g: Tensor, silu: bool) -> None:
+    """y = x / max(||x||, 1e-12) * g (then SiLU where silu) over the rows of x (R, C) into y (R, C): the VAE's RMS_norm
+    on channels-last float32 pixel rows, one pass. Both contiguous float32 CPU, C % 8 == 0, g (C,) contiguous
+    (`rms_norm_fits`); `available()` must hold. No autograd."""
+    library().cpu_rms_norm_rows(x.data_ptr(), y.data_ptr(), x.shape[0], x.shape[1], g.data_ptr(), int(silu),
+                                torch.get_num_threads())
+
+
+def rms_norm_fits(x: Tensor, y: Tensor, g: Tensor) -> bool:
+    return (all(t.dtype == torch.float32 and t.is_cpu and t.is_contiguous() for t in (x, y, g))
+            and x.dim() == 2 and x.shape == y.shape and x.shape[1] % 8 == 0 and g.numel() == x.shape[1])
 
 
 if __name__ == "__main__":  # build ahead (whatever this CPU is: the library is checked where it is loaded)

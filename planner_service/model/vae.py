@@ -40,6 +40,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from planner_service.config import VAEConfig, require
+from planner_service.model import cpu_kernels
 
 log = logging.getLogger(__name__)
 
@@ -232,7 +233,7 @@ def rms_norm(x: torch.Tensor, g: torch.Tensor, silu: bool, prefix: torch.Tensor 
     time (a causal conv's cached frames). The reference form: whole-tensor float32 temporaries; the one that
     `WanVAE.compile_norms` fuses into a single kernel.
     """
-    norm = torch.linalg.vector_norm(x, dim=1, keepdim=True, dtype=torch.float32).clamp_min_(1e-12)
+    norm = torch.linalg.vector_norm(x, dim=1, keepdim=True, dtype=torch.float32).clamp_min(1e-12)  # not in place
     y = (x / norm).mul_(g)  # float32 by promotion
     if silu:
         F.silu(y, inplace=True)
@@ -248,7 +249,9 @@ def rms_norm_rows(x: torch.Tensor, g: torch.Tensor, silu: bool, prefix: torch.Te
     slice; its float32 steps stay in cache instead of making five round trips through memory, and the result
     is written straight into the conv input after the prefix frames (no cat). A float32 x's steps run in that
     block of the output itself (no temporary, no copy); a 16-bit x's in a float32 block, rounded once into the
-    output. Other layouts, and calls that need gradients, take `rms_norm`.
+    output. On an AVX2 CPU a float32 x with channels a multiple of 8 takes one pass of the hand-written kernel
+    (`cpu_kernels.rms_norm_rows`, the same function to float32 rounding, 1.7-1.9x the blocks). Other layouts, and
+    calls that need gradients, take `rms_norm`.
     """
     grad = torch.is_grad_enabled() and (x.requires_grad or g.requires_grad)  # its out= ops have no backward
     if grad or x.ndim != 5 or x.device.type != "cpu" or not x.permute(0, 2, 3, 4, 1).is_contiguous():
@@ -260,6 +263,12 @@ def rms_norm_rows(x: torch.Tensor, g: torch.Tensor, silu: bool, prefix: torch.Te
     if p:
         out[:, :, :p].copy_(prefix)
     out_rows = out.permute(0, 2, 3, 4, 1)  # (B, p + T, H, W, C), contiguous
+    kernel = (x.dtype == g.dtype == torch.float32 and c % 8 == 0 and not torch.compiler.is_compiling()
+              and cpu_kernels.available())
+    for i in range(b if kernel else 0):  # float32 on an AVX2 CPU: one pass of the hand-written kernel
+        cpu_kernels.rms_norm_rows(rows[i].reshape(-1, c), out_rows[i, p:].reshape(-1, c), g.reshape(c), silu)
+    if kernel:
+        return out
     g = g.reshape(1, c)
     step = max(1, NORM_BLOCK // c)
     n = min(step, t * h * w)
