@@ -19,8 +19,10 @@
 #include <omp.h>
 #include <stdlib.h>
 
-/* K block: a 4-row weight tile (16 KiB) stays in L1 while up to 12 input rows (48 KiB) stay in L2. */
-#define K_BLOCK 1024
+/* K block: dot products run over blocks of K, a 4-row weight tile of a block staying in L1 for every 3 input rows.
+ * 512 wide where K is longer than 1024 (an 8 KiB tile: 4-5% faster than 1024-wide blocks at K = 3072-14336), else
+ * one block (a second block's sums cost 6% at K = 1024). */
+static inline long k_block(long K) { return K <= 1024 ? 1024 : 512; }
 
 static inline float hsum(__m256 a) {
     __m128 s = _mm_add_ps(_mm256_castps256_ps128(a), _mm256_extractf128_ps(a, 1));
@@ -122,14 +124,14 @@ static void tile_nx1(const float *x, const float *w, long ldw, long rows, float 
 /* y[:, n0:n0 + 4] (+)= x[:, ka:kb] w[n0:n0 + 4, ka:kb]^T for the M rows of x (ldx apart); w's rows ldw apart, y's ldy
  * apart. From ka = 0 the tile starts at the bias (or 0); a later range adds to it. */
 static void gemm_tile(const float *x, long ldx, const float *w, long ldw, const float *bias, float *y, long ldy,
-                      long M, long N, long ka, long kb, long n0) {
+                      long M, long N, long ka, long kb, long kblk, long n0) {
     long rows = N - n0 < 4 ? N - n0 : 4;
     const float *wt = w + n0 * ldw;
     if (ka == 0)
         for (long i = 0; i < M; i++)
             for (long j = 0; j < rows; j++) y[i * ldy + n0 + j] = bias ? bias[n0 + j] : 0.0f;
-    for (long k0 = ka; k0 < kb; k0 += K_BLOCK) {
-        long k1 = k0 + K_BLOCK < kb ? k0 + K_BLOCK : kb, i = 0;
+    for (long k0 = ka; k0 < kb; k0 += kblk) {
+        long k1 = k0 + kblk < kb ? k0 + kblk : kb, i = 0;
         if (rows < 4) {
             for (; i < M; i++) tile_nx1(x + i * ldx, wt, ldw, rows, y + i * ldy + n0, k0, k1);
             continue;
@@ -150,9 +152,9 @@ static void gemm_tile(const float *x, long ldx, const float *w, long ldw, const 
 #define X_CHUNK_BYTES (256 * 1024)
 #endif
 
-static long k_chunk(long M) {
-    long blocks = X_CHUNK_BYTES / ((long)sizeof(float) * M * K_BLOCK);
-    return blocks > 1 ? blocks * K_BLOCK : K_BLOCK;
+static long k_chunk(long M, long kblk) {
+    long blocks = X_CHUNK_BYTES / ((long)sizeof(float) * M * kblk);
+    return blocks > 1 ? blocks * kblk : kblk;
 }
 
 static void gelu_span(float *y, long n);
@@ -163,14 +165,14 @@ static void gelu_span(float *y, long n);
  * the thread count. */
 static void gemm_small_m(const float *x, long ldx, const float *w, const float *bias, float *y,
                          long M, long N, long K, int threads, int gelu) {
-    long tiles = (N + 3) / 4, chunk = k_chunk(M);
+    long tiles = (N + 3) / 4, kblk = k_block(K), chunk = k_chunk(M, kblk);
     #pragma omp parallel num_threads(threads) if (threads > 1)
     {
         long id = omp_get_thread_num(), nt = omp_get_num_threads();
         long t0 = tiles * id / nt, t1 = tiles * (id + 1) / nt;
         for (long ka = 0; ka < K; ka += chunk) {
             long kb = ka + chunk < K ? ka + chunk : K;
-            for (long t = t0; t < t1; t++) gemm_tile(x, ldx, w, K, bias, y, N, M, N, ka, kb, 4 * t);
+            for (long t = t0; t < t1; t++) gemm_tile(x, ldx, w, K, bias, y, N, M, N, ka, kb, kblk, 4 * t);
         }
         long c0 = 4 * t0, c1 = 4 * t1 < N ? 4 * t1 : N;  /* this thread's columns, still in its cache */
         if (gelu && c1 > c0)
@@ -294,7 +296,7 @@ int cpu_attention_few_queries(const float *q, long q_sb, long q_sh, long q_sm,
             continue;
         }
         float *inv = s + M * L;
-        for (long n0 = 0; n0 < L; n0 += 4) gemm_tile(qh, q_sm, kh, k_sl, NULL, s, L, M, L, 0, D, n0);
+        for (long n0 = 0; n0 < L; n0 += 4) gemm_tile(qh, q_sm, kh, k_sl, NULL, s, L, M, L, 0, D, D, n0);
         for (long i = 0; i < M; i++) inv[i] = softmax_row(s + i * L, L, scale);
         for (long i = 0; i < M; i++)
             for (long d = 0; d < D; d++) oh[i * o_sm + d] = 0.0f;
