@@ -205,6 +205,38 @@ static inline __m256 exp_nonpositive(__m256 x) {
     return _mm256_mul_ps(p, _mm256_castsi256_ps(e));
 }
 
+/* 1 / a as rcpps + one Newton step: within 2 float32 ulps of a division, at a fraction of its cost. */
+static inline __m256 reciprocal(__m256 a) {
+    __m256 r = _mm256_rcp_ps(a);
+    return _mm256_mul_ps(r, _mm256_fnmadd_ps(a, r, _mm256_set1_ps(2.0f)));  /* r (2 - a r) */
+}
+
+/* sigmoid(z) from e = exp(-|z|), which never overflows: 1 / (1 + e) for z >= 0, e / (1 + e) below. */
+static inline __m256 sigmoid8(__m256 z) {
+    __m256 e = exp_nonpositive(_mm256_or_ps(z, _mm256_set1_ps(-0.0f)));
+    __m256 r = reciprocal(_mm256_add_ps(_mm256_set1_ps(1.0f), e));
+    return _mm256_blendv_ps(r, _mm256_mul_ps(e, r), z);  /* z's sign bit picks */
+}
+
+/* GELU(tanh) as h sigmoid(2u), 2u = K (h + 0.044715 h^3), K = 2 sqrt(2 / pi) (`dit.gelu_tanh_`'s form); c0 = K,
+ * c1 = 0.044715 K. */
+static inline __m256 gelu8(__m256 h, __m256 c0, __m256 c1) {
+    return _mm256_mul_ps(h, sigmoid8(_mm256_mul_ps(_mm256_fmadd_ps(_mm256_mul_ps(h, h), c1, c0), h)));
+}
+
+static inline __m256 silu8(__m256 y) { return _mm256_mul_ps(y, sigmoid8(y)); }
+
+static void gelu_span(float *y, long n) {
+    const double k = 2.0 * 0.79788456080286535588;  /* 2 sqrt(2 / pi) */
+    const __m256 c0 = _mm256_set1_ps((float)k), c1 = _mm256_set1_ps((float)(0.044715 * k));
+    long j = 0;
+    for (; j + 8 <= n; j += 8) _mm256_storeu_ps(y + j, gelu8(_mm256_loadu_ps(y + j), c0, c1));
+    if (j < n) {  /* masked only at the end: AMD CPUs run a masked store as slow microcode */
+        __m256i m = tail_mask(n - j);
+        _mm256_maskstore_ps(y + j, m, gelu8(_mm256_maskload_ps(y + j, m), c0, c1));
+    }
+}
+
 /* A row of L scores in place: exp(scale * (s - max s)); returns 1 / their sum. */
 static float softmax_row(float *s, long L, float scale) {
     __m256 vmax = _mm256_set1_ps(-INFINITY);
@@ -327,24 +359,6 @@ int cpu_attention_few_queries(const float *q, long q_sb, long q_sh, long q_sm,
  * widths, a fifth of a step. Here they run in C between the same kernels, the same arithmetic as `dit.Block.forward`
  * in float32 (the GELU in `dit.gelu_tanh_`'s sigmoid form). */
 
-/* GELU(tanh) in place: h sigmoid(2u), 2u = K (h + 0.044715 h^3), K = 2 sqrt(2 / pi); the sigmoid from exp(-|z|). */
-static inline __m256 gelu8(__m256 h, __m256 c0, __m256 c1) {
-    __m256 z = _mm256_mul_ps(_mm256_fmadd_ps(_mm256_mul_ps(h, h), c1, c0), h);
-    __m256 e = exp_nonpositive(_mm256_or_ps(z, _mm256_set1_ps(-0.0f)));  /* exp(-|z|) */
-    __m256 r = _mm256_div_ps(_mm256_set1_ps(1.0f), _mm256_add_ps(_mm256_set1_ps(1.0f), e));
-    return _mm256_mul_ps(h, _mm256_blendv_ps(r, _mm256_mul_ps(e, r), z));  /* z < 0 (sign set): e / (1 + e) */
-}
-
-static void gelu_span(float *y, long n) {
-    const double k = 2.0 * 0.79788456080286535588;  /* 2 sqrt(2 / pi) */
-    const __m256 c0 = _mm256_set1_ps((float)k), c1 = _mm256_set1_ps((float)(0.044715 * k));
-    long j = 0;
-    for (; j + 8 <= n; j += 8) _mm256_storeu_ps(y + j, gelu8(_mm256_loadu_ps(y + j), c0, c1));
-    if (j < n) {  /* masked only at the end: AMD CPUs run a masked store as slow microcode */
-        __m256i m = tail_mask(n - j);
-        _mm256_maskstore_ps(y + j, m, gelu8(_mm256_maskload_ps(y + j, m), c0, c1));
-    }
-}
 
 static inline float sum_span(const float *x, long n) {  /* n % 8 == 0 */
     __m256 a = _mm256_setzero_ps();
@@ -468,19 +482,7 @@ int cpu_block_step(const float *const *t, long D, long F, long H, float eps, flo
  *
  * y[r] = x[r] / max(||x[r]||, 1e-12) g, then SiLU where silu is set, for R rows of C channels (C % 8 == 0): one pass
  * through memory. torch's ops for it (norm, clamp, divide, scale, SiLU) run at ~3 GB/s at the demo encoder's 8
- * channels, each a call over a block of rows; here a row is one or a few vectors. The reciprocals (of the norm, and
- * the sigmoid's) are rcpps + one Newton step, within 2 float32 ulps of a division. */
-
-static inline __m256 reciprocal(__m256 a) {
-    __m256 r = _mm256_rcp_ps(a);
-    return _mm256_mul_ps(r, _mm256_fnmadd_ps(a, r, _mm256_set1_ps(2.0f)));  /* r (2 - a r) */
-}
-
-static inline __m256 silu8(__m256 y) {
-    __m256 e = exp_nonpositive(_mm256_or_ps(y, _mm256_set1_ps(-0.0f)));  /* exp(-|y|) */
-    __m256 r = reciprocal(_mm256_add_ps(_mm256_set1_ps(1.0f), e));
-    return _mm256_mul_ps(y, _mm256_blendv_ps(r, _mm256_mul_ps(e, r), y));  /* y < 0: sigmoid = e / (1 + e) */
-}
+ * channels, each a call over a block of rows; here a row is one or a few vectors. */
 
 /* The sums of s[0..7] in one vector, in order. */
 static inline __m256 hsum8(const __m256 *s) {
