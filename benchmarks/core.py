@@ -55,9 +55,11 @@ from planner_service.model.sv_wam import euler  # noqa: E402
 # GEMM and attention of `cpu_kernels`, `dit.small_m_kernel` and `dit.few_query_kernel`; else oneDNN's small-M GEMM,
 # `dit.small_m_onednn`: not fusions, always on where they apply); the first form runs the few-row GEMMs through torch
 # (MKL), the second the GEMMs through oneDNN and the attention through torch's, where the hand-written ones would run,
-# the third the hand-written GEMM and attention op by op, without the one-call block (`dit.block_kernel`).
-FORMS = ("none, torch small-M GEMMs", "none, oneDNN GEMMs + torch attention", "none, kernels op by op", "none", "qkv",
-         "gelu", "qkv+gelu", "qkv+gelu+pack")
+# the third the hand-written GEMM and attention op by op, without the one-call block (`dit.block_kernel`), the fourth
+# the one-call block on the float32 weights instead of their bf16 copies (`WanDiT.pack_step_weights`, made where the
+# weights hold bf16 values: the float32 models here do, as a bf16 checkpoint served in float32).
+FORMS = ("none, torch small-M GEMMs", "none, oneDNN GEMMs + torch attention", "none, kernels op by op",
+         "none, float32 step weights", "none", "qkv", "gelu", "qkv+gelu", "qkv+gelu+pack")
 
 log = logging.getLogger("bench.core")
 
@@ -84,7 +86,11 @@ def ratio_of_rounds(a: list[float], b: list[float]) -> float:
 def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup: int, iters: int,
                 engine_mode: str = "eager", fusion_ab: bool = False, batches: tuple[int, ...] = ()) -> dict:
     name = dtype_name(name)
-    model = build_model(cfg, torch_dtype(name), torch.device(device), ("action", "video") if joint else ("action",))
+    # float32 weights hold bf16 values: a bf16 checkpoint served in float32, the form the planner runs on a CPU
+    # without native bf16 (`planner.serving_dtype`), whose action steps read the weights' bf16 copies.
+    stored = torch.bfloat16 if name == "float32" else None
+    model = build_model(cfg, torch_dtype(name), torch.device(device), ("action", "video") if joint else ("action",),
+                        stored=stored)
     x = cfg.dummy_inputs(batch=1, seed=0, device=device)
     state, z_ref, noise, z_fut = x["state"], x["z_ref"], x["a_t"], x["z_fut"]
     ts = cfg.schedule()
@@ -133,18 +139,25 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
     out["step_roofline_floor_ms"] = max(out["step_floor_ms"], out["step_compute_floor_ms"])
     out["step_over_roofline_floor"] = out["step_ms"]["median"] / out["step_roofline_floor_ms"]
     if fusion_ab and engine_mode == "eager":
+        fp32 = model.compute_dtype == torch.float32
+        step_copies = {block: block.step_weights for block in model.dit.blocks}  # the engine's, made once
+
         def fuse(qkv: bool, gelu: bool, pack: bool = False, small_m: bool = True, kernel: bool = True,
-                 block: bool = True):
+                 block: bool = True, copies: bool = True):
             def set_forms():
                 dit_module.SMALL_M_ONEDNN = small_m and torch.backends.mkldnn.is_available()
                 cpu_kernels.ENABLED = small_m and kernel
                 dit_module.BLOCK_KERNEL = block
+                for b, w in step_copies.items():
+                    b.step_weights = w if copies else None
                 model.dit.pack_weights(False), model.dit.fuse_qkv(qkv), model.dit.fuse_gelu(gelu)
                 model.dit.pack_weights(pack)
             return set_forms
         forms = dict(zip(FORMS, (fuse(False, False, small_m=False), fuse(False, False, kernel=False),
-                                 fuse(False, False, block=False), fuse(False, False), fuse(True, False),
-                                 fuse(False, True), fuse(True, True), fuse(True, True, True))))
+                                 fuse(False, False, block=False), fuse(False, False, copies=False), fuse(False, False),
+                                 fuse(True, False), fuse(False, True), fuse(True, True), fuse(True, True, True))))
+        if not fp32:  # 16-bit weights have no float32 step copies to leave out
+            forms.pop("none, float32 step weights")
         ab = interleaved({f"{part} {k}": (f, fn) for part, fn in (("prefix", prefix), ("step", step))
                           for k, f in forms.items()}, device, max(iters, 5))
         sixteen_bit = model.compute_dtype != torch.float32
@@ -221,7 +234,7 @@ def markdown(cfg: PlannerConfig, device: str, results: list[dict]) -> str:
                   "rounds on the same model (median ms; speedup = median over rounds of none / this):", ""]
         rows = [[r["dtype"], k, f"{q[f'prefix {k}']['median']:.1f}", f"{q['speedup_vs_none'][f'prefix {k}']:.3f}x",
                  f"{q[f'step {k}']['median']:.2f}", f"{q['speedup_vs_none'][f'step {k}']:.3f}x", q[f"prefix {k}"]["n"]]
-                for r in ab for q in [r["fusion_ab"]] for k in FORMS]
+                for r in ab for q in [r["fusion_ab"]] for k in FORMS if f"prefix {k}" in q]
         lines.append(md_table(["dtype", "fusions", "prefix ms", "prefix speedup", "step ms", "step speedup",
                                "rounds"], rows))
     scaled = [r for r in results if "batches" in r]

@@ -206,9 +206,13 @@ class Planner:
 
     def step_kernels(self) -> str:
         """Which kernels run the action steps' few-row GEMMs and attention: the hand-written AVX2 ones of
-        `model/cpu_kernels.py` (CPU float32 on an AVX2 CPU with them built), else torch's."""
+        `model/cpu_kernels.py` (CPU float32 on an AVX2 CPU with them built; on bf16 copies of the block weights where
+        the engine made them, `WanDiT.pack_step_weights`), else torch's."""
         fp32_cpu = self.device.type == "cpu" and self.model.compute_dtype == torch.float32
-        return "cpu_kernels (avx2)" if fp32_cpu and cpu_kernels.available() else "torch"
+        if not (fp32_cpu and cpu_kernels.available()):
+            return "torch"
+        packed = all(block.step_weights is not None for block in self.model.dit.blocks)
+        return "cpu_kernels (avx2, bf16 step weights)" if packed else "cpu_kernels (avx2)"
 
     @torch.inference_mode()
     def self_check(self, tolerance: float = SELF_CHECK_TOLERANCE, seed: int = 0) -> dict:

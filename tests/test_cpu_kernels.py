@@ -63,6 +63,73 @@ def test_the_kernel_repeats_bitwise_whatever_the_thread_count():
     assert all(torch.equal(outs[0], o) for o in outs[1:])
 
 
+def bf16_valued(*shape, generator):
+    """float32 N(0, 1) draws rounded to bf16 values: a bf16 checkpoint's weights served in float32."""
+    return torch.randn(*shape, generator=generator).bfloat16().float()
+
+
+def unpack_bf16(packed):
+    """`cpu_kernels.pack_bf16`'s layout read back with plain indexing: tiles of 4 rows, in a tile K blocks of
+    `k_block`, in a block the rows' slices; per 16 along K, lane i holds element i (low half) and 8 + i (high)."""
+    n, k = packed.shape
+    step, flat, out = cpu_kernels.k_block(k), packed.reshape(n // 4, 4 * k), torch.empty(n, k, dtype=torch.int16)
+    for t in range(n // 4):
+        for k0 in range(0, k, step):
+            length = min(step, k - k0)
+            block = flat[t, 4 * k0:4 * (k0 + length)].view(4, length // 16, 8, 2)  # (rows, groups, lanes, halves)
+            out[4 * t:4 * t + 4, k0:k0 + length] = block.transpose(2, 3).reshape(4, length)
+    return out.view(torch.bfloat16).float()
+
+
+@pytest.mark.parametrize("n,k", [(4, 16), (8, 48), (12, 1024), (8, 1040), (4, 3008)])
+def test_a_bf16_valued_weight_packs_and_reads_back_exactly(n, k):
+    # One K block (<= 1024), several with a short last one (1040 = 2 x 512 + 16, 3008 = 5 x 512 + 448).
+    w = bf16_valued(n, k, generator=torch.Generator().manual_seed(n * k))
+    packed = cpu_kernels.pack_bf16(w)
+    assert packed.dtype == torch.int16 and packed.shape == (n, k) and packed.is_contiguous()
+    assert torch.equal(unpack_bf16(packed), w)
+
+
+def test_only_float32_weights_of_bf16_values_and_the_kernels_shapes_pack():
+    g = torch.Generator().manual_seed(0)
+    assert cpu_kernels.pack_bf16(bf16_valued(8, 32, generator=g)) is not None
+    assert cpu_kernels.pack_bf16(torch.randn(8, 32, generator=g)) is None  # float32 precision: a copy would round
+    w = bf16_valued(8, 32, generator=g)
+    w[3, 5] += 2 ** -20  # one value off the bf16 grid
+    assert cpu_kernels.pack_bf16(w) is None
+    assert cpu_kernels.pack_bf16(bf16_valued(6, 32, generator=g)) is None  # N % 4
+    assert cpu_kernels.pack_bf16(bf16_valued(8, 40, generator=g)) is None  # K % 16
+    assert cpu_kernels.pack_bf16(bf16_valued(8, 32, generator=g).bfloat16()) is None  # not a float32 weight
+
+
+@needs_kernel
+@pytest.mark.parametrize("rows", [1, 2, 3, 4, 12, 13, 48])
+@pytest.mark.parametrize("n,k", [(4, 16), (132, 1040), (260, 3008), (64, 14336)])
+def test_the_kernel_on_bf16_copies_is_bitwise_the_kernel_on_the_float32_weight(rows, n, k):
+    # Widening is exact and the sums keep their order: the same bits, over K blocks, chunks of K (48 rows x 14336)
+    # and the 3-row tiles' leftover rows.
+    g = torch.Generator().manual_seed(rows + n + k)
+    x, w, b = torch.randn(rows, k, generator=g), bf16_valued(n, k, generator=g), torch.randn(n, generator=g)
+    packed = cpu_kernels.pack_bf16(w)
+    for bias in (b, None):
+        assert torch.equal(cpu_kernels.linear_bf16(x, packed, bias), cpu_kernels.linear(x, w, bias))
+
+
+@needs_kernel
+def test_the_kernel_on_bf16_copies_repeats_bitwise_whatever_the_thread_count():
+    g = torch.Generator().manual_seed(2)
+    x, w = torch.randn(12, 3008, generator=g), bf16_valued(516, 3008, generator=g)
+    packed, threads = cpu_kernels.pack_bf16(w), torch.get_num_threads()
+    try:
+        outs = []
+        for t in (1, 2, 3):
+            torch.set_num_threads(t)
+            outs.append(cpu_kernels.linear_bf16(x, packed, None))
+    finally:
+        torch.set_num_threads(threads)
+    assert all(torch.equal(outs[0], o) for o in outs[1:])
+
+
 @pytest.fixture
 def fresh_library(monkeypatch, tmp_path):
     """cpu_kernels' library looked up afresh in an empty folder (and the process's own restored afterwards)."""
@@ -315,6 +382,69 @@ def test_the_cached_steps_run_every_block_on_the_kernel_and_still_equal_the_mask
         v_joint, _ = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], t, mask="tensor")
     assert len(calls) == cfg.dit.num_layers and v_joint.abs().mean() > 0.1
     assert (v_cached - v_joint).abs().max().item() <= 1e-5
+
+
+def bf16_valued_block(dim, heads, ffn, seed):
+    block = random_block(dim, heads, ffn, seed)
+    with torch.no_grad():
+        for p in block.parameters():
+            p.copy_(p.bfloat16())
+    return block
+
+
+@needs_kernel
+@pytest.mark.parametrize("dim,heads,ffn,b,m", [(64, 2, 128, 1, 12), (256, 4, 1040, 2, 12), (128, 1, 64, 3, 5)])
+def test_the_block_kernel_on_bf16_copies_of_its_weights_is_bitwise_the_block_kernel(dim, heads, ffn, b, m):
+    block, keys = bf16_valued_block(dim, heads, ffn, seed=dim + m), 41
+    x, e0, k_buf, v_buf, text_kv = block_inputs(block, b, m, 1, 1, keys, seed=b)
+    with torch.no_grad():
+        assert block.pack_step_weights(False) == 0 and block.step_weights is None
+        plain_k, plain_v = k_buf.clone(), v_buf.clone()
+        plain = run_block(block, x, e0, plain_k, plain_v, text_kv, keys)
+        gemm_bytes = sum(layer.weight.numel() for layer in block.step_layers()) * 2
+        assert block.pack_step_weights() == gemm_bytes
+        assert all(t.dtype == torch.int16 for t in block.step_weights)
+        copies_k, copies_v = k_buf.clone(), v_buf.clone()
+        copies = run_block(block, x, e0, copies_k, copies_v, text_kv, keys)
+    assert torch.equal(copies, plain) and torch.equal(copies_k, plain_k) and torch.equal(copies_v, plain_v)
+
+
+@needs_kernel
+def test_weights_of_float32_precision_get_no_bf16_copies_and_mixed_layouts_are_refused():
+    block = random_block(64, 2, 128, seed=11)  # float32 draws: not bf16 values
+    assert block.pack_step_weights() == 0 and block.step_weights is None
+    block = bf16_valued_block(64, 2, 128, seed=12)
+    x, e0, k_buf, v_buf, text_kv = block_inputs(block, 1, 12, 1, 1, 30, seed=13)
+    block.pack_step_weights()
+    tensors = list(block.kernel_tensors())
+    assert cpu_kernels.block_fits(tuple(tensors), 2, x, e0, k_buf, v_buf, 30, *text_kv)
+    tensors[1] = block.self_attn.q.weight  # one float32 weight among the bf16 copies
+    assert not cpu_kernels.block_fits(tuple(tensors), 2, x, e0, k_buf, v_buf, 30, *text_kv)
+
+
+@needs_kernel
+def test_an_engine_on_a_bf16_checkpoint_served_in_float32_steps_on_bf16_copies_and_equals_the_joint_forward():
+    from planner_service.bench.paths import build_model
+    from planner_service.config import preset
+    from planner_service.engine import Engine
+    from planner_service.planner import Planner
+
+    cfg = preset("tiny")
+    model = build_model(cfg, torch.float32, torch.device("cpu"), ("action", "video"), seed=3, stored=torch.bfloat16)
+    i, t = cfg.dummy_inputs(batch=2, seed=4), cfg.schedule()[0]
+    with torch.no_grad():
+        engine = Engine(model, max_batch_size=2)
+        assert all(block.step_weights is not None for block in model.dit.blocks)
+        v_copies = engine.prefix_velocity(i["state"], i["z_ref"], i["a_t"], t)
+        v_joint, _ = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], t, mask="tensor")
+        assert Planner(model, cfg).step_kernels() == "cpu_kernels (avx2, bf16 step weights)"
+        model.dit.pack_step_weights(False)
+        v_plain = engine.prefix_velocity(i["state"], i["z_ref"], i["a_t"], t)
+    assert torch.equal(v_copies, v_plain)
+    assert v_joint.abs().mean() > 0.1 and (v_copies - v_joint).abs().max().item() <= 1e-5
+    seeded = build_model(cfg, torch.float32, torch.device("cpu"), ("action",), seed=3)  # float32 precision
+    Engine(seeded)
+    assert all(block.step_weights is None for block in seeded.dit.blocks)
 
 
 def rms_norm64(x, g, silu):

@@ -126,8 +126,10 @@ def run(args: argparse.Namespace) -> dict:
         weights = f"checkpoint {info.name} ({info.sha256[:12]})"
     else:
         dtype = dtype_name(args.dtype or _default_dtype(device))
-        model = build_model(preset(args.preset), torch_dtype(dtype), device, branches, args.seed)
-        weights = f"seeded random weights (seed {args.seed})"
+        # Where bf16 would widen to float32 (no native bf16), the weights are bf16 values, as a bf16 checkpoint's.
+        stored = torch.bfloat16 if args.dtype is None and dtype == "float32" else None
+        model = build_model(preset(args.preset), torch_dtype(dtype), device, branches, args.seed, stored)
+        weights = f"seeded random weights (seed {args.seed}{', bf16 values' if stored else ''})"
     if args.steps != model.cfg.num_steps:
         model.cfg = model.cfg.replace(num_steps=args.steps)
         model.prepare()

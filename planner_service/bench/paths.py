@@ -29,19 +29,26 @@ from planner_service.clock import StageClock
 from planner_service.config import ConfigError, PlannerConfig
 from planner_service.engine import seeded_noise
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
-from planner_service.model.sv_wam import SVWAM, cast_for_inference, euler, init_weights
+from planner_service.model.sv_wam import SVWAM, cast_for_inference, euler, init_weights, keep_fp32
 from planner_service.planner import Planner
 from planner_service.preprocess import reference_clip
 
 
 def build_model(cfg: PlannerConfig, dtype: torch.dtype, device: torch.device, branches: tuple[str, ...],
-                seed: int = 0) -> SVWAM:
+                seed: int = 0, stored: torch.dtype | None = None) -> SVWAM:
     """Seeded random weights: built on meta, cast on meta (so materialized straight in `dtype`, fp32 only where
-    `keep_fp32` says), filled by `init_weights`, moved and prepared."""
+    `keep_fp32` says), filled by `init_weights`, moved and prepared. stored: the weights rounded to that dtype's
+    values first (those `keep_fp32` names stay), as a checkpoint stored in it and served in `dtype` holds them: a
+    bf16 checkpoint served in float32 on a CPU without native bf16 (`planner.serving_dtype`)."""
     with torch.device("meta"):
         model = SVWAM(cfg, branches)
     cast_for_inference(model, dtype)
     init_weights(model, seed)
+    if stored is not None:
+        with torch.no_grad():
+            for name, p in model.named_parameters():
+                if p.is_floating_point() and not keep_fp32(name):
+                    p.copy_(p.to(stored))
     model.requires_grad_(False)
     return model.to(device).eval().prepare()
 

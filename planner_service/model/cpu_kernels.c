@@ -17,6 +17,7 @@
 #include <immintrin.h>
 #include <math.h>
 #include <omp.h>
+#include <stdint.h>
 #include <stdlib.h>
 
 /* K block: dot products run over blocks of K, a 4-row weight tile of a block staying in L1 for every 3 input rows.
@@ -44,10 +45,11 @@ static inline __m256i tail_mask(long r) {
 }
 
 /* y[i, j] += sum over k in [k0, k1) of x[i, k] w[j, k], for 3 rows of x and 4 rows of w; meanwhile rows [r0, r1)
- * of the weight block read next (pf, rows ldw apart, k1 - k0 wide) are prefetched into L2, so that its read from
+ * of the weight block read next (pf, rows pf_ld bytes apart, k1 - k0 elements of pf_es bytes) are prefetched into
+ * L2, so that its read from
  * memory overlaps this block's FMAs (12 rows: 1.05-1.12x at 3072 widths, up to 1.35x at 1024, 1.45-1.7x at 256). */
 static void tile_4x3(const float *x, long ldx, const float *w, long ldw, float *y, long ldy, long k0, long k1,
-                     const float *pf, long r0, long r1) {
+                     const char *pf, long pf_ld, long pf_es, long r0, long r1) {
     const float *w0 = w, *w1 = w + ldw, *w2 = w + 2 * ldw, *w3 = w + 3 * ldw;
     const float *x0 = x, *x1 = x + ldx, *x2 = x + 2 * ldx;
     __m256 a00 = _mm256_setzero_ps(), a01 = a00, a02 = a00, a03 = a00;
@@ -68,8 +70,8 @@ static void tile_4x3(const float *x, long ldx, const float *w, long ldw, float *
 #define MASKED(ptr) _mm256_maskload_ps(ptr, m)
     long k = k0;
     for (; k + 8 <= k1; k += 8) {
-        if (((k - k0) & 15) == 0)
-            for (long r = r0; r < r1; r++) _mm_prefetch((const char *)(pf + r * ldw + (k - k0)), _MM_HINT_T1);
+        if ((((k - k0) * pf_es) & 63) == 0)  /* a 64-byte line of each row */
+            for (long r = r0; r < r1; r++) _mm_prefetch(pf + r * pf_ld + (k - k0) * pf_es, _MM_HINT_T1);
         STEP_4X3(_mm256_loadu_ps);
     }
     if (k < k1) {
@@ -121,28 +123,83 @@ static void tile_nx1(const float *x, const float *w, long ldw, long rows, float 
     }
 }
 
-/* y[:, n0:n0 + 4] (+)= x[:, ka:kb] w[n0:n0 + 4, ka:kb]^T for the M rows of x (ldx apart); w's rows ldw apart, y's ldy
- * apart. From ka = 0 the tile starts at the bias (or 0); a later range adds to it. */
-static void gemm_tile(const float *x, long ldx, const float *w, long ldw, const float *bias, float *y, long ldy,
+/* ---- bf16 weights (`pack_bf16`'s layout), widened to float32 a tile's block at a time ----
+ *
+ * A bf16 checkpoint served in float32 holds weights that are exactly bf16 values; read as bf16 they cost half the
+ * bytes, and widening is exact: each tile's K block is widened into L1 and the float32 tiles above run on it, so the
+ * results are bitwise those on the float32 weight. Layout (N % 4 == 0, K % 16 == 0), in the order the GEMM reads it:
+ * tile by tile (4 weight rows), in a tile its K blocks (`k_block`) one after another, in a block its 4 rows' slices,
+ * so that a thread streams one contiguous run per tile; in each group of 16 along K, 32-bit lane i holds element i in
+ * its low half and element 8 + i in its high half: a shift left by 16 gives elements 0..7 as float32, a mask of the
+ * high halves elements 8..15. */
+
+static inline __m256 bf16_low(const uint16_t *w) {
+    return _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_loadu_si256((const __m256i *)w), 16));
+}
+
+static inline __m256 bf16_high(const uint16_t *w) {
+    return _mm256_castsi256_ps(_mm256_and_si256(_mm256_loadu_si256((const __m256i *)w),
+                                                _mm256_set1_epi32((int)0xffff0000u)));
+}
+
+/* n packed bf16 values (n % 16 == 0) as float32 into out, in order: a tile's K block, widened once into L1 for all
+ * its input rows. */
+static void widen_bf16(const uint16_t *w, long n, float *out) {
+    for (long k = 0; k < n; k += 16) {
+        _mm256_storeu_ps(out + k, bf16_low(w + k));
+        _mm256_storeu_ps(out + k + 8, bf16_high(w + k));
+    }
+}
+
+/* y[:, n0:n0 + 4] (+)= x[:, ka:kb] w[n0:n0 + 4, ka:kb]^T for M rows of x, packed by `pack_x` (K blocks of kblk); w's
+ * rows ldw elements apart (float32, or `pack_bf16`'s layout where bf16 is set), y's ldy apart. From ka = 0 the tile
+ * starts at the bias (or 0); a later range adds to it. */
+static void gemm_tile(const float *x, const void *w, long ldw, int bf16, const float *bias, float *y, long ldy,
                       long M, long N, long ka, long kb, long kblk, long n0) {
     long rows = N - n0 < 4 ? N - n0 : 4;
-    const float *wt = w + n0 * ldw;
-    if (ka == 0)
+    float widened[bf16 ? 4 * kblk : 1];  /* a bf16 block as float32 (16 KiB at most), L1-resident */
+    if (ka == 0) {  /* one 4-float store per row where the tile is whole: its first add4 then forwards from it */
+        __m128 b4 = rows == 4 ? (bias ? _mm_loadu_ps(bias + n0) : _mm_setzero_ps()) : _mm_setzero_ps();
         for (long i = 0; i < M; i++)
-            for (long j = 0; j < rows; j++) y[i * ldy + n0 + j] = bias ? bias[n0 + j] : 0.0f;
+            if (rows == 4) _mm_storeu_ps(y + i * ldy + n0, b4);
+            else for (long j = 0; j < rows; j++) y[i * ldy + n0 + j] = bias ? bias[n0 + j] : 0.0f;
+    }
     for (long k0 = ka; k0 < kb; k0 += kblk) {
-        long k1 = k0 + kblk < kb ? k0 + kblk : kb, i = 0;
+        long len = k0 + kblk < kb ? kblk : kb - k0, i = 0;
+        /* This block: x's rows (len apart), the tile's weights as float32 rows ld apart (w's own, or the bf16
+         * block widened), and the block read next (pf, rows pf_ld bytes apart), for the prefetches. */
+        const float *xb = x + k0 * M, *wf = (const float *)w + n0 * ldw + k0;
+        long ld = ldw, pf_ld = 4 * ldw;
+        const char *pf;
+        if (bf16) {
+            const uint16_t *tile = (const uint16_t *)w + n0 * ldw, *block = tile + 4 * k0;
+            widen_bf16(block, 4 * len, widened);
+            wf = widened, ld = len, pf_ld = 2 * len;
+            pf = (const char *)(k0 + len < kb ? block + 4 * len : n0 + 8 <= N ? tile + 4 * ldw + 4 * ka : block);
+        } else {  /* this tile's next K block, else the next tile's first (or, at the end, this one) */
+            pf = (const char *)(k0 + len < kb ? wf + len : n0 + 8 <= N ? wf + 4 * ldw + ka - k0 : wf);
+        }
         if (rows < 4) {
-            for (; i < M; i++) tile_nx1(x + i * ldx, wt, ldw, rows, y + i * ldy + n0, k0, k1);
+            for (; i < M; i++) tile_nx1(xb + i * len, wf, ld, rows, y + i * ldy + n0, 0, len);
             continue;
         }
-        /* The block read next: this tile's next K block, else the next tile's first (or, at the end, this one). */
-        const float *pf = k1 < kb ? wt + k1 : (n0 + 8 <= N ? wt + 4 * ldw + ka : wt + k0);
         long groups = M / 3;
         for (long g = 0; i + 3 <= M; i += 3, g++)
-            tile_4x3(x + i * ldx, ldx, wt, ldw, y + i * ldy + n0, ldy, k0, k1, pf, 4 * g / groups,
-                     4 * (g + 1) / groups);  /* its 4 rows spread over the 3-row groups */
-        for (; i < M; i++) tile_4x1(x + i * ldx, wt, ldw, y + i * ldy + n0, k0, k1);
+            tile_4x3(xb + i * len, len, wf, ld, y + i * ldy + n0, ldy, 0, len, pf, pf_ld, bf16 ? 2 : 4,
+                     4 * g / groups, 4 * (g + 1) / groups);  /* its 4 rows' prefetches spread over the 3-row groups */
+        for (; i < M; i++) tile_4x1(xb + i * len, wf, ld, y + i * ldy + n0, 0, len);
+    }
+}
+
+/* x (M rows, ldx apart, K columns) into out as K blocks of kblk, each block's M row slices one after another (the
+ * last block's len = what is left): a block of x is one contiguous run. In place, its rows lie K floats apart, and
+ * with K a multiple of 1024 every row of a block maps to the same L1 sets: 12 rows against 8 ways, so the tiles
+ * missed L1 on x at every tile (the 12-row GEMM at ~0.6 of the FMA peak, against 0.9 with x packed). */
+static void pack_x(const float *x, long ldx, long M, long K, long kblk, float *out) {
+    for (long k0 = 0; k0 < K; k0 += kblk) {
+        long len = K - k0 < kblk ? K - k0 : kblk;
+        for (long i = 0; i < M; i++)
+            for (long k = 0; k < len; k++) out[k0 * M + i * len + k] = x[i * ldx + k0 + k];
     }
 }
 
@@ -163,26 +220,37 @@ static void gelu_span(float *y, long n);
  * contiguous; bias: N floats or NULL; y: M x N contiguous. Each thread takes a contiguous range of 4-row tiles and
  * runs it chunk of K by chunk; every y element sums its K blocks in ascending order, so the result does not depend on
  * the thread count. */
-static void gemm_small_m(const float *x, long ldx, const float *w, const float *bias, float *y,
-                         long M, long N, long K, int threads, int gelu) {
+static int gemm_small_m(const float *x, long ldx, const void *w, int bf16, const float *bias, float *y,
+                        long M, long N, long K, int threads, int gelu) {
     long tiles = (N + 3) / 4, kblk = k_block(K), chunk = k_chunk(M, kblk);
+    float *xp = malloc(sizeof(float) * M * K);
+    if (!xp) return -1;
+    pack_x(x, ldx, M, K, kblk, xp);
     #pragma omp parallel num_threads(threads) if (threads > 1)
     {
         long id = omp_get_thread_num(), nt = omp_get_num_threads();
         long t0 = tiles * id / nt, t1 = tiles * (id + 1) / nt;
         for (long ka = 0; ka < K; ka += chunk) {
             long kb = ka + chunk < K ? ka + chunk : K;
-            for (long t = t0; t < t1; t++) gemm_tile(x, ldx, w, K, bias, y, N, M, N, ka, kb, kblk, 4 * t);
+            for (long t = t0; t < t1; t++) gemm_tile(xp, w, K, bf16, bias, y, N, M, N, ka, kb, kblk, 4 * t);
         }
         long c0 = 4 * t0, c1 = 4 * t1 < N ? 4 * t1 : N;  /* this thread's columns, still in its cache */
         if (gelu && c1 > c0)
             for (long i = 0; i < M; i++) gelu_span(y + i * N + c0, c1 - c0);
     }
+    free(xp);
+    return 0;
 }
 
-void cpu_gemm_small_m(const float *x, long ldx, const float *w, const float *bias, float *y,
-                      long M, long N, long K, int threads) {
-    gemm_small_m(x, ldx, w, bias, y, M, N, K, threads, 0);
+int cpu_gemm_small_m(const float *x, long ldx, const float *w, const float *bias, float *y,
+                     long M, long N, long K, int threads) {
+    return gemm_small_m(x, ldx, w, 0, bias, y, M, N, K, threads, 0);
+}
+
+/* cpu_gemm_small_m on a packed bf16 weight (`pack_bf16`'s layout: N % 4 == 0, K % 16 == 0). */
+int cpu_gemm_small_m_bf16(const float *x, long ldx, const uint16_t *w, const float *bias, float *y,
+                          long M, long N, long K, int threads) {
+    return gemm_small_m(x, ldx, w, 1, bias, y, M, N, K, threads, 0);
 }
 
 /* exp(x) for x <= 0 (a softmax's shifted scores), Cephes' expf: x = n ln2 + r, |r| <= ln2 / 2, a degree-5
@@ -322,13 +390,14 @@ int cpu_attention_few_queries(const float *q, long q_sb, long q_sh, long q_sm,
         long b = bh / H, h = bh % H;
         const float *qh = q + b * q_sb + h * q_sh, *kh = k + b * k_sb + h * k_sh, *vh = v + b * v_sb + h * v_sh;
         float *oh = o + b * o_sb + h * o_sh;
-        float *s = malloc(sizeof(float) * (M * L + M));
+        float *s = malloc(sizeof(float) * (M * L + M + M * D));
         if (!s) {
             failed = 1;  /* a benign race: every writer writes 1 */
             continue;
         }
-        float *inv = s + M * L;
-        for (long n0 = 0; n0 < L; n0 += 4) gemm_tile(qh, q_sm, kh, k_sl, NULL, s, L, M, L, 0, D, D, n0);
+        float *inv = s + M * L, *qp = inv + M;
+        pack_x(qh, q_sm, M, D, D, qp);  /* the head's query rows, contiguous */
+        for (long n0 = 0; n0 < L; n0 += 4) gemm_tile(qp, kh, k_sl, 0, NULL, s, L, M, L, 0, D, D, n0);
         for (long i = 0; i < M; i++) inv[i] = softmax_row(s + i * L, L, scale);
         for (long i = 0; i < M; i++)
             for (long d = 0; d < D; d++) oh[i * o_sm + d] = 0.0f;
@@ -424,9 +493,10 @@ enum { MODULATION, SA_WQ, SA_BQ, SA_WK, SA_BK, SA_WV, SA_BV, SA_WO, SA_BO, SA_NO
 /* x (B x M rows of D, in place) = one block's forward for M action rows per batch (`dit.Block.forward` with a cache):
  * e0 (B x 6 x D, e0_sb floats apart per batch; 0 broadcasts one) its time projection; this layer's cache k_c, v_c
  * (B, H, T, Dh) take the rows' keys/values at [start, start + M) and the self-attention reads [0, start + M); the
- * prompt's keys/values t_k, t_v (B, H, Lt, Dh; a batch stride of 0 broadcasts one). Strides in floats. Returns -1
+ * prompt's keys/values t_k, t_v (B, H, Lt, Dh; a batch stride of 0 broadcasts one). Where bf16 is set the eight GEMM
+ * weights (SA_W*, CA_WQ, CA_WO, FFN_W*) are packed bf16 (`pack_bf16`). Strides in floats. Returns -1
  * where its scratch memory cannot be allocated (x is then unspecified). */
-int cpu_block_step(const float *const *t, long D, long F, long H, float eps, float *x, long B, long M,
+int cpu_block_step(const float *const *t, int bf16, long D, long F, long H, float eps, float *x, long B, long M,
                    const float *e0, long e0_sb,
                    float *k_c, long kc_sb, long kc_sh, long kc_sl, float *v_c, long vc_sb, long vc_sh, long vc_sl,
                    long start, const float *t_k, long tk_sb, long tk_sh, long tk_sl,
@@ -442,9 +512,9 @@ int cpu_block_step(const float *const *t, long D, long F, long H, float eps, flo
 
     /* self-attention against the cache */
     norm_rows(x, h, R, M, D, eps, mod + D, mod, S, 1);
-    gemm_small_m(h, D, t[SA_WQ], t[SA_BQ], q, R, D, D, threads, 0);
-    gemm_small_m(h, D, t[SA_WK], t[SA_BK], k, R, D, D, threads, 0);
-    gemm_small_m(h, D, t[SA_WV], t[SA_BV], v, R, D, D, threads, 0);
+    failed |= gemm_small_m(h, D, t[SA_WQ], bf16, t[SA_BQ], q, R, D, D, threads, 0);
+    failed |= gemm_small_m(h, D, t[SA_WK], bf16, t[SA_BK], k, R, D, D, threads, 0);
+    failed |= gemm_small_m(h, D, t[SA_WV], bf16, t[SA_BV], v, R, D, D, threads, 0);
     rms_rows(q, R, D, eps, t[SA_NORM_Q]);
     rms_rows(k, R, D, eps, t[SA_NORM_K]);
     for (long b = 0; b < B; b++)
@@ -457,22 +527,22 @@ int cpu_block_step(const float *const *t, long D, long F, long H, float eps, flo
             }
     failed |= cpu_attention_few_queries(q, M * D, Dh, D, k_c, kc_sb, kc_sh, kc_sl, v_c, vc_sb, vc_sh, vc_sl,
                                         o, M * D, Dh, D, B, H, M, start + M, Dh, scale, threads);
-    gemm_small_m(o, D, t[SA_WO], t[SA_BO], h, R, D, D, threads, 0);
+    failed |= gemm_small_m(o, D, t[SA_WO], bf16, t[SA_BO], h, R, D, D, threads, 0);
     add_rows(x, h, R, M, D, mod + 2 * D, S);
 
     /* cross-attention to the prompt (affine LayerNorm, no modulation, no gate) */
     norm_rows(x, h, R, M, D, eps, t[NORM3_W], t[NORM3_B], 0, 0);
-    gemm_small_m(h, D, t[CA_WQ], t[CA_BQ], q, R, D, D, threads, 0);
+    failed |= gemm_small_m(h, D, t[CA_WQ], bf16, t[CA_BQ], q, R, D, D, threads, 0);
     rms_rows(q, R, D, eps, t[CA_NORM_Q]);
     failed |= cpu_attention_few_queries(q, M * D, Dh, D, t_k, tk_sb, tk_sh, tk_sl, t_v, tv_sb, tv_sh, tv_sl,
                                         o, M * D, Dh, D, B, H, M, Lt, Dh, scale, threads);
-    gemm_small_m(o, D, t[CA_WO], t[CA_BO], h, R, D, D, threads, 0);
+    failed |= gemm_small_m(o, D, t[CA_WO], bf16, t[CA_BO], h, R, D, D, threads, 0);
     add_rows(x, h, R, M, D, NULL, 0);
 
     /* modulated FFN */
     norm_rows(x, h, R, M, D, eps, mod + 4 * D, mod + 3 * D, S, 1);
-    gemm_small_m(h, D, t[FFN_W1], t[FFN_B1], f, R, F, D, threads, 1);
-    gemm_small_m(f, F, t[FFN_W2], t[FFN_B2], h, R, D, F, threads, 0);
+    failed |= gemm_small_m(h, D, t[FFN_W1], bf16, t[FFN_B1], f, R, F, D, threads, 1);
+    failed |= gemm_small_m(f, F, t[FFN_W2], bf16, t[FFN_B2], h, R, D, F, threads, 0);
     add_rows(x, h, R, M, D, mod + 5 * D, S);
     free(buf);
     return failed ? -1 : 0;

@@ -106,11 +106,13 @@ def library() -> ctypes.CDLL | None:
         return None
     ptr, long = ctypes.c_void_p, ctypes.c_long
     lib.cpu_gemm_small_m.argtypes = [ptr, long, ptr, ptr, ptr, long, long, long, ctypes.c_int]
-    lib.cpu_gemm_small_m.restype = None
+    lib.cpu_gemm_small_m.restype = ctypes.c_int
+    lib.cpu_gemm_small_m_bf16.argtypes = lib.cpu_gemm_small_m.argtypes
+    lib.cpu_gemm_small_m_bf16.restype = ctypes.c_int
     lib.cpu_attention_few_queries.argtypes = [*[ptr, long, long, long] * 4, *[long] * 5, ctypes.c_float, ctypes.c_int]
     lib.cpu_attention_few_queries.restype = ctypes.c_int
     cache_strides = [ptr, long, long, long]
-    lib.cpu_block_step.argtypes = [ptr, long, long, long, ctypes.c_float, ptr, long, long, ptr, long,
+    lib.cpu_block_step.argtypes = [ptr, ctypes.c_int, long, long, long, ctypes.c_float, ptr, long, long, ptr, long,
                                    *cache_strides * 2, long, *cache_strides * 2, long, ctypes.c_int]
     lib.cpu_block_step.restype = ctypes.c_int
     lib.cpu_rms_norm_rows.argtypes = [ptr, ptr, long, long, ptr, ctypes.c_int, ctypes.c_int]
@@ -131,8 +133,50 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
         rows = rows.contiguous()
     w, b = weight.contiguous(), None if bias is None else bias.contiguous()  # (no copy when they already are)
     y = torch.empty(rows.shape[0], n, dtype=torch.float32)  # (M, N)
-    library().cpu_gemm_small_m(rows.data_ptr(), rows.stride(0), w.data_ptr(), None if b is None else b.data_ptr(),
-                               y.data_ptr(), rows.shape[0], n, k, torch.get_num_threads())
+    rc = library().cpu_gemm_small_m(rows.data_ptr(), rows.stride(0), w.data_ptr(),
+                                    None if b is None else b.data_ptr(), y.data_ptr(), rows.shape[0], n, k,
+                                    torch.get_num_threads())
+    if rc != 0:
+        raise MemoryError(f"cpu_gemm_small_m: no memory for {rows.shape[0]} x {k} packed rows")
+    return y.view(*x.shape[:-1], n)
+
+
+def k_block(k: int) -> int:
+    """cpu_kernels.c's `k_block`: the GEMM's K block for a reduction of k."""
+    return 1024 if k <= 1024 else 512
+
+
+def pack_bf16(w: Tensor) -> Tensor | None:
+    """A float32 weight (N, K) whose every value is a bf16 value (a bf16 checkpoint served in float32) as its bf16 copy
+    in the kernels' layout (cpu_kernels.c, "bf16 weights"), an (N, K) int16 tensor: tile by tile of 4 rows, in a tile
+    K block by block (`k_block`), in a block the 4 rows' slices; per group of 16 along K, 32-bit lane i holds element
+    i in its low half and element 8 + i in its high half. None where w is not such a weight, N % 4 or K % 16."""
+    if w.dim() != 2 or w.dtype != torch.float32 or not w.is_cpu or w.shape[0] % 4 or w.shape[1] % 16:
+        return None
+    b = w.to(torch.bfloat16)
+    if not torch.equal(b.float(), w):
+        return None
+    n, k = w.shape
+    tiles = b.view(torch.int16).view(n // 4, 4, k)  # (tiles, 4 rows, K)
+    step = k_block(k)
+    blocks = [tiles[:, :, k0:k0 + step] for k0 in range(0, k, step)]  # (tiles, 4, len) each
+    lanes = [blk.unflatten(2, (-1, 2, 8)).transpose(3, 4).flatten(1) for blk in blocks]  # (tiles, 4 len), lo/hi lanes
+    return torch.cat(lanes, dim=1).view(n, k)
+
+
+def linear_bf16(x: Tensor, packed: Tensor, bias: Tensor | None) -> Tensor:
+    """`linear` against a weight's `pack_bf16` copy: the same float32 result as on the weight itself, bitwise."""
+    n, k = packed.shape
+    rows = x.reshape(-1, k)
+    if rows.stride(-1) != 1:
+        rows = rows.contiguous()
+    b = None if bias is None else bias.contiguous()
+    y = torch.empty(rows.shape[0], n, dtype=torch.float32)  # (M, N)
+    rc = library().cpu_gemm_small_m_bf16(rows.data_ptr(), rows.stride(0), packed.data_ptr(),
+                                         None if b is None else b.data_ptr(), y.data_ptr(), rows.shape[0], n, k,
+                                         torch.get_num_threads())
+    if rc != 0:
+        raise MemoryError(f"cpu_gemm_small_m_bf16: no memory for {rows.shape[0]} x {k} packed rows")
     return y.view(*x.shape[:-1], n)
 
 
@@ -171,7 +215,7 @@ def block_step(tensors: tuple[Tensor, ...], heads: int, eps: float, x: Tensor, e
     batch_stride = lambda t: t.stride(0) if t.shape[0] > 1 else 0  # noqa: E731  (0: one for every batch row)
     caches = [a for t in (k_buf, v_buf) for a in (t.data_ptr(), *t.stride()[:3])]
     prompt = [a for t in (text_k, text_v) for a in (t.data_ptr(), batch_stride(t), t.stride(1), t.stride(2))]
-    rc = library().cpu_block_step(ptrs, d, tensors[BLOCK_FFN_W1].shape[0], heads, eps, out.data_ptr(), b, m,
+    rc = library().cpu_block_step(ptrs, int(tensors[BLOCK_WEIGHTS[0]].dtype == torch.int16), d, tensors[BLOCK_FFN_W1].shape[0], heads, eps, out.data_ptr(), b, m,
                                   e0.data_ptr(), batch_stride(e0), *caches, start, *prompt, text_k.shape[2],
                                   torch.get_num_threads())
     if rc != 0:
@@ -180,6 +224,7 @@ def block_step(tensors: tuple[Tensor, ...], heads: int, eps: float, x: Tensor, e
 
 
 BLOCK_FFN_W1 = 18  # the FFN's first weight in `dit.Block.kernel_tensors` (cpu_kernels.c's FFN_W1)
+BLOCK_WEIGHTS = (1, 3, 5, 7, 13, 15, 18, 20)  # its GEMM weights: float32, or all `pack_bf16` copies
 
 
 def block_fits(tensors: tuple[Tensor, ...], heads: int, x: Tensor, e0: Tensor, k_buf: Tensor, v_buf: Tensor,
@@ -201,7 +246,9 @@ def block_fits(tensors: tuple[Tensor, ...], heads: int, x: Tensor, e0: Tensor, k
             and k_buf.shape[2] == v_buf.shape[2] >= start + m
             and rows_ok(text_k, b) and rows_ok(text_v, b) and text_k.shape[:3] == text_v.shape[:3]
             and text_k.shape[2] > 0
-            and all(t.dtype == torch.float32 and t.is_cpu and not t.is_mkldnn and t.is_contiguous() for t in tensors))
+            and len({tensors[i].dtype for i in BLOCK_WEIGHTS}) == 1
+            and all(t.dtype in ((torch.float32, torch.int16) if i in BLOCK_WEIGHTS else (torch.float32,))
+                    and t.is_cpu and not t.is_mkldnn and t.is_contiguous() for i, t in enumerate(tensors)))
 
 
 def rms_norm_rows(x: Tensor, y: Tensor, g: Tensor, silu: bool) -> None:

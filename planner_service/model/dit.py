@@ -343,6 +343,7 @@ class Block(nn.Module):
         self.norm2 = LayerNorm(d, eps=cfg.eps, elementwise_affine=False)
         self.ffn = nn.Sequential(nn.Linear(d, cfg.ffn_dim), nn.GELU(approximate="tanh"), nn.Linear(cfg.ffn_dim, d))
         self.fused_gelu = False  # `WanDiT.fuse_gelu`: the FFN's GELU inside its first GEMM (see `linear_gelu`)
+        self.step_weights: tuple[Tensor, ...] | None = None  # `WanDiT.pack_step_weights`: bf16 copies for the kernel
 
     def forward(
         self,
@@ -373,13 +374,37 @@ class Block(nn.Module):
         h = torch.addcmul(shift_ff, self.norm2(x), 1 + scale_ff)
         return torch.addcmul(x, gate_ff, linear(self.ffn[2], linear_gelu(self.ffn[0], h, self.fused_gelu)))
 
+    def step_layers(self) -> tuple[nn.Linear, ...]:
+        """The Linears an action step's block multiplies its rows by (the prompt's K/V are cached), in
+        `cpu_kernels.block_step`'s order."""
+        sa, ca = self.self_attn, self.cross_attn
+        return sa.q, sa.k, sa.v, sa.o, ca.q, ca.o, self.ffn[0], self.ffn[2]
+
+    def pack_step_weights(self, on: bool = True) -> int:
+        """Give the step's GEMM weights (`step_layers`) bf16 copies in the kernels' layout (`cpu_kernels.pack_bf16`),
+        which the one-call block kernel reads instead of the float32 weights: half the bytes a step streams, the
+        same values and the same sums (the step bitwise the same). Only where the kernels run and every such weight
+        is float32 holding bf16 values (a bf16 checkpoint served in float32, `planner.serving_dtype`); the float32
+        weights stay for the prefix, so these weights then take 1.5x their float32 memory. Copies of weights
+        changed later are stale: pack after loading. Returns the copies' bytes; `on=False` drops them."""
+        self.step_weights = None
+        if not (on and cpu_kernels.available()):
+            return 0
+        packed = [cpu_kernels.pack_bf16(layer.weight.data) for layer in self.step_layers()]
+        if any(p is None for p in packed):
+            return 0
+        self.step_weights = tuple(packed)
+        return sum(p.numel() * p.element_size() for p in packed)
+
     def kernel_tensors(self) -> tuple[Tensor, ...]:
-        """The tensors `cpu_kernels.block_step` reads, in its order (the enum in cpu_kernels.c)."""
+        """The tensors `cpu_kernels.block_step` reads, in its order (the enum in cpu_kernels.c); the GEMM weights as
+        their packed bf16 copies where `WanDiT.pack_step_weights` made them."""
         sa, ca, ffn = self.self_attn, self.cross_attn, self.ffn
-        return (self.modulation, sa.q.weight, sa.q.bias, sa.k.weight, sa.k.bias, sa.v.weight, sa.v.bias,
-                sa.o.weight, sa.o.bias, sa.norm_q.weight, sa.norm_k.weight, self.norm3.weight, self.norm3.bias,
-                ca.q.weight, ca.q.bias, ca.o.weight, ca.o.bias, ca.norm_q.weight,
-                ffn[0].weight, ffn[0].bias, ffn[2].weight, ffn[2].bias)
+        wq, wk, wv, wo, cq, co, w1, w2 = self.step_weights or tuple(m.weight for m in self.step_layers())
+        return (self.modulation, wq, sa.q.bias, wk, sa.k.bias, wv, sa.v.bias,
+                wo, sa.o.bias, sa.norm_q.weight, sa.norm_k.weight, self.norm3.weight, self.norm3.bias,
+                cq, ca.q.bias, co, ca.o.bias, ca.norm_q.weight,
+                w1, ffn[0].bias, w2, ffn[2].bias)
 
 
 class Head(nn.Module):
@@ -448,6 +473,11 @@ class WanDiT(nn.Module):
                 layers += [attn.q, attn.k, attn.v]
             for layer in layers:
                 pack_linear(layer, on)
+
+    def pack_step_weights(self, on: bool = True) -> int:
+        """Every block's action-step GEMM weights as bf16 copies for the block kernel (`Block.pack_step_weights`),
+        where they can be; returns the copies' bytes. `on=False` drops them."""
+        return sum(block.pack_step_weights(on) for block in self.blocks)
 
     def text_kv(self, context: Tensor) -> list[tuple[Tensor, Tensor]]:
         """Per-layer cross-attention K/V for a text context; computed once per prompt."""
