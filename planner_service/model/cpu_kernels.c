@@ -1,7 +1,7 @@
 /* An action step's float32 kernels on an x86 CPU with AVX2 and FMA, loaded by cpu_kernels.py with ctypes (no Python
  * or torch headers):
  * - cpu_gemm_small_m: y = x w^T (+ bias) for a few rows x (M x K) against a large row-major weight w (N x K,
- *   nn.Linear's layout);
+ *   nn.Linear's layout); cpu_gemm_small_m_bf16 the same against the weight's bf16 copy (`pack_bf16`);
  * - cpu_attention_few_queries: softmax(scale q k^T) v for a few query rows against a cache's keys and values.
  *
  * Why: an action step multiplies 12 rows by each weight once. oneDNN's and MKL's small-M kernels reach
@@ -151,11 +151,11 @@ static void widen_bf16(const uint16_t *w, long n, float *out) {
     }
 }
 
-/* y[:, n0:n0 + 4] (+)= x[:, ka:kb] w[n0:n0 + 4, ka:kb]^T for M rows of x, packed by `pack_x` (K blocks of kblk); w's
- * rows ldw elements apart (float32, or `pack_bf16`'s layout where bf16 is set), y's ldy apart. From ka = 0 the tile
- * starts at the bias (or 0); a later range adds to it. */
-static void gemm_tile(const float *x, const void *w, long ldw, int bf16, const float *bias, float *y, long ldy,
-                      long M, long N, long ka, long kb, long kblk, long n0) {
+/* y[:, n0:n0 + 4] (+)= x[:, ka:kb] w[n0:n0 + 4, ka:kb]^T for the M rows of x (ldx apart); w's rows ldw elements
+ * apart (float32, or `pack_bf16`'s layout where bf16 is set), y's ldy apart. From ka = 0 the tile starts at the bias
+ * (or 0); a later range adds to it. */
+static void gemm_tile(const float *x, long ldx, const void *w, long ldw, int bf16, const float *bias, float *y,
+                      long ldy, long M, long N, long ka, long kb, long kblk, long n0) {
     long rows = N - n0 < 4 ? N - n0 : 4;
     float widened[bf16 ? 4 * kblk : 1];  /* a bf16 block as float32 (16 KiB at most), L1-resident */
     if (ka == 0) {  /* one 4-float store per row where the tile is whole: its first add4 then forwards from it */
@@ -166,9 +166,9 @@ static void gemm_tile(const float *x, const void *w, long ldw, int bf16, const f
     }
     for (long k0 = ka; k0 < kb; k0 += kblk) {
         long len = k0 + kblk < kb ? kblk : kb - k0, i = 0;
-        /* This block: x's rows (len apart), the tile's weights as float32 rows ld apart (w's own, or the bf16
-         * block widened), and the block read next (pf, rows pf_ld bytes apart), for the prefetches. */
-        const float *xb = x + k0 * M, *wf = (const float *)w + n0 * ldw + k0;
+        /* This block: x's columns, the tile's weights as float32 rows ld apart (w's own, or the bf16 block
+         * widened), and the block read next (pf, rows pf_ld bytes apart), for the prefetches. */
+        const float *xb = x + k0, *wf = (const float *)w + n0 * ldw + k0;
         long ld = ldw, pf_ld = 4 * ldw;
         const char *pf;
         if (bf16) {
@@ -180,26 +180,14 @@ static void gemm_tile(const float *x, const void *w, long ldw, int bf16, const f
             pf = (const char *)(k0 + len < kb ? wf + len : n0 + 8 <= N ? wf + 4 * ldw + ka - k0 : wf);
         }
         if (rows < 4) {
-            for (; i < M; i++) tile_nx1(xb + i * len, wf, ld, rows, y + i * ldy + n0, 0, len);
+            for (; i < M; i++) tile_nx1(xb + i * ldx, wf, ld, rows, y + i * ldy + n0, 0, len);
             continue;
         }
         long groups = M / 3;
         for (long g = 0; i + 3 <= M; i += 3, g++)
-            tile_4x3(xb + i * len, len, wf, ld, y + i * ldy + n0, ldy, 0, len, pf, pf_ld, bf16 ? 2 : 4,
+            tile_4x3(xb + i * ldx, ldx, wf, ld, y + i * ldy + n0, ldy, 0, len, pf, pf_ld, bf16 ? 2 : 4,
                      4 * g / groups, 4 * (g + 1) / groups);  /* its 4 rows' prefetches spread over the 3-row groups */
-        for (; i < M; i++) tile_4x1(xb + i * len, wf, ld, y + i * ldy + n0, 0, len);
-    }
-}
-
-/* x (M rows, ldx apart, K columns) into out as K blocks of kblk, each block's M row slices one after another (the
- * last block's len = what is left): a block of x is one contiguous run. In place, its rows lie K floats apart, and
- * with K a multiple of 1024 every row of a block maps to the same L1 sets: 12 rows against 8 ways, so the tiles
- * missed L1 on x at every tile (the 12-row GEMM at ~0.6 of the FMA peak, against 0.9 with x packed). */
-static void pack_x(const float *x, long ldx, long M, long K, long kblk, float *out) {
-    for (long k0 = 0; k0 < K; k0 += kblk) {
-        long len = K - k0 < kblk ? K - k0 : kblk;
-        for (long i = 0; i < M; i++)
-            for (long k = 0; k < len; k++) out[k0 * M + i * len + k] = x[i * ldx + k0 + k];
+        for (; i < M; i++) tile_4x1(xb + i * ldx, wf, ld, y + i * ldy + n0, 0, len);
     }
 }
 
@@ -220,37 +208,33 @@ static void gelu_span(float *y, long n);
  * contiguous; bias: N floats or NULL; y: M x N contiguous. Each thread takes a contiguous range of 4-row tiles and
  * runs it chunk of K by chunk; every y element sums its K blocks in ascending order, so the result does not depend on
  * the thread count. */
-static int gemm_small_m(const float *x, long ldx, const void *w, int bf16, const float *bias, float *y,
-                        long M, long N, long K, int threads, int gelu) {
+static void gemm_small_m(const float *x, long ldx, const void *w, int bf16, const float *bias, float *y,
+                         long M, long N, long K, int threads, int gelu) {
     long tiles = (N + 3) / 4, kblk = k_block(K), chunk = k_chunk(M, kblk);
-    float *xp = malloc(sizeof(float) * M * K);
-    if (!xp) return -1;
-    pack_x(x, ldx, M, K, kblk, xp);
+
     #pragma omp parallel num_threads(threads) if (threads > 1)
     {
         long id = omp_get_thread_num(), nt = omp_get_num_threads();
         long t0 = tiles * id / nt, t1 = tiles * (id + 1) / nt;
         for (long ka = 0; ka < K; ka += chunk) {
             long kb = ka + chunk < K ? ka + chunk : K;
-            for (long t = t0; t < t1; t++) gemm_tile(xp, w, K, bf16, bias, y, N, M, N, ka, kb, kblk, 4 * t);
+            for (long t = t0; t < t1; t++) gemm_tile(x, ldx, w, K, bf16, bias, y, N, M, N, ka, kb, kblk, 4 * t);
         }
         long c0 = 4 * t0, c1 = 4 * t1 < N ? 4 * t1 : N;  /* this thread's columns, still in its cache */
         if (gelu && c1 > c0)
             for (long i = 0; i < M; i++) gelu_span(y + i * N + c0, c1 - c0);
     }
-    free(xp);
-    return 0;
 }
 
-int cpu_gemm_small_m(const float *x, long ldx, const float *w, const float *bias, float *y,
-                     long M, long N, long K, int threads) {
-    return gemm_small_m(x, ldx, w, 0, bias, y, M, N, K, threads, 0);
+void cpu_gemm_small_m(const float *x, long ldx, const float *w, const float *bias, float *y,
+                      long M, long N, long K, int threads) {
+    gemm_small_m(x, ldx, w, 0, bias, y, M, N, K, threads, 0);
 }
 
 /* cpu_gemm_small_m on a packed bf16 weight (`pack_bf16`'s layout: N % 4 == 0, K % 16 == 0). */
-int cpu_gemm_small_m_bf16(const float *x, long ldx, const uint16_t *w, const float *bias, float *y,
-                          long M, long N, long K, int threads) {
-    return gemm_small_m(x, ldx, w, 1, bias, y, M, N, K, threads, 0);
+void cpu_gemm_small_m_bf16(const float *x, long ldx, const uint16_t *w, const float *bias, float *y,
+                           long M, long N, long K, int threads) {
+    gemm_small_m(x, ldx, w, 1, bias, y, M, N, K, threads, 0);
 }
 
 /* exp(x) for x <= 0 (a softmax's shifted scores), Cephes' expf: x = n ln2 + r, |r| <= ln2 / 2, a degree-5
@@ -396,8 +380,11 @@ int cpu_attention_few_queries(const float *q, long q_sb, long q_sh, long q_sm,
             continue;
         }
         float *inv = s + M * L, *qp = inv + M;
-        pack_x(qh, q_sm, M, D, D, qp);  /* the head's query rows, contiguous */
-        for (long n0 = 0; n0 < L; n0 += 4) gemm_tile(qp, kh, k_sl, 0, NULL, s, L, M, L, 0, D, D, n0);
+        /* The head's query rows, contiguous: in place they lie a model width apart (a multiple of 4 KiB), so all of
+         * them map to the same L1 sets, 12 rows against 8 ways (1.01-1.07x at 8-24 heads x 512-1192 keys). */
+        for (long i = 0; i < M; i++)
+            for (long d = 0; d < D; d++) qp[i * D + d] = qh[i * q_sm + d];
+        for (long n0 = 0; n0 < L; n0 += 4) gemm_tile(qp, D, kh, k_sl, 0, NULL, s, L, M, L, 0, D, D, n0);
         for (long i = 0; i < M; i++) inv[i] = softmax_row(s + i * L, L, scale);
         for (long i = 0; i < M; i++)
             for (long d = 0; d < D; d++) oh[i * o_sm + d] = 0.0f;
@@ -512,9 +499,9 @@ int cpu_block_step(const float *const *t, int bf16, long D, long F, long H, floa
 
     /* self-attention against the cache */
     norm_rows(x, h, R, M, D, eps, mod + D, mod, S, 1);
-    failed |= gemm_small_m(h, D, t[SA_WQ], bf16, t[SA_BQ], q, R, D, D, threads, 0);
-    failed |= gemm_small_m(h, D, t[SA_WK], bf16, t[SA_BK], k, R, D, D, threads, 0);
-    failed |= gemm_small_m(h, D, t[SA_WV], bf16, t[SA_BV], v, R, D, D, threads, 0);
+    gemm_small_m(h, D, t[SA_WQ], bf16, t[SA_BQ], q, R, D, D, threads, 0);
+    gemm_small_m(h, D, t[SA_WK], bf16, t[SA_BK], k, R, D, D, threads, 0);
+    gemm_small_m(h, D, t[SA_WV], bf16, t[SA_BV], v, R, D, D, threads, 0);
     rms_rows(q, R, D, eps, t[SA_NORM_Q]);
     rms_rows(k, R, D, eps, t[SA_NORM_K]);
     for (long b = 0; b < B; b++)
@@ -527,22 +514,22 @@ int cpu_block_step(const float *const *t, int bf16, long D, long F, long H, floa
             }
     failed |= cpu_attention_few_queries(q, M * D, Dh, D, k_c, kc_sb, kc_sh, kc_sl, v_c, vc_sb, vc_sh, vc_sl,
                                         o, M * D, Dh, D, B, H, M, start + M, Dh, scale, threads);
-    failed |= gemm_small_m(o, D, t[SA_WO], bf16, t[SA_BO], h, R, D, D, threads, 0);
+    gemm_small_m(o, D, t[SA_WO], bf16, t[SA_BO], h, R, D, D, threads, 0);
     add_rows(x, h, R, M, D, mod + 2 * D, S);
 
     /* cross-attention to the prompt (affine LayerNorm, no modulation, no gate) */
     norm_rows(x, h, R, M, D, eps, t[NORM3_W], t[NORM3_B], 0, 0);
-    failed |= gemm_small_m(h, D, t[CA_WQ], bf16, t[CA_BQ], q, R, D, D, threads, 0);
+    gemm_small_m(h, D, t[CA_WQ], bf16, t[CA_BQ], q, R, D, D, threads, 0);
     rms_rows(q, R, D, eps, t[CA_NORM_Q]);
     failed |= cpu_attention_few_queries(q, M * D, Dh, D, t_k, tk_sb, tk_sh, tk_sl, t_v, tv_sb, tv_sh, tv_sl,
                                         o, M * D, Dh, D, B, H, M, Lt, Dh, scale, threads);
-    failed |= gemm_small_m(o, D, t[CA_WO], bf16, t[CA_BO], h, R, D, D, threads, 0);
+    gemm_small_m(o, D, t[CA_WO], bf16, t[CA_BO], h, R, D, D, threads, 0);
     add_rows(x, h, R, M, D, NULL, 0);
 
     /* modulated FFN */
     norm_rows(x, h, R, M, D, eps, mod + 4 * D, mod + 3 * D, S, 1);
-    failed |= gemm_small_m(h, D, t[FFN_W1], bf16, t[FFN_B1], f, R, F, D, threads, 1);
-    failed |= gemm_small_m(f, F, t[FFN_W2], bf16, t[FFN_B2], h, R, D, F, threads, 0);
+    gemm_small_m(h, D, t[FFN_W1], bf16, t[FFN_B1], f, R, F, D, threads, 1);
+    gemm_small_m(f, F, t[FFN_W2], bf16, t[FFN_B2], h, R, D, F, threads, 0);
     add_rows(x, h, R, M, D, mod + 5 * D, S);
     free(buf);
     return failed ? -1 : 0;

@@ -1,8 +1,10 @@
 """The action steps' float32 kernels on an AVX2 CPU, hand-written (`cpu_kernels.c`), built once per machine with the
 system C compiler and called through ctypes: a few rows against a large weight (`linear`), a few query rows against
 the prefix cache or the prompt (`attention`), and a whole transformer block of an action step in one call
-(`block_step`: those GEMMs and attentions with the norms, modulation, gates, cache writes and GELU between them);
-and, for the VAE encoder, its RMS_norm + SiLU over channels-last pixel rows in one pass (`rms_norm_rows`).
+(`block_step`: those GEMMs and attentions with the norms, modulation, gates, cache writes and GELU between them,
+its GEMM weights float32 or, where the float32 weights hold bf16 values, their bf16 copies, `pack_bf16`: half the
+bytes, the same bits); and, for the VAE encoder, its RMS_norm + SiLU over channels-last pixel rows in one pass
+(`rms_norm_rows`).
 
 Why: at an action step's 12 rows, oneDNN's and MKL's float32 GEMMs reach ~45% of a 2-core AVX2 CPU's peak, so a
 step ran at 2.6x its weight-read floor; the kernel runs the same GEMMs 1.3-2x faster, and the attention 1.3-1.45x
@@ -106,9 +108,9 @@ def library() -> ctypes.CDLL | None:
         return None
     ptr, long = ctypes.c_void_p, ctypes.c_long
     lib.cpu_gemm_small_m.argtypes = [ptr, long, ptr, ptr, ptr, long, long, long, ctypes.c_int]
-    lib.cpu_gemm_small_m.restype = ctypes.c_int
+    lib.cpu_gemm_small_m.restype = None
     lib.cpu_gemm_small_m_bf16.argtypes = lib.cpu_gemm_small_m.argtypes
-    lib.cpu_gemm_small_m_bf16.restype = ctypes.c_int
+    lib.cpu_gemm_small_m_bf16.restype = None
     lib.cpu_attention_few_queries.argtypes = [*[ptr, long, long, long] * 4, *[long] * 5, ctypes.c_float, ctypes.c_int]
     lib.cpu_attention_few_queries.restype = ctypes.c_int
     cache_strides = [ptr, long, long, long]
@@ -133,11 +135,8 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
         rows = rows.contiguous()
     w, b = weight.contiguous(), None if bias is None else bias.contiguous()  # (no copy when they already are)
     y = torch.empty(rows.shape[0], n, dtype=torch.float32)  # (M, N)
-    rc = library().cpu_gemm_small_m(rows.data_ptr(), rows.stride(0), w.data_ptr(),
-                                    None if b is None else b.data_ptr(), y.data_ptr(), rows.shape[0], n, k,
-                                    torch.get_num_threads())
-    if rc != 0:
-        raise MemoryError(f"cpu_gemm_small_m: no memory for {rows.shape[0]} x {k} packed rows")
+    library().cpu_gemm_small_m(rows.data_ptr(), rows.stride(0), w.data_ptr(), None if b is None else b.data_ptr(),
+                               y.data_ptr(), rows.shape[0], n, k, torch.get_num_threads())
     return y.view(*x.shape[:-1], n)
 
 
@@ -172,11 +171,9 @@ def linear_bf16(x: Tensor, packed: Tensor, bias: Tensor | None) -> Tensor:
         rows = rows.contiguous()
     b = None if bias is None else bias.contiguous()
     y = torch.empty(rows.shape[0], n, dtype=torch.float32)  # (M, N)
-    rc = library().cpu_gemm_small_m_bf16(rows.data_ptr(), rows.stride(0), packed.data_ptr(),
-                                         None if b is None else b.data_ptr(), y.data_ptr(), rows.shape[0], n, k,
-                                         torch.get_num_threads())
-    if rc != 0:
-        raise MemoryError(f"cpu_gemm_small_m_bf16: no memory for {rows.shape[0]} x {k} packed rows")
+    library().cpu_gemm_small_m_bf16(rows.data_ptr(), rows.stride(0), packed.data_ptr(),
+                                    None if b is None else b.data_ptr(), y.data_ptr(), rows.shape[0], n, k,
+                                    torch.get_num_threads())
     return y.view(*x.shape[:-1], n)
 
 
@@ -215,7 +212,8 @@ def block_step(tensors: tuple[Tensor, ...], heads: int, eps: float, x: Tensor, e
     batch_stride = lambda t: t.stride(0) if t.shape[0] > 1 else 0  # noqa: E731  (0: one for every batch row)
     caches = [a for t in (k_buf, v_buf) for a in (t.data_ptr(), *t.stride()[:3])]
     prompt = [a for t in (text_k, text_v) for a in (t.data_ptr(), batch_stride(t), t.stride(1), t.stride(2))]
-    rc = library().cpu_block_step(ptrs, int(tensors[BLOCK_WEIGHTS[0]].dtype == torch.int16), d, tensors[BLOCK_FFN_W1].shape[0], heads, eps, out.data_ptr(), b, m,
+    bf16 = int(tensors[BLOCK_WEIGHTS[0]].dtype == torch.int16)  # the GEMM weights as `pack_bf16` copies
+    rc = library().cpu_block_step(ptrs, bf16, d, tensors[BLOCK_FFN_W1].shape[0], heads, eps, out.data_ptr(), b, m,
                                   e0.data_ptr(), batch_stride(e0), *caches, start, *prompt, text_k.shape[2],
                                   torch.get_num_threads())
     if rc != 0:
