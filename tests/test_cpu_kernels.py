@@ -18,6 +18,19 @@ def reference(x, w, b):
     return F.linear(x.double(), w.double(), None if b is None else b.double())
 
 
+def same_at_every_thread_count(fn) -> bool:
+    """Whether fn() returns the same bits at 1, 2 and 3 threads (the thread count restored after)."""
+    threads = torch.get_num_threads()
+    try:
+        outs = []
+        for t in (1, 2, 3):
+            torch.set_num_threads(t)
+            outs.append(fn())
+    finally:
+        torch.set_num_threads(threads)
+    return all(torch.equal(outs[0], o) for o in outs[1:])
+
+
 def test_an_avx2_cpu_with_a_compiler_gets_the_kernel():
     # Guards the skips below: where the kernel can be built it must be, not silently fall back.
     if cpu_kernels.supported() and cpu_kernels.compiler():
@@ -52,15 +65,7 @@ def test_the_kernel_repeats_bitwise_whatever_the_thread_count():
     # Each output is one thread's sum in a fixed order, so the number of threads cannot change a bit.
     g = torch.Generator().manual_seed(1)
     x, w, b = torch.randn(12, 3000, generator=g), torch.randn(515, 3000, generator=g), torch.randn(515, generator=g)
-    threads = torch.get_num_threads()
-    try:
-        outs = []
-        for t in (1, 2, 3):
-            torch.set_num_threads(t)
-            outs.append(cpu_kernels.linear(x, w, b))
-    finally:
-        torch.set_num_threads(threads)
-    assert all(torch.equal(outs[0], o) for o in outs[1:])
+    assert same_at_every_thread_count(lambda: cpu_kernels.linear(x, w, b))
 
 
 def bf16_valued(*shape, generator):
@@ -119,15 +124,8 @@ def test_the_kernel_on_bf16_copies_is_bitwise_the_kernel_on_the_float32_weight(r
 def test_the_kernel_on_bf16_copies_repeats_bitwise_whatever_the_thread_count():
     g = torch.Generator().manual_seed(2)
     x, w = torch.randn(12, 3008, generator=g), bf16_valued(516, 3008, generator=g)
-    packed, threads = cpu_kernels.pack_bf16(w), torch.get_num_threads()
-    try:
-        outs = []
-        for t in (1, 2, 3):
-            torch.set_num_threads(t)
-            outs.append(cpu_kernels.linear_bf16(x, packed, None))
-    finally:
-        torch.set_num_threads(threads)
-    assert all(torch.equal(outs[0], o) for o in outs[1:])
+    packed = cpu_kernels.pack_bf16(w)
+    assert same_at_every_thread_count(lambda: cpu_kernels.linear_bf16(x, packed, None))
 
 
 @pytest.fixture
@@ -309,16 +307,8 @@ def test_the_block_kernel_is_the_block_to_float32_rounding(dim, heads, ffn, b, m
 def test_the_block_kernel_repeats_bitwise_whatever_the_thread_count():
     block = random_block(256, 4, 1024, seed=5)
     x, e0, k_buf, v_buf, text_kv = block_inputs(block, 2, 12, 1, 1, 50, seed=6)
-    threads = torch.get_num_threads()
-    try:
-        outs = []
-        for t in (1, 2, 3):
-            torch.set_num_threads(t)
-            with torch.no_grad():
-                outs.append(run_block(block, x, e0, k_buf.clone(), v_buf.clone(), text_kv, 50))
-    finally:
-        torch.set_num_threads(threads)
-    assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
+    with torch.no_grad():
+        assert same_at_every_thread_count(lambda: run_block(block, x, e0, k_buf.clone(), v_buf.clone(), text_kv, 50))
 
 
 @needs_kernel
@@ -469,16 +459,11 @@ def test_the_vae_norm_kernel_equals_the_float64_norm(rows, c, silu):
 @needs_kernel
 def test_the_vae_norm_kernel_repeats_bitwise_whatever_the_thread_count():
     x, gamma = torch.randn(50000, 8), torch.rand(8) + 0.5
-    threads = torch.get_num_threads()
-    outs = []
-    try:
-        for t in (1, 2, 3):
-            torch.set_num_threads(t)
-            outs.append(torch.empty_like(x))
-            cpu_kernels.rms_norm_rows(x, outs[-1], gamma, True)
-    finally:
-        torch.set_num_threads(threads)
-    assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
+    def norm():
+        out = torch.empty_like(x)
+        cpu_kernels.rms_norm_rows(x, out, gamma, True)
+        return out
+    assert same_at_every_thread_count(norm)
 
 
 @needs_kernel
