@@ -160,8 +160,7 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
             forms.pop("none, float32 step weights")
         ab = interleaved({f"{part} {k}": (f, fn) for part, fn in (("prefix", prefix), ("step", step))
                           for k, f in forms.items()}, device, max(iters, 5))
-        sixteen_bit = model.compute_dtype != torch.float32
-        fuse(sixteen_bit, True, sixteen_bit)()  # back to what the eager engine sets up
+        fuse(not fp32, True, not fp32)()  # back to what the eager engine sets up
         out["fusion_ab"] = {k: stats(v) for k, v in ab.items()}
         out["fusion_ab"]["speedup_vs_none"] = {f"{part} {k}": ratio_of_rounds(ab[f"{part} none"], ab[f"{part} {k}"])
                                                for part in ("prefix", "step") for k in forms}

@@ -90,7 +90,7 @@ def prefix_bytes(model: SVWAM, batch: int = 1) -> int:
 def _step_block_bytes(block: nn.Module) -> int:
     """A block's weights an action step reads: all but the text K/V projections, its GEMM weights as their bf16
     copies where it has them (`Block.pack_step_weights`)."""
-    if getattr(block, "step_weights", None) is None:
+    if block.step_weights is None:
         return _nbytes(block, _not_text_kv)
     gemm = {id(layer.weight) for layer in block.step_layers()}
     rest = sum(p.numel() * p.element_size() for name, p in block.named_parameters()

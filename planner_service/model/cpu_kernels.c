@@ -46,8 +46,8 @@ static inline __m256i tail_mask(long r) {
 
 /* y[i, j] += sum over k in [k0, k1) of x[i, k] w[j, k], for 3 rows of x and 4 rows of w; meanwhile rows [r0, r1)
  * of the weight block read next (pf, rows pf_ld bytes apart, k1 - k0 elements of pf_es bytes) are prefetched into
- * L2, so that its read from
- * memory overlaps this block's FMAs (12 rows: 1.05-1.12x at 3072 widths, up to 1.35x at 1024, 1.45-1.7x at 256). */
+ * L2, so that its read from memory overlaps this block's FMAs (12 rows: 1.05-1.12x at 3072 widths, up to 1.35x at
+ * 1024, 1.45-1.7x at 256). */
 static void tile_4x3(const float *x, long ldx, const float *w, long ldw, float *y, long ldy, long k0, long k1,
                      const char *pf, long pf_ld, long pf_es, long r0, long r1) {
     const float *w0 = w, *w1 = w + ldw, *w2 = w + 2 * ldw, *w3 = w + 3 * ldw;
@@ -414,7 +414,6 @@ int cpu_attention_few_queries(const float *q, long q_sb, long q_sh, long q_sm,
  * the cache); run one by one from Python, the small ops and the calls cost ~1 ms a block at the small preset's
  * widths, a fifth of a step. Here they run in C between the same kernels, the same arithmetic as `dit.Block.forward`
  * in float32 (the GELU in `dit.gelu_tanh_`'s sigmoid form). */
-
 
 static inline float sum_span(const float *x, long n) {  /* n % 8 == 0 */
     __m256 a = _mm256_setzero_ps();
