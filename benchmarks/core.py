@@ -56,10 +56,10 @@ from planner_service.model.sv_wam import euler  # noqa: E402
 # `dit.small_m_onednn`: not fusions, always on where they apply); the first form runs the few-row GEMMs through torch
 # (MKL), the second the GEMMs through oneDNN and the attention through torch's, where the hand-written ones would run,
 # the third the hand-written GEMM and attention op by op, without the one-call block (`dit.block_kernel`), the fourth
-# the one-call block on the float32 weights instead of their bf16 copies (`WanDiT.pack_step_weights`, made where the
-# weights hold bf16 values: the float32 models here do, as a bf16 checkpoint served in float32).
+# the model with its block weights in float32 instead of held in bf16 (`WanDiT.hold_bf16`, where the weights are bf16
+# values: the float32 models here are, as a bf16 checkpoint served in float32).
 FORMS = ("none, torch small-M GEMMs", "none, oneDNN GEMMs + torch attention", "none, kernels op by op",
-         "none, float32 step weights", "none", "qkv", "gelu", "qkv+gelu", "qkv+gelu+pack")
+         "none, float32 block weights", "none", "qkv", "gelu", "qkv+gelu", "qkv+gelu+pack")
 
 log = logging.getLogger("bench.core")
 
@@ -87,7 +87,7 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
                 engine_mode: str = "eager", fusion_ab: bool = False, batches: tuple[int, ...] = ()) -> dict:
     name = dtype_name(name)
     # float32 weights hold bf16 values: a bf16 checkpoint served in float32, the form the planner runs on a CPU
-    # without native bf16 (`planner.serving_dtype`), whose action steps read the weights' bf16 copies.
+    # without native bf16 (`planner.serving_dtype`), whose block weights are held in bf16 (`WanDiT.hold_bf16`).
     stored = torch.bfloat16 if name == "float32" else None
     model = build_model(cfg, torch_dtype(name), torch.device(device), ("action", "video") if joint else ("action",),
                         stored=stored)
@@ -140,24 +140,25 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
     out["step_over_roofline_floor"] = out["step_ms"]["median"] / out["step_roofline_floor_ms"]
     if fusion_ab and engine_mode == "eager":
         fp32 = model.compute_dtype == torch.float32
-        step_copies = {block: block.step_weights for block in model.dit.blocks}  # the engine's, made once
+        held = [m for b in model.dit.blocks for m in b.linears() if dit_module.held(m)]
+        widened = {m: (m.weight, torch.nn.Parameter(m.weight.float(), requires_grad=False)) for m in held}  # once
 
         def fuse(qkv: bool, gelu: bool, pack: bool = False, small_m: bool = True, kernel: bool = True,
-                 block: bool = True, copies: bool = True):
+                 block: bool = True, bf16: bool = True):
             def set_forms():
                 dit_module.SMALL_M_ONEDNN = small_m and torch.backends.mkldnn.is_available()
                 cpu_kernels.ENABLED = small_m and kernel
                 dit_module.BLOCK_KERNEL = block
-                for b, w in step_copies.items():
-                    b.step_weights = w if copies else None
+                for m, (w16, w32) in widened.items():
+                    m.weight, m.held_bf16 = (w16, True) if bf16 else (w32, False)
                 model.dit.pack_weights(False), model.dit.fuse_qkv(qkv), model.dit.fuse_gelu(gelu)
                 model.dit.pack_weights(pack)
             return set_forms
         forms = dict(zip(FORMS, (fuse(False, False, small_m=False), fuse(False, False, kernel=False),
-                                 fuse(False, False, block=False), fuse(False, False, copies=False), fuse(False, False),
+                                 fuse(False, False, block=False), fuse(False, False, bf16=False), fuse(False, False),
                                  fuse(True, False), fuse(False, True), fuse(True, True), fuse(True, True, True))))
-        if not fp32:  # 16-bit weights have no float32 step copies to leave out
-            forms.pop("none, float32 step weights")
+        if not widened:  # nothing held in bf16 to widen
+            forms.pop("none, float32 block weights")
         ab = interleaved({f"{part} {k}": (f, fn) for part, fn in (("prefix", prefix), ("step", step))
                           for k, f in forms.items()}, device, max(iters, 5))
         fuse(not fp32, True, not fp32)()  # back to what the eager engine sets up

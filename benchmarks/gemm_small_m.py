@@ -1,14 +1,14 @@
 """An action step's float32 GEMMs on CPU, four kernels side by side: torch's `F.linear` (MKL), oneDNN's GEMM on the
 plain weight (`dit.small_m_onednn`), the hand-written kernel (`cpu_kernels.linear`, what `dit.linear` serves with on
-AVX2), and the same kernel on the weight's bf16 copy (`cpu_kernels.linear_bf16`, what the block kernel reads where a
-bf16 checkpoint is served in float32: `dit.Block.pack_step_weights`). The weights are bf16 values, as such a
-checkpoint's; the two hand-written forms give the same bits (checked here too).
+AVX2), and the same kernel on the weight in bf16 (what the block kernel reads where a bf16 checkpoint is served in
+float32: `dit.WanDiT.hold_bf16`). The weights are bf16 values, as such a checkpoint's; the two hand-written forms
+give the same bits (checked here too).
 
 What it measures: the DiT's Linear shapes at the 5B, small and demo widths at a few rows (12: one vehicle's action
 tokens; 24 and 48: batches of 2 and 4), each weight read from memory as in a step (the calls rotate over copies
 that together exceed the caches), interleaved rounds, the median per kernel; GFLOP/s, GB/s of weight read, and each
 kernel's time over the kernel's. The float32 matmul peak and the copy bandwidth are measured in the same run, so
-each shape's floor, max(FLOPs / peak, weight bytes / bandwidth), sits beside it (for the bf16 copies, at 2 bytes a
+each shape's floor, max(FLOPs / peak, weight bytes / bandwidth), sits beside it (for the bf16 weights, at 2 bytes a
 weight).
 
     python benchmarks/gemm_small_m.py --save --name gemm-small-m-cpu-avx2
@@ -38,16 +38,16 @@ SHAPES = {"5B": ((3072, 3072), (14336, 3072), (3072, 14336)),
 ROTATE_BYTES = 256 << 20  # weight copies per shape: past the 32 MiB L3, as a step's weights are
 
 
-BF16 = "kernel on bf16 copies"
+BF16 = "kernel on bf16 weights"
 
 
 def kernels(copies: dict) -> dict:
-    """name -> fn(x, w, b); copies: id(w) -> its `pack_bf16` copy, filled per shape."""
+    """name -> fn(x, w, b); copies: id(w) -> its bf16 form, filled per shape."""
     out = {"mkl": F.linear,
            "onednn": lambda x, w, b: torch.ops.mkldnn._linear_pointwise(x, w, b, "none", [], "")}
     if cpu_kernels.available():
         out["kernel"] = cpu_kernels.linear
-        out[BF16] = lambda x, w, b: cpu_kernels.linear_bf16(x, copies[id(w)], b)
+        out[BF16] = lambda x, w, b: cpu_kernels.linear(x, copies[id(w)], b)
     return out
 
 
@@ -57,7 +57,7 @@ def time_shape(fns: dict, packed: dict, rows: int, n: int, k: int, rounds: int) 
     ws = [(torch.randn(n, k, generator=g) / k ** 0.5).bfloat16().float() for _ in range(copies)]
     packed.clear()
     if BF16 in fns:
-        packed.update({id(w): cpu_kernels.pack_bf16(w) for w in ws})
+        packed.update({id(w): w.bfloat16() for w in ws})
     bs = [torch.randn(n, generator=g) for _ in range(copies)]
     x = torch.randn(rows, k, generator=g)
     calls = max(copies, int(1e9 // (n * k * 4)))  # ~1 GB of weight per timing
@@ -129,7 +129,7 @@ def main(argv=None) -> dict:
         "GB/s, measured before / after; the floor uses the values before.", "", table, "",
         "Largest error against the float64 product, per kernel: " + ", ".join(
             f"{n} {max(r[n]['max_abs_err'] for r in out):.1e}" for n in names) + "."
-        + (f" The kernel on bf16 copies gives the kernel's bits at {sum(bitwise)} of {len(bitwise)} shapes; its floor"
+        + (f" The kernel on bf16 weights gives the kernel's bits at {sum(bitwise)} of {len(bitwise)} shapes; its floor"
            " counts 2 bytes a weight." if bitwise else ""), "",
         "Command: `python benchmarks/gemm_small_m.py" + (f" --rows {args.rows}" if args.rows != "12,24,48" else "")
         + (f" --widths {args.widths}" if args.widths != "5B,small,demo" else "")

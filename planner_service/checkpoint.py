@@ -34,7 +34,7 @@ import tempfile
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 import torch
 from safetensors import SafetensorError, safe_open
@@ -43,7 +43,8 @@ from torch import nn
 
 from planner_service.config import DTYPE_NAMES, PlannerConfig, torch_dtype
 from planner_service.config import preset as preset_config
-from planner_service.model.sv_wam import SVWAM, VIDEO_BRANCH_PREFIXES, init_weights, keep_fp32
+from planner_service.model.sv_wam import (
+    SVWAM, VIDEO_BRANCH_PREFIXES, cast_for_inference, held_key, init_weights, keep_fp32)
 
 log = logging.getLogger(__name__)
 
@@ -505,7 +506,8 @@ def read_state_dict(
 
 def _read_tensors(info: CheckpointInfo, layout: Mapping[str, TensorEntry], branches: Iterable[str],
                   device: str | torch.device, dtype: str | torch.dtype | None,
-                  check_finite: bool) -> dict[str, torch.Tensor]:
+                  check_finite: bool, keep: Callable[[str], bool] = lambda key: False) -> dict[str, torch.Tensor]:
+    """The wanted tensors, cast to `dtype` (`disk_dtype`) except those `keep` names, read as stored."""
     path = info.path
     branches = _check_branches(branches, path)
     if not set(branches) <= set(info.branches):
@@ -517,7 +519,7 @@ def _read_tensors(info: CheckpointInfo, layout: Mapping[str, TensorEntry], branc
         by_file[layout[k].file].append(k)
     sd: dict[str, torch.Tensor] = {}
     for fname, keys in sorted(by_file.items()):
-        targets = {k: disk_dtype(k, layout[k].dtype, dtype) for k in keys}
+        targets = {k: layout[k].dtype if keep(k) else disk_dtype(k, layout[k].dtype, dtype) for k in keys}
         zero_copy = device.type == "cpu" and all(targets[k] == layout[k].dtype for k in keys)
         with _safe_open(path / fname, backend="mmap" if zero_copy else "pread") as f:
             for k in keys:
@@ -544,22 +546,33 @@ def load_checkpoint(
     verify: bool = True,
     check_finite: bool = False,
     prepare: bool = True,
+    hold_bf16: bool = False,
 ) -> tuple[SVWAM, CheckpointInfo]:
     """Verify and load a checkpoint into an eval-mode SVWAM with `branches` on `device`.
 
     dtype None means the config's `dtype`; with bf16/fp16 the tensors `keep_fp32` names load as float32.
     `verify` checks every file's SHA-256 against the manifest (sizes, headers, keys, shapes and dtypes are
-    always checked). `prepare` runs `model.prepare()` so the model is ready to serve.
+    always checked). `prepare` runs `model.prepare()` so the model is ready to serve. `hold_bf16`: with dtype
+    float32 on CPU, the block weights a checkpoint stores in bf16 stay bf16 for the float32 model
+    (`WanDiT.hold_bf16`: bitwise the same outputs, half their float32 memory, never widened whole), where it
+    applies; else they are widened as the rest.
     """
     path = Path(path)
     branches = _check_branches(branches, path)
     info, layout = _open(path, verify)
     dtype = parse_dtype(dtype) or parse_dtype(info.config.dtype)
-    sd = _read_tensors(info, layout, branches, device, dtype, check_finite)
+    hold = hold_bf16 and dtype == torch.float32 and torch.device(device).type == "cpu"
+    keep = lambda key: hold and held_key(key) and layout[key].dtype == torch.bfloat16  # noqa: E731
+    sd = _read_tensors(info, layout, branches, device, dtype, check_finite, keep)
     with torch.device("meta"):
         model = SVWAM(info.config, branches=branches)
     model.load_state_dict(sd, strict=True, assign=True)
     model.requires_grad_(False).eval()
+    if any(keep(k) for k in sd):
+        if (held := model.dit.hold_bf16()):
+            log.info("block weights held in bf16 for float32 compute (%.0f MB)", held / 2**20)
+        else:
+            cast_for_inference(model, dtype)  # where holding does not apply (no kernels): float32 throughout
     if prepare:
         model.prepare()
     log.info("loaded checkpoint %s (%s, sha256 %s, branches %s, %s on %s)", path, info.name, info.sha256[:12],

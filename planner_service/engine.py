@@ -19,9 +19,11 @@ one matrix, official keys and shapes unchanged, nothing saved fused; float32 mea
 the eager engine on CPU with bf16 weights every other block weight in oneDNN's blocked layout, packed once in
 place of the dense matrix (`WanDiT.pack_weights`: 12-row GEMMs no longer reorder their weight at every call);
 for the eager engine on CPU the FFN's tanh GELU in its fast form (`WanDiT.fuse_gelu`: inside its first GEMM with
-bf16 weights, the sigmoid form in place with float32 ones); for the eager engine with float32 weights that hold bf16
-values (a bf16 checkpoint served in float32 on a CPU without native bf16), bf16 copies of the action steps' block
-weights for the AVX2 block kernel (`WanDiT.pack_step_weights`: half the bytes a step reads, bitwise the same step).
+bf16 weights, the sigmoid form in place with float32 ones); for the eager engine with float32 block weights that
+hold bf16 values (a bf16 checkpoint served in float32 on a CPU without native bf16, where the loader did not keep
+them in bf16 already), those weights held in bf16 (`WanDiT.hold_bf16`: half their memory and half the bytes a step
+reads, bitwise the same outputs); the other engines get them back in float32 (their graphs would widen every
+weight).
 
 The abort check (`check(stage)`, raising to stop) is asked before the prefix and before every step; in
 "cuda-graph" prefix and steps are one captured unit and it is asked once, before the unit ("prefix").
@@ -89,8 +91,8 @@ class Engine:
             if model.compute_dtype != torch.float32:  # float32 steps measured ~6% slower with these
                 model.dit.fuse_qkv()  # before compiling: the graphs read the fused matrix
                 model.dit.pack_weights(on=eager)
-            elif (copies := model.dit.pack_step_weights(on=eager)):
-                log.info("action steps read bf16 copies of the block weights (%.0f MB more memory)", copies / 2**20)
+            elif (held := model.dit.hold_bf16(on=eager)):
+                log.info("block weights held in bf16 for float32 compute (%.0f MB)", held / 2**20)
         self.max_batch_size = max_batch_size
         self.schedule = self.cfg.schedule()
         self.sizes = (max_batch_size,) if mode == "eager" else graph_sizes(max_batch_size)

@@ -41,7 +41,7 @@ from planner_service.config import (
 from planner_service.engine import Engine, action_noise
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
 from planner_service.model import cpu_kernels
-from planner_service.model.dit import onednn_bf16
+from planner_service.model.dit import held, onednn_bf16
 from planner_service.preprocess import reference_patches
 
 log = logging.getLogger(__name__)
@@ -117,7 +117,7 @@ class Planner:
         from planner_service.checkpoint import load_checkpoint
 
         model, info = load_checkpoint(path, device=device, dtype=dtype or checkpoint_serving_dtype(path, device),
-                                      branches=("action",), verify=True,
+                                      branches=("action",), verify=True, hold_bf16=True,
                                       prepare=False)  # __init__ prepares
         return cls(model, model.cfg, info, engine=engine, max_batch_size=max_batch_size)
 
@@ -206,13 +206,13 @@ class Planner:
 
     def step_kernels(self) -> str:
         """Which kernels run the action steps' few-row GEMMs and attention: the hand-written AVX2 ones of
-        `model/cpu_kernels.py` (CPU float32 on an AVX2 CPU with them built; on bf16 copies of the block weights where
-        the engine made them, `WanDiT.pack_step_weights`), else torch's."""
+        `model/cpu_kernels.py` (CPU float32 on an AVX2 CPU with them built; on the block weights held in bf16 where
+        the loader or the engine kept them so, `WanDiT.hold_bf16`), else torch's."""
         fp32_cpu = self.device.type == "cpu" and self.model.compute_dtype == torch.float32
         if not (fp32_cpu and cpu_kernels.available()):
             return "torch"
-        packed = all(block.step_weights is not None for block in self.model.dit.blocks)
-        return "cpu_kernels (avx2, bf16 step weights)" if packed else "cpu_kernels (avx2)"
+        bf16 = all(held(m) for block in self.model.dit.blocks for m in block.step_layers())
+        return "cpu_kernels (avx2, bf16 block weights)" if bf16 else "cpu_kernels (avx2)"
 
     @torch.inference_mode()
     def self_check(self, tolerance: float = SELF_CHECK_TOLERANCE, seed: int = 0) -> dict:

@@ -73,59 +73,23 @@ def bf16_valued(*shape, generator):
     return torch.randn(*shape, generator=generator).bfloat16().float()
 
 
-def unpack_bf16(packed):
-    """`cpu_kernels.pack_bf16`'s layout read back with plain indexing: tiles of 4 rows, in a tile K blocks of
-    `k_block`, in a block the rows' slices; per 16 along K, lane i holds element i (low half) and 8 + i (high)."""
-    n, k = packed.shape
-    step, flat, out = cpu_kernels.k_block(k), packed.reshape(n // 4, 4 * k), torch.empty(n, k, dtype=torch.int16)
-    for t in range(n // 4):
-        for k0 in range(0, k, step):
-            length = min(step, k - k0)
-            block = flat[t, 4 * k0:4 * (k0 + length)].view(4, length // 16, 8, 2)  # (rows, groups, lanes, halves)
-            out[4 * t:4 * t + 4, k0:k0 + length] = block.transpose(2, 3).reshape(4, length)
-    return out.view(torch.bfloat16).float()
-
-
-@pytest.mark.parametrize("n,k", [(4, 16), (8, 48), (12, 1024), (8, 1040), (4, 3008)])
-def test_a_bf16_valued_weight_packs_and_reads_back_exactly(n, k):
-    # One K block (<= 1024), several with a short last one (1040 = 2 x 512 + 16, 3008 = 5 x 512 + 448).
-    w = bf16_valued(n, k, generator=torch.Generator().manual_seed(n * k))
-    packed = cpu_kernels.pack_bf16(w)
-    assert packed.dtype == torch.int16 and packed.shape == (n, k) and packed.is_contiguous()
-    assert torch.equal(unpack_bf16(packed), w)
-
-
-def test_only_float32_weights_of_bf16_values_and_the_kernels_shapes_pack():
-    g = torch.Generator().manual_seed(0)
-    assert cpu_kernels.pack_bf16(bf16_valued(8, 32, generator=g)) is not None
-    assert cpu_kernels.pack_bf16(torch.randn(8, 32, generator=g)) is None  # float32 precision: a copy would round
-    w = bf16_valued(8, 32, generator=g)
-    w[3, 5] += 2 ** -20  # one value off the bf16 grid
-    assert cpu_kernels.pack_bf16(w) is None
-    assert cpu_kernels.pack_bf16(bf16_valued(6, 32, generator=g)) is None  # N % 4
-    assert cpu_kernels.pack_bf16(bf16_valued(8, 40, generator=g)) is None  # K % 16
-    assert cpu_kernels.pack_bf16(bf16_valued(8, 32, generator=g).bfloat16()) is None  # not a float32 weight
-
-
 @needs_kernel
 @pytest.mark.parametrize("rows", [1, 2, 3, 4, 12, 13, 48])
-@pytest.mark.parametrize("n,k", [(4, 16), (132, 1040), (260, 3008), (64, 14336)])
-def test_the_kernel_on_bf16_copies_is_bitwise_the_kernel_on_the_float32_weight(rows, n, k):
-    # Widening is exact and the sums keep their order: the same bits, over K blocks, chunks of K (48 rows x 14336)
-    # and the 3-row tiles' leftover rows.
+@pytest.mark.parametrize("n,k", [(3, 7), (5, 9), (130, 17), (132, 1040), (260, 3008), (64, 14336)])
+def test_the_kernel_on_a_bf16_weight_is_bitwise_the_kernel_on_its_float32_widening(rows, n, k):
+    # Widening is exact and the sums keep their order: the same bits, over N and K tails, K blocks, chunks of K
+    # (48 rows x 14336) and the 3-row tiles' leftover rows.
     g = torch.Generator().manual_seed(rows + n + k)
     x, w, b = torch.randn(rows, k, generator=g), bf16_valued(n, k, generator=g), torch.randn(n, generator=g)
-    packed = cpu_kernels.pack_bf16(w)
     for bias in (b, None):
-        assert torch.equal(cpu_kernels.linear_bf16(x, packed, bias), cpu_kernels.linear(x, w, bias))
+        assert torch.equal(cpu_kernels.linear(x, w.bfloat16(), bias), cpu_kernels.linear(x, w, bias))
 
 
 @needs_kernel
-def test_the_kernel_on_bf16_copies_repeats_bitwise_whatever_the_thread_count():
+def test_the_kernel_on_a_bf16_weight_repeats_bitwise_whatever_the_thread_count():
     g = torch.Generator().manual_seed(2)
-    x, w = torch.randn(12, 3008, generator=g), bf16_valued(516, 3008, generator=g)
-    packed = cpu_kernels.pack_bf16(w)
-    assert same_at_every_thread_count(lambda: cpu_kernels.linear_bf16(x, packed, None))
+    x, w = torch.randn(12, 3008, generator=g), torch.randn(516, 3008, generator=g).bfloat16()
+    assert same_at_every_thread_count(lambda: cpu_kernels.linear(x, w, None))
 
 
 @pytest.fixture
@@ -173,6 +137,8 @@ def test_linear_runs_few_float32_inference_rows_on_the_kernel():
         assert dit.small_m_kernel(layer.weight, step)
         assert not dit.small_m_kernel(layer.weight, prefix)
         assert not dit.small_m_kernel(layer.weight.bfloat16(), step.bfloat16())
+        assert not dit.small_m_kernel(layer.weight.bfloat16(), step)  # a bf16 model's: computes in bf16
+        assert dit.small_m_kernel(layer.weight.bfloat16(), step, held=True)
         torch.testing.assert_close(dit.linear(layer, step), F.linear(step, layer.weight, layer.bias),
                                    rtol=1e-5, atol=1e-5)
     assert not dit.small_m_kernel(layer.weight, step)  # gradients: torch's linear (the kernel has no backward)
@@ -382,59 +348,103 @@ def bf16_valued_block(dim, heads, ffn, seed):
     return block
 
 
+def hold(block, on=True):
+    """The block's Linears held in bf16 (or back in float32), as `WanDiT.hold_bf16` holds every block's."""
+    for m in block.linears():
+        m.weight = torch.nn.Parameter(m.weight.to(torch.bfloat16 if on else torch.float32), requires_grad=False)
+        m.held_bf16 = on
+
+
 @needs_kernel
 @pytest.mark.parametrize("dim,heads,ffn,b,m", [(64, 2, 128, 1, 12), (256, 4, 1040, 2, 12), (128, 1, 64, 3, 5)])
-def test_the_block_kernel_on_bf16_copies_of_its_weights_is_bitwise_the_block_kernel(dim, heads, ffn, b, m):
+def test_the_block_kernel_on_weights_held_in_bf16_is_bitwise_the_block_kernel_on_float32(dim, heads, ffn, b, m):
     block, keys = bf16_valued_block(dim, heads, ffn, seed=dim + m), 41
     x, e0, k_buf, v_buf, text_kv = block_inputs(block, b, m, 1, 1, keys, seed=b)
     with torch.no_grad():
-        assert block.pack_step_weights(False) == 0 and block.step_weights is None
         plain_k, plain_v = k_buf.clone(), v_buf.clone()
         plain = run_block(block, x, e0, plain_k, plain_v, text_kv, keys)
-        gemm_bytes = sum(layer.weight.numel() for layer in block.step_layers()) * 2
-        assert block.pack_step_weights() == gemm_bytes
-        assert all(t.dtype == torch.int16 for t in block.step_weights)
-        copies_k, copies_v = k_buf.clone(), v_buf.clone()
-        copies = run_block(block, x, e0, copies_k, copies_v, text_kv, keys)
-    assert torch.equal(copies, plain) and torch.equal(copies_k, plain_k) and torch.equal(copies_v, plain_v)
+        hold(block)
+        assert dit.block_kernel(block, x, e0, (k_buf, v_buf, keys), text_kv) is not None
+        held_k, held_v = k_buf.clone(), v_buf.clone()
+        held = run_block(block, x, e0, held_k, held_v, text_kv, keys)
+        op_by_op = block(x, e0, torch.ones(m, dim // heads // 2, dtype=torch.complex64), text_kv)  # no cache: no kernel
+        hold(block, False)
+        want = block(x, e0, torch.ones(m, dim // heads // 2, dtype=torch.complex64), text_kv)
+    assert torch.equal(held, plain) and torch.equal(held_k, plain_k) and torch.equal(held_v, plain_v)
+    assert torch.equal(op_by_op, want)  # the prefix's path: each weight widened for its GEMM
 
 
 @needs_kernel
-def test_weights_of_float32_precision_get_no_bf16_copies_and_mixed_layouts_are_refused():
-    block = random_block(64, 2, 128, seed=11)  # float32 draws: not bf16 values
-    assert block.pack_step_weights() == 0 and block.step_weights is None
+def test_mixed_float32_and_bf16_block_weights_are_refused_by_the_block_kernel():
     block = bf16_valued_block(64, 2, 128, seed=12)
     x, e0, k_buf, v_buf, text_kv = block_inputs(block, 1, 12, 1, 1, 30, seed=13)
-    block.pack_step_weights()
+    hold(block)
     tensors = list(block.kernel_tensors())
     assert cpu_kernels.block_fits(tuple(tensors), 2, x, e0, k_buf, v_buf, 30, *text_kv)
-    tensors[1] = block.self_attn.q.weight  # one float32 weight among the bf16 copies
+    tensors[1] = block.self_attn.q.weight.float()  # one float32 weight among the bf16 ones
     assert not cpu_kernels.block_fits(tuple(tensors), 2, x, e0, k_buf, v_buf, 30, *text_kv)
 
 
 @needs_kernel
-def test_an_engine_on_a_bf16_checkpoint_served_in_float32_steps_on_bf16_copies_and_equals_the_joint_forward():
+def test_an_engine_on_a_bf16_checkpoint_served_in_float32_holds_its_block_weights_in_bf16():
     from planner_service.bench.paths import build_model
     from planner_service.config import preset
     from planner_service.engine import Engine
+    from planner_service.model.sv_wam import cast_for_inference
     from planner_service.planner import Planner
 
     cfg = preset("tiny")
+    # Drawn as a checkpoint stored in bf16 and served in float32 (the block weights never whole in float32) ...
     model = build_model(cfg, torch.float32, torch.device("cpu"), ("action", "video"), seed=3, stored=torch.bfloat16)
+    layers = [m for block in model.dit.blocks for m in block.linears()]
+    assert all(dit.held(m) and m.weight.dtype == torch.bfloat16 for m in layers)
+    assert model.compute_dtype == torch.float32 and model.dit.text_embedding[0].weight.dtype == torch.float32
     i, t = cfg.dummy_inputs(batch=2, seed=4), cfg.schedule()[0]
     with torch.no_grad():
         engine = Engine(model, max_batch_size=2)
-        assert all(block.step_weights is not None for block in model.dit.blocks)
-        v_copies = engine.prefix_velocity(i["state"], i["z_ref"], i["a_t"], t)
+        v_held = engine.prefix_velocity(i["state"], i["z_ref"], i["a_t"], t)
         v_joint, _ = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], t, mask="tensor")
-        assert Planner(model, cfg).step_kernels() == "cpu_kernels (avx2, bf16 step weights)"
-        model.dit.pack_step_weights(False)
-        v_plain = engine.prefix_velocity(i["state"], i["z_ref"], i["a_t"], t)
-    assert torch.equal(v_copies, v_plain)
-    assert v_joint.abs().mean() > 0.1 and (v_copies - v_joint).abs().max().item() <= 1e-5
+        assert Planner(model, cfg).step_kernels() == "cpu_kernels (avx2, bf16 block weights)"
+        assert model.dit.hold_bf16(False) == 0 and not any(dit.held(m) for m in layers)
+        assert all(m.weight.dtype == torch.float32 for m in layers)
+        v_float32 = engine.prefix_velocity(i["state"], i["z_ref"], i["a_t"], t)
+        # ... and an engine over float32 weights of bf16 values holds them itself.
+        held_bytes = Engine(model, max_batch_size=2).model.dit.blocks[0].ffn[0].weight.element_size()
+    assert torch.equal(v_held, v_float32) and held_bytes == 2
+    assert v_joint.abs().mean() > 0.1 and (v_held - v_joint).abs().max().item() <= 1e-5
+    cast_for_inference(model, torch.float32)  # a cast takes the held weights too
+    assert model.compute_dtype == torch.float32 and not any(dit.held(m) for m in layers)
     seeded = build_model(cfg, torch.float32, torch.device("cpu"), ("action",), seed=3)  # float32 precision
+    assert seeded.dit.hold_bf16() == 0
     Engine(seeded)
-    assert all(block.step_weights is None for block in seeded.dit.blocks)
+    assert not any(dit.held(m) for block in seeded.dit.blocks for m in block.linears())
+
+
+@needs_kernel
+def test_a_bf16_checkpoint_loaded_for_float32_keeps_its_block_weights_in_bf16(tmp_path):
+    from planner_service.checkpoint import load_checkpoint, save_checkpoint
+    from planner_service.config import preset
+    from planner_service.model.sv_wam import SVWAM, held_key, init_weights
+    from planner_service.planner import Planner
+
+    cfg = preset("tiny")
+    with torch.device("meta"):
+        model = SVWAM(cfg)
+    save_checkpoint(init_weights(model, seed=5), cfg, tmp_path / "ck", dtype="bfloat16")
+    held, info = load_checkpoint(tmp_path / "ck", dtype="float32", hold_bf16=True)
+    plain, _ = load_checkpoint(tmp_path / "ck", dtype="float32")
+    for (name, p), q in zip(held.named_parameters(), plain.parameters()):
+        assert p.dtype == (torch.bfloat16 if held_key(name) else torch.float32) and q.dtype == torch.float32, name
+        assert torch.equal(p.float(), q), name
+    assert sum(held_key(name) for name, _ in held.named_parameters()) == 10 * cfg.dit.num_layers
+    i, t = cfg.dummy_inputs(batch=1, seed=6), cfg.schedule()[0]
+    with torch.no_grad():
+        v_held = held.action_velocity(held.encode_prefix(i["state"], i["z_ref"]), i["a_t"], t)
+        v_plain = plain.action_velocity(plain.encode_prefix(i["state"], i["z_ref"]), i["a_t"], t)
+    assert torch.equal(v_held, v_plain)
+    planner = Planner.from_checkpoint(tmp_path / "ck", dtype="float32")
+    assert planner.card()["step_kernels"] == "cpu_kernels (avx2, bf16 block weights)"
+    assert planner.self_check()["ok"]
 
 
 def rms_norm64(x, g, silu):

@@ -87,22 +87,11 @@ def prefix_bytes(model: SVWAM, batch: int = 1) -> int:
             + _cache_bytes(model, model.cfg.prefix_tokens, batch))
 
 
-def _step_block_bytes(block: nn.Module) -> int:
-    """A block's weights an action step reads: all but the text K/V projections, its GEMM weights as their bf16
-    copies where it has them (`Block.pack_step_weights`)."""
-    if block.step_weights is None:
-        return _nbytes(block, _not_text_kv)
-    gemm = {id(layer.weight) for layer in block.step_layers()}
-    rest = sum(p.numel() * p.element_size() for name, p in block.named_parameters()
-               if _not_text_kv(name) and id(p) not in gemm)
-    return rest + sum(t.numel() * t.element_size() for t in block.step_weights)
-
-
 def step_bytes(model: SVWAM, batch: int = 1) -> int:
-    """Bytes one cached action step reads: every block weight but the text K/V projections (the GEMM weights as
-    the step reads them: float32, or their bf16 copies), the action tokenizer and head, and the K/V cache (prefix +
+    """Bytes one cached action step reads: every block weight but the text K/V projections (as held: float32,
+    or bf16 where `WanDiT.hold_bf16` holds them), the action tokenizer and head, and the K/V cache (prefix +
     action rows)."""
-    return (sum(_step_block_bytes(b) for b in model.dit.blocks) + _nbytes(model.sv.action_embedder)
+    return (sum(_nbytes(b, _not_text_kv) for b in model.dit.blocks) + _nbytes(model.sv.action_embedder)
             + _nbytes(model.sv.action_head) + _cache_bytes(model, model.cfg.prefix_tokens + model.cfg.action_tokens,
                                                           batch))
 

@@ -1,7 +1,7 @@
 /* An action step's float32 kernels on an x86 CPU with AVX2 and FMA, loaded by cpu_kernels.py with ctypes (no Python
  * or torch headers):
  * - cpu_gemm_small_m: y = x w^T (+ bias) for a few rows x (M x K) against a large row-major weight w (N x K,
- *   nn.Linear's layout); cpu_gemm_small_m_bf16 the same against the weight's bf16 copy (`pack_bf16`);
+ *   nn.Linear's layout); cpu_gemm_small_m_bf16 the same against a bf16 weight in that layout;
  * - cpu_attention_few_queries: softmax(scale q k^T) v for a few query rows against a cache's keys and values.
  *
  * Why: an action step multiplies 12 rows by each weight once. oneDNN's and MKL's small-M kernels reach
@@ -19,6 +19,7 @@
 #include <omp.h>
 #include <stdint.h>
 #include <stdlib.h>
+#include <string.h>
 
 /* K block: dot products run over blocks of K, a 4-row weight tile of a block staying in L1 for every 3 input rows.
  * 512 wide where K is longer than 1024 (an 8 KiB tile: 4-5% faster than 1024-wide blocks at K = 3072-14336), else
@@ -123,36 +124,32 @@ static void tile_nx1(const float *x, const float *w, long ldw, long rows, float 
     }
 }
 
-/* ---- bf16 weights (`pack_bf16`'s layout), widened to float32 a tile's block at a time ----
+/* ---- bf16 weights, widened to float32 a tile's block at a time ----
  *
- * A bf16 checkpoint served in float32 holds weights that are exactly bf16 values; read as bf16 they cost half the
- * bytes, and widening is exact: each tile's K block is widened into L1 and the float32 tiles above run on it, so the
- * results are bitwise those on the float32 weight. Layout (N % 4 == 0, K % 16 == 0), in the order the GEMM reads it:
- * tile by tile (4 weight rows), in a tile its K blocks (`k_block`) one after another, in a block its 4 rows' slices,
- * so that a thread streams one contiguous run per tile; in each group of 16 along K, 32-bit lane i holds element i in
- * its low half and element 8 + i in its high half: a shift left by 16 gives elements 0..7 as float32, a mask of the
- * high halves elements 8..15. */
+ * A bf16 checkpoint served in float32 keeps its block weights in bf16 (`dit.hold_bf16`): half the bytes a step
+ * streams, and widening is exact. Each tile's K block (its 4 rows of nn.Linear's row-major bf16 weight) is widened
+ * into L1 and the float32 tiles above run on it, so the results are bitwise those on the float32 weight. */
 
-static inline __m256 bf16_low(const uint16_t *w) {
-    return _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_loadu_si256((const __m256i *)w), 16));
-}
-
-static inline __m256 bf16_high(const uint16_t *w) {
-    return _mm256_castsi256_ps(_mm256_and_si256(_mm256_loadu_si256((const __m256i *)w),
-                                                _mm256_set1_epi32((int)0xffff0000u)));
-}
-
-/* n packed bf16 values (n % 16 == 0) as float32 into out, in order: a tile's K block, widened once into L1 for all
- * its input rows. */
-static void widen_bf16(const uint16_t *w, long n, float *out) {
-    for (long k = 0; k < n; k += 16) {
-        _mm256_storeu_ps(out + k, bf16_low(w + k));
-        _mm256_storeu_ps(out + k + 8, bf16_high(w + k));
+/* rows x n bf16 values (rows ld elements apart) as float32 rows n apart into out: one zero-extension and one shift
+ * per 8. */
+static void widen_bf16(const uint16_t *w, long ld, long rows, long n, float *out) {
+    for (long r = 0; r < rows; r++) {
+        const uint16_t *wr = w + r * ld;
+        float *o = out + r * n;
+        long k = 0;
+        for (; k + 8 <= n; k += 8) {
+            __m256i u = _mm256_cvtepu16_epi32(_mm_loadu_si128((const __m128i *)(wr + k)));
+            _mm256_storeu_ps(o + k, _mm256_castsi256_ps(_mm256_slli_epi32(u, 16)));
+        }
+        for (; k < n; k++) {
+            uint32_t bits = (uint32_t)wr[k] << 16;
+            memcpy(o + k, &bits, sizeof bits);
+        }
     }
 }
 
 /* y[:, n0:n0 + 4] (+)= x[:, ka:kb] w[n0:n0 + 4, ka:kb]^T for the M rows of x (ldx apart); w's rows ldw elements
- * apart (float32, or `pack_bf16`'s layout where bf16 is set), y's ldy apart. From ka = 0 the tile starts at the bias
+ * apart (float32, or bf16 where bf16 is set), y's ldy apart. From ka = 0 the tile starts at the bias
  * (or 0); a later range adds to it. */
 static void gemm_tile(const float *x, long ldx, const void *w, long ldw, int bf16, const float *bias, float *y,
                       long ldy, long M, long N, long ka, long kb, long kblk, long n0) {
@@ -172,10 +169,10 @@ static void gemm_tile(const float *x, long ldx, const void *w, long ldw, int bf1
         long ld = ldw, pf_ld = 4 * ldw;
         const char *pf;
         if (bf16) {
-            const uint16_t *tile = (const uint16_t *)w + n0 * ldw, *block = tile + 4 * k0;
-            widen_bf16(block, 4 * len, widened);
-            wf = widened, ld = len, pf_ld = 2 * len;
-            pf = (const char *)(k0 + len < kb ? block + 4 * len : n0 + 8 <= N ? tile + 4 * ldw + 4 * ka : block);
+            const uint16_t *wb = (const uint16_t *)w + n0 * ldw + k0;
+            widen_bf16(wb, ldw, rows, len, widened);
+            wf = widened, ld = len, pf_ld = 2 * ldw;
+            pf = (const char *)(k0 + len < kb ? wb + len : n0 + 8 <= N ? wb + 4 * ldw + ka - k0 : wb);
         } else {  /* this tile's next K block, else the next tile's first (or, at the end, this one) */
             pf = (const char *)(k0 + len < kb ? wf + len : n0 + 8 <= N ? wf + 4 * ldw + ka - k0 : wf);
         }
@@ -231,7 +228,7 @@ void cpu_gemm_small_m(const float *x, long ldx, const float *w, const float *bia
     gemm_small_m(x, ldx, w, 0, bias, y, M, N, K, threads, 0);
 }
 
-/* cpu_gemm_small_m on a packed bf16 weight (`pack_bf16`'s layout: N % 4 == 0, K % 16 == 0). */
+/* cpu_gemm_small_m on a row-major bf16 weight: the same bits as on its float32 widening. */
 void cpu_gemm_small_m_bf16(const float *x, long ldx, const uint16_t *w, const float *bias, float *y,
                            long M, long N, long K, int threads) {
     gemm_small_m(x, ldx, w, 1, bias, y, M, N, K, threads, 0);
@@ -480,7 +477,7 @@ enum { MODULATION, SA_WQ, SA_BQ, SA_WK, SA_BK, SA_WV, SA_BV, SA_WO, SA_BO, SA_NO
  * e0 (B x 6 x D, e0_sb floats apart per batch; 0 broadcasts one) its time projection; this layer's cache k_c, v_c
  * (B, H, T, Dh) take the rows' keys/values at [start, start + M) and the self-attention reads [0, start + M); the
  * prompt's keys/values t_k, t_v (B, H, Lt, Dh; a batch stride of 0 broadcasts one). Where bf16 is set the eight GEMM
- * weights (SA_W*, CA_WQ, CA_WO, FFN_W*) are packed bf16 (`pack_bf16`). Strides in floats. Returns -1
+ * weights (SA_W*, CA_WQ, CA_WO, FFN_W*) are bf16, row-major. Strides in floats. Returns -1
  * where its scratch memory cannot be allocated (x is then unspecified). */
 int cpu_block_step(const float *const *t, int bf16, long D, long F, long H, float eps, float *x, long B, long M,
                    const float *e0, long e0_sb,

@@ -2,7 +2,7 @@
 system C compiler and called through ctypes: a few rows against a large weight (`linear`), a few query rows against
 the prefix cache or the prompt (`attention`), and a whole transformer block of an action step in one call
 (`block_step`: those GEMMs and attentions with the norms, modulation, gates, cache writes and GELU between them,
-its GEMM weights float32 or, where the float32 weights hold bf16 values, their bf16 copies, `pack_bf16`: half the
+its GEMM weights float32 or, in a float32 model that holds them in bf16, bf16, `dit.WanDiT.hold_bf16`: half the
 bytes, the same bits); and, for the VAE encoder, its RMS_norm + SiLU over channels-last pixel rows in one pass
 (`rms_norm_rows`).
 
@@ -127,53 +127,17 @@ def available() -> bool:
 
 
 def linear(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
-    """x @ weight.T + bias for float32 CPU tensors (x: (..., K), weight: (N, K)) with the kernel; `available()`
-    must hold. No autograd."""
+    """x @ weight.T + bias for float32 CPU tensors (x: (..., K), weight: (N, K) float32, or bf16 computed as its
+    exact float32 widening: the same bits) with the kernel; `available()` must hold. No autograd."""
     n, k = weight.shape
     rows = x.reshape(-1, k)
     if rows.stride(-1) != 1:
         rows = rows.contiguous()
     w, b = weight.contiguous(), None if bias is None else bias.contiguous()  # (no copy when they already are)
     y = torch.empty(rows.shape[0], n, dtype=torch.float32)  # (M, N)
-    library().cpu_gemm_small_m(rows.data_ptr(), rows.stride(0), w.data_ptr(), None if b is None else b.data_ptr(),
-                               y.data_ptr(), rows.shape[0], n, k, torch.get_num_threads())
-    return y.view(*x.shape[:-1], n)
-
-
-def k_block(k: int) -> int:
-    """cpu_kernels.c's `k_block`: the GEMM's K block for a reduction of k."""
-    return 1024 if k <= 1024 else 512
-
-
-def pack_bf16(w: Tensor) -> Tensor | None:
-    """A float32 weight (N, K) whose every value is a bf16 value (a bf16 checkpoint served in float32) as its bf16 copy
-    in the kernels' layout (cpu_kernels.c, "bf16 weights"), an (N, K) int16 tensor: tile by tile of 4 rows, in a tile
-    K block by block (`k_block`), in a block the 4 rows' slices; per group of 16 along K, 32-bit lane i holds element
-    i in its low half and element 8 + i in its high half. None where w is not such a weight, N % 4 or K % 16."""
-    if w.dim() != 2 or w.dtype != torch.float32 or not w.is_cpu or w.shape[0] % 4 or w.shape[1] % 16:
-        return None
-    b = w.to(torch.bfloat16)
-    if not torch.equal(b.float(), w):
-        return None
-    n, k = w.shape
-    tiles = b.view(torch.int16).view(n // 4, 4, k)  # (tiles, 4 rows, K)
-    step = k_block(k)
-    blocks = [tiles[:, :, k0:k0 + step] for k0 in range(0, k, step)]  # (tiles, 4, len) each
-    lanes = [blk.unflatten(2, (-1, 2, 8)).transpose(3, 4).flatten(1) for blk in blocks]  # (tiles, 4 len), lo/hi lanes
-    return torch.cat(lanes, dim=1).view(n, k)
-
-
-def linear_bf16(x: Tensor, packed: Tensor, bias: Tensor | None) -> Tensor:
-    """`linear` against a weight's `pack_bf16` copy: the same float32 result as on the weight itself, bitwise."""
-    n, k = packed.shape
-    rows = x.reshape(-1, k)
-    if rows.stride(-1) != 1:
-        rows = rows.contiguous()
-    b = None if bias is None else bias.contiguous()
-    y = torch.empty(rows.shape[0], n, dtype=torch.float32)  # (M, N)
-    library().cpu_gemm_small_m_bf16(rows.data_ptr(), rows.stride(0), packed.data_ptr(),
-                                    None if b is None else b.data_ptr(), y.data_ptr(), rows.shape[0], n, k,
-                                    torch.get_num_threads())
+    gemm = library().cpu_gemm_small_m_bf16 if w.dtype == torch.bfloat16 else library().cpu_gemm_small_m
+    gemm(rows.data_ptr(), rows.stride(0), w.data_ptr(), None if b is None else b.data_ptr(), y.data_ptr(),
+         rows.shape[0], n, k, torch.get_num_threads())
     return y.view(*x.shape[:-1], n)
 
 
@@ -212,7 +176,7 @@ def block_step(tensors: tuple[Tensor, ...], heads: int, eps: float, x: Tensor, e
     batch_stride = lambda t: t.stride(0) if t.shape[0] > 1 else 0  # noqa: E731  (0: one for every batch row)
     caches = [a for t in (k_buf, v_buf) for a in (t.data_ptr(), *t.stride()[:3])]
     prompt = [a for t in (text_k, text_v) for a in (t.data_ptr(), batch_stride(t), t.stride(1), t.stride(2))]
-    bf16 = int(tensors[BLOCK_WEIGHTS[0]].dtype == torch.int16)  # the GEMM weights as `pack_bf16` copies
+    bf16 = int(tensors[BLOCK_WEIGHTS[0]].dtype == torch.bfloat16)  # held bf16 GEMM weights (`dit.hold_bf16`)
     rc = library().cpu_block_step(ptrs, bf16, d, tensors[BLOCK_FFN_W1].shape[0], heads, eps, out.data_ptr(), b, m,
                                   e0.data_ptr(), batch_stride(e0), *caches, start, *prompt, text_k.shape[2],
                                   torch.get_num_threads())
@@ -222,7 +186,7 @@ def block_step(tensors: tuple[Tensor, ...], heads: int, eps: float, x: Tensor, e
 
 
 BLOCK_FFN_W1 = 18  # the FFN's first weight in `dit.Block.kernel_tensors` (cpu_kernels.c's FFN_W1)
-BLOCK_WEIGHTS = (1, 3, 5, 7, 13, 15, 18, 20)  # its GEMM weights: float32, or all `pack_bf16` copies
+BLOCK_WEIGHTS = (1, 3, 5, 7, 13, 15, 18, 20)  # its GEMM weights: all float32, or all bf16
 
 
 def block_fits(tensors: tuple[Tensor, ...], heads: int, x: Tensor, e0: Tensor, k_buf: Tensor, v_buf: Tensor,
@@ -245,7 +209,7 @@ def block_fits(tensors: tuple[Tensor, ...], heads: int, x: Tensor, e0: Tensor, k
             and rows_ok(text_k, b) and rows_ok(text_v, b) and text_k.shape[:3] == text_v.shape[:3]
             and text_k.shape[2] > 0
             and len({tensors[i].dtype for i in BLOCK_WEIGHTS}) == 1
-            and all(t.dtype in ((torch.float32, torch.int16) if i in BLOCK_WEIGHTS else (torch.float32,))
+            and all(t.dtype in ((torch.float32, torch.bfloat16) if i in BLOCK_WEIGHTS else (torch.float32,))
                     and t.is_cpu and not t.is_mkldnn and t.is_contiguous() for i, t in enumerate(tensors)))
 
 

@@ -45,12 +45,30 @@ def onednn_bf16() -> bool:
     return torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
 
 
+def held(layer: nn.Linear) -> bool:
+    """Whether a Linear's bf16 weight belongs to a float32 model (`WanDiT.hold_bf16`): it computes in float32."""
+    return layer.__dict__.get("held_bf16", False)
+
+
+def compute_dtype(layer: nn.Linear) -> torch.dtype:
+    return torch.float32 if held(layer) else layer.weight.dtype
+
+
 def linear(layer: nn.Linear, x: Tensor) -> Tensor:
-    """Run a Linear in its weight dtype (bf16 weights get bf16 inputs; fp32 weights fp32 inputs); a packed
-    weight (`pack_linear`) runs as oneDNN's GEMM on its blocked layout; a few float32 rows on an AVX2 CPU (the action
-    steps) as the hand-written kernel of `cpu_kernels` (`small_m_kernel`), elsewhere against a large float32 weight on
-    CPU as oneDNN's GEMM on the plain weight (`small_m_onednn`)."""
+    """Run a Linear in its compute dtype (bf16 weights get bf16 inputs; fp32 weights fp32 inputs; a held bf16
+    weight, `held`, float32 inputs); a packed weight (`pack_linear`) runs as oneDNN's GEMM on its blocked layout; a
+    few float32 rows on an AVX2 CPU (the action steps) as the hand-written kernel of `cpu_kernels`
+    (`small_m_kernel`, on a held weight straight from bf16), elsewhere against a large float32 weight on CPU as
+    oneDNN's GEMM on the plain weight (`small_m_onednn`); a held weight otherwise widened for the call."""
     w = layer.weight
+    if held(layer):
+        x = x.float()
+        if small_m_kernel(w, x, held=True):
+            return cpu_kernels.linear(x, w, layer.bias)
+        w = w.float()  # (N, K): the prefix's rows amortize the pass (~2% of a 5B-width FFN GEMM)
+        if small_m_onednn(w, x):
+            return torch.ops.mkldnn._linear_pointwise(x, w, layer.bias, "none", [], "")
+        return F.linear(x, w, layer.bias)
     if small_m_kernel(w, x):
         return cpu_kernels.linear(x, w, layer.bias)
     if w.is_mkldnn or small_m_onednn(w, x):
@@ -70,16 +88,19 @@ SMALL_M_ONEDNN = torch.backends.mkldnn.is_available()
 KERNEL_ROWS = 48
 
 
-def _inference_fp32_cpu(w: Tensor, x: Tensor) -> bool:
-    return (w.device.type == "cpu" and w.dtype == torch.float32 and x.dtype == torch.float32
+def _inference_fp32_cpu(w: Tensor, x: Tensor, held: bool = False) -> bool:
+    """CPU float32 inference on w (or on held bf16 w: `held`), no gradients, not compiling."""
+    return (w.device.type == "cpu" and w.dtype == (torch.bfloat16 if held else torch.float32)
+            and x.dtype == torch.float32
             and not (torch.is_grad_enabled() and (w.requires_grad or x.requires_grad))
             and not torch.compiler.is_compiling())
 
 
-def small_m_kernel(w: Tensor, x: Tensor) -> bool:
-    """Whether `linear` runs x @ w.T with `cpu_kernels`'s kernel: CPU float32 inference (it has no backward), at most
-    KERNEL_ROWS rows, a dense weight, and the kernel built for this CPU (`cpu_kernels.available`)."""
-    return (x.numel() <= KERNEL_ROWS * x.shape[-1] and not w.is_mkldnn and _inference_fp32_cpu(w, x)
+def small_m_kernel(w: Tensor, x: Tensor, held: bool = False) -> bool:
+    """Whether `linear` runs x @ w.T with `cpu_kernels`'s kernel: CPU float32 inference (it has no backward) on a
+    float32 weight (or a held bf16 one: `held`), at most KERNEL_ROWS rows, a dense weight, and the kernel built for
+    this CPU (`cpu_kernels.available`)."""
+    return (x.numel() <= KERNEL_ROWS * x.shape[-1] and not w.is_mkldnn and _inference_fp32_cpu(w, x, held)
             and cpu_kernels.available())
 
 
@@ -102,7 +123,7 @@ def block_kernel(block: "Block", x: Tensor, e0: Tensor, cache: tuple[Tensor, Ten
     for this CPU); else None."""
     w = block.ffn[0].weight
     if not (BLOCK_KERNEL and x.dim() == 3 and x.shape[0] * x.shape[1] <= KERNEL_ROWS and not w.is_mkldnn
-            and _inference_fp32_cpu(w, x) and cpu_kernels.available()):
+            and _inference_fp32_cpu(w, x, held(block.ffn[0])) and cpu_kernels.available()):
         return None
     tensors = block.kernel_tensors()
     fits = cpu_kernels.block_fits(tensors, block.self_attn.num_heads, x, e0, *cache, *text_kv)
@@ -121,10 +142,10 @@ def linear_gelu(layer: nn.Linear, x: Tensor, fused: bool = False) -> Tensor:
     GELU to its float32 accumulator (one rounding to bf16 instead of two, no second pass over the (L, ffn_dim)
     activation) where oneDNN has native bf16 (`onednn_bf16`); on CPU with float32 weights, the GEMM and then the
     GELU's sigmoid form in place (`gelu_tanh_`); elsewhere the same two ops as unfused."""
-    w = layer.weight
-    if fused and w.device.type == "cpu" and w.dtype == torch.bfloat16 and onednn_bf16():
+    w, dtype = layer.weight, compute_dtype(layer)
+    if fused and w.device.type == "cpu" and dtype == torch.bfloat16 and onednn_bf16():
         return torch.ops.mkldnn._linear_pointwise(x.to(w.dtype), w, layer.bias, "gelu", [], "tanh")
-    if fused and w.device.type == "cpu" and w.dtype == torch.float32:
+    if fused and w.device.type == "cpu" and dtype == torch.float32:
         return gelu_tanh_(linear(layer, x))
     return F.gelu(linear(layer, x), approximate="tanh")
 
@@ -163,7 +184,7 @@ def pack_linear(layer: nn.Linear, on: bool = True) -> None:
     dense weight (no second copy). The parameter keeps its name, shape and dtype; `.to_dense()` gives the plain
     matrix back, as `on=False` does. Only `linear`/`linear_gelu` can run a packed layer (not `layer(x)`)."""
     w = layer.weight
-    if on and not w.is_mkldnn and can_pack(w):
+    if on and not w.is_mkldnn and can_pack(w) and not held(layer):
         layer.weight = nn.Parameter(torch.ops.mkldnn._reorder_linear_weight(w.detach(), PACK_ROWS),
                                     requires_grad=False)
     elif not on and w.is_mkldnn:
@@ -248,6 +269,8 @@ class SelfAttention(nn.Module):
         lin = (self.q, self.k, self.v)
         for m in lin:
             pack_linear(m, False)  # the fused matrix is dense (`WanDiT.pack_weights`)
+        if on and held(self.v):  # a float32 model's bf16 weights run one by one (`linear`)
+            return
         if not on:
             for m in lin:
                 m.weight.data, m.bias.data = m.weight.data.clone(), m.bias.data.clone()
@@ -261,9 +284,13 @@ class SelfAttention(nn.Module):
     def heads(self, x: Tensor) -> Tensor:
         return x.unflatten(-1, (self.num_heads, -1))  # (B, L, D) -> (B, L, H, Dh)
 
+    @property
+    def compute_dtype(self) -> torch.dtype:
+        return compute_dtype(self.v)
+
     def qkv(self, h: Tensor, rope: Tensor | None, need_q: bool = True):
-        """q, k, v as (B, H, L, Dh) in the weight dtype; RoPE on q and k when given (None: identity)."""
-        dtype = self.v.weight.dtype
+        """q, k, v as (B, H, L, Dh) in the compute dtype; RoPE on q and k when given (None: identity)."""
+        dtype = self.compute_dtype
         if self.qkv_weight is not None and need_q:
             q, k, v = F.linear(h.to(dtype), self.qkv_weight, self.qkv_bias).chunk(3, dim=-1)  # (B, L, D) each
             q, k, v = self.heads(self.norm_q(q)), self.heads(self.norm_k(k)), self.heads(v)
@@ -285,12 +312,12 @@ class CrossAttention(SelfAttention):
     def kv(self, context: Tensor) -> tuple[Tensor, Tensor]:
         """Text keys/values (B, H, L_txt, Dh), each head's rows contiguous: computed once per prompt, then read by
         every query (a 12-query action step streams them from memory, faster head by head than at a stride)."""
-        k = self.heads(self.norm_k(linear(self.k, context))).to(self.v.weight.dtype)
+        k = self.heads(self.norm_k(linear(self.k, context))).to(self.compute_dtype)
         v = self.heads(linear(self.v, context))
         return k.transpose(1, 2).contiguous(), v.transpose(1, 2).contiguous()
 
     def forward(self, x: Tensor, kv: tuple[Tensor, Tensor]) -> Tensor:
-        q = self.heads(self.norm_q(linear(self.q, x))).to(self.v.weight.dtype).transpose(1, 2)
+        q = self.heads(self.norm_q(linear(self.q, x))).to(self.compute_dtype).transpose(1, 2)
         k, v = kv
         if k.shape[0] != q.shape[0]:
             k, v = k.expand(q.shape[0], -1, -1, -1), v.expand(q.shape[0], -1, -1, -1)
@@ -343,7 +370,6 @@ class Block(nn.Module):
         self.norm2 = LayerNorm(d, eps=cfg.eps, elementwise_affine=False)
         self.ffn = nn.Sequential(nn.Linear(d, cfg.ffn_dim), nn.GELU(approximate="tanh"), nn.Linear(cfg.ffn_dim, d))
         self.fused_gelu = False  # `WanDiT.fuse_gelu`: the FFN's GELU inside its first GEMM (see `linear_gelu`)
-        self.step_weights: tuple[Tensor, ...] | None = None  # `WanDiT.pack_step_weights`: bf16 copies for the kernel
 
     def forward(
         self,
@@ -380,27 +406,15 @@ class Block(nn.Module):
         sa, ca = self.self_attn, self.cross_attn
         return sa.q, sa.k, sa.v, sa.o, ca.q, ca.o, self.ffn[0], self.ffn[2]
 
-    def pack_step_weights(self, on: bool = True) -> int:
-        """Give the step's GEMM weights (`step_layers`) bf16 copies in the kernels' layout (`cpu_kernels.pack_bf16`),
-        which the one-call block kernel reads instead of the float32 weights: half the bytes a step streams, the
-        same values and the same sums (the step bitwise the same). Only where the kernels run and every such weight
-        is float32 holding bf16 values (a bf16 checkpoint served in float32, `planner.serving_dtype`); the float32
-        weights stay for the prefix, so these weights then take 1.5x their float32 memory. Copies of weights
-        changed later are stale: pack after loading. Returns the copies' bytes; `on=False` drops them."""
-        self.step_weights = None
-        if not (on and cpu_kernels.available()):
-            return 0
-        packed = [cpu_kernels.pack_bf16(layer.weight.data) for layer in self.step_layers()]
-        if any(p is None for p in packed):
-            return 0
-        self.step_weights = tuple(packed)
-        return sum(p.numel() * p.element_size() for p in packed)
+    def linears(self) -> tuple[nn.Linear, ...]:
+        """Every Linear of the block: the step's (`step_layers`) and the prompt's K/V projections."""
+        return (*self.step_layers(), self.cross_attn.k, self.cross_attn.v)
 
     def kernel_tensors(self) -> tuple[Tensor, ...]:
-        """The tensors `cpu_kernels.block_step` reads, in its order (the enum in cpu_kernels.c); the GEMM weights as
-        their packed bf16 copies where `WanDiT.pack_step_weights` made them."""
+        """The tensors `cpu_kernels.block_step` reads, in its order (the enum in cpu_kernels.c); the GEMM weights
+        float32, or bf16 where they are held (`WanDiT.hold_bf16`)."""
         sa, ca, ffn = self.self_attn, self.cross_attn, self.ffn
-        wq, wk, wv, wo, cq, co, w1, w2 = self.step_weights or tuple(m.weight for m in self.step_layers())
+        wq, wk, wv, wo, cq, co, w1, w2 = (m.weight for m in self.step_layers())
         return (self.modulation, wq, sa.q.bias, wk, sa.k.bias, wv, sa.v.bias,
                 wo, sa.o.bias, sa.norm_q.weight, sa.norm_k.weight, self.norm3.weight, self.norm3.bias,
                 cq, ca.q.bias, co, ca.o.bias, ca.norm_q.weight,
@@ -474,10 +488,35 @@ class WanDiT(nn.Module):
             for layer in layers:
                 pack_linear(layer, on)
 
-    def pack_step_weights(self, on: bool = True) -> int:
-        """Every block's action-step GEMM weights as bf16 copies for the block kernel (`Block.pack_step_weights`),
-        where they can be; returns the copies' bytes. `on=False` drops them."""
-        return sum(block.pack_step_weights(on) for block in self.blocks)
+    @torch.no_grad()
+    def hold_bf16(self, on: bool = True) -> int:
+        """Hold every block Linear's weight in bf16 while the model computes in float32: a bf16 checkpoint served
+        in float32 on a CPU without native bf16 (`planner.serving_dtype`). Widening is exact, so the outputs are the
+        float32 model's, bitwise: the action steps' kernels widen a tile's block at a time in L1 (half the bytes a
+        step streams), the prefix widens each weight for its GEMM (`linear`). The block weights take half their
+        float32 memory, a third of what float32 weights and bf16 step copies took.
+
+        Only where the kernels run (`cpu_kernels.available`: elsewhere every step would widen every weight) and
+        every such weight is bf16 already (a loader that kept them, `HELD_KEYS`) or float32 holding bf16 values.
+        Returns the held bytes (0 where it does not apply); `on=False` widens them back to float32."""
+        layers = [layer for block in self.blocks for layer in block.linears()]
+        if not on:
+            for layer in layers:
+                if held(layer):
+                    layer.weight = nn.Parameter(layer.weight.float(), requires_grad=False)
+                    layer.held_bf16 = False
+            return 0
+        bf16 = lambda w: (w.dtype == torch.bfloat16  # noqa: E731
+                          or w.dtype == torch.float32 and torch.equal(w.bfloat16().float(), w))
+        if not (layers and cpu_kernels.available()
+                and all(m.weight.is_cpu and not m.weight.is_mkldnn and bf16(m.weight) for m in layers)
+                and all(m.bias is None or m.bias.dtype == torch.float32 for m in layers)):
+            return 0
+        for layer in layers:
+            if layer.weight.dtype != torch.bfloat16:
+                layer.weight = nn.Parameter(layer.weight.bfloat16(), requires_grad=False)
+            layer.held_bf16 = True
+        return sum(m.weight.numel() * 2 for m in layers)
 
     def text_kv(self, context: Tensor) -> list[tuple[Tensor, Tensor]]:
         """Per-layer cross-attention K/V for a text context; computed once per prompt."""

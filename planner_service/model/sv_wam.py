@@ -23,6 +23,7 @@ compiles or captures the prefix and the step (it only passes them a preallocated
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Callable, Sequence, TypeVar
 
@@ -63,6 +64,15 @@ def keep_fp32(key: str) -> bool:
         return (k.startswith(("time_embedding.", "time_projection.", "head."))
                 or "modulation" in k or ".norm" in k)
     return False
+
+
+HELD_KEY = re.compile(r"dit\.blocks\.\d+\.(self_attn\.[qkvo]|cross_attn\.[qkvo]|ffn\.[02])\.weight")
+
+
+def held_key(key: str) -> bool:
+    """The weights `WanDiT.hold_bf16` holds in bf16 for a float32 model (every block Linear's): a loader keeps them
+    as the checkpoint stores them."""
+    return HELD_KEY.fullmatch(key) is not None
 
 
 class TokenEmbedder(nn.Module):
@@ -159,7 +169,7 @@ class SVWAM(nn.Module):
 
     @property
     def compute_dtype(self) -> torch.dtype:
-        return self.dit.blocks[0].self_attn.v.weight.dtype
+        return self.dit.blocks[0].self_attn.compute_dtype
 
     # -- set up once --------------------------------------------------------------------------------
     @torch.no_grad()
@@ -355,8 +365,10 @@ def init_weights(model: nn.Module, seed: int = 0, std_scale: float = 1.0) -> nn.
 
 
 def cast_for_inference(model: SVWAM, dtype: torch.dtype) -> SVWAM:
-    """Cast parameters to dtype except the ones `keep_fp32` names (fp32 modulation/residual, as official)."""
+    """Cast parameters to dtype except the ones `keep_fp32` names (fp32 modulation/residual, as official); held
+    bf16 weights (`WanDiT.hold_bf16`) take it too."""
     fused = model.dit.blocks[0].self_attn.qkv_weight is not None
+    model.dit.hold_bf16(on=False)
     for name, p in model.named_parameters():
         if p.is_floating_point():
             p.data = p.data.to(torch.float32 if keep_fp32(name) else dtype)
