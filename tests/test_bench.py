@@ -128,7 +128,11 @@ def test_bench_cli_runs_all_three_paths_and_writes_paper_layout_tables(tmp_path,
                 assert stages[stage]["n"] == 1 and stages[stage]["mean"] > 0
                 assert res["floor"][stage]["floor_ms"] >= 0
         assert stages["total"]["mean"] >= max(stages[s]["mean"] for s in STAGES if stages[s])
-    assert result["ceilings"]["matmul_peak_tflops"] > 0 and result["ceilings"]["bandwidth_gbs"] > 0
+    c = result["ceilings"]
+    assert min(c["matmul_peak_tflops"], c["matmul_peak_tflops_after"], c["bandwidth_gbs"], c["bandwidth_gbs_after"]) > 0
+    peak = max(c["matmul_peak_tflops"], c["matmul_peak_tflops_after"]) * 1e12  # the floors take the higher
+    core = result["paths"]["action"]["floor"]["core_gen"]
+    assert core["compute_floor_ms"] == pytest.approx(core["gflop"] * 1e9 / peak * 1e3)
     md = (tmp_path / "cpu-tiny.md").read_text()
     for row in ("| Ours (w/o mask) |", "| Ours |", "| Ours, paper (H20) | 174.7 | 151.4 | 15.5 | 341.6 ± 2.1",
                 "| Action-only (deployed) |", "| Joint action-video |", "~776", "floor / measured"):

@@ -179,6 +179,19 @@ def run(args: argparse.Namespace) -> dict:
                                                                   peak, bw)}
         _ratios(result)
         _write(result, args, device)
+    # The ceilings again after the timings: on a shared host a slow stretch can only lower a measurement, so the
+    # floors take the higher of the two (the stricter floor); both are reported.
+    peak_after = matmul_peak_flops(device, model.compute_dtype, n=args.peak_n)
+    bw_after = memory_bandwidth(device, mbytes=args.bandwidth_mb)
+    log.info("after: matmul peak %.2f TFLOP/s, copy bandwidth %.1f GB/s", peak_after / 1e12, bw_after / 1e9)
+    result["ceilings"].update(matmul_peak_tflops_after=peak_after / 1e12, bandwidth_gbs_after=bw_after / 1e9)
+    peak, bw = max(peak, peak_after), max(bw, bw_after)
+    for path, engine in order:
+        key = path if engine in (None, args.engine) else f"action[{engine}]"
+        if key in result["paths"]:
+            res = result["paths"][key]
+            res["floor"] = floors(stage_work(model, path, args.batch), res["stages"], peak, bw)
+    _write(result, args, device)
     return result
 
 

@@ -107,6 +107,14 @@ def table_floor(paths: dict[str, dict]) -> str:
                      "floor ms", "floor / measured", "achieved TFLOP/s"], rows)
 
 
+def _ceilings(c: dict, dtype: str) -> str:
+    if "matmul_peak_tflops_after" not in c:  # a run cut short before the second measurement
+        return f"matmul peak {c['matmul_peak_tflops']:.2f} TFLOP/s ({dtype}), copy bandwidth {c['bandwidth_gbs']:.1f} GB/s"
+    return (f"matmul peak {c['matmul_peak_tflops']:.3f} / {c['matmul_peak_tflops_after']:.3f} TFLOP/s ({dtype}), "
+            f"copy bandwidth {c['bandwidth_gbs']:.1f} / {c['bandwidth_gbs_after']:.1f} GB/s, before / after the "
+            "timings; the floors take the higher of each (a slow stretch of a shared host only lowers a measurement)")
+
+
 def markdown(result: dict) -> str:
     r = result
     c = r["ceilings"]
@@ -123,8 +131,7 @@ def markdown(result: dict) -> str:
         "## Action-only vs joint action-video (the paper's H800 table layout)", "",
         table_h800(r["paths"]), "",
         f"Future-video decode: {r['decode']}.", "",
-        f"## Against the hardware, same run: matmul peak {c['matmul_peak_tflops']:.2f} TFLOP/s ({r['dtype']}), "
-        f"copy bandwidth {c['bandwidth_gbs']:.1f} GB/s", "",
+        f"## Against the hardware, same run: {_ceilings(c, r['dtype'])}", "",
         "Floor of a stage = sum over its parts (VAE, prefix, each step) of max(FLOPs / peak, bytes / bandwidth); "
         "bytes are weights read (and the K/V cache), activations not counted; VAE FLOPs counted on meta.", "",
         table_floor(r["paths"]), "",
