@@ -6,7 +6,9 @@ each case in a fresh subprocess that reports its own peak RSS (VmHWM from /proc/
   code add a few MiB more, reported as bare_with_module and counted against the loader);
 - full-fp32 -> bf16: the training form (both branches, float32 on disk) loaded action-only into bf16, so the
   video branch is stripped in memory and every kept tensor is converted (read one tensor at a time);
-- deploy-bf16 -> bf16: the stripped bf16 deploy checkpoint, loaded zero-copy from the memory-mapped shards.
+- deploy-bf16 -> bf16: the stripped bf16 deploy checkpoint, loaded zero-copy from the memory-mapped shards;
+- deploy-bf16 -> float32: the same checkpoint for a float32 model, as a CPU without native bf16 serves it, with its
+  block weights held in bf16 (`hold_bf16`, the planner's load: `WanDiT.hold_bf16`) and widened (everything float32).
 Every case verifies SHA-256 against the manifest and then touches every page of every loaded tensor, so
 memory-mapped weights are counted as resident. `model.prepare()` (text K/V, RoPE tables) is reported apart.
 Goal: peak <= bare + 1.25 x loaded weights' bytes, i.e. overhead ratio (peak - bare) / weights <= 1.25.
@@ -50,8 +52,9 @@ if mode == "make":
     make_demo_checkpoint(f"{path}/full", preset=preset, seed=0, shard_bytes=shard_mb << 20)
     strip_checkpoint(f"{path}/full", f"{path}/deploy", dtype="bf16")
 if mode == "load":
+    dtype, hold = sys.argv[3], sys.argv[4] == "hold"
     t0 = time.perf_counter()
-    model, info = load_checkpoint(path, dtype="bfloat16", branches=("action",), verify=True, prepare=False)
+    model, info = load_checkpoint(path, dtype=dtype, branches=("action",), verify=True, prepare=False, hold_bf16=hold)
     out["load_s"] = time.perf_counter() - t0
     sd = model.state_dict()
     for t in sd.values():  # touch every page so memory-mapped weights count as resident
@@ -77,6 +80,7 @@ def main() -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="small")
     parser.add_argument("--shard-mb", type=int, default=128)
+    parser.add_argument("--name", default="load-memory-cpu", help="results file stem (say where it ran)")
     add_output_flags(parser)
     args = parser.parse_args()
 
@@ -89,9 +93,12 @@ def main() -> dict:
         full_bytes = sum(p.stat().st_size for p in (work / "full").glob("*.safetensors"))
         files = lambda p: len(list(p.glob("model-*.safetensors")))  # noqa: E731
         bare = run_child(work / "full", "bare")
-        cases = {"full-fp32 -> bf16": run_child(work / "full", "load"),
-                 "deploy-bf16 -> bf16": run_child(work / "deploy", "load")}
-        shards = {"full-fp32 -> bf16": files(work / "full"), "deploy-bf16 -> bf16": files(work / "deploy")}
+        cases = {"full-fp32 -> bf16": run_child(work / "full", "load", "bfloat16", "-"),
+                 "deploy-bf16 -> bf16": run_child(work / "deploy", "load", "bfloat16", "-"),
+                 "deploy-bf16 -> float32, block weights held in bf16": run_child(work / "deploy", "load", "float32",
+                                                                                 "hold"),
+                 "deploy-bf16 -> float32, widened": run_child(work / "deploy", "load", "float32", "-")}
+        shards = {name: files(work / ("full" if name.startswith("full") else "deploy")) for name in cases}
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
@@ -104,7 +111,7 @@ def main() -> dict:
             **c, "shards": shards[name], "weights_mib": weights_mib, "overhead_ratio": ratio,
             "goal_ratio": 1.25, "meets_goal": ratio <= 1.25,
         }
-        rows.append([name, shards[name], f"{weights_mib:.0f}", f"{bare['bare_mib']:.0f}", f"{c['peak_load_mib']:.0f}",
+        rows.append([name, shards[name], "+".join(d.removeprefix("torch.") for d in c["dtypes"]), f"{weights_mib:.0f}", f"{bare['bare_mib']:.0f}", f"{c['peak_load_mib']:.0f}",
                      f"{ratio:.3f}", f"{c['peak_prepare_mib']:.0f}", f"{c['load_s']:.2f}"])
     payload = {
         "preset": args.preset, "checkpoint_bytes_on_disk_full": full_bytes, "shard_mb": args.shard_mb,
@@ -112,15 +119,16 @@ def main() -> dict:
         "method": "subprocess per case, peak RSS = /proc/self/status VmHWM; every loaded page touched",
     }
     md = "\n".join([
-        f"# Peak RSS of loading a sharded `{args.preset}` checkpoint into bf16 (CPU)",
+        f"# Peak RSS of loading a sharded `{args.preset}` checkpoint for serving (CPU)",
         "",
         "Each case runs in a fresh process; `bare` is python + `import torch`. Ratio = "
         "(peak - bare) / loaded weights' bytes; goal <= 1.25. Hashes verified; every loaded page touched.",
         "",
-        md_table(["case", "shards", "weights MiB", "bare MiB", "peak MiB", "ratio", "peak after prepare MiB",
+        md_table(["case", "shards", "dtypes", "weights MiB", "bare MiB", "peak MiB", "ratio", "peak after prepare MiB",
                   "load s"], rows),
+        "", f"Command: `python benchmarks/load_memory.py --preset {args.preset} --save --name {args.name}`",
     ])
-    write_results("load-memory-cpu", payload, md, args)
+    write_results(args.name, payload, md, args)
     return payload
 
 

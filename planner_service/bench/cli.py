@@ -121,7 +121,7 @@ def run(args: argparse.Namespace) -> dict:
     if args.checkpoint:
         from planner_service.checkpoint import load_checkpoint
 
-        model, info = load_checkpoint(args.checkpoint, device=device, branches=branches, verify=True,
+        model, info = load_checkpoint(args.checkpoint, device=device, branches=branches, verify=True, hold_bf16=True,
                                       dtype=args.dtype or checkpoint_serving_dtype(args.checkpoint, device))
         weights = f"checkpoint {info.name} ({info.sha256[:12]})"
     else:

@@ -497,7 +497,8 @@ class WanDiT(nn.Module):
         float32 memory, a third of what float32 weights and bf16 step copies took.
 
         Only where the kernels run (`cpu_kernels.available`: elsewhere every step would widen every weight) and
-        every such weight is bf16 already (a loader that kept them, `HELD_KEYS`) or float32 holding bf16 values.
+        every such weight is bf16 already (a loader that kept them for float32, `sv_wam.held_key`) or float32 holding
+        bf16 values.
         Returns the held bytes (0 where it does not apply); `on=False` widens them back to float32."""
         layers = [layer for block in self.blocks for layer in block.linears()]
         if not on:
