@@ -41,23 +41,23 @@ ROTATE_BYTES = 256 << 20  # weight copies per shape: past the 32 MiB L3, as a st
 BF16 = "kernel on bf16 weights"
 
 
-def kernels(copies: dict) -> dict:
-    """name -> fn(x, w, b); copies: id(w) -> its bf16 form, filled per shape."""
+def kernels(bf16: dict) -> dict:
+    """name -> fn(x, w, b); bf16: id(w) -> w in bf16, filled per shape."""
     out = {"mkl": F.linear,
            "onednn": lambda x, w, b: torch.ops.mkldnn._linear_pointwise(x, w, b, "none", [], "")}
     if cpu_kernels.available():
         out["kernel"] = cpu_kernels.linear
-        out[BF16] = lambda x, w, b: cpu_kernels.linear(x, copies[id(w)], b)
+        out[BF16] = lambda x, w, b: cpu_kernels.linear(x, bf16[id(w)], b)
     return out
 
 
-def time_shape(fns: dict, packed: dict, rows: int, n: int, k: int, rounds: int) -> dict:
+def time_shape(fns: dict, bf16: dict, rows: int, n: int, k: int, rounds: int) -> dict:
     copies = max(2, ROTATE_BYTES // (n * k * 4) + 1)
     g = torch.Generator().manual_seed(n * k + rows)
     ws = [(torch.randn(n, k, generator=g) / k ** 0.5).bfloat16().float() for _ in range(copies)]
-    packed.clear()
+    bf16.clear()
     if BF16 in fns:
-        packed.update({id(w): w.bfloat16() for w in ws})
+        bf16.update({id(w): w.bfloat16() for w in ws})
     bs = [torch.randn(n, generator=g) for _ in range(copies)]
     x = torch.randn(rows, k, generator=g)
     calls = max(copies, int(1e9 // (n * k * 4)))  # ~1 GB of weight per timing
@@ -78,7 +78,7 @@ def time_shape(fns: dict, packed: dict, rows: int, n: int, k: int, rounds: int) 
                      "gbs": row["weight_mb"] / ms / (2 if name == BF16 else 1),
                      "max_abs_err": (fn(x, ws[0], bs[0]).double() - ref).abs().max().item()}
     if BF16 in fns:
-        row["bf16_copies_bitwise"] = torch.equal(fns[BF16](x, ws[0], bs[0]), fns["kernel"](x, ws[0], bs[0]))
+        row["bf16_bitwise"] = torch.equal(fns[BF16](x, ws[0], bs[0]), fns["kernel"](x, ws[0], bs[0]))
     return row
 
 
@@ -91,15 +91,15 @@ def main(argv=None) -> dict:
     p.add_argument("--name", default="gemm-small-m-cpu", help="results file stem (say where it ran)")
     add_output_flags(p)
     args = p.parse_args(argv)
-    packed: dict = {}
-    fns = kernels(packed)
+    bf16: dict = {}
+    fns = kernels(bf16)
     peak = matmul_peak_flops("cpu", torch.float32)
     bw = memory_bandwidth("cpu")
     out = []
     for width in args.widths.split(","):
         for n, k in SHAPES[width]:
             for rows in (int(r) for r in args.rows.split(",")):
-                row = time_shape(fns, packed, rows, n, k, args.rounds)
+                row = time_shape(fns, bf16, rows, n, k, args.rounds)
                 row["width"] = width
                 row["floor_ms"] = max(row["gflop"] * 1e9 / peak, row["weight_mb"] * 1e6 / bw) * 1e3
                 row["bf16_floor_ms"] = max(row["gflop"] * 1e9 / peak, row["weight_mb"] / 2 * 1e6 / bw) * 1e3
@@ -120,7 +120,7 @@ def main(argv=None) -> dict:
           *(f"{r[n]['gflops']:.0f}" for n in names), f"{r[best]['gbs']:.1f}",
           *(f"{r[n]['ms'] / r[best]['ms']:.2f}x" for n in names[:-1]), f"{r[best]['ms'] / r[floor]:.2f}x"]
          for r in out])
-    bitwise = [r["bf16_copies_bitwise"] for r in out if "bf16_copies_bitwise" in r]
+    bitwise = [r["bf16_bitwise"] for r in out if "bf16_bitwise" in r]
     md = "\n".join([
         f"# An action step's float32 GEMMs, {len(names)} kernels, {device_name('cpu')}", "",
         f"torch's CPU capability: {result['cpu_capability']}. Median of {args.rounds} interleaved rounds per kernel; "

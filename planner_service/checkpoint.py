@@ -564,11 +564,12 @@ def load_checkpoint(
     hold = hold_bf16 and dtype == torch.float32 and torch.device(device).type == "cpu"
     keep = lambda key: hold and held_key(key) and layout[key].dtype == torch.bfloat16  # noqa: E731
     sd = _read_tensors(info, layout, branches, device, dtype, check_finite, keep)
+    kept = any(keep(k) for k in sd)
     with torch.device("meta"):
         model = SVWAM(info.config, branches=branches)
     model.load_state_dict(sd, strict=True, assign=True)
     model.requires_grad_(False).eval()
-    if any(keep(k) for k in sd):
+    if kept:
         if (held := model.dit.hold_bf16()):
             log.info("block weights held in bf16 for float32 compute (%.0f MB)", held / 2**20)
         else:

@@ -367,11 +367,14 @@ def test_the_block_kernel_on_weights_held_in_bf16_is_bitwise_the_block_kernel_on
         assert dit.block_kernel(block, x, e0, (k_buf, v_buf, keys), text_kv) is not None
         held_k, held_v = k_buf.clone(), v_buf.clone()
         held = run_block(block, x, e0, held_k, held_v, text_kv, keys)
-        op_by_op = block(x, e0, torch.ones(m, dim // heads // 2, dtype=torch.complex64), text_kv)  # no cache: no kernel
+        # No cache, op by op: a step's few rows take the GEMM kernel on bf16; the prefix's many each weight widened.
+        prefix = torch.randn(1, dit.KERNEL_ROWS + 12, dim, generator=torch.Generator().manual_seed(m))
+        rope = lambda rows: torch.ones(rows.shape[1], dim // heads // 2, dtype=torch.complex64)  # noqa: E731
+        op_by_op = [block(r, e0[:1], rope(r), text_kv) for r in (x[:1], prefix)]
         hold(block, False)
-        want = block(x, e0, torch.ones(m, dim // heads // 2, dtype=torch.complex64), text_kv)
+        want = [block(r, e0[:1], rope(r), text_kv) for r in (x[:1], prefix)]
     assert torch.equal(held, plain) and torch.equal(held_k, plain_k) and torch.equal(held_v, plain_v)
-    assert torch.equal(op_by_op, want)  # the prefix's path: each weight widened for its GEMM
+    assert all(torch.equal(a, b) for a, b in zip(op_by_op, want))
 
 
 @needs_kernel

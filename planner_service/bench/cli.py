@@ -161,6 +161,7 @@ def run(args: argparse.Namespace) -> dict:
     order = [("action", args.engine)] if "action" in paths else []
     order += [(key, None) for key in paths if key != "action"]
     order += [("action", e) for e in extra if e != args.engine and "action" in paths]
+    timed: list[tuple[str, str]] = []  # (result key, path)
     for path, engine in order:
         key = path if engine in (None, args.engine) else f"action[{engine}]"
         if engine not in (None, args.engine):
@@ -177,6 +178,7 @@ def run(args: argparse.Namespace) -> dict:
                  time.perf_counter() - t1)
         result["paths"][key] = {"stages": stages, "floor": floors(stage_work(model, path, args.batch), stages,
                                                                   peak, bw)}
+        timed.append((key, path))
         _ratios(result)
         _write(result, args, device)
     # The ceilings again after the timings: on a shared host a slow stretch can only lower a measurement, so the
@@ -186,11 +188,9 @@ def run(args: argparse.Namespace) -> dict:
     log.info("after: matmul peak %.2f TFLOP/s, copy bandwidth %.1f GB/s", peak_after / 1e12, bw_after / 1e9)
     result["ceilings"].update(matmul_peak_tflops_after=peak_after / 1e12, bandwidth_gbs_after=bw_after / 1e9)
     peak, bw = max(peak, peak_after), max(bw, bw_after)
-    for path, engine in order:
-        key = path if engine in (None, args.engine) else f"action[{engine}]"
-        if key in result["paths"]:
-            res = result["paths"][key]
-            res["floor"] = floors(stage_work(model, path, args.batch), res["stages"], peak, bw)
+    for key, path in timed:
+        res = result["paths"][key]
+        res["floor"] = floors(stage_work(model, path, args.batch), res["stages"], peak, bw)
     _write(result, args, device)
     return result
 

@@ -53,7 +53,7 @@ def build_model(cfg: PlannerConfig, dtype: torch.dtype, device: torch.device, br
     if stored is not None:
         with torch.no_grad():
             for name, p in model.named_parameters():
-                if p.is_floating_point() and not keep_fp32(name):
+                if p.is_floating_point() and p.dtype != stored and not keep_fp32(name):
                     p.copy_(p.to(stored))
     if hold and not model.dit.hold_bf16():
         cast_for_inference(model, dtype)  # no kernels to hold them for: float32 throughout

@@ -494,7 +494,7 @@ class WanDiT(nn.Module):
         in float32 on a CPU without native bf16 (`planner.serving_dtype`). Widening is exact, so the outputs are the
         float32 model's, bitwise: the action steps' kernels widen a tile's block at a time in L1 (half the bytes a
         step streams), the prefix widens each weight for its GEMM (`linear`). The block weights take half their
-        float32 memory, a third of what float32 weights and bf16 step copies took.
+        float32 memory.
 
         Only where the kernels run (`cpu_kernels.available`: elsewhere every step would widen every weight) and
         every such weight is bf16 already (a loader that kept them for float32, `sv_wam.held_key`) or float32 holding
