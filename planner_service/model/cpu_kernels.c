@@ -314,6 +314,8 @@ static float softmax_row(float *s, long L, float scale) {
 /* Keys per block of p v: the block's values (32 x D floats, 16 KiB at D = 128) stay in L1 for every 3-row group and
  * 32-channel chunk, so the values are read from memory once. */
 #define V_BLOCK 32
+/* How many blocks ahead p v prefetches its values (2 and 3 ran alike, 1 slower). */
+#define V_AHEAD 2
 
 /* o[i, 0:32] += sum over l in [0, n) of p[i, l] v[l, 0:32], for 3 rows of p (ldp apart) and of o (ldo apart). */
 static void pv_3x32(const float *p, long ldp, const float *v, long ldv, long n, float *o, long ldo) {
@@ -355,6 +357,12 @@ static void pv_1x32(const float *p, const float *v, long ldv, long n, float *o) 
     _mm256_storeu_ps(o, a0); _mm256_storeu_ps(o + 8, a1); _mm256_storeu_ps(o + 16, a2); _mm256_storeu_ps(o + 24, a3);
 }
 
+/* Keys [from, min(to, end)) of v (rows ldv apart, D floats each) into L2. */
+static inline void prefetch_values(const float *v, long ldv, long D, long from, long to, long end) {
+    for (long l = from; l < to && l < end; l++)
+        for (long d = 0; d < D; d += 16) _mm_prefetch((const char *)(v + l * ldv + d), _MM_HINT_T1);
+}
+
 /* o = softmax(scale q k^T) v for a few query rows, every key visible (an action step's self-attention against the
  * prefix cache, and its cross-attention to the prompt). Per (batch, head), threads taking whole heads: the scores
  * (M x L, in L2) by the GEMM tiles above with the keys as the weight, a row softmax, then p v with 3 query rows x
@@ -385,17 +393,24 @@ int cpu_attention_few_queries(const float *q, long q_sb, long q_sh, long q_sm,
         for (long i = 0; i < M; i++) inv[i] = softmax_row(s + i * L, L, scale);
         for (long i = 0; i < M; i++)
             for (long d = 0; d < D; d++) oh[i * o_sm + d] = 0.0f;
+        /* The values V_AHEAD blocks on, into L2, a few keys before each of a block's (D / 32) x (M / 3 + M % 3)
+         * kernel calls: one burst of 256 prefetches at each block's start (the next block's) left p v reading its
+         * values at ~10 GB/s; spread and further ahead, an attention ran in 0.82-0.86x the time. */
+        long calls = D / 32 * (M / 3 + M % 3), per_call = (V_BLOCK + calls - 1) / calls;
         for (long l0 = 0; l0 < L; l0 += V_BLOCK) {
-            long n = L - l0 < V_BLOCK ? L - l0 : V_BLOCK;
+            long n = L - l0 < V_BLOCK ? L - l0 : V_BLOCK, ahead = l0 + V_AHEAD * V_BLOCK, c = 0;
+            long n_ahead = L - ahead < V_BLOCK ? L - ahead : V_BLOCK;  /* keys in that block (<= 0: none) */
             const float *vb = vh + l0 * v_sl;
-            long next = L - l0 - V_BLOCK < V_BLOCK ? L - l0 - V_BLOCK : V_BLOCK;  /* keys in the next block */
-            for (long l = 0; l < next; l++)  /* its values, into L2 meanwhile */
-                for (long d = 0; d < D; d += 16)
-                    _mm_prefetch((const char *)(vb + (V_BLOCK + l) * v_sl + d), _MM_HINT_T1);
             for (long d0 = 0; d0 < D; d0 += 32) {
                 long i = 0;
-                for (; i + 3 <= M; i += 3) pv_3x32(s + i * L + l0, L, vb + d0, v_sl, n, oh + i * o_sm + d0, o_sm);
-                for (; i < M; i++) pv_1x32(s + i * L + l0, vb + d0, v_sl, n, oh + i * o_sm + d0);
+                for (; i + 3 <= M; i += 3, c++) {
+                    prefetch_values(vh, v_sl, D, ahead + c * per_call, ahead + (c + 1) * per_call, ahead + n_ahead);
+                    pv_3x32(s + i * L + l0, L, vb + d0, v_sl, n, oh + i * o_sm + d0, o_sm);
+                }
+                for (; i < M; i++, c++) {
+                    prefetch_values(vh, v_sl, D, ahead + c * per_call, ahead + (c + 1) * per_call, ahead + n_ahead);
+                    pv_1x32(s + i * L + l0, vb + d0, v_sl, n, oh + i * o_sm + d0);
+                }
             }
         }
         for (long i = 0; i < M; i++)

@@ -43,7 +43,9 @@ from torch import Tensor
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("cpu_kernels.c")
-FLAGS = ("-O3", "-mavx2", "-mfma", "-fopenmp", "-fPIC", "-shared")
+# Loops and functions aligned to cache lines: the GEMM's inner loops otherwise land where the rest of the file puts
+# them, and an unrelated edit elsewhere moved a step's GEMMs by up to 1.1x (benchmarks/results/levers-cpu.md).
+FLAGS = ("-O3", "-mavx2", "-mfma", "-falign-functions=64", "-falign-loops=64", "-fopenmp", "-fPIC", "-shared")
 BUILD_TIMEOUT_S = 120
 # A switch for benchmarks (core.py --fusion-ab): False routes `dit.linear` and `dit.attention` back to torch's ops.
 ENABLED = True
