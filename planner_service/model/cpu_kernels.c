@@ -314,7 +314,7 @@ static float softmax_row(float *s, long L, float scale) {
 /* Keys per block of p v: the block's values (32 x D floats, 16 KiB at D = 128) stay in L1 for every 3-row group and
  * 32-channel chunk, so the values are read from memory once. */
 #define V_BLOCK 32
-/* How many blocks ahead p v prefetches its values (2 and 3 ran alike, 1 slower). */
+/* How many blocks ahead p v prefetches its values (2 and 3 ran alike). */
 #define V_AHEAD 2
 
 /* o[i, 0:32] += sum over l in [0, n) of p[i, l] v[l, 0:32], for 3 rows of p (ldp apart) and of o (ldo apart). */
