@@ -14,6 +14,10 @@ What it measures, per dtype, in one run on one device (seeded random weights; la
   q/k/v GEMM (`WanDiT.fuse_qkv`), the FFN GELU inside its GEMM as well (`WanDiT.fuse_gelu`), and the other block
   weights packed in oneDNN's layout as well (`WanDiT.pack_weights`, bf16 on CPU): prefix and
   step timed in interleaved rounds, fusions toggled between them, on the same model;
+- with --prompt-tokens N, the model's prompt is N tokens zero-padded to text_len, as Wan pads one (the other
+  figures' prompt fills every row: the most keys a cross-attention can read): its padding attends as one key
+  (`SVWAM.prepare`, `dit.distinct_rows`), and prefix and step are timed in interleaved rounds with the padding
+  merged and with every row kept (`prepare(merge_prompt=False)`), on the same model;
 - with --batches (e.g. 1,2,4), batching across vehicles: the engine (preallocated for the largest batch) runs the
   prefix and one step for B requests at once, every B in interleaved rounds on the same model; per B the time
   per call, per vehicle, and the throughput against B = 1 (B x time at 1 / time at B: 2.0 means a batch of two
@@ -24,6 +28,7 @@ one JSON object; results are written with --save (or --out DIR).
     python benchmarks/core.py --preset small --dtypes bfloat16,float32
     python benchmarks/core.py --preset wan2.2-ti2v-5b --dtypes bfloat16 --no-joint --iters 2 --save
     python benchmarks/core.py --preset demo --dtypes float32 --no-joint --batches 1,2,4 --iters 9
+    python benchmarks/core.py --preset small --dtypes float32 --no-joint --prompt-tokens 32 --iters 9
 """
 
 from __future__ import annotations
@@ -84,13 +89,18 @@ def ratio_of_rounds(a: list[float], b: list[float]) -> float:
 
 
 def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup: int, iters: int,
-                engine_mode: str = "eager", fusion_ab: bool = False, batches: tuple[int, ...] = ()) -> dict:
+                engine_mode: str = "eager", fusion_ab: bool = False, batches: tuple[int, ...] = (),
+                prompt_tokens: int | None = None) -> dict:
     name = dtype_name(name)
     # float32 weights hold bf16 values: a bf16 checkpoint served in float32, the form the planner runs on a CPU
     # without native bf16 (`planner.serving_dtype`), whose block weights are held in bf16 (`WanDiT.hold_bf16`).
     stored = torch.bfloat16 if name == "float32" else None
     model = build_model(cfg, torch_dtype(name), torch.device(device), ("action", "video") if joint else ("action",),
                         stored=stored)
+    if prompt_tokens is not None:
+        with torch.no_grad():
+            model.sv.prompt_context[prompt_tokens:] = 0
+        model.prepare()
     x = cfg.dummy_inputs(batch=1, seed=0, device=device)
     state, z_ref, noise, z_fut = x["state"], x["z_ref"], x["a_t"], x["z_fut"]
     ts = cfg.schedule()
@@ -112,7 +122,8 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
     def joint_path():
         euler(lambda az, t: model.joint_velocity(state, z_ref, az[0], az[1], t), (noise, z_fut), ts)
 
-    out = {"dtype": name, "engine": engine_mode}
+    out = {"dtype": name, "engine": engine_mode, "prompt_tokens": prompt_tokens or cfg.dit.text_len,
+           "prompt_keys": model.prompt_keys}
     out["prefix_ms"] = stats(time_ms(prefix, device, warmup, iters))
     out["step_ms"] = stats(time_ms(step, device, warmup, max(iters, 5)))
     out["core_gen_cached_ms"] = stats(time_ms(cached, device, warmup, iters))
@@ -121,7 +132,7 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
         out["core_gen_joint_ms"] = stats(time_ms(joint_path, device, warmup, iters))
     peak = matmul_peak_flops(device, torch_dtype(name))
     bw = memory_bandwidth(device)
-    fl = prefix_flops(cfg)
+    fl = prefix_flops(cfg, model.prompt_keys)
     out["prefix_tflop"] = fl / 1e12
     out["matmul_peak_tflops"] = peak / 1e12
     out["prefix_achieved_tflops"] = fl / (out["prefix_ms"]["median"] / 1e3) / 1e12
@@ -131,11 +142,11 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
     out["bandwidth_gbs"] = bw / 1e9
     out["step_floor_ms"] = nbytes / bw * 1e3
     out["step_over_floor"] = out["step_ms"]["median"] / out["step_floor_ms"]
-    out["step_gflop"] = step_flops(cfg) / 1e9
+    out["step_gflop"] = step_flops(cfg, model.prompt_keys) / 1e9
     # The step's other floor: its FLOPs at the matmul peak. Where it is the higher one (12 float32 rows on a 2-core
     # AVX2 CPU do 6 FLOP per weight byte, about what its peak over its copy bandwidth allows), no kernel reaches the
     # read floor; the roofline floor is the higher of the two.
-    out["step_compute_floor_ms"] = step_flops(cfg) / peak * 1e3
+    out["step_compute_floor_ms"] = step_flops(cfg, model.prompt_keys) / peak * 1e3
     out["step_roofline_floor_ms"] = max(out["step_floor_ms"], out["step_compute_floor_ms"])
     out["step_over_roofline_floor"] = out["step_ms"]["median"] / out["step_roofline_floor_ms"]
     if fusion_ab and engine_mode == "eager":
@@ -165,6 +176,14 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
         out["fusion_ab"] = {k: stats(v) for k, v in ab.items()}
         out["fusion_ab"]["speedup_vs_none"] = {f"{part} {k}": ratio_of_rounds(ab[f"{part} none"], ab[f"{part} {k}"])
                                                for part in ("prefix", "step") for k in forms}
+    if prompt_tokens is not None:
+        forms = {"every row": lambda: model.prepare(merge_prompt=False), "merged": model.prepare}
+        ab = interleaved({f"{part} {k}": (f, fn) for part, fn in (("prefix", prefix), ("step", step))
+                          for k, f in forms.items()}, device, max(iters, 5))
+        model.prepare()
+        out["prompt_ab"] = {k: stats(v) for k, v in ab.items()}
+        out["prompt_ab"]["speedup_vs_every_row"] = {part: ratio_of_rounds(ab[f"{part} every row"], ab[f"{part} merged"])
+                                                   for part in ("prefix", "step")}
     if batches:
         out["batches"] = batch_scaling(model, cfg, device, batches, max(iters, 5))
     med = lambda k: out[k]["median"]  # noqa: E731
@@ -209,6 +228,9 @@ def markdown(cfg: PlannerConfig, device: str, results: list[dict]) -> str:
     lines = [f"# Core generation, preset `{cfg.name}` on {device_name(device)}", "",
              f"DiT {cfg.dit.num_layers} layers of width {cfg.dit.dim}; prefix {cfg.prefix_tokens} tokens, {cfg.action_tokens} action tokens, {cfg.num_steps} Euler steps, "
              "batch 1. Median (std) ms; ratios measured in the same run.", ""]
+    lines += [f"Prompt ({r['dtype']}): {r['prompt_tokens']} tokens zero-padded to {cfg.dit.text_len} rows, attended as "
+              f"{r['prompt_keys']} keys (the padding merged into one).\n" for r in results
+              if r["prompt_tokens"] < cfg.dit.text_len]
     rows = []
     for r in results:
         def ms(k):
@@ -237,6 +259,16 @@ def markdown(cfg: PlannerConfig, device: str, results: list[dict]) -> str:
                 for r in ab for q in [r["fusion_ab"]] for k in FORMS if f"prefix {k}" in q]
         lines.append(md_table(["dtype", "fusions", "prefix ms", "prefix speedup", "step ms", "step speedup",
                                "rounds"], rows))
+    merged = [r for r in results if "prompt_ab" in r]
+    if merged:
+        lines += ["", "A prompt of N tokens zero-padded to text_len: its padding merged into one key against every row "
+                  "kept, interleaved rounds on the same model (median ms; speedup = median over rounds of every row / "
+                  "merged):", ""]
+        rows = [[r["dtype"], r["prompt_tokens"], r["prompt_keys"], part, f"{q[f'{part} every row']['median']:.2f}",
+                 f"{q[f'{part} merged']['median']:.2f}", f"{q['speedup_vs_every_row'][part]:.3f}x",
+                 q[f"{part} merged"]["n"]] for r in merged for q in [r["prompt_ab"]] for part in ("prefix", "step")]
+        lines.append(md_table(["dtype", "prompt tokens", "keys attended", "part", "every row ms", "merged ms",
+                               "speedup", "rounds"], rows))
     scaled = [r for r in results if "batches" in r]
     if scaled:
         lines += ["", "Batching across vehicles: B requests in one prefix pass and one step per Euler step (interleaved "
@@ -267,6 +299,8 @@ def main(argv=None) -> dict:
     p.add_argument("--fusion-ab", action="store_true", help="also time the load-time fusions one by one (eager)")
     p.add_argument("--batches", default="", help="comma list of batch sizes to time the prefix and a step at "
                    "(batching across vehicles), e.g. 1,2,4")
+    p.add_argument("--prompt-tokens", type=int, default=None, help="a prompt of this many tokens zero-padded to "
+                   "text_len (default: every row filled), and its merged padding A/B")
     p.add_argument("--layers", type=int, default=None, help="override the preset's DiT layers (per-layer ratios "
                    "at full widths; figures then describe that many layers)")
     add_output_flags(p)
@@ -280,7 +314,8 @@ def main(argv=None) -> dict:
     for name in args.dtypes.split(","):
         log.info("preset %s dtype %s on %s", cfg.name, name, args.device)
         results.append(bench_dtype(cfg, name, args.device, not args.no_joint, args.warmup, args.iters, args.engine,
-                                   args.fusion_ab, tuple(int(b) for b in args.batches.split(",") if b)))
+                                   args.fusion_ab, tuple(int(b) for b in args.batches.split(",") if b),
+                                   args.prompt_tokens))
         log.info(json.dumps(results[-1]))
     payload = {"preset": cfg.name, "device": device_name(args.device), "results": results}
     layers = f"-{args.layers}layers" if args.layers else ""  # never overwrite the whole model's figures

@@ -21,7 +21,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from planner_service.bench import main as bench_main
 from planner_service.bench.paths import Pipelines, build_model, decode_future
 from planner_service.bench.report import PATHS, STAGES
-from planner_service.bench.work import joint_step_flops, prefix_flops, step_flops
+from planner_service.bench.work import joint_step_flops, prefix_flops, step_bytes, step_flops
 from planner_service.checkpoint import make_demo_checkpoint
 from planner_service.cli import main as cli_main
 from planner_service.config import ConfigError
@@ -62,6 +62,24 @@ def test_dit_flop_formulas_equal_counted_flops(model):
         joint = lambda m=masked: model.joint_velocity(  # noqa: E731
             state, z_ref, a_t, z_fut, t, mask="ranges" if m else "none")
         assert counted_flops(joint) == 2 * joint_step_flops(CFG, masked=masked)
+
+
+def test_a_merged_prompts_work_is_counted_at_its_distinct_keys():
+    model = build_model(CFG, torch.float32, torch.device("cpu"), ("action",), seed=0)
+    with torch.no_grad():
+        model.sv.prompt_context[3:] = 0  # 3 tokens zero-padded to text_len: 4 distinct rows
+    every = step_bytes(model.prepare(merge_prompt=False))
+    model.prepare()
+    keys = model.prompt_keys
+    assert keys == 4
+    x = CFG.dummy_inputs(batch=1, seed=0)
+    cache = model.encode_prefix(x["state"], x["z_ref"])
+    assert counted_flops(lambda: model.encode_prefix(x["state"], x["z_ref"])) == prefix_flops(CFG, keys)
+    t = CFG.schedule()[1]
+    assert counted_flops(lambda: model.action_velocity(cache, x["a_t"], t)) == step_flops(CFG, keys)
+    assert step_flops(CFG, keys) < step_flops(CFG)
+    d = CFG.dit
+    assert every - step_bytes(model) == 2 * d.num_layers * (d.text_len - keys) * d.dim * 4  # the prompt K/V it reads
 
 
 def test_the_action_path_is_the_planners_plan_with_its_own_stage_timings(model):

@@ -176,6 +176,24 @@ def test_the_attention_kernel_takes_one_prompt_for_a_batch():
     torch.testing.assert_close(cpu_kernels.attention(q, k, v).double(), sdpa64(q, k, v), rtol=0, atol=2e-6)
 
 
+@needs_kernel
+@pytest.mark.parametrize("b,m,distinct,pads", [(1, 12, 7, 25), (2, 12, 1, 40), (1, 5, 33, 479)])
+def test_the_attention_kernel_with_log_counts_is_the_attention_to_every_repeated_key(b, m, distinct, pads):
+    # A prompt's distinct rows with log(count) added to their scores (`dit.distinct_rows`) against the same
+    # attention to all of its rows, the padding row repeated `pads` times, in float64.
+    g = torch.Generator().manual_seed(distinct + pads)
+    k, v = torch.randn(1, 2, distinct, 64, generator=g), torch.randn(1, 2, distinct, 64, generator=g)
+    counts = torch.ones(distinct)
+    counts[-1] += pads  # the last row stands for the padding
+    q = 3 * torch.randn(b, 2, m, 64, generator=g)
+    out = cpu_kernels.attention(q, k.expand(b, -1, -1, -1), v.expand(b, -1, -1, -1), counts.log())
+    every = lambda t: t.repeat_interleave(counts.long(), dim=2).expand(b, -1, -1, -1)  # noqa: E731
+    ref = sdpa64(q, every(k), every(v))
+    torch.testing.assert_close(out.double(), ref, rtol=0, atol=2e-6)
+    torch.testing.assert_close(dit.weighted_attention(q, k, v, counts.log()).double(), ref, rtol=0, atol=2e-6)
+    assert torch.equal(cpu_kernels.attention(q, k, v, torch.zeros(distinct)), cpu_kernels.attention(q, k, v))
+
+
 def test_attention_layouts_the_kernel_does_not_take():
     q, k = torch.randn(1, 2, 12, 64), torch.randn(1, 2, 30, 64)
     assert cpu_kernels.attention_fits(q, k, k)
@@ -183,6 +201,10 @@ def test_attention_layouts_the_kernel_does_not_take():
     assert not cpu_kernels.attention_fits(q.transpose(-1, -2).contiguous().transpose(-1, -2), k, k)  # strided rows
     assert not cpu_kernels.attention_fits(q.bfloat16(), k.bfloat16(), k.bfloat16())
     assert not cpu_kernels.attention_fits(q, k[:, :, :0], k[:, :, :0])  # no keys
+    assert cpu_kernels.attention_fits(q, k, k, torch.zeros(30))
+    assert not cpu_kernels.attention_fits(q, k, k, torch.zeros(29))  # a bias per key
+    assert not cpu_kernels.attention_fits(q, k, k, torch.zeros(30, dtype=torch.float64))
+    assert not cpu_kernels.attention_fits(q, k, k, torch.zeros(60)[::2])
 
 
 @needs_kernel
@@ -228,14 +250,17 @@ def random_block(dim, heads, ffn, seed):
     return block
 
 
-def block_inputs(block, b, m, e0_b, text_b, keys, seed):
-    """x (B, M, D), e0 (e0_b, 1, 6, D), a cache (B, H, keys + m + 3, Dh) filled at rows [0, keys), a prompt's K/V."""
+def block_inputs(block, b, m, e0_b, text_b, keys, seed, merged=False):
+    """x (B, M, D), e0 (e0_b, 1, 6, D), a cache (B, H, keys + m + 3, Dh) filled at rows [0, keys), a prompt's K/V
+    (merged: 7 distinct rows, the last standing for 13 repeats, as `dit.distinct_rows` gives a padded prompt)."""
     g = torch.Generator().manual_seed(seed)
     d, h = block.norm1.normalized_shape[0], block.self_attn.num_heads
     x, e0 = torch.randn(b, m, d, generator=g), 0.5 * torch.randn(e0_b, 1, 6, d, generator=g)
     k_buf, v_buf = (torch.randn(b, h, keys + m + 3, d // h, generator=g) for _ in range(2))
     with torch.no_grad():
-        text_kv = block.cross_attn.kv(torch.randn(text_b, 20, d, generator=g))
+        text_kv = block.cross_attn.kv(torch.randn(text_b, 7 if merged else 20, d, generator=g))
+    if merged:
+        text_kv = text_kv._replace(log_count=torch.tensor([0.0] * 6 + [13.0]).log())
     return x, e0, k_buf, v_buf, text_kv
 
 
@@ -247,12 +272,13 @@ def run_block(block, x, e0, k_buf, v_buf, text_kv, start):
 @pytest.mark.parametrize("dim,heads,ffn,b,m,e0_b,text_b", [
     (64, 2, 128, 1, 12, 1, 1), (256, 4, 1024, 2, 12, 1, 1), (256, 4, 1024, 2, 12, 2, 2), (96, 3, 198, 3, 5, 1, 1),
     (128, 1, 64, 4, 12, 4, 1)])
-def test_the_block_kernel_is_the_block_to_float32_rounding(dim, heads, ffn, b, m, e0_b, text_b, monkeypatch):
+@pytest.mark.parametrize("merged", [False, True])
+def test_the_block_kernel_is_the_block_to_float32_rounding(dim, heads, ffn, b, m, e0_b, text_b, merged, monkeypatch):
     # One call of cpu_block_step against the same block op by op on torch's float32 ops (the block computes its
     # norms in float32, so float64 is not a form it runs in): the same output and cache rows [start, start + m) to
-    # float32 rounding, every other cache row untouched.
+    # float32 rounding, every other cache row untouched; with a merged prompt too (its keys' log counts).
     block, keys = random_block(dim, heads, ffn, seed=dim + b), 37
-    x, e0, k_buf, v_buf, text_kv = block_inputs(block, b, m, e0_b, text_b, keys, seed=m)
+    x, e0, k_buf, v_buf, text_kv = block_inputs(block, b, m, e0_b, text_b, keys, seed=m, merged=merged)
     assert dit.block_kernel(block, x, e0, (k_buf, v_buf, keys), text_kv) is not None
     kernel_k, kernel_v, torch_k, torch_v = k_buf.clone(), v_buf.clone(), k_buf.clone(), v_buf.clone()
     with torch.no_grad():
@@ -307,8 +333,9 @@ def test_block_layouts_the_kernel_does_not_take():
     x, e0, k_buf, v_buf, text_kv = block_inputs(block, 2, 12, 1, 1, 30, seed=10)
     fits = lambda **kw: cpu_kernels.block_fits(  # noqa: E731
         kw.get("tensors", block.kernel_tensors()), kw.get("heads", 2), kw.get("x", x), kw.get("e0", e0),
-        kw.get("k", k_buf), v_buf, kw.get("start", 30), *text_kv)
+        kw.get("k", k_buf), v_buf, kw.get("start", 30), *text_kv[:2], kw.get("bias", None))
     assert fits()
+    assert fits(bias=torch.zeros(20)) and not fits(bias=torch.zeros(19))  # a merged prompt: a log count per key
     assert not fits(heads=4)  # head channels 16: not a multiple of 32
     assert not fits(e0=torch.randn(2, 12, 6, 64))  # a time per token (the prefix's form)
     assert not fits(start=k_buf.shape[2] - 11)  # no room for 12 rows after start

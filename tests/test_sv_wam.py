@@ -5,8 +5,10 @@ import json
 import pytest
 import torch
 
+from planner_service.bench.paths import build_model
 from planner_service.cli import main as cli_main
 from planner_service.config import ConfigError, preset
+from planner_service.model.dit import distinct_rows
 from planner_service.model.sv_wam import (
     SVWAM, VIDEO_BRANCH_PREFIXES, PrefixCache, cast_for_inference, check_equivalence, euler, init_weights, keep_fp32)
 
@@ -43,6 +45,52 @@ def test_cached_path_matches_masked_joint_forward(model, inputs):
     assert max_diff(v_cached, v_joint) <= 1e-5
     assert max_diff(v_only, v_joint) <= 1e-5
     assert v_fut.shape == i["z_fut"].shape
+
+
+def test_a_prompts_distinct_rows_come_in_order_with_their_log_counts():
+    g = torch.Generator().manual_seed(0)
+    tokens = torch.randn(4, 8, generator=g)
+    context = torch.cat([tokens[:2], tokens[1:2], tokens[2:], torch.zeros(9, 8)])  # a repeated token, 9 pads
+    rows, log_count = distinct_rows(context)
+    assert torch.equal(rows, torch.cat([tokens, torch.zeros(1, 8)]))
+    assert torch.equal(log_count, torch.tensor([1.0, 2, 1, 1, 9]).log())
+    every = torch.randn(6, 8, generator=g)
+    assert distinct_rows(every)[0] is every and distinct_rows(every)[1] is None
+
+
+def padded_prompt_model(tokens, stored=None):
+    """The tiny model with a prompt of `tokens` rows zero-padded to text_len, as Wan pads one (and a bf16 one served
+    in float32 with its block weights held in bf16, where stored is bf16)."""
+    model = build_model(CFG, torch.float32, torch.device("cpu"), ("action", "video"), seed=3, stored=stored)
+    with torch.no_grad():
+        model.sv.prompt_context[tokens:] = 0
+    return model.prepare()
+
+
+@pytest.mark.parametrize("stored", [None, torch.bfloat16])
+def test_a_zero_padded_prompt_attends_its_tokens_and_one_padding_key_with_the_same_outputs(inputs, stored):
+    model, i = padded_prompt_model(5, stored), inputs
+    assert model.prompt_keys == 6 and CFG.dit.text_len == 16
+    merged_cache = model.encode_prefix(i["state"], i["z_ref"])
+    merged = model.action_velocity(merged_cache, i["a_t"], T)
+    v_joint, _ = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], T, mask="tensor")
+    assert max_diff(merged, v_joint) <= 1e-5  # the cached path is still the masked joint forward
+    model.prepare(merge_prompt=False)
+    assert model.prompt_keys == 16
+    every_cache = model.encode_prefix(i["state"], i["z_ref"])
+    every = model.action_velocity(every_cache, i["a_t"], T)
+    assert every.abs().mean() > 0.1  # O(1): the tolerances mean something
+    assert max_diff(merged, every) <= 1e-5 and max_diff(merged_cache.k, every_cache.k) <= 1e-5
+    assert not torch.equal(merged, every)  # the padding's terms summed as one product: not the same bits
+
+
+def test_a_prompt_of_distinct_rows_keeps_every_key_and_the_same_bits(model, inputs):
+    i = inputs
+    assert model.prompt_keys == CFG.dit.text_len and model._state()["text_kv"][0].log_count is None
+    got = model.sample_actions(i["state"], i["z_ref"], i["a_t"])
+    model.prepare(merge_prompt=False)
+    assert torch.equal(got, model.sample_actions(i["state"], i["z_ref"], i["a_t"]))
+    model.prepare()
 
 
 def test_block_causal_key_ranges_equal_the_explicit_mask_tensor(model, inputs):

@@ -19,10 +19,11 @@ from planner_service.model.sv_wam import SVWAM
 from planner_service.model.vae import WanVAE
 
 
-def _layer_flops(cfg: PlannerConfig, lq: int, lk: int) -> float:
+def _layer_flops(cfg: PlannerConfig, lq: int, lk: int, prompt_keys: int | None) -> float:
     """One block for lq queries against lk self-attention keys: self q/k/v/o, cross q/o and FFN linears,
-    self-attention scores + AV, cross-attention to text_len keys (the text K/V are cached per prompt)."""
-    d, f, lt = cfg.dit.dim, cfg.dit.ffn_dim, cfg.dit.text_len
+    self-attention scores + AV, cross-attention to the prompt's keys (the text K/V are cached per prompt):
+    text_len, or where its repeated rows are merged its distinct ones (`SVWAM.prompt_keys`)."""
+    d, f, lt = cfg.dit.dim, cfg.dit.ffn_dim, prompt_keys or cfg.dit.text_len
     return lq * 2 * (6 * d * d + 2 * d * f) + 4 * lq * lk * d + 4 * lq * lt * d
 
 
@@ -34,27 +35,27 @@ def _patch_flops(cfg: PlannerConfig, tokens: int) -> float:
     return tokens * 2 * math.prod(cfg.dit.patch_size) * cfg.dit.in_dim * cfg.dit.dim
 
 
-def prefix_flops(cfg: PlannerConfig) -> float:
+def prefix_flops(cfg: PlannerConfig, prompt_keys: int | None = None) -> float:
     """Prefix pass as implemented: tokenizers, full blocks for all but the last layer, K/V only in the last."""
     d, lp = cfg.dit.dim, cfg.prefix_tokens
     return (_mlp_flops(cfg.history, cfg.state_dim, d) + _patch_flops(cfg, cfg.ref_tokens)
-            + (cfg.dit.num_layers - 1) * _layer_flops(cfg, lp, lp) + lp * 2 * 2 * d * d)
+            + (cfg.dit.num_layers - 1) * _layer_flops(cfg, lp, lp, prompt_keys) + lp * 2 * 2 * d * d)
 
 
-def step_flops(cfg: PlannerConfig) -> float:
+def step_flops(cfg: PlannerConfig, prompt_keys: int | None = None) -> float:
     """One cached action step: the action tokens through every block against prefix + action keys, and the head."""
     d, a = cfg.dit.dim, cfg.action_tokens
-    return (_mlp_flops(a, cfg.action_dim, d) + cfg.dit.num_layers * _layer_flops(cfg, a, cfg.prefix_tokens + a)
-            + a * 2 * d * cfg.action_dim)
+    layer = _layer_flops(cfg, a, cfg.prefix_tokens + a, prompt_keys)
+    return _mlp_flops(a, cfg.action_dim, d) + cfg.dit.num_layers * layer + a * 2 * d * cfg.action_dim
 
 
-def joint_step_flops(cfg: PlannerConfig, masked: bool = True) -> float:
+def joint_step_flops(cfg: PlannerConfig, masked: bool = True, prompt_keys: int | None = None) -> float:
     """One joint forward over [S, V_ref, A, V_fut]. Masked, the mask runs as block-causal key ranges (prefix
     queries score prefix keys, actions prefix + actions, future video all keys); unmasked, every pair is scored."""
     d, lp, a, lf = cfg.dit.dim, cfg.prefix_tokens, cfg.action_tokens, cfg.fut_tokens
     n = lp + a + lf
     pairs = lp * lp + a * (lp + a) + lf * n if masked else n * n
-    layer = _layer_flops(cfg, n, 0) + 4 * pairs * d
+    layer = _layer_flops(cfg, n, 0, prompt_keys) + 4 * pairs * d
     video_out = math.prod(cfg.dit.patch_size) * cfg.dit.out_dim
     return (_mlp_flops(cfg.history, cfg.state_dim, d) + _patch_flops(cfg, cfg.ref_tokens + lf)
             + _mlp_flops(a, cfg.action_dim, d) + cfg.dit.num_layers * layer
@@ -77,29 +78,37 @@ def _cache_bytes(model: SVWAM, rows: int, batch: int) -> int:
     return 2 * d.num_layers * batch * rows * d.dim * torch.empty((), dtype=model.compute_dtype).element_size()
 
 
+def _prompt_kv_bytes(model: SVWAM, layers: int) -> int:
+    """The prompt's cached K/V that `layers` cross-attentions read (one prompt for every batch row)."""
+    d = model.cfg.dit
+    return 2 * layers * model.prompt_keys * d.dim * torch.empty((), dtype=model.compute_dtype).element_size()
+
+
 def prefix_bytes(model: SVWAM, batch: int = 1) -> int:
     """Weights the prefix pass reads (all but the last block without the text K/V projections; the last block's
-    K/V path) and the K/V cache it writes."""
+    K/V path), the prompt's K/V its cross-attentions read and the K/V cache it writes."""
     blocks = model.dit.blocks
     last = lambda n: n.startswith(("modulation", "self_attn.k.", "self_attn.v.", "self_attn.norm_k."))  # noqa: E731
     return (sum(_nbytes(b, _not_text_kv) for b in blocks[:-1]) + _nbytes(blocks[-1], last)
             + _nbytes(model.dit.patch_embedding) + _nbytes(model.sv.state_embedder)
-            + _cache_bytes(model, model.cfg.prefix_tokens, batch))
+            + _prompt_kv_bytes(model, len(blocks) - 1) + _cache_bytes(model, model.cfg.prefix_tokens, batch))
 
 
 def step_bytes(model: SVWAM, batch: int = 1) -> int:
     """Bytes one cached action step reads: every block weight but the text K/V projections (as held: float32,
-    or bf16 where `WanDiT.hold_bf16` holds them), the action tokenizer and head, and the K/V cache (prefix +
-    action rows)."""
-    return (sum(_nbytes(b, _not_text_kv) for b in model.dit.blocks) + _nbytes(model.sv.action_embedder)
-            + _nbytes(model.sv.action_head) + _cache_bytes(model, model.cfg.prefix_tokens + model.cfg.action_tokens,
-                                                          batch))
+    or bf16 where `WanDiT.hold_bf16` holds them), the action tokenizer and head, the prompt's K/V and the K/V cache
+    (prefix + action rows)."""
+    blocks = model.dit.blocks
+    return (sum(_nbytes(b, _not_text_kv) for b in blocks) + _nbytes(model.sv.action_embedder)
+            + _nbytes(model.sv.action_head) + _prompt_kv_bytes(model, len(blocks))
+            + _cache_bytes(model, model.cfg.prefix_tokens + model.cfg.action_tokens, batch))
 
 
 def joint_step_bytes(model: SVWAM) -> int:
-    """Weights one joint forward reads (activations not counted)."""
+    """Weights one joint forward reads and the prompt's K/V (activations not counted)."""
     return (_nbytes(model.dit.blocks, _not_text_kv) + _nbytes(model.dit.patch_embedding) + _nbytes(model.dit.head)
-            + _nbytes(model.sv.state_embedder) + _nbytes(model.sv.action_embedder) + _nbytes(model.sv.action_head))
+            + _nbytes(model.sv.state_embedder) + _nbytes(model.sv.action_embedder) + _nbytes(model.sv.action_head)
+            + _prompt_kv_bytes(model, len(model.dit.blocks)))
 
 
 @torch.no_grad()
@@ -128,10 +137,12 @@ def stage_work(model: SVWAM, path: str, batch: int) -> dict[str, list[tuple[floa
     enc_bytes = (_nbytes(model.vae.encoder) + _nbytes(model.vae.conv1)) * (1 + cfg.history // cfg.vae.temporal_stride)
     work = {"vis_enc": [(vae["encode"], enc_bytes)], "other": [(0.0, 0.0)]}
     if path == "action":
-        work["core_gen"] = [(b * prefix_flops(cfg), prefix_bytes(model, b))] + [
-            (b * step_flops(cfg), step_bytes(model, b))] * n
+        keys = model.prompt_keys
+        work["core_gen"] = [(b * prefix_flops(cfg, keys), prefix_bytes(model, b))] + [
+            (b * step_flops(cfg, keys), step_bytes(model, b))] * n
     else:
-        work["core_gen"] = [(b * joint_step_flops(cfg, masked=path == "joint"), joint_step_bytes(model))] * n
+        work["core_gen"] = [(b * joint_step_flops(cfg, path == "joint", model.prompt_keys),
+                             joint_step_bytes(model))] * n
     if path == "joint":
         dec = getattr(model.vae, "decoder", None)
         frames = cfg.ref_latent_frames + cfg.fut_latent_frames

@@ -286,8 +286,13 @@ static void gelu_span(float *y, long n) {
     }
 }
 
-/* A row of L scores in place: exp(scale * (s - max s)); returns 1 / their sum. */
-static float softmax_row(float *s, long L, float scale) {
+/* A row of L scores in place: exp(scale * s + b - max(scale * s + b)), b a key's bias (0 where bias is NULL); returns
+ * 1 / their sum. */
+static float softmax_row(float *s, long L, float scale, const float *bias) {
+    if (bias) {  /* the biased scores first, then the same pass at scale 1 */
+        for (long l = 0; l < L; l++) s[l] = s[l] * scale + bias[l];
+        scale = 1.0f;
+    }
     __m256 vmax = _mm256_set1_ps(-INFINITY);
     long l = 0;
     for (; l + 8 <= L; l += 8) vmax = _mm256_max_ps(vmax, _mm256_loadu_ps(s + l));
@@ -363,15 +368,16 @@ static inline void prefetch_values(const float *v, long ldv, long D, long from, 
         for (long d = 0; d < D; d += 16) _mm_prefetch((const char *)(v + l * ldv + d), _MM_HINT_T1);
 }
 
-/* o = softmax(scale q k^T) v for a few query rows, every key visible (an action step's self-attention against the
- * prefix cache, and its cross-attention to the prompt). Per (batch, head), threads taking whole heads: the scores
- * (M x L, in L2) by the GEMM tiles above with the keys as the weight, a row softmax, then p v with 3 query rows x
- * 32 channels in 12 accumulators. Strides in floats: q (b, h, row), k and v (b, h, key), o (b, h, row); every
+/* o = softmax(scale q k^T + bias) v for a few query rows, every key visible (an action step's self-attention against
+ * the prefix cache, and its cross-attention to the prompt); bias: L floats added to every row's scores (merged prompt
+ * keys' log multiplicities, `dit.distinct_rows`), or NULL. Per (batch, head), threads taking whole heads: the
+ * scores (M x L, in L2) by the GEMM tiles above with the keys as the weight, a row softmax, then p v with 3 query
+ * rows x 32 channels in 12 accumulators. Strides in floats: q (b, h, row), k and v (b, h, key), o (b, h, row); every
  * row contiguous; D % 32 == 0. Returns -1 where the scores buffer cannot be allocated (o is then unspecified). */
 int cpu_attention_few_queries(const float *q, long q_sb, long q_sh, long q_sm,
                               const float *k, long k_sb, long k_sh, long k_sl,
                               const float *v, long v_sb, long v_sh, long v_sl,
-                              float *o, long o_sb, long o_sh, long o_sm,
+                              float *o, long o_sb, long o_sh, long o_sm, const float *bias,
                               long B, long H, long M, long L, long D, float scale, int threads) {
     int failed = 0;
     #pragma omp parallel for schedule(static) num_threads(threads) if (threads > 1)
@@ -390,7 +396,7 @@ int cpu_attention_few_queries(const float *q, long q_sb, long q_sh, long q_sm,
         for (long i = 0; i < M; i++)
             for (long d = 0; d < D; d++) qp[i * D + d] = qh[i * q_sm + d];
         for (long n0 = 0; n0 < L; n0 += 4) gemm_tile(qp, D, kh, k_sl, 0, NULL, s, L, M, L, 0, D, D, n0);
-        for (long i = 0; i < M; i++) inv[i] = softmax_row(s + i * L, L, scale);
+        for (long i = 0; i < M; i++) inv[i] = softmax_row(s + i * L, L, scale, bias);
         for (long i = 0; i < M; i++)
             for (long d = 0; d < D; d++) oh[i * o_sm + d] = 0.0f;
         /* The values V_AHEAD blocks on, into L2, a few keys before each of a block's (D / 32) x (M / 3 + M % 3)
@@ -491,14 +497,16 @@ enum { MODULATION, SA_WQ, SA_BQ, SA_WK, SA_BK, SA_WV, SA_BV, SA_WO, SA_BO, SA_NO
 /* x (B x M rows of D, in place) = one block's forward for M action rows per batch (`dit.Block.forward` with a cache):
  * e0 (B x 6 x D, e0_sb floats apart per batch; 0 broadcasts one) its time projection; this layer's cache k_c, v_c
  * (B, H, T, Dh) take the rows' keys/values at [start, start + M) and the self-attention reads [0, start + M); the
- * prompt's keys/values t_k, t_v (B, H, Lt, Dh; a batch stride of 0 broadcasts one). Where bf16 is set the eight GEMM
+ * prompt's keys/values t_k, t_v (B, H, Lt, Dh; a batch stride of 0 broadcasts one) and t_bias their Lt score biases
+ * (merged keys' log multiplicities) or NULL. Where bf16 is set the eight GEMM
  * weights (SA_W*, CA_WQ, CA_WO, FFN_W*) are bf16, row-major. Strides in floats. Returns -1
  * where its scratch memory cannot be allocated (x is then unspecified). */
 int cpu_block_step(const float *const *t, int bf16, long D, long F, long H, float eps, float *x, long B, long M,
                    const float *e0, long e0_sb,
                    float *k_c, long kc_sb, long kc_sh, long kc_sl, float *v_c, long vc_sb, long vc_sh, long vc_sl,
                    long start, const float *t_k, long tk_sb, long tk_sh, long tk_sl,
-                   const float *t_v, long tv_sb, long tv_sh, long tv_sl, long Lt, int threads) {
+                   const float *t_v, long tv_sb, long tv_sh, long tv_sl, const float *t_bias, long Lt,
+                   int threads) {
     long R = B * M, Dh = D / H, S = 6 * D;
     float scale = (float)(1.0 / sqrt((double)Dh));
     float *buf = malloc(sizeof(float) * (B * S + R * (5 * D + F)));
@@ -524,7 +532,7 @@ int cpu_block_step(const float *const *t, int bf16, long D, long F, long H, floa
                 for (long d = 0; d < Dh; d++) kd[d] = kr[d], vd[d] = vr[d];
             }
     failed |= cpu_attention_few_queries(q, M * D, Dh, D, k_c, kc_sb, kc_sh, kc_sl, v_c, vc_sb, vc_sh, vc_sl,
-                                        o, M * D, Dh, D, B, H, M, start + M, Dh, scale, threads);
+                                        o, M * D, Dh, D, NULL, B, H, M, start + M, Dh, scale, threads);
     gemm_small_m(o, D, t[SA_WO], bf16, t[SA_BO], h, R, D, D, threads, 0);
     add_rows(x, h, R, M, D, mod + 2 * D, S);
 
@@ -533,7 +541,7 @@ int cpu_block_step(const float *const *t, int bf16, long D, long F, long H, floa
     gemm_small_m(h, D, t[CA_WQ], bf16, t[CA_BQ], q, R, D, D, threads, 0);
     rms_rows(q, R, D, eps, t[CA_NORM_Q]);
     failed |= cpu_attention_few_queries(q, M * D, Dh, D, t_k, tk_sb, tk_sh, tk_sl, t_v, tv_sb, tv_sh, tv_sl,
-                                        o, M * D, Dh, D, B, H, M, Lt, Dh, scale, threads);
+                                        o, M * D, Dh, D, t_bias, B, H, M, Lt, Dh, scale, threads);
     gemm_small_m(o, D, t[CA_WO], bf16, t[CA_BO], h, R, D, D, threads, 0);
     add_rows(x, h, R, M, D, NULL, 0);
 

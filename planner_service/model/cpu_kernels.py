@@ -113,11 +113,12 @@ def library() -> ctypes.CDLL | None:
     lib.cpu_gemm_small_m.restype = None
     lib.cpu_gemm_small_m_bf16.argtypes = lib.cpu_gemm_small_m.argtypes
     lib.cpu_gemm_small_m_bf16.restype = None
-    lib.cpu_attention_few_queries.argtypes = [*[ptr, long, long, long] * 4, *[long] * 5, ctypes.c_float, ctypes.c_int]
+    lib.cpu_attention_few_queries.argtypes = [*[ptr, long, long, long] * 4, ptr, *[long] * 5, ctypes.c_float,
+                                              ctypes.c_int]
     lib.cpu_attention_few_queries.restype = ctypes.c_int
     cache_strides = [ptr, long, long, long]
     lib.cpu_block_step.argtypes = [ptr, ctypes.c_int, long, long, long, ctypes.c_float, ptr, long, long, ptr, long,
-                                   *cache_strides * 2, long, *cache_strides * 2, long, ctypes.c_int]
+                                   *cache_strides * 2, long, *cache_strides * 2, ptr, long, ctypes.c_int]
     lib.cpu_block_step.restype = ctypes.c_int
     lib.cpu_rms_norm_rows.argtypes = [ptr, ptr, long, long, ptr, ctypes.c_int, ctypes.c_int]
     lib.cpu_rms_norm_rows.restype = None
@@ -143,35 +144,44 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
     return y.view(*x.shape[:-1], n)
 
 
-def attention(q: Tensor, k: Tensor, v: Tensor) -> Tensor:
-    """softmax(q k^T / sqrt(D)) v, every key visible, for float32 CPU tensors q (B, H, M, D), k and v (B, H, L, D)
-    with contiguous rows and D % 32 == 0 (`attention_fits`); `available()` must hold. Returns (B, H, M, D) as a
-    view of a (B, M, H, D) buffer, so that the output projection's transpose(1, 2).flatten(2) copies nothing."""
+def attention(q: Tensor, k: Tensor, v: Tensor, bias: Tensor | None = None) -> Tensor:
+    """softmax(q k^T / sqrt(D) + bias) v, every key visible, for float32 CPU tensors q (B, H, M, D), k and v
+    (B, H, L, D) with contiguous rows and D % 32 == 0, and bias None or (L,) float32 contiguous, added to every
+    row's scores (`attention_fits`); `available()` must hold. Returns (B, H, M, D) as a view of a (B, M, H, D)
+    buffer, so that the output projection's transpose(1, 2).flatten(2) copies nothing."""
     b, h, m, d = q.shape
     out = torch.empty(b, m, h, d, dtype=torch.float32).transpose(1, 2)  # (B, H, M, D)
     strides = lambda t: t.stride()[:3]  # noqa: E731
     rc = library().cpu_attention_few_queries(q.data_ptr(), *strides(q), k.data_ptr(), *strides(k), v.data_ptr(),
-                                             *strides(v), out.data_ptr(), *strides(out), b, h, m, k.shape[2], d,
+                                             *strides(v), out.data_ptr(), *strides(out),
+                                             None if bias is None else bias.data_ptr(), b, h, m, k.shape[2], d,
                                              d ** -0.5, torch.get_num_threads())
     if rc != 0:
         raise MemoryError(f"cpu_attention_few_queries: no memory for {b * h} x {m} x {k.shape[2]} scores")
     return out
 
 
-def attention_fits(q: Tensor, k: Tensor, v: Tensor) -> bool:
-    """The layouts `attention` takes: float32 CPU, rows contiguous, the channels a multiple of 32, keys present."""
+def attention_fits(q: Tensor, k: Tensor, v: Tensor, bias: Tensor | None = None) -> bool:
+    """The layouts `attention` takes: float32 CPU, rows contiguous, the channels a multiple of 32, keys present, a
+    bias (where given) one contiguous float32 per key."""
     return (all(t.device.type == "cpu" and t.dtype == torch.float32 and t.dim() == 4 and t.stride(-1) == 1
                 for t in (q, k, v))
             and q.shape[-1] % 32 == 0 and k.shape[2] > 0 and k.shape == v.shape
-            and k.shape[-1] == q.shape[-1] and k.shape[:2] == q.shape[:2])
+            and k.shape[-1] == q.shape[-1] and k.shape[:2] == q.shape[:2]
+            and (bias is None or bias_fits(bias, k.shape[2])))
+
+
+def bias_fits(bias: Tensor, keys: int) -> bool:
+    return bias.shape == (keys,) and bias.dtype == torch.float32 and bias.is_cpu and bias.is_contiguous()
 
 
 def block_step(tensors: tuple[Tensor, ...], heads: int, eps: float, x: Tensor, e0: Tensor, k_buf: Tensor,
-               v_buf: Tensor, start: int, text_k: Tensor, text_v: Tensor) -> Tensor:
+               v_buf: Tensor, start: int, text_k: Tensor, text_v: Tensor, text_bias: Tensor | None) -> Tensor:
     """One transformer block of an action step in one call, `dit.Block.forward` with a cache: x (B, M, D) ->
     (B, M, D) float32. tensors: the block's, in `dit.Block.kernel_tensors`' order; e0 (B|1, 1, 6, D) the time
     projection; k_buf, v_buf (B, H, T, Dh) this layer's cache, whose rows [start, start + M) take the rows' keys and
-    values; text_k, text_v (B|1, H, Lt, Dh) the prompt's. `block_fits` and `available()` must hold. No autograd."""
+    values; text_k, text_v (B|1, H, Lt, Dh) the prompt's, text_bias their (Lt,) score biases or None
+    (`dit.PromptKV`). `block_fits` and `available()` must hold. No autograd."""
     b, m, d = x.shape
     out = x.clone(memory_format=torch.contiguous_format)  # (B, M, D), updated in place by the kernel
     ptrs = (ctypes.c_void_p * len(tensors))(*(t.data_ptr() for t in tensors))
@@ -180,7 +190,8 @@ def block_step(tensors: tuple[Tensor, ...], heads: int, eps: float, x: Tensor, e
     prompt = [a for t in (text_k, text_v) for a in (t.data_ptr(), batch_stride(t), t.stride(1), t.stride(2))]
     bf16 = int(tensors[BLOCK_WEIGHTS[0]].dtype == torch.bfloat16)  # held bf16 GEMM weights (`dit.hold_bf16`)
     rc = library().cpu_block_step(ptrs, bf16, d, tensors[BLOCK_FFN_W1].shape[0], heads, eps, out.data_ptr(), b, m,
-                                  e0.data_ptr(), batch_stride(e0), *caches, start, *prompt, text_k.shape[2],
+                                  e0.data_ptr(), batch_stride(e0), *caches, start, *prompt,
+                                  None if text_bias is None else text_bias.data_ptr(), text_k.shape[2],
                                   torch.get_num_threads())
     if rc != 0:
         raise MemoryError(f"cpu_block_step: no memory for the scratch of {b * m} rows")
@@ -192,7 +203,7 @@ BLOCK_WEIGHTS = (1, 3, 5, 7, 13, 15, 18, 20)  # its GEMM weights: all float32, o
 
 
 def block_fits(tensors: tuple[Tensor, ...], heads: int, x: Tensor, e0: Tensor, k_buf: Tensor, v_buf: Tensor,
-               start: int, text_k: Tensor, text_v: Tensor) -> bool:
+               start: int, text_k: Tensor, text_v: Tensor, text_bias: Tensor | None) -> bool:
     """The layouts `block_step` takes: float32 CPU throughout, dense contiguous block tensors, head channels a
     multiple of 32, e0 one (6, D) matrix per batch row, the cache and prompt with contiguous rows and the cache
     room for the rows after start."""
@@ -209,7 +220,7 @@ def block_fits(tensors: tuple[Tensor, ...], heads: int, x: Tensor, e0: Tensor, k
             and rows_ok(k_buf, b) and rows_ok(v_buf, b) and k_buf.shape[0] == v_buf.shape[0] == b
             and k_buf.shape[2] == v_buf.shape[2] >= start + m
             and rows_ok(text_k, b) and rows_ok(text_v, b) and text_k.shape[:3] == text_v.shape[:3]
-            and text_k.shape[2] > 0
+            and text_k.shape[2] > 0 and (text_bias is None or bias_fits(text_bias, text_k.shape[2]))
             and len({tensors[i].dtype for i in BLOCK_WEIGHTS}) == 1
             and all(t.dtype in ((torch.float32, torch.bfloat16) if i in BLOCK_WEIGHTS else (torch.float32,))
                     and t.is_cpu and not t.is_mkldnn and t.is_contiguous() for i, t in enumerate(tensors)))

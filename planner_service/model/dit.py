@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -104,10 +105,11 @@ def small_m_kernel(w: Tensor, x: Tensor, held: bool = False) -> bool:
             and cpu_kernels.available())
 
 
-def few_query_kernel(q: Tensor, k: Tensor, v: Tensor) -> bool:
-    """Whether `attention` runs on `cpu_kernels`' kernel: at most KERNEL_ROWS float32 query rows on CPU (an action
-    step's), no mask, no gradients, layouts it takes, and the kernel built for this CPU."""
-    return (q.shape[2] <= KERNEL_ROWS and cpu_kernels.attention_fits(q, k, v)
+def few_query_kernel(q: Tensor, k: Tensor, v: Tensor, bias: Tensor | None = None) -> bool:
+    """Whether `attention` (`weighted_attention` with bias) runs on `cpu_kernels`' kernel: at most KERNEL_ROWS float32
+    query rows on CPU (an action step's), no mask, no gradients, layouts it takes, and the kernel built for this
+    CPU."""
+    return (q.shape[2] <= KERNEL_ROWS and cpu_kernels.attention_fits(q, k, v, bias)
             and not (torch.is_grad_enabled() and any(t.requires_grad for t in (q, k, v)))
             and not torch.compiler.is_compiling() and cpu_kernels.available())
 
@@ -117,7 +119,7 @@ BLOCK_KERNEL = True
 
 
 def block_kernel(block: "Block", x: Tensor, e0: Tensor, cache: tuple[Tensor, Tensor, int],
-                 text_kv: tuple[Tensor, Tensor]) -> tuple[Tensor, ...] | None:
+                 text_kv: PromptKV) -> tuple[Tensor, ...] | None:
     """The block's tensors where `Block.forward` runs as one call of `cpu_kernels.block_step` (at most KERNEL_ROWS
     float32 rows of an action step against the cache on CPU, no gradients, the layouts it takes, the kernels built
     for this CPU); else None."""
@@ -308,19 +310,57 @@ class SelfAttention(nn.Module):
         return linear(self.o, y.transpose(1, 2).flatten(2))  # (B, H, L, Dh) -> (B, L, D)
 
 
+class PromptKV(NamedTuple):
+    """A prompt's cross-attention keys and values (B, H, Lt, Dh), and where its repeated rows were merged
+    (`distinct_rows`) each key's log multiplicity (Lt,) float32, added to its scores; else None."""
+
+    k: Tensor
+    v: Tensor
+    log_count: Tensor | None = None
+
+
+def distinct_rows(context: Tensor) -> tuple[Tensor, Tensor | None]:
+    """A prompt context (Lt, C) as its distinct rows (U, C), in the order they first occur, and each one's log
+    multiplicity (U,) float32; (context, None) where every row is distinct. Keys and values are row-wise functions of
+    the context, so a repeated row's are its first occurrence's: attending the U rows with log(count) added to their
+    scores (softmax then weighs each as count keys, `PromptKV`) is the attention to all Lt rows. A prompt zero-padded
+    to text_len, as Wan pads one, is its tokens and one padding row: a 32-token prompt attends 33 keys instead of
+    512. Exact in real arithmetic; in floating point the padding's terms are one product instead of a sum of equal
+    terms (within float32 rounding of the unmerged attention)."""
+    n = context.shape[0]
+    distinct, group, counts = torch.unique(context, dim=0, return_inverse=True, return_counts=True)
+    if len(distinct) == n:
+        return context, None
+    first = torch.full((len(distinct),), n, device=context.device).scatter_reduce(
+        0, group, torch.arange(n, device=context.device), "amin")  # (U,) each row's first occurrence
+    return context[first.sort().values], counts[first.argsort()].float().log()
+
+
+def weighted_attention(q: Tensor, k: Tensor, v: Tensor, log_count: Tensor) -> Tensor:
+    """softmax(q k^T / sqrt(Dh) + log_count) v: attention to merged prompt keys (`distinct_rows`), q (B, H, Lq, Dh),
+    k, v (B, H, Lk, Dh). Few float32 queries on an AVX2 CPU run on the kernel; else the scores are float32 (a bf16
+    bias could not hold log(count): 6.2 for 480 pads, off by up to 0.016)."""
+    if few_query_kernel(q, k, v, log_count):
+        return cpu_kernels.attention(q, k, v, log_count)  # (B, H, Lq, Dh)
+    scores = q.float() @ k.float().transpose(-1, -2) * q.shape[-1] ** -0.5 + log_count  # (B, H, Lq, Lk)
+    return (scores.softmax(-1) @ v.float()).to(q.dtype)
+
+
 class CrossAttention(SelfAttention):
-    def kv(self, context: Tensor) -> tuple[Tensor, Tensor]:
+    def kv(self, context: Tensor) -> PromptKV:
         """Text keys/values (B, H, L_txt, Dh), each head's rows contiguous: computed once per prompt, then read by
         every query (a 12-query action step streams them from memory, faster head by head than at a stride)."""
         k = self.heads(self.norm_k(linear(self.k, context))).to(self.compute_dtype)
         v = self.heads(linear(self.v, context))
-        return k.transpose(1, 2).contiguous(), v.transpose(1, 2).contiguous()
+        return PromptKV(k.transpose(1, 2).contiguous(), v.transpose(1, 2).contiguous())
 
-    def forward(self, x: Tensor, kv: tuple[Tensor, Tensor]) -> Tensor:
+    def forward(self, x: Tensor, kv: PromptKV) -> Tensor:
         q = self.heads(self.norm_q(linear(self.q, x))).to(self.compute_dtype).transpose(1, 2)
-        k, v = kv
+        k, v, log_count = kv
         if k.shape[0] != q.shape[0]:
             k, v = k.expand(q.shape[0], -1, -1, -1), v.expand(q.shape[0], -1, -1, -1)
+        if log_count is not None:
+            return self.out(weighted_attention(q, k, v, log_count))
         return self.out(attention(q, k, v))
 
 
@@ -376,7 +416,7 @@ class Block(nn.Module):
         x: Tensor,
         e0: Tensor,
         rope: Tensor | None,
-        text_kv: tuple[Tensor, Tensor],
+        text_kv: PromptKV,
         *,
         key_ends: tuple[tuple[int, int], ...] | None = None,
         mask: Tensor | None = None,
@@ -458,11 +498,13 @@ class WanDiT(nn.Module):
         e0 = linear(self.time_projection[1], F.silu(e)).float().unflatten(-1, (6, -1))
         return e, e0
 
-    def embed_text(self, context: Tensor) -> Tensor:
-        """context (B, L_txt <= text_len, text_dim), zero-padded to text_len rows before embedding (as official)."""
+    def embed_text(self, context: Tensor, pad: bool = True) -> Tensor:
+        """context (B, L_txt <= text_len, text_dim), zero-padded to text_len rows before embedding (as official;
+        pad=False: a prompt's distinct rows, `distinct_rows`, embedded as they are)."""
         b, n, _ = context.shape
         require(n <= self.cfg.text_len, f"text context has {n} rows, the model takes at most {self.cfg.text_len}")
-        context = F.pad(context, (0, 0, 0, self.cfg.text_len - n))
+        if pad:
+            context = F.pad(context, (0, 0, 0, self.cfg.text_len - n))
         te = self.text_embedding
         return linear(te[2], te[1](linear(te[0], context))).float()  # (B, text_len, D)
 
@@ -519,10 +561,11 @@ class WanDiT(nn.Module):
             layer.held_bf16 = True
         return sum(m.weight.numel() * 2 for m in layers)
 
-    def text_kv(self, context: Tensor) -> list[tuple[Tensor, Tensor]]:
-        """Per-layer cross-attention K/V for a text context; computed once per prompt."""
-        ctx = self.embed_text(context)
-        return [block.cross_attn.kv(ctx) for block in self.blocks]
+    def text_kv(self, context: Tensor, log_count: Tensor | None = None) -> list[PromptKV]:
+        """Per-layer cross-attention K/V for a text context (B, Lt, text_dim); computed once per prompt. log_count:
+        the rows' log multiplicities where they are a prompt's distinct rows (`distinct_rows`)."""
+        ctx = self.embed_text(context, pad=log_count is None)
+        return [block.cross_attn.kv(ctx)._replace(log_count=log_count) for block in self.blocks]
 
     def patchify(self, latents: Tensor) -> tuple[Tensor, tuple[int, int, int]]:
         """latents (B, C, F, H, W) -> tokens (B, L, D) fp32 and the token grid (F, Hp, Wp)."""

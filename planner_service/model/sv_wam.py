@@ -32,7 +32,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from planner_service.config import EQUIVALENCE_TOLERANCE, WAN_TIME_SCALE, ConfigError, PlannerConfig, preset, require
-from planner_service.model.dit import LayerNorm, WanDiT, grid_positions, linear, rope_tables
+from planner_service.model.dit import LayerNorm, WanDiT, distinct_rows, grid_positions, linear, rope_tables
 from planner_service.model.vae import WanVAE
 
 VIDEO_BRANCH_PREFIXES = ("dit.head.", "vae.decoder.", "vae.conv2.")
@@ -173,9 +173,11 @@ class SVWAM(nn.Module):
 
     # -- set up once --------------------------------------------------------------------------------
     @torch.no_grad()
-    def prepare(self) -> "SVWAM":
-        """Build what every request only reads: text K/V, time embeddings at t = 0 and the schedule's t,
-        RoPE tables and masks for the token layout. Call after loading weights or moving the model."""
+    def prepare(self, merge_prompt: bool = True) -> "SVWAM":
+        """Build what every request only reads: text K/V (of the prompt's distinct rows, each weighted by its count:
+        the zero padding attends as one key, `dit.distinct_rows`; merge_prompt=False keeps every row, for A/Bs),
+        time embeddings at t = 0 and the schedule's t, RoPE tables and masks for the token layout. Call after loading
+        weights or moving the model."""
         cfg, dev = self.cfg, self.device
         ctx = self.sv.prompt_context[None]  # (1, text_len, text_dim)
         n_s, n_a = cfg.history, cfg.action_tokens
@@ -186,10 +188,16 @@ class SVWAM(nn.Module):
             zeros(n_a), grid_positions(cfg.fut_latent_frames, th, tw, first_frame=fr),
         ])  # (L_joint, 3) in the joint order [S, V_ref, A, V_fut]
         rope = rope_tables(cfg.dit, positions).to(dev)
-        self._prepared = {"text_kv": self.dit.text_kv(ctx), "rope": rope, "time": {}}
+        rows, log_count = distinct_rows(ctx[0]) if merge_prompt else (ctx[0], None)
+        self._prepared = {"text_kv": self.dit.text_kv(rows[None], log_count), "rope": rope, "time": {}}
         for t in [0.0, *cfg.schedule()[:-1]]:
             self._time(t)
         return self
+
+    @property
+    def prompt_keys(self) -> int:
+        """How many keys each cross-attention reads: text_len, or the prompt's distinct rows where merged."""
+        return self._state()["text_kv"][0].k.shape[2]
 
     def _state(self) -> dict:
         if self._prepared is None:
