@@ -93,6 +93,9 @@ class Engine:
                 model.dit.pack_weights(on=eager)
             elif (held := model.dit.hold_bf16(on=eager)):
                 log.info("block weights held in bf16 for float32 compute (%.0f MB)", held / 2**20)
+        if model.prompt_keys < self.cfg.dit.text_len:
+            log.info("the prompt's %d rows attend as %d keys (its zero padding merged into one)",
+                     self.cfg.dit.text_len, model.prompt_keys)
         self.max_batch_size = max_batch_size
         self.schedule = self.cfg.schedule()
         self.sizes = (max_batch_size,) if mode == "eager" else graph_sizes(max_batch_size)
