@@ -5,7 +5,8 @@
 #      path (the paper's protocol), all three paths; the action path (Planner.plan, the service's code) with the
 #      engine eager, then again with cuda-graph and compile on the same model, each self-checked against the
 #      eager reference sampler first (their set-up time reported apart);
-#   2. a real service plan: `planner-service serve` with PLANNER_ENGINE=cuda-graph on a 5B bf16 checkpoint,
+#   2. a real service plan: `planner-service serve` with PLANNER_ENGINE=cuda-graph on a 5B bf16 checkpoint whose
+#      prompt is 32 tokens zero-padded to 512 rows (an imported checkpoint's form: its padding attends as one key),
 #      30 posted /v1/plan requests, their model stages beside the bench action path on the same checkpoint;
 #   3. the engine's load-time fusions (fused q/k/v GEMM, on by default; the GELU fusion is CPU-only) against
 #      none, prefix and step interleaved (core.py --fusion-ab), and batching across vehicles (the prefix and a
@@ -27,7 +28,7 @@
 #   RES=/some/dir bash benchmarks/latency_gpu.sh        # default RES=benchmarks/results
 # A dry run on a CPU checks the arguments, imports and packaging, seconds per step:
 #   PY=.venv/bin/python RES=/tmp/gpu-dry DEVICE=cpu PRESET=tiny DTYPE=float32 ENGINE=eager ENGINES=compile \
-#     SAMPLES=3 WARMUP=1 bash benchmarks/latency_gpu.sh
+#     SAMPLES=3 WARMUP=1 PROMPT_TOKENS=8 bash benchmarks/latency_gpu.sh      # (the tiny preset's prompt: 16 rows)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 start=$SECONDS
@@ -81,7 +82,7 @@ print('torch', torch.__version__, 'device', torch.cuda.get_device_name() if torc
 step latency 240 "$PY" benchmarks/latency.py --preset "$PRESET" --device "$DEVICE" --dtype "$DTYPE" \
   --warmup "$WARMUP" --samples "$SAMPLES" --engine eager --engines "$ENGINES" --out "$RES" --plot
 [ -f "$CKPT/manifest.json" ] || step make-checkpoint 200 "$PY" -m planner_service.cli make-demo \
-  --preset "$PRESET" --dtype "$DTYPE" "$CKPT"
+  --preset "$PRESET" --dtype "$DTYPE" --prompt-tokens "${PROMPT_TOKENS:-32}" "$CKPT"
 step service-plan 150 "$PY" benchmarks/service_plan.py --checkpoint "$CKPT" --device "$DEVICE" --dtype "$DTYPE" \
   --engine "$ENGINE" --warmup "$WARMUP" --requests "$SAMPLES" --out "$RES"
 step core-fusion 120 "$PY" benchmarks/core.py --preset "$PRESET" --device "$DEVICE" --dtypes "$DTYPE" \

@@ -652,15 +652,25 @@ def branch_sizes(cfg: PlannerConfig, dtype: str | torch.dtype = "bfloat16") -> d
 # -- the demo checkpoint and the embedded default ------------------------------------------------------------
 
 def make_demo_checkpoint(out: str | os.PathLike, preset: str = "demo", seed: int = 0,
-                         shard_bytes: int | None = None, dtype: str | torch.dtype | None = None) -> CheckpointInfo:
+                         shard_bytes: int | None = None, dtype: str | torch.dtype | None = None,
+                         prompt_tokens: int | None = None) -> CheckpointInfo:
     """A seeded random checkpoint of a preset holding both branches; honestly `trained: false`.
-    The same preset and seed always give the same bytes, hence the same sha256."""
+    The same arguments always give the same bytes, hence the same sha256. prompt_tokens: the prompt's first rows
+    kept and the rest zero, as Wan pads a prompt to text_len (an imported checkpoint's form: its padding attends
+    as one key, `dit.distinct_rows`); by default every row is drawn, the most keys a cross-attention reads."""
     cfg = preset_config(preset)
+    text_len = cfg.dit.text_len
+    if prompt_tokens is not None and not 1 <= prompt_tokens <= text_len:
+        raise CheckpointError(f"prompt_tokens {prompt_tokens}: the prompt has 1 to {text_len} tokens (text_len)")
     with torch.device("meta"):
         model = SVWAM(cfg, branches=BRANCHES)
     init_weights(model, seed)
+    name = f"sv-wam-{preset}-random-seed{seed}"
+    if prompt_tokens is not None and prompt_tokens < text_len:
+        model.sv.prompt_context[prompt_tokens:] = 0
+        name += f"-prompt{prompt_tokens}"
     return save_checkpoint(model, cfg, out, BRANCHES, trained=False, shard_bytes=shard_bytes, dtype=dtype,
-                           name=f"sv-wam-{preset}-random-seed{seed}", version="1")
+                           name=name, version="1")
 
 
 def default_checkpoint_dir(root: str | os.PathLike | None = None) -> Path:

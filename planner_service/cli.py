@@ -72,7 +72,7 @@ def _make_demo(args: argparse.Namespace) -> int:
 
     try:
         info = make_demo_checkpoint(args.out, preset=args.preset, seed=args.seed, shard_bytes=_mb(args.shard_mb),
-                                    dtype=args.dtype)
+                                    dtype=args.dtype, prompt_tokens=args.prompt_tokens)
     except CheckpointError as e:
         return _checkpoint_error(e)
     return _wrote(info)
@@ -260,6 +260,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dtype", choices=DTYPE_CHOICES, default=None)
     p.add_argument("--shard-mb", type=int, default=None)
+    p.add_argument("--prompt-tokens", type=int, default=None, metavar="N",
+                   help="the prompt's first N rows drawn, the rest zero (Wan's padding; default: every row drawn)")
     p.add_argument("out", metavar="OUT")
     p.set_defaults(handler=_make_demo)
 

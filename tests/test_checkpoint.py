@@ -94,6 +94,19 @@ def test_same_model_gives_the_same_sha256_and_seeds_differ(tmp_path):
     assert a.trained is False and a.branches == ("action", "video")
 
 
+def test_a_padded_prompt_checkpoint_loads_attending_its_tokens_and_one_padding_key(tmp_path):
+    full = make_demo_checkpoint(tmp_path / "full", preset="tiny", seed=0)
+    padded = make_demo_checkpoint(tmp_path / "padded", preset="tiny", seed=0, prompt_tokens=5)
+    assert padded.sha256 != full.sha256 and padded.name.endswith("-prompt5")
+    model, _ = load_checkpoint(tmp_path / "padded", dtype="float32")
+    ctx = model.sv.prompt_context
+    assert ctx[:5].abs().min() > 0 and not ctx[5:].any()  # Wan's zero padding after the prompt's tokens
+    assert model.prepare().prompt_keys == 6 < preset("tiny").dit.text_len
+    assert cli.main(["make-demo", "--preset", "tiny", "--prompt-tokens", "0", str(tmp_path / "none")]) == 1
+    with pytest.raises(CheckpointError, match="1 to 16"):
+        make_demo_checkpoint(tmp_path / "long", preset="tiny", prompt_tokens=17)
+
+
 def test_serving_load_strips_video_branch_without_reading_it(ckpt):
     # Poison every video-branch tensor with NaN: the action-only load with the finite check must not notice.
     _rewrite(ckpt, lambda t: t.update({k: torch.full_like(v, math.nan) for k, v in t.items() if is_video_key(k)}))

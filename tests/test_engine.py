@@ -121,6 +121,25 @@ def test_compiled_engine_serves_trajectories_equal_to_eager(ckpt):
     assert seen == ["vis_enc", "prefix"] + ["step"] * compiled.cfg.num_steps  # the steps stay separate calls
 
 
+@pytest.mark.slow
+def test_the_compiled_engine_attends_a_padded_prompts_merged_keys_as_eager_does():
+    """A real prompt is zero-padded (an imported checkpoint's): the compiled engine (the GPU's, with cuda-graph)
+    takes the float32 weighted attention to its distinct rows and plans as eager and as every row kept."""
+    from planner_service.bench.paths import build_model
+
+    model = build_model(CFG, torch.float32, torch.device("cpu"), ("action",), seed=3)
+    with torch.no_grad():
+        model.sv.prompt_context[5:] = 0
+    x = CFG.dummy_inputs(batch=2, seed=8)
+    every = Engine(model.prepare(merge_prompt=False), max_batch_size=2).generate(x["state"], x["z_ref"], x["a_t"])
+    assert model.prepare().prompt_keys == 6
+    eager = Engine(model, max_batch_size=2).generate(x["state"], x["z_ref"], x["a_t"])
+    compiled = Engine(model, mode="compile", max_batch_size=2).generate(x["state"], x["z_ref"], x["a_t"])
+    assert every.abs().mean() > 0.1  # O(1): the tolerances mean something
+    torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(eager, every, rtol=1e-5, atol=1e-5)
+
+
 def test_packed_block_weights_give_bitwise_the_dense_engines_plan_and_keep_the_weights_identity():
     """bf16 on CPU: the eager engine packs every block Linear but the fused q/k/v matrix (no second copy), where
     oneDNN has native bf16; elsewhere (an AVX2-only CPU) it keeps them dense and plans the same."""
