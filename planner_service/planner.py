@@ -201,6 +201,7 @@ class Planner:
                 "parameters": sum(t.numel() for t in self.model.parameters()),
                 "engine": self.engine.mode, "max_batch_size": self.engine.max_batch_size,
                 "step_kernels": self.step_kernels(),
+                "prompt_keys": self.model.prompt_keys,  # its cross-attention's keys: text_len, fewer where padded
             }
         return dict(self._card)
 

@@ -164,6 +164,9 @@ class ModelCard(BaseModel):
     branches: list[str]
     parameters: int
     engine: str
+    step_kernels: str = Field(description="the kernels running the action steps' few-row GEMMs and attention")
+    prompt_keys: int = Field(description="keys each cross-attention reads: text_len, or the prompt's distinct "
+                                         "rows where its zero padding is merged into one")
     execution: dict
     startup: dict
 

@@ -233,7 +233,8 @@ def test_the_prepared_gpu_run_passes_every_step_in_its_cpu_dry_run(tmp_path):
         shutil.copy(root / f, base / f)
     env = {**os.environ, "PY": sys.executable, "RES": str(tmp_path / "res"), "ARCHIVE": str(tmp_path / "gpu.tgz"),
            "DEVICE": "cpu", "PRESET": "tiny", "DTYPE": "float32", "ENGINE": "eager", "ENGINES": "compile",
-           "SAMPLES": "2", "WARMUP": "1", "CKPT": str(tmp_path / "ckpt"), "VAE_BASE": str(base)}
+           "SAMPLES": "2", "WARMUP": "1", "PROMPT_TOKENS": "8", "CKPT": str(tmp_path / "ckpt"),
+           "VAE_BASE": str(base)}
     proc = subprocess.run(["bash", str(root / "benchmarks" / "latency_gpu.sh")], env=env, capture_output=True,
                           text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
@@ -243,3 +244,5 @@ def test_the_prepared_gpu_run_passes_every_step_in_its_cpu_dry_run(tmp_path):
     for name in ("imports.log", "cpu-tiny.json", "service-plan-ckpt-cpu-eager.json", "core-cpu-fusion.json",
                  "plan-memory-cpu-tiny-eager.json", "vae-ab-cpu.json"):
         assert name in names, f"{name} not in the archive: {sorted(names)}"
+    served = json.loads((tmp_path / "res" / "service-plan-ckpt-cpu-eager.json").read_text())["service"]["model"]
+    assert served["prompt_keys"] == 9  # the served checkpoint's 8 prompt tokens and one padding key

@@ -26,6 +26,7 @@ from planner_service.checkpoint import (
 )
 from planner_service.config import preset
 from planner_service.model.sv_wam import SVWAM, VIDEO_BRANCH_PREFIXES, init_weights, keep_fp32
+from planner_service.planner import Planner
 
 CFG = preset("tiny")
 
@@ -102,6 +103,8 @@ def test_a_padded_prompt_checkpoint_loads_attending_its_tokens_and_one_padding_k
     ctx = model.sv.prompt_context
     assert ctx[:5].abs().min() > 0 and not ctx[5:].any()  # Wan's zero padding after the prompt's tokens
     assert model.prepare().prompt_keys == 6 < preset("tiny").dit.text_len
+    assert Planner.from_checkpoint(tmp_path / "padded").card()["prompt_keys"] == 6
+    assert Planner.from_checkpoint(tmp_path / "full").card()["prompt_keys"] == 16
     assert cli.main(["make-demo", "--preset", "tiny", "--prompt-tokens", "0", str(tmp_path / "none")]) == 1
     with pytest.raises(CheckpointError, match="1 to 16"):
         make_demo_checkpoint(tmp_path / "long", preset="tiny", prompt_tokens=17)

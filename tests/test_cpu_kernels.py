@@ -186,12 +186,15 @@ def test_the_attention_kernel_with_log_counts_is_the_attention_to_every_repeated
     counts = torch.ones(distinct)
     counts[-1] += pads  # the last row stands for the padding
     q = 3 * torch.randn(b, 2, m, 64, generator=g)
-    out = cpu_kernels.attention(q, k.expand(b, -1, -1, -1), v.expand(b, -1, -1, -1), counts.log())
+    kb, vb = k.expand(b, -1, -1, -1), v.expand(b, -1, -1, -1)  # the kernel takes one K/V per query batch row
+    assert cpu_kernels.attention_fits(q, kb, vb, counts.log())
+    assert b == 1 or not cpu_kernels.attention_fits(q, k, v)  # unexpanded: the kernel would read past k and v
+    out = cpu_kernels.attention(q, kb, vb, counts.log())
     every = lambda t: t.repeat_interleave(counts.long(), dim=2).expand(b, -1, -1, -1)  # noqa: E731
     ref = sdpa64(q, every(k), every(v))
     torch.testing.assert_close(out.double(), ref, rtol=0, atol=2e-6)
     torch.testing.assert_close(dit.weighted_attention(q, k, v, counts.log()).double(), ref, rtol=0, atol=2e-6)
-    assert torch.equal(cpu_kernels.attention(q, k, v, torch.zeros(distinct)), cpu_kernels.attention(q, k, v))
+    assert torch.equal(cpu_kernels.attention(q, kb, vb, torch.zeros(distinct)), cpu_kernels.attention(q, kb, vb))
 
 
 def test_attention_layouts_the_kernel_does_not_take():
