@@ -98,9 +98,7 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
     model = build_model(cfg, torch_dtype(name), torch.device(device), ("action", "video") if joint else ("action",),
                         stored=stored)
     if prompt_tokens is not None:
-        with torch.no_grad():
-            model.sv.prompt_context[prompt_tokens:] = 0
-        model.prepare()
+        model.pad_prompt(prompt_tokens).prepare()
     x = cfg.dummy_inputs(batch=1, seed=0, device=device)
     state, z_ref, noise, z_fut = x["state"], x["z_ref"], x["a_t"], x["z_fut"]
     ts = cfg.schedule()
@@ -310,6 +308,8 @@ def main(argv=None) -> dict:
     cfg = preset(args.preset)
     if args.layers:
         cfg = cfg.replace(dit=dataclasses.replace(cfg.dit, num_layers=args.layers))
+    if args.prompt_tokens is not None and not 1 <= args.prompt_tokens <= cfg.dit.text_len:
+        p.error(f"--prompt-tokens: 1 to {cfg.dit.text_len} (the preset's text_len)")
     results = []
     for name in args.dtypes.split(","):
         log.info("preset %s dtype %s on %s", cfg.name, name, args.device)

@@ -667,7 +667,7 @@ def make_demo_checkpoint(out: str | os.PathLike, preset: str = "demo", seed: int
     init_weights(model, seed)
     name = f"sv-wam-{preset}-random-seed{seed}"
     if prompt_tokens is not None and prompt_tokens < text_len:
-        model.sv.prompt_context[prompt_tokens:] = 0
+        model.pad_prompt(prompt_tokens)
         name += f"-prompt{prompt_tokens}"
     return save_checkpoint(model, cfg, out, BRANCHES, trained=False, shard_bytes=shard_bytes, dtype=dtype,
                            name=name, version="1")

@@ -66,9 +66,7 @@ def test_dit_flop_formulas_equal_counted_flops(model):
 
 def test_a_merged_prompts_work_is_counted_at_its_distinct_keys():
     model = build_model(CFG, torch.float32, torch.device("cpu"), ("action",), seed=0)
-    with torch.no_grad():
-        model.sv.prompt_context[3:] = 0  # 3 tokens zero-padded to text_len: 4 distinct rows
-    every = step_bytes(model.prepare(merge_prompt=False))
+    every = step_bytes(model.pad_prompt(3).prepare(merge_prompt=False))  # 3 tokens, then zeros: 4 distinct rows
     model.prepare()
     keys = model.prompt_keys
     assert keys == 4

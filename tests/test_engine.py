@@ -128,10 +128,8 @@ def test_the_compiled_engine_attends_a_padded_prompts_merged_keys_as_eager_does(
     from planner_service.bench.paths import build_model
 
     model = build_model(CFG, torch.float32, torch.device("cpu"), ("action",), seed=3)
-    with torch.no_grad():
-        model.sv.prompt_context[5:] = 0
     x = CFG.dummy_inputs(batch=2, seed=8)
-    every = Engine(model.prepare(merge_prompt=False), max_batch_size=2).generate(x["state"], x["z_ref"], x["a_t"])
+    every = Engine(model.pad_prompt(5).prepare(merge_prompt=False), max_batch_size=2).generate(x["state"], x["z_ref"], x["a_t"])
     assert model.prepare().prompt_keys == 6
     eager = Engine(model, max_batch_size=2).generate(x["state"], x["z_ref"], x["a_t"])
     compiled = Engine(model, mode="compile", max_batch_size=2).generate(x["state"], x["z_ref"], x["a_t"])

@@ -62,9 +62,7 @@ def padded_prompt_model(tokens, stored=None):
     """The tiny model with a prompt of `tokens` rows zero-padded to text_len, as Wan pads one (and a bf16 one served
     in float32 with its block weights held in bf16, where stored is bf16)."""
     model = build_model(CFG, torch.float32, torch.device("cpu"), ("action", "video"), seed=3, stored=stored)
-    with torch.no_grad():
-        model.sv.prompt_context[tokens:] = 0
-    return model.prepare()
+    return model.pad_prompt(tokens).prepare()
 
 
 @pytest.mark.parametrize("stored", [None, torch.bfloat16])

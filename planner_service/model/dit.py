@@ -333,7 +333,8 @@ def distinct_rows(context: Tensor) -> tuple[Tensor, Tensor | None]:
         return context, None
     first = torch.full((len(distinct),), n, device=context.device).scatter_reduce(
         0, group, torch.arange(n, device=context.device), "amin")  # (U,) each row's first occurrence
-    return context[first.sort().values], counts[first.argsort()].float().log()
+    order = first.argsort()  # the distinct rows in the order they first occur
+    return context[first[order]], counts[order].float().log()
 
 
 def weighted_attention(q: Tensor, k: Tensor, v: Tensor, log_count: Tensor) -> Tensor:

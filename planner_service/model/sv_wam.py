@@ -194,6 +194,13 @@ class SVWAM(nn.Module):
             self._time(t)
         return self
 
+    @torch.no_grad()
+    def pad_prompt(self, tokens: int) -> "SVWAM":
+        """Keep the prompt's first `tokens` rows and zero the rest, as Wan pads a prompt to text_len (an imported
+        checkpoint's form; seeded weights draw every row). Call prepare() after."""
+        self.sv.prompt_context[tokens:] = 0
+        return self
+
     @property
     def prompt_keys(self) -> int:
         """How many keys each cross-attention reads: text_len, or the prompt's distinct rows where merged."""
