@@ -356,7 +356,10 @@ def test_a_killed_replica_moves_its_vehicles_with_a_reset_and_fails_only_its_inf
 def test_autoscaling_up_and_down_under_load_answers_no_5xx_and_keeps_sessions(cluster, settings, images):
     """1 -> 2 -> 1 replicas, autoscaled on ongoing requests, while vehicles stream and plans arrive: every answer
     is 200, and a vehicle's history restarts exactly when it changed replica."""
-    quick = {"min_replicas": 1, "max_replicas": 2, "initial_replicas": 1, "target_ongoing_requests": 1,
+    # target 2: seven clients always in flight scale it up; six vehicles ticking 2 s apart keep fewer than 2 requests
+    # in flight while a plan takes under ~1 s, so it scales down on a slow host too (at target 1 and 1 s apart, a
+    # slow stretch of the shared host held 2 replicas past the 120 s wait)
+    quick = {"min_replicas": 1, "max_replicas": 2, "initial_replicas": 1, "target_ongoing_requests": 2,
              "upscale_delay_s": 0.5, "downscale_delay_s": 2, "look_back_period_s": 2, "metrics_interval_s": 0.5}
     serve.run(build(settings, metrics_push_s=0.5, autoscale=(1, 2), autoscaling_config=quick), name=APP_NAME,
               route_prefix="/")
@@ -374,7 +377,7 @@ def test_autoscaling_up_and_down_under_load_answers_no_5xx_and_keeps_sessions(cl
                         r.json() if r.status_code == 200 else r.text))
             t += 1
             if not loaded.is_set():
-                time.sleep(1.0)  # light traffic once the plan load is gone
+                time.sleep(2.0)  # light traffic once the plan load is gone
 
     def planning():
         codes = []
