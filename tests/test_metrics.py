@@ -33,6 +33,7 @@ FAMILIES = {
     "planner_decode_pending_images": ("gauge", set()),
     "planner_service_time_estimate_seconds": ("gauge", {"part"}),
     "planner_model_info": ("gauge", {"name", "version", "sha256", "trained"}),
+    "planner_access_log_dropped": ("counter", set()),
 }
 
 

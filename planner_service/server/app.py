@@ -10,7 +10,8 @@ drain timed out (requests were cut off or the worker did not finish), 1 when sta
 The service middleware (pure ASGI, so it sees every request, errors included) stamps the arrival time and
 request id, refuses a declared Content-Length over the limit before anything is parsed, counts responses by
 route template (`handler`), method and status, failures by reason and deadline refusals by stage, tracks
-in-flight requests and times every request by route template and method.
+in-flight requests, times every request by route template and method, and writes its access log line
+(server/access.py).
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from planner_service.preprocess import DecodePool
 from planner_service.responses import model_info
 from planner_service.server import openapi as openapi_doc
 from planner_service.server import routes
+from planner_service.server.access import AccessLog
 from planner_service.server.admission import Admission, ServiceTimes
 from planner_service.server.errors import NotFound, NotReady, PayloadTooLarge, error_body, install_error_handlers
 from planner_service.server.intake import BodyBudget
@@ -74,6 +76,7 @@ class Runtime:
         self.decode_pool = DecodePool(s.decode_threads, s.decode_backlog_images)
         self.parse_pool = ThreadPoolExecutor(s.max_inflight_bodies, thread_name_prefix="parse")
         self.order = ArrivalOrder()
+        self.access = AccessLog(s.access_log, dropped=m.access_log_dropped)
         m.decode_pending.set_function(lambda: self.decode_pool.pending)
         for part, key in (("model", ("model", 1)), ("intake_plan", ("intake", "plan")),
                           ("intake_stream", ("intake", "stream"))):
@@ -174,6 +177,7 @@ class Runtime:
             self.drained = False
         self.decode_pool.shutdown(wait=True, cancel_futures=True)
         self.parse_pool.shutdown(wait=True, cancel_futures=True)
+        self.access.close()
 
     def describe(self) -> dict:
         self.require_serving()
@@ -255,14 +259,21 @@ class ServiceMiddleware:
             raise
         finally:
             m.inflight.dec()
-            code = status.get("code", 500)
+            code, elapsed = status.get("code", 500), time.monotonic() - t_arrival
             route = scope.get("route")
             handler = getattr(route, "path", None) or route_template(self.routes, scope)
-            m.observe_request(handler, scope["method"], code, time.monotonic() - t_arrival)
-            if code >= 400:
-                m.failures.labels(state.get("failure_reason") or _reason(code)).inc()
+            m.observe_request(handler, scope["method"], code, elapsed)
+            reason = (state.get("failure_reason") or _reason(code)) if code >= 400 else None
+            if reason is not None:
+                m.failures.labels(reason).inc()
             if state.get("deadline_stage"):
                 m.deadline_exceeded.labels(state["deadline_stage"]).inc()
+            client = scope.get("client")
+            raw_path = scope.get("raw_path") or path.encode()  # as sent: percent-encoded, no query
+            self.rt.access.record(request_id=state.get("request_id"),
+                                  client=f"{client[0]}:{client[1]}" if client else None, method=scope["method"],
+                                  path=raw_path.decode("latin-1"), status=code, ms=elapsed * 1e3, reason=reason,
+                                  stage=state.get("deadline_stage"))
 
 
 _REASONS = {400: "malformed_request", 401: "unauthorized", 404: "not_found", 405: "method_not_allowed",

@@ -87,6 +87,8 @@ class Metrics:
         self.inflight = Gauge("planner_inflight_requests", "API requests being handled", registry=r)
         self.queue_size = Gauge("planner_queue_size", "plans waiting for the worker", registry=r)
         self.active_sessions = Gauge("planner_active_sessions", "live per-vehicle streaming sessions", registry=r)
+        self.access_log_dropped = Counter("planner_access_log_dropped", "access log lines dropped because the log "
+                                          "stream fell behind (server/access.py)", registry=r)
         self.model_info = Gauge("planner_model_info", "the served checkpoint (value 1)",
                                 ["name", "version", "sha256", "trained"], registry=r)
 

@@ -75,3 +75,5 @@ class Settings(BaseSettings):
     session_max_gap_s: float = Field(1.25, gt=0, description="a larger frame-timestamp gap restarts history")
 
     log_level: Literal["debug", "info", "warning", "error"] = "info"
+    access_log: bool = Field(True, description="one INFO line per API request (logger planner_service.access), "
+                                               "written off the event loop; dropped and counted if the log stalls")
