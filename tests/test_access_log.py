@@ -136,3 +136,35 @@ def test_the_dropped_lines_are_exported_and_the_setting_turns_the_log_off(served
         assert not [r for r in caplog_access.records if r.name == "planner_service.access" and "off" in r.getMessage()]
     finally:
         rt.shutdown()
+
+
+class FailingPlanner:
+    """The real planner, failing its plans once `fail` is set (a fault inside the model code)."""
+
+    def __init__(self, planner):
+        self.planner, self.fail = planner, False
+
+    def __getattr__(self, name):
+        return getattr(self.planner, name)
+
+    def plan(self, *args, **kw):
+        if self.fail:
+            raise RuntimeError("the model failed")
+        return self.planner.plan(*args, **kw)
+
+
+def test_a_plan_that_fails_is_500_internal_and_its_request_id_is_in_the_error_log_and_the_access_line(
+        serve, ckpt, caplog_access):
+    from planner_service.planner import Planner
+
+    planner = FailingPlanner(Planner.from_checkpoint(ckpt))
+    srv = serve(planner_factory=lambda: planner)
+    planner.fail = True
+    r = httpx.post(srv.url + "/v1/plan", timeout=60, headers={"X-Request-ID": "acc-fault"},
+                   files=multipart({"ego_states": EGO}, sample_images(W, H)))
+    assert r.status_code == 500 and r.json()["error"]["code"] == "internal"
+    assert "Traceback" not in r.text and "the model failed" not in r.text  # never a stack trace to the client
+    [line] = [x for x in access_lines(caplog_access, srv) if x.get("request_id") == "acc-fault"]
+    assert (line["status"], line["reason"]) == ("500", "internal")
+    errors = [rec for rec in caplog_access.records if rec.levelno >= logging.ERROR and "acc-fault" in rec.getMessage()]
+    assert {rec.name for rec in errors} == {"planner_service.server.worker", "planner_service.server.errors"}, errors

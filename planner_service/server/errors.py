@@ -133,13 +133,17 @@ def error_response(exc: ServiceError, path: str = "") -> JSONResponse:
                         headers=exc.headers)
 
 
+def _request_id(request: Request) -> str:
+    return request.scope.get("state", {}).get("request_id", "-")  # the middleware's; the access log line's too
+
+
 def install_error_handlers(app: FastAPI) -> None:
     async def on_service_error(request: Request, exc: ServiceError) -> JSONResponse:
         request.state.failure_reason = exc.reason
         if isinstance(exc, DeadlineError):
             request.state.deadline_stage = exc.stage
         if exc.status >= 500 and exc.reason == "internal":
-            log.error("internal error on %s: %s", request.url.path, exc.message)
+            log.error("internal error on %s (request_id=%s): %s", request.url.path, _request_id(request), exc.message)
         return error_response(exc, request.url.path)
 
     async def on_validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -156,7 +160,7 @@ def install_error_handlers(app: FastAPI) -> None:
 
     async def on_unexpected(request: Request, exc: Exception) -> JSONResponse:
         request.state.failure_reason = "internal"
-        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        log.exception("unhandled error on %s %s (request_id=%s)", request.method, request.url.path, _request_id(request))
         return JSONResponse(error_body("internal", "internal server error", request.url.path), status_code=500)
 
     app.add_exception_handler(ServiceError, on_service_error)

@@ -48,6 +48,7 @@ class Job:
     ticket: object | None = None  # admission.Ticket: told when the job starts computing
     cancelled: bool = False
     stage: str = "queue"  # queue -> vis_enc -> prefix -> step
+    request_id: str = ""  # for the log of a failed batch (the access log line carries it too)
 
     def wanted(self, now: float) -> bool:
         return not self.cancelled and now < self.deadline
@@ -184,7 +185,7 @@ class InferenceWorker:
                 job.future.set_exception(ClientGone() if job.cancelled else DeadlineExpired(stage=exc.stage))
             return
         except Exception as exc:  # noqa: BLE001 - every waiting request must get an answer
-            log.exception("batch of %d plans failed", len(live))
+            log.exception("batch of %d plans failed (request_id=%s)", len(live), ",".join(j.request_id for j in live))
             for job in live:
                 job.future.set_exception(exc)
             return
