@@ -25,6 +25,7 @@ FAMILIES = {
     "planner_decode_duration_seconds": ("histogram", set()),
     "planner_stage_duration_seconds": ("histogram", {"stage"}),
     "planner_batch_size": ("histogram", set()),
+    "planner_ready": ("gauge", set()),
     "planner_inflight_requests": ("gauge", set()),
     "planner_queue_size": ("gauge", set()),
     "planner_active_sessions": ("gauge", set()),

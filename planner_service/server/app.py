@@ -78,6 +78,7 @@ class Runtime:
         self.order = ArrivalOrder()
         self.access = AccessLog(s.access_log, dropped=m.access_log_dropped)
         m.decode_pending.set_function(lambda: self.decode_pool.pending)
+        m.ready.set_function(lambda: float(self.ready))
         for part, key in (("model", ("model", 1)), ("intake_plan", ("intake", "plan")),
                           ("intake_stream", ("intake", "stream"))):
             m.service_time.labels(part).set_function(lambda key=key: self.times.estimate(key))

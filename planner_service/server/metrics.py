@@ -84,6 +84,8 @@ class Metrics:
                                   "estimates (quantile of recent samples)", ["part"], registry=r)
         self.batch_size = Histogram("planner_batch_size", "plans per worker batch", buckets=BATCH_BUCKETS,
                                     registry=r)
+        self.ready = Gauge("planner_ready", "1 while /v2/health/ready answers 200 (loaded, warmed up, self-checked, "
+                           "not draining), else 0", registry=r)
         self.inflight = Gauge("planner_inflight_requests", "API requests being handled", registry=r)
         self.queue_size = Gauge("planner_queue_size", "plans waiting for the worker", registry=r)
         self.active_sessions = Gauge("planner_active_sessions", "live per-vehicle streaming sessions", registry=r)
