@@ -48,9 +48,12 @@ def test_values_that_could_break_a_line_are_json_strings():
 
 def test_every_request_gets_one_line_with_its_id_status_time_and_reason(served, caplog_access):
     images = sample_images(W, H)
-    ok = httpx.post(served.url + "/v1/plan", timeout=60, headers={"X-Request-ID": "acc-ok"},
+    trace = "4bf92f3577b34da6a3ce929d0e0e4736"
+    ok = httpx.post(served.url + "/v1/plan", timeout=60,
+                    headers={"X-Request-ID": "acc-ok", "traceparent": f"00-{trace}-00f067aa0ba902b7-01"},
                     files=multipart({"ego_states": EGO, "seed": 3}, images))
-    bad = httpx.post(served.url + "/v1/plan", timeout=60, headers={"X-Request-ID": "acc-bad"},
+    bad = httpx.post(served.url + "/v1/plan", timeout=60,  # an all-zero trace id is invalid: no trace_id
+                     headers={"X-Request-ID": "acc-bad", "traceparent": f"00-{'0' * 32}-00f067aa0ba902b7-01"},
                      files=multipart({"ego_states": EGO[:1]}, images))
     gone = httpx.get(served.url + "/v1/nowhere", headers={"X-Request-ID": "acc-404"})
     late = httpx.post(served.url + "/v1/plan", timeout=60,
@@ -68,7 +71,8 @@ def test_every_request_gets_one_line_with_its_id_status_time_and_reason(served, 
     assert not [line for line in lines if line["path"].startswith("/v2/health")]  # probes: never logged
 
     line = by_id["acc-ok"][0]
-    assert (line["method"], line["path"], line["status"]) == ("POST", "/v1/plan", "200")
+    assert (line["method"], line["path"], line["status"], line["trace_id"]) == ("POST", "/v1/plan", "200", trace)
+    assert list(line)[:2] == ["request_id", "trace_id"] and "trace_id" not in by_id["acc-bad"][0]
     assert "reason" not in line and "stage" not in line and re.match(r"^127\.0\.0\.1:\d+$", line["client"])
     assert float(line["ms"]) >= ok.json()["timing_ms"]["vis_enc"] + ok.json()["timing_ms"]["core_gen"]
     assert (by_id["acc-bad"][0]["status"], by_id["acc-bad"][0]["reason"]) == ("422", "invalid_input")

@@ -5,10 +5,12 @@ A line is logfmt, in the metrics' vocabulary (`reason` as `planner_request_failu
 
     request_id=demo-1 client=127.0.0.1:50412 method=POST path=/v1/plan status=503 ms=451.3 reason=deadline stage=vis_enc
 
-`path` is the raw path as sent (percent-encoded, no query); a value with a space, quote, `=`, backslash or a byte
-outside printable ASCII is written as a JSON string, so one request is always one line that parses. Health
-probes are not logged (nor counted); neither is a connection whose request head never completed (408: no
-request exists yet; `planner_request_failures_total{reason="request_timeout"}` counts it).
+`trace_id` (after `request_id`) is the W3C `traceparent` header's trace id where the request carries a valid one,
+so a vehicle's trace finds its answer here. `path` is the raw path as sent (percent-encoded, no query). A value
+with a space, quote, `=`, backslash or a byte outside printable ASCII is written as a JSON string, so one request
+is always one line that parses. Health probes are not logged (nor counted); neither is a connection whose request
+head never completed (408: no request exists yet; `planner_request_failures_total{reason="request_timeout"}`
+counts it).
 
 Why a queue: a handler writes to a stream, and a stream can block (a pipe to a log collector that stalls). The
 event loop only formats the line and puts it on a bounded queue; one thread hands it to `logging`. When the queue

@@ -54,6 +54,8 @@ EXIT_DRAIN_TIMED_OUT = 3
 log = logging.getLogger(__name__)
 
 _REQUEST_ID = re.compile(r"^[\x21-\x7e]{1,128}$")  # printable ASCII, no spaces
+# W3C Trace Context: version-trace_id-parent_id-flags, lowercase hex, ids not all zero (else ignored, as the spec says).
+_TRACEPARENT = re.compile(r"^(?!ff)[0-9a-f]{2}-(?!0{32})([0-9a-f]{32})-(?!0{16})[0-9a-f]{16}-[0-9a-f]{2}$")
 
 
 class Runtime:
@@ -271,7 +273,8 @@ class ServiceMiddleware:
                 m.deadline_exceeded.labels(state["deadline_stage"]).inc()
             client = scope.get("client")
             raw_path = scope.get("raw_path") or path.encode()  # as sent: percent-encoded, no query
-            self.rt.access.record(request_id=state.get("request_id"),
+            trace = _TRACEPARENT.match(headers.get(b"traceparent", b"").decode("latin-1"))
+            self.rt.access.record(request_id=state.get("request_id"), trace_id=trace and trace.group(1),
                                   client=f"{client[0]}:{client[1]}" if client else None, method=scope["method"],
                                   path=raw_path.decode("latin-1"), status=code, ms=elapsed * 1e3, reason=reason,
                                   stage=state.get("deadline_stage"))
