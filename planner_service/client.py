@@ -10,6 +10,11 @@ Images are keyed `{camera}_{t}` for `plan` (t = 0 oldest) and by camera for `pla
 or PNG bytes, a file path, or an RGB uint8 array (encoded here as JPEG). Answers are the server's own
 response models; an error answer raises `PlannerError` with the server's code and message.
 
+A plan call with `timeout_ms` waits for its answer that long plus `deadline_slack_s` (the way back), not the
+client's general `timeout`: the server answers plan or 503 by the deadline, so a call that hears nothing by then
+(a stalled server, a lost network) raises `PlannerTimeout` instead of blocking a vehicle's control loop. The bound
+holds for each phase (connect, upload, wait for the answer), as httpx times them.
+
 It depends on nothing of the server: the API models are `planner_service.schemas`, the synthetic frames
 `planner_service.samples`, and httpx is a base dependency, so a plain `pip install planner-service` runs it.
 """
@@ -37,10 +42,16 @@ class PlannerError(Exception):
         self.headers = dict(headers or {})
 
 
+class PlannerTimeout(TimeoutError):
+    """No answer by the request's deadline (+ the client's slack): the server, or the way to it, stalled."""
+
+
 class PlannerClient:
-    def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None, timeout: float = 10.0):
+    def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None, timeout: float = 10.0,
+                 deadline_slack_s: float = 0.25):
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         self._http = httpx.Client(base_url=base_url, headers=headers, timeout=timeout)
+        self.deadline_slack_s = deadline_slack_s
 
     def __enter__(self) -> "PlannerClient":
         return self
@@ -95,9 +106,15 @@ class PlannerClient:
         files = [("request", ("request.json", json.dumps(body).encode(), "application/json"))]
         files += [(key, (f"{key}.jpg", encode_image(img), "application/octet-stream")) for key, img in images.items()]
         headers = {"X-Request-ID": request_id} if request_id else {}
+        wait = httpx.USE_CLIENT_DEFAULT
         if timeout_ms is not None:  # in the header too, so a request that cannot be met is refused before upload
             headers["X-Request-Timeout-Ms"] = f"{timeout_ms:g}"
-        return _json(self._http.post(path, files=files, headers=headers))
+            wait = httpx.Timeout(timeout_ms / 1e3 + self.deadline_slack_s)
+        try:
+            return _json(self._http.post(path, files=files, headers=headers, timeout=wait))
+        except httpx.TimeoutException as exc:
+            raise PlannerTimeout(f"no answer from {path} within its deadline ({timeout_ms} ms) + "
+                                 f"{self.deadline_slack_s} s") from exc
 
 
 def _fields(**kw) -> dict:

@@ -120,3 +120,42 @@ def test_offline_plan_answers_the_response_model_of_an_in_memory_planner(ckpt, t
     assert isinstance(r, PlanResponse) and r.seed == 3 and r.model.name == planner.card()["name"]
     assert len(r.trajectory) == 12 and len(r.navsim_trajectory) == 8
     assert json.loads((tmp_path / "request.json").read_text())["seed"] == 3
+
+
+def test_a_plan_with_a_deadline_gives_up_near_it_when_the_server_never_answers():
+    import socket
+    import threading
+    import time
+
+    from planner_service.client import PlannerClient, PlannerTimeout
+
+    listener = socket.create_server(("127.0.0.1", 0))  # accepts, reads, never answers: a stalled server
+    held = []
+
+    def accept():
+        while True:
+            try:
+                conn, _ = listener.accept()
+            except OSError:
+                return
+            held.append(conn)
+            threading.Thread(target=lambda c=conn: [None for _ in iter(lambda: c.recv(65536), b"")], daemon=True).start()
+
+    threading.Thread(target=accept, daemon=True).start()
+    url = f"http://127.0.0.1:{listener.getsockname()[1]}"
+    try:
+        with PlannerClient(url, timeout=30.0, deadline_slack_s=0.2) as c:
+            t0 = time.monotonic()
+            with pytest.raises(PlannerTimeout, match="deadline"):
+                c.plan(sample_images(130, 74), sample_ego_states(), timeout_ms=300)
+            waited = time.monotonic() - t0
+            t0 = time.monotonic()
+            with pytest.raises(PlannerTimeout):
+                c.plan_vehicle("car-1", sample_images(130, 74, per_frame=False), sample_ego_states()[0],
+                               timestamp=1.0, timeout_ms=300)
+            waited = max(waited, time.monotonic() - t0)
+        assert 0.3 <= waited < 10, waited  # the deadline + slack (0.5 s), not the client's 30 s timeout
+    finally:
+        listener.close()
+        for conn in held:
+            conn.close()
