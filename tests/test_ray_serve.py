@@ -355,7 +355,9 @@ def test_a_killed_replica_moves_its_vehicles_with_a_reset_and_fails_only_its_inf
 @pytest.mark.slow
 def test_autoscaling_up_and_down_under_load_answers_no_5xx_and_keeps_sessions(cluster, settings, images):
     """1 -> 2 -> 1 replicas, autoscaled on ongoing requests, while vehicles stream and plans arrive: every answer
-    is 200, and a vehicle's history restarts exactly when it changed replica."""
+    is 200, and a vehicle's history restarts exactly when its answer comes from a replica that does not hold its
+    last frames: a move, unless it is back within session_max_gap_s on a replica that still holds its history
+    (which continues it as if the frames in between were lost)."""
     # target 2: seven clients always in flight scale it up; six vehicles ticking 2 s apart keep fewer than 2 requests
     # in flight while a plan takes under ~1 s, so it scales down on a slow host too (at target 1 and 1 s apart, a
     # slow stretch of the shared host held 2 replicas past the 120 s wait)
@@ -374,7 +376,7 @@ def test_autoscaling_up_and_down_under_load_answers_no_5xx_and_keeps_sessions(cl
         while streaming.is_set():
             r = tick(cluster, images, v, t)
             log.append((v, r.status_code, r.headers.get("x-planner-replica"),
-                        r.json() if r.status_code == 200 else r.text))
+                        r.json() if r.status_code == 200 else r.text, 100.0 + 0.5 * t))  # tick's timestamp
             t += 1
             if not loaded.is_set():
                 time.sleep(2.0)  # light traffic once the plan load is gone
@@ -406,11 +408,11 @@ def test_autoscaling_up_and_down_under_load_answers_no_5xx_and_keeps_sessions(cl
     assert plan_codes and set(plan_codes) == {200}, sorted(set(plan_codes))
     bad = [entry for entry in log if entry[1] != 200]
     assert not bad, bad[:3]
-    last = {}
-    for v, _, where, body in log:
-        if v in last:
-            assert body["history_reset"] == (where != last[v]), (v, where, last[v], body)
-        last[v] = where
+    last, held = {}, {}  # vehicle -> its last replica; (vehicle, replica) -> timestamp of its last frame there
+    for v, _, where, body, ts in log:
+        continues = (v, where) in held and ts - held[v, where] <= settings.session_max_gap_s
+        assert body["history_reset"] == (not continues), (v, where, last.get(v), held.get((v, where)), ts, body)
+        last[v], held[v, where] = where, ts
     assert len(set(last.values())) == 1  # every vehicle ended on the one replica left
 
 

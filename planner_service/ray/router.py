@@ -6,9 +6,11 @@ Runs inside Ray Serve's HTTP proxy (and any deployment handle), so it imports ne
   blake2b(vehicle_id, replica unique id); the vehicle's owner is the highest score. The vehicle stays there while
   that replica lives; when it dies, is drained or scaled away only its own vehicles move (each to its next best
   score), and when a replica joins it takes the vehicles it now outscores for (about 1/N of them). A moved vehicle
-  starts a new history on its new replica and that answer says `history_reset: true`. Affinity is strict: when
-  the owner is at `max_ongoing_requests` the request waits for a slot there (with backoff) rather than start a
-  second history elsewhere; the replica's own queue limit and deadlines answer overload with 503.
+  starts a new history on its new replica and that answer says `history_reset: true` (back within
+  `session_max_gap_s` on a replica that still holds its history, it continues that one, the frames in between
+  skipped as lost frames are). Affinity is strict: when the owner is at `max_ongoing_requests` the request waits
+  for a slot there (with backoff) rather than start a second history elsewhere; the replica's own queue limit and
+  deadlines answer overload with 503.
 - Any other path (`/v1/plan`, `/v2/...`, `/metrics`): the replica with the fewest ongoing requests (Ray's
   queue-length cache, probing replicas whose entry is stale), ties broken at random.
 
