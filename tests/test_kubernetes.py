@@ -1,0 +1,79 @@
+"""deploy/kubernetes.yaml held to what it deploys: the image's user, volume and port, the service's settings, its
+probe routes and their meaning, a grace period that covers the drain, and selectors that reach the pods."""
+
+import re
+from pathlib import Path
+
+import yaml
+
+from planner_service.server.settings import Settings
+
+ROOT = Path(__file__).resolve().parent.parent
+DOCS = {d["kind"]: d for d in yaml.safe_load_all((ROOT / "deploy" / "kubernetes.yaml").read_text())}
+DOCKERFILE = (ROOT / "Dockerfile").read_text()
+
+
+def pod() -> dict:
+    return DOCS["Deployment"]["spec"]["template"]
+
+
+def container() -> dict:
+    (c,) = pod()["spec"]["containers"]
+    return c
+
+
+def env() -> dict:
+    return {e["name"]: e.get("value") for e in container()["env"]}
+
+
+def test_the_manifest_holds_a_deployment_its_service_and_a_disruption_budget():
+    assert set(DOCS) == {"Deployment", "Service", "PodDisruptionBudget"}
+    labels = pod()["metadata"]["labels"]
+    for selector in (DOCS["Deployment"]["spec"]["selector"]["matchLabels"], DOCS["Service"]["spec"]["selector"],
+                     DOCS["PodDisruptionBudget"]["spec"]["selector"]["matchLabels"]):
+        assert selector.items() <= labels.items()
+    assert DOCS["PodDisruptionBudget"]["spec"]["minAvailable"] < DOCS["Deployment"]["spec"]["replicas"]
+
+
+def test_every_planner_variable_is_a_setting_and_the_values_validate():
+    planner = {k: v for k, v in env().items() if k.startswith("PLANNER_")}
+    fields = {f"PLANNER_{name.upper()}" for name in Settings.model_fields}
+    assert planner.keys() <= fields, planner.keys() - fields
+    literal = {k.removeprefix("PLANNER_").lower(): v for k, v in planner.items() if v is not None}
+    settings = Settings(**literal)  # raises on a value the service would refuse at start-up
+    assert (settings.device, settings.dtype, settings.host) == ("cuda", "bfloat16", "0.0.0.0")
+    assert "PLANNER_API_TOKEN" in planner and planner["PLANNER_API_TOKEN"] is None  # from the Secret, never inline
+
+
+def test_port_user_and_checkpoint_volume_are_the_images():
+    port = int(env()["PLANNER_PORT"])
+    assert re.search(rf"EXPOSE {port}\b", DOCKERFILE)
+    (named,) = container()["ports"]
+    assert named["containerPort"] == port and DOCS["Service"]["spec"]["ports"][0]["targetPort"] == named["name"]
+    assert pod()["metadata"]["annotations"]["prometheus.io/port"] == str(port)
+    uid = int(re.search(r"useradd .*--uid (\d+)", DOCKERFILE).group(1))
+    assert pod()["spec"]["securityContext"]["runAsUser"] == uid
+    checkpoint = re.search(r"PLANNER_CHECKPOINT=(\S+)", DOCKERFILE).group(1)
+    mounts = {m["mountPath"]: m for m in container()["volumeMounts"]}
+    assert env()["PLANNER_CHECKPOINT"] == checkpoint and mounts[checkpoint]["readOnly"]
+    if container()["securityContext"]["readOnlyRootFilesystem"]:
+        assert env()["HOME"] in mounts  # torch's caches need somewhere to write
+
+
+def test_probes_use_the_health_routes_for_what_they_mean(served):
+    import httpx
+
+    ready, live = container()["readinessProbe"]["httpGet"], container()["livenessProbe"]["httpGet"]
+    assert (ready["path"], live["path"]) == ("/v2/health/ready", "/v2/health/live")
+    assert ready["port"] == live["port"] == container()["ports"][0]["name"]
+    for path in (ready["path"], live["path"]):  # open routes: a probe carries no token
+        assert httpx.get(served.url + path).status_code == 200
+
+
+def test_the_grace_period_covers_the_pre_stop_pause_and_the_drain():
+    pause = int(container()["lifecycle"]["preStop"]["exec"]["command"][1])
+    drain = float(env().get("PLANNER_DRAIN_TIMEOUT_S") or Settings.model_fields["drain_timeout_s"].default)
+    assert pod()["spec"]["terminationGracePeriodSeconds"] >= pause + drain + 5
+    affinity = DOCS["Service"]["spec"]
+    assert affinity["sessionAffinity"] == "ClientIP"
+    assert affinity["sessionAffinityConfig"]["clientIP"]["timeoutSeconds"] > Settings.model_fields["session_ttl_s"].default
