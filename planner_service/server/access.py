@@ -29,14 +29,12 @@ import threading
 log = logging.getLogger("planner_service.access")
 
 MAX_QUEUED_LINES = 10_000  # ~2 MB of lines waiting for a stalled stream; beyond it lines are dropped
-_PLAIN = re.compile(r"^[\x21-\x7e]*$")  # printable ASCII without a space
+_NEEDS_QUOTES = re.compile(r'[^\x21-\x7e]|["=\\]')  # outside printable ASCII, a space, or a logfmt delimiter
 
 
 def logfmt_value(value) -> str:
     text = value if isinstance(value, str) else format(value, ".1f") if isinstance(value, float) else str(value)
-    if text and _PLAIN.match(text) and not any(c in text for c in '"=\\'):
-        return text
-    return json.dumps(text)
+    return text if text and not _NEEDS_QUOTES.search(text) else json.dumps(text)
 
 
 class AccessLog:
@@ -50,8 +48,13 @@ class AccessLog:
         if enabled:
             self._thread.start()
 
+    @property
+    def on(self) -> bool:
+        """Whether a line would be written (callers skip building its fields otherwise)."""
+        return self.enabled and log.isEnabledFor(logging.INFO)
+
     def record(self, **fields) -> None:
-        if not (self.enabled and log.isEnabledFor(logging.INFO)):
+        if not self.on:
             return
         line = " ".join(f"{k}={logfmt_value(v)}" for k, v in fields.items() if v is not None)
         try:

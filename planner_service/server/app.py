@@ -271,13 +271,17 @@ class ServiceMiddleware:
                 m.failures.labels(reason).inc()
             if state.get("deadline_stage"):
                 m.deadline_exceeded.labels(state["deadline_stage"]).inc()
-            client = scope.get("client")
-            raw_path = scope.get("raw_path") or path.encode()  # as sent: percent-encoded, no query
-            trace = _TRACEPARENT.match(headers.get(b"traceparent", b"").decode("latin-1"))
-            self.rt.access.record(request_id=state.get("request_id"), trace_id=trace and trace.group(1),
-                                  client=f"{client[0]}:{client[1]}" if client else None, method=scope["method"],
-                                  path=raw_path.decode("latin-1"), status=code, ms=elapsed * 1e3, reason=reason,
-                                  stage=state.get("deadline_stage"))
+            if self.rt.access.on:
+                self._log_access(scope, headers, state, code, elapsed, reason)
+
+    def _log_access(self, scope, headers, state, code: int, elapsed: float, reason: str | None) -> None:
+        client = scope.get("client")
+        raw_path = scope.get("raw_path") or scope["path"].encode()  # as sent: percent-encoded, no query
+        trace = _TRACEPARENT.match(headers.get(b"traceparent", b"").decode("latin-1"))
+        self.rt.access.record(request_id=state.get("request_id"), trace_id=trace and trace.group(1),
+                              client=f"{client[0]}:{client[1]}" if client else None, method=scope["method"],
+                              path=raw_path.decode("latin-1"), status=code, ms=elapsed * 1e3, reason=reason,
+                              stage=state.get("deadline_stage"))
 
 
 _REASONS = {400: "malformed_request", 401: "unauthorized", 404: "not_found", 405: "method_not_allowed",
