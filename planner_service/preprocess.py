@@ -16,20 +16,22 @@ work; then the same resize and crop. It differs from the full
 decode + resize by about 1 in 8-bit units on average (benchmarks/preprocess.py measures it). Decoding runs in
 threads: both decoders release the GIL, so the images of a request decode in parallel.
 
-Cost budget, known before any pixel is decoded (`DecodeLimits`): every image's decoded size is computed from
-its header (PNG IHDR: width x height x channels x bytes per sample of its bit depth and colour type; JPEG SOF:
-the output at the chosen scale x 3 channels, plus the whole-image coefficient buffer libjpeg keeps for a
-progressive or multi-scan JPEG) and held against a per-image and a per-request limit, so a 400 KB 16-bit
-8192x8192 PNG is refused in microseconds instead of taking gigabytes. `DecodePool` bounds the backlog of the
-decode threads (a request's images are admitted together, or wait for room while still wanted), and `stop()`
-is asked while waiting and before each image, so the decode work of a request nobody waits for ends after the images already running.
+Before any decoder runs (`image_headers.read_header`): the file must be on the whitelist of what the decoders
+were fuzzed on (8-bit Huffman JPEG with 1 or 3 components, PNG), its marker or chunk walk is bounded, a PNG's
+image data is inflated with a bounded output (exactly what its header needs, nothing after), and the memory the
+decode takes (output, coefficient buffers, conversion copies, the resized image) is held against a per-image
+and a per-request limit (`DecodeLimits`), so a 400 KB 16-bit 8192x8192 PNG is refused in microseconds instead of
+taking gigabytes. `DecodePool` bounds the backlog of the decode threads (a request's images are admitted
+together, or wait for room while still wanted) and the decode memory of the images decoding at once, and
+`stop()` is asked while waiting and before each image, so the decode work of a request nobody waits for ends
+after the images already running.
 
 Conventions: output is uint8 RGB, (H, W, 3) per view, (history, H, len(cameras) * W, 3) per request.
 Grayscale input is replicated to three channels, an alpha channel is dropped (camera frames are opaque),
 16-bit PNG is rounded to 8 bit (v / 257, not truncated), EXIF orientation is ignored (cameras are mounted,
 frames are used as stored). An image smaller than the resize size is refused, never upscaled; so is one
 over MAX_PIXELS or over its decoded-size budget before it is decoded (decompression bombs), and so is anything
-that is not JPEG or PNG (or a CMYK JPEG: cameras send YCbCr or grayscale).
+off the whitelist (a CMYK, lossless or 12-bit JPEG, an animated PNG: cameras send none of them).
 Every refusal is an `InputError` naming the camera and frame.
 
 What it does not know: the model, devices other than the one `reference_clip` is asked for, HTTP.
@@ -50,24 +52,17 @@ import simplejpeg
 import torch
 
 from planner_service.config import PlannerConfig
+from planner_service.image_headers import MAX_PIXELS, Header, InputError, check_png_data, read_header
 
-MAX_PIXELS = 8192 * 8192  # decoded-size cap, checked from the header before any pixel is decoded
-
-_JPEG_SOI = b"\xff\xd8"
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-# Start-of-frame markers that carry the image size (C4 DHT, C8 JPG and CC DAC are not frames).
-_JPEG_SOF = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
-_JPEG_PROGRESSIVE = frozenset({0xC2, 0xC6, 0xCA, 0xCE})  # these keep every DCT coefficient of the image in memory
-_REDUCED = (8, 4, 2)  # libjpeg DCT-domain scale denominators tried by the fast path, smallest output first
-# PNG colour type -> channels OpenCV decodes it to (IMREAD_UNCHANGED expands a palette, gray+alpha goes to BGRA).
-_PNG_CHANNELS = {0: 1, 2: 3, 3: 4, 4: 4, 6: 4}
+__all__ = ["MAX_PIXELS", "DecodeLimits", "DecodePool", "DecodeStopped", "InputError", "decode_camera_set",
+           "decode_frames", "decode_view", "default_pool", "mosaic", "reference_clip", "reference_patches"]
 
 
 @dataclass(frozen=True)
 class DecodeLimits:
     """Decoded-size budget in bytes, checked from the headers before any decode."""
 
-    max_image_bytes: int = 48 * 2**20  # a 4K 8-bit RGBA frame is 33 MB
+    max_image_bytes: int = 64 * 2**20  # a 4K 8-bit RGBA PNG takes 58 MB: 33 decoded, 25 for its BGR copy
     max_request_bytes: int = 384 * 2**20  # 24 full-HD 8-bit PNGs are 149 MB
 
 
@@ -78,99 +73,15 @@ class DecodeStopped(RuntimeError):
     """`stop()` answered True before an image was decoded (its request is no longer wanted)."""
 
 
-@dataclass(frozen=True)
-class _Header:
-    fmt: str  # "jpeg" | "png"
-    width: int
-    height: int
-    denom: int  # JPEG DCT scale denominator the decode will use (1 = full size; always 1 for PNG)
-    decoded_bytes: int  # memory the decode needs, from the header
-
-
-class InputError(ValueError):
-    """A client image or image set the planner refuses. `code` is machine-readable; camera/frame say where."""
-
-    def __init__(self, code: str, message: str, camera: str | None = None, frame: int | None = None):
-        self.code, self.camera, self.frame = code, camera, frame
-        where = ", ".join(p for p in (camera and f"camera {camera!r}", frame is not None and f"frame {frame}") if p)
-        super().__init__(f"{where}: {message}" if where else message)
-
-
 # -- one view ------------------------------------------------------------------------------------------------
 
-def _jpeg_size(data: bytes) -> tuple[int, int, int, int, bool] | None:
-    """(width, height, start of scan, components, progressive) read from the marker segments, or None if they
-    are broken."""
-    i, n, size = 2, len(data), None
-    while i + 4 <= n:
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker == 0xFF:  # fill byte before a marker
-            i += 1
-            continue
-        if marker == 0x01 or 0xD0 <= marker <= 0xD7:  # markers without a length
-            i += 2
-            continue
-        length = int.from_bytes(data[i + 2:i + 4], "big")
-        if length < 2:
-            return None
-        if marker in _JPEG_SOF and i + 10 <= n:
-            size = (int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big"),
-                    data[i + 9], marker in _JPEG_PROGRESSIVE)
-        if marker == 0xDA:
-            return (size[0], size[1], i, size[2], size[3]) if size else None
-        i += 2 + length
-    return None
-
-
 def _header(data: bytes, cfg: PlannerConfig, camera: str | None, frame: int | None, fast: bool,
-            limits: DecodeLimits) -> _Header:
-    """What decoding `data` will take, from the header alone; refuses what can not or must not be decoded."""
-    if not isinstance(data, (bytes, bytearray, memoryview)):
-        raise InputError("bad_image_type", f"image must be bytes, got {type(data).__name__}", camera, frame)
-    data = bytes(data) if isinstance(data, memoryview) else data
-    if len(data) == 0:
-        raise InputError("empty_image", "image is empty (0 bytes)", camera, frame)
-    if data.startswith(_JPEG_SOI):
-        parsed = _jpeg_size(data)
-        if parsed is None:
-            raise InputError("undecodable", "JPEG header is broken (no frame size before the scan)", camera, frame)
-        w, h, scan, components, progressive = parsed
-        if data.find(b"\xff\xd9", scan) < 0:
-            raise InputError("undecodable", "JPEG is truncated (no end-of-image marker)", camera, frame)
-        if components not in (1, 3):
-            raise InputError("unsupported_format", f"JPEG has {components} colour components; only YCbCr (3) or "
-                             f"grayscale (1) camera frames are decoded", camera, frame)
-        fmt, channels, sample_bytes = "jpeg", 3, 1
-    elif data.startswith(_PNG_SIGNATURE):
-        if len(data) < 26 or data[12:16] != b"IHDR":
-            raise InputError("undecodable", "PNG header is broken (no IHDR chunk)", camera, frame)
-        w, h = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
-        depth, color_type = data[24], data[25]
-        if color_type not in _PNG_CHANNELS or depth not in (1, 2, 4, 8, 16):
-            raise InputError("undecodable", f"PNG header is broken (bit depth {depth}, colour type {color_type})",
-                             camera, frame)
-        fmt, channels, sample_bytes, progressive = "png", _PNG_CHANNELS[color_type], 2 if depth == 16 else 1, False
-    else:
-        raise InputError("unsupported_format", f"image is neither JPEG nor PNG (starts {data[:4].hex()})",
-                         camera, frame)
-    if w * h > MAX_PIXELS:
-        raise InputError("image_too_large", f"image is {w}x{h}, over the {MAX_PIXELS}-pixel limit", camera, frame)
-    if w == 0 or h == 0:
-        raise InputError("undecodable", f"image header says {w}x{h}", camera, frame)
-    denom = 1
-    if fmt == "jpeg" and fast and w >= cfg.resize_width and h >= cfg.resize_height:
-        nw, nh = _cover_size(w, h, cfg)  # the smallest DCT-domain scale still covering it (libjpeg rounds up)
-        denom = next((d for d in _REDUCED if -(-w // d) >= nw and -(-h // d) >= nh), 1)
-    decoded = -(-w // denom) * -(-h // denom) * channels * sample_bytes
-    if fmt == "jpeg" and progressive:
-        decoded += w * h * (3 if components == 3 else 1) * 2  # 16-bit coefficients of the whole image
-    if decoded > limits.max_image_bytes:
-        depth_note = f"{channels} channels x {8 * sample_bytes} bit" + (", progressive" if progressive else "")
-        raise InputError("image_too_large", f"image ({w}x{h}, {depth_note}) needs {decoded:,d} bytes to decode, "
-                         f"over the {limits.max_image_bytes:,d}-byte per-image limit", camera, frame)
-    return _Header(fmt, w, h, denom, decoded)
+            limits: DecodeLimits) -> Header:
+    """What decoding `data` will take, from its header alone (image_headers.py: the whitelist and the cost)."""
+    def cover_of(w: int, h: int) -> tuple[int, int] | None:
+        return _cover_size(w, h, cfg) if w >= cfg.resize_width and h >= cfg.resize_height else None
+
+    return read_header(data, camera, frame, cover_of, fast, limits.max_image_bytes)
 
 
 def _cover_size(w: int, h: int, cfg: PlannerConfig) -> tuple[int, int]:
@@ -211,6 +122,7 @@ def _decode_bgr(data: bytes, cfg: PlannerConfig, camera: str | None, frame: int 
         except ValueError as exc:
             raise InputError("undecodable", f"JPEG data is corrupt ({exc})", camera, frame) from None
     else:  # PNG: keep 16 bit and alpha so they are converted on purpose, not by accident
+        check_png_data(data, head, camera, frame)  # bounded inflate first: libpng would inflate to the end
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
         if img is None:
             raise InputError("undecodable", "PNG data could not be decoded", camera, frame)
@@ -236,11 +148,14 @@ def decode_view(data: bytes, cfg: PlannerConfig, camera: str | None = None, fram
 class DecodePool(ThreadPoolExecutor):
     """Decode threads with a bounded backlog: a request's images are admitted together (`admit(n, stop)`) while
     at most `max_pending` images are waiting or decoding; a request that does not fit waits for room until its
-    `stop()` says it is no longer wanted (`DecodeStopped`), so the backlog never grows past the bound."""
+    `stop()` says it is no longer wanted (`DecodeStopped`), so the backlog never grows past the bound. The images
+    decoding at once hold at most `max_decoded_bytes` of decode memory (`decoding`), all requests together, so
+    the threads never decode several of the largest images side by side."""
 
-    def __init__(self, threads: int, max_pending: int):
+    def __init__(self, threads: int, max_pending: int, max_decoded_bytes: int = 96 * 2**20):
         super().__init__(max_workers=threads, thread_name_prefix="decode")
         self.max_pending, self._pending = max_pending, 0
+        self.max_decoded_bytes, self._decoding = max_decoded_bytes, 0
         self._room = threading.Condition()
 
     @contextmanager
@@ -256,6 +171,22 @@ class DecodePool(ThreadPoolExecutor):
         finally:
             with self._room:
                 self._pending -= n
+                self._room.notify_all()
+
+    @contextmanager
+    def decoding(self, n: int, stop: Callable[[], bool] | None = None):
+        """Hold n bytes of the decode memory budget while one image decodes (one image alone always fits)."""
+        with self._room:
+            while self._decoding and self._decoding + n > self.max_decoded_bytes:
+                if stop is not None and stop():
+                    raise DecodeStopped("decode stopped while waiting for decode memory")
+                self._room.wait(0.01)
+            self._decoding += n
+        try:
+            yield
+        finally:
+            with self._room:
+                self._decoding -= n
                 self._room.notify_all()
 
     @property
@@ -291,10 +222,11 @@ def _decode_into(jobs: list[tuple[bytes, str, int | None, np.ndarray]], cfg: Pla
         if stop is not None and stop():
             raise DecodeStopped("decode stopped: the request is no longer wanted")
         data, camera, frame, out = job
-        out[...] = cv2.cvtColor(_decode_bgr(data, cfg, camera, frame, fast, head), cv2.COLOR_BGR2RGB)  # ~15x a flip
+        with hold(head.decoded_bytes, stop) if hold is not None else nullcontext():
+            out[...] = cv2.cvtColor(_decode_bgr(data, cfg, camera, frame, fast, head), cv2.COLOR_BGR2RGB)  # ~15x a flip
 
     pool = pool or default_pool()
-    admit = getattr(pool, "admit", None)
+    admit, hold = getattr(pool, "admit", None), getattr(pool, "decoding", None)
     with admit(len(jobs), stop) if admit is not None else nullcontext():
         futures = [pool.submit(one, job, head) for job, head in zip(jobs, heads)]
         try:
@@ -343,7 +275,7 @@ def decode_frames(images: Mapping[str, bytes], cfg: PlannerConfig, fast: bool = 
     for key in images:
         if key not in expected:
             camera, _, t = str(key).rpartition("_")
-            known = camera in cfg.cameras and t.isdigit()  # e.g. "front_7": a real camera, a frame out of range
+            known = camera in cfg.cameras and t.isascii() and t.isdigit()  # e.g. "front_7": a real camera, a frame out of range
             raise InputError("unknown_image", f"unknown image key {key!r}; keys are '{{camera}}_{{t}}' with camera "
                              f"in {list(cfg.cameras)} and t in 0..{cfg.history - 1}",
                              camera if known else None, int(t) if known else None)

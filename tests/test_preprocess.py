@@ -316,7 +316,7 @@ def test_a_16bit_png_bomb_is_refused_from_its_header_by_decoded_bytes_not_pixels
     bomb = png_header_only(8192, 8192, 16, 2)  # 8192^2 <= MAX_PIXELS, but 402 MB to decode
     assert 8192 * 8192 <= MAX_PIXELS
     err = refused("image_too_large", lambda: decode_view(bomb, TINY, camera="front", frame=2))
-    assert "16 bit" in str(err) and "402,653,184" in str(err)
+    assert "16 bit" in str(err) and "603,992,451" in str(err)  # 402 MB decoded + its 8-bit copy + the resize
     ok = png_header_only(1920, 1080, 8, 2)  # within budget: gets as far as decoding, which fails
     refused("undecodable", lambda: decode_view(ok, TINY, camera="front", frame=2))
 
@@ -324,7 +324,7 @@ def test_a_16bit_png_bomb_is_refused_from_its_header_by_decoded_bytes_not_pixels
 def test_a_progressive_jpeg_counts_its_whole_image_coefficient_buffer():
     data = bytearray(cv2.imencode(".jpg", scene(130, 74)[..., ::-1].copy(), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1])
     sof = data.index(b"\xff\xc2")
-    data[sof + 5:sof + 9] = (4000).to_bytes(2, "big") * 2  # 4000 x 4000: 16 M pixels x 3 x 2 bytes of coefficients
+    data[sof + 5:sof + 9] = (6000).to_bytes(2, "big") * 2  # 6000 x 6000 4:2:0: 54 M coefficients x 2 bytes
     refused("image_too_large", lambda: decode_view(bytes(data), TINY, camera="front", frame=2))
 
 
@@ -332,7 +332,7 @@ def test_the_request_budget_sums_every_image_before_any_is_decoded():
     from planner_service.preprocess import DecodeLimits
 
     images = {f"{c}_{t}": png(scene(130, 74, seed=t)) for t in range(TINY.history) for c in TINY.cameras}
-    per_image = 130 * 74 * 3
+    per_image = 130 * 74 * 3 + TINY.resize_width * TINY.resize_height * 3  # decoded + resized (a 16:9 image)
     with pytest.raises(InputError) as e:
         decode_frames(images, TINY, limits=DecodeLimits(max_image_bytes=per_image, max_request_bytes=per_image * 23))
     assert e.value.code == "image_too_large" and "per-request" in str(e.value)

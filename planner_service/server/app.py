@@ -75,7 +75,7 @@ class Runtime:
         self.times = ServiceTimes(quantile=s.admission_quantile)
         self.admission = Admission(self.times, enabled=s.admission, retry_after_s=s.retry_after_s)
         self.bodies = BodyBudget(s.max_inflight_body_bytes, s.max_inflight_bodies, s.retry_after_s, m)
-        self.decode_pool = DecodePool(s.decode_threads, s.decode_backlog_images)
+        self.decode_pool = DecodePool(s.decode_threads, s.decode_backlog_images, s.max_inflight_decoded_bytes)
         self.parse_pool = ThreadPoolExecutor(s.max_inflight_bodies, thread_name_prefix="parse")
         self.order = ArrivalOrder()
         self.access = AccessLog(s.access_log, dropped=m.access_log_dropped)
