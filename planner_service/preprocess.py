@@ -152,7 +152,7 @@ class DecodePool(ThreadPoolExecutor):
     decoding at once hold at most `max_decoded_bytes` of decode memory (`decoding`), all requests together, so
     the threads never decode several of the largest images side by side."""
 
-    def __init__(self, threads: int, max_pending: int, max_decoded_bytes: int = 96 * 2**20):
+    def __init__(self, threads: int, max_pending: int, max_decoded_bytes: int = 64 * 2**20):
         super().__init__(max_workers=threads, thread_name_prefix="decode")
         self.max_pending, self._pending = max_pending, 0
         self.max_decoded_bytes, self._decoding = max_decoded_bytes, 0

@@ -155,6 +155,8 @@ def test_an_rgba_png_is_budgeted_with_its_bgr_copy():
     rgba = cv2.imencode(".png", np.zeros((2000, 1700, 4), np.uint8))[1].tobytes()
     head = _header(rgba, DEMO, None, None, True, DEFAULT_LIMITS)
     assert head.decoded_bytes >= 2000 * 1700 * (4 + 3)
+    bomb = cv2.imencode(".png", np.zeros((3400, 3400, 4), np.uint8))[1].tobytes()  # ~45 KB, 46 MB + 35 MB
+    assert len(bomb) < 100_000 and "4 channels" in str(refused("image_too_large", bomb, DEMO))
 
 
 def test_the_decode_pool_holds_decode_memory_across_requests():

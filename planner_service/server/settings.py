@@ -53,7 +53,7 @@ class Settings(BaseSettings):
                                                              "images do not fit gets 503 busy")
     max_image_decoded_bytes: int = Field(64 * 2**20, gt=0, description="decode memory of one image (output, "
                                          "coefficient buffers, conversion copies, resize), from its header")
-    max_inflight_decoded_bytes: int = Field(96 * 2**20, gt=0, description="decode memory of the images decoding "
+    max_inflight_decoded_bytes: int = Field(64 * 2**20, gt=0, description="decode memory of the images decoding "
                                             "at once, all requests together; an image waits for room")
     max_request_decoded_bytes: int = Field(384 * 2**20, gt=0, description="decoded size of a request's images")
     fast_decode: bool = Field(True, description="JPEG decode at reduced scale when it still covers the resize")
