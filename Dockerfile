@@ -27,11 +27,12 @@ RUN if [ "${TORCH}" = "cpu" ]; then \
 
 USER planner
 VOLUME ["/checkpoint"]
-ENV PLANNER_CHECKPOINT=/checkpoint PLANNER_HOST=0.0.0.0 PLANNER_PORT=8000 PLANNER_DEVICE=cpu
-EXPOSE 8000
+ENV PLANNER_CHECKPOINT=/checkpoint PLANNER_HOST=0.0.0.0 PLANNER_PORT=8000 PLANNER_HEALTH_PORT=8002 PLANNER_DEVICE=cpu
+# 8000: the API; 8002: the health listener (/v2/health/*, /metrics), which a flood of the API port cannot reach.
+EXPOSE 8000 8002
 
 # Liveness only: a large checkpoint loads for a while, and readiness (/v2/health/ready) is the load balancer's.
 HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=3 CMD \
-    python -c "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/v2/health/live' % os.environ['PLANNER_PORT'], timeout=2)"
+    python -c "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/v2/health/live' % os.environ['PLANNER_HEALTH_PORT'], timeout=2)"
 
 ENTRYPOINT ["planner-service", "serve"]

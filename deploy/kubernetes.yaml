@@ -8,6 +8,8 @@
 # answered with `history_reset: true`. Behind an ingress or a mesh, hash on the `/v1/vehicles/{id}` path segment
 # there instead (the client address is the proxy's), or use deploy/rayservice.yaml.
 #
+# Probes and the scrape go to the health listener (PLANNER_HEALTH_PORT, container port `health`, not in the
+# Service): its connection cap is its own, so a flood of the API port cannot fail them.
 # Prometheus: the annotations below suit a scrape config that honours them; with the token set, /metrics needs it
 # too (`authorization: {credentials_file: ...}` in that scrape job). Alerting rules: deploy/prometheus-rules.yaml.
 apiVersion: apps/v1
@@ -27,7 +29,7 @@ spec:
       labels: {app.kubernetes.io/name: planner}
       annotations:
         prometheus.io/scrape: "true"
-        prometheus.io/port: "8000"
+        prometheus.io/port: "8002"
         prometheus.io/path: /metrics
     spec:
       # SIGTERM: readiness 503 at once, queued and in-flight plans finish within PLANNER_DRAIN_TIMEOUT_S (30), then
@@ -43,6 +45,7 @@ spec:
             - {name: PLANNER_CHECKPOINT, value: /checkpoint}
             - {name: PLANNER_HOST, value: 0.0.0.0}
             - {name: PLANNER_PORT, value: "8000"}
+            - {name: PLANNER_HEALTH_PORT, value: "8002"}
             - {name: PLANNER_DRAIN_TIMEOUT_S, value: "30"}
             - {name: HOME, value: /tmp}   # torch's caches, on the writable scratch volume
             - name: PLANNER_API_TOKEN
@@ -50,6 +53,7 @@ spec:
                 secretKeyRef: {name: planner-api-token, key: token}
           ports:
             - {name: http, containerPort: 8000}
+            - {name: health, containerPort: 8002}
           resources:
             requests: {cpu: "8", memory: 48Gi, nvidia.com/gpu: 1}
             limits: {cpu: "8", memory: 48Gi, nvidia.com/gpu: 1}
@@ -59,12 +63,12 @@ spec:
             - {name: checkpoint, mountPath: /checkpoint, readOnly: true}
             - {name: scratch, mountPath: /tmp}
           readinessProbe:   # 200 once the weights are verified, warm-up done and the self-check passed; 503 draining
-            httpGet: {path: /v2/health/ready, port: http}
+            httpGet: {path: /v2/health/ready, port: health}
             periodSeconds: 5
             timeoutSeconds: 3
             failureThreshold: 2
           livenessProbe:    # 200 while the process works, through a long load too; 503 only if start-up failed
-            httpGet: {path: /v2/health/live, port: http}
+            httpGet: {path: /v2/health/live, port: health}
             initialDelaySeconds: 10
             periodSeconds: 10
             timeoutSeconds: 3

@@ -134,9 +134,9 @@ def _serve(args: argparse.Namespace) -> int:
     from planner_service.server.app import serve
     from planner_service.server.settings import Settings
 
-    flags = {k: getattr(args, k) for k in ("checkpoint", "host", "port", "device", "dtype", "max_batch_size",
-                                           "max_queue_size", "max_queue_delay_ms", "default_timeout_ms",
-                                           "log_level", "engine")}
+    flags = {k: getattr(args, k) for k in ("checkpoint", "host", "port", "health_port", "device", "dtype",
+                                           "max_batch_size", "max_queue_size", "max_queue_delay_ms",
+                                           "default_timeout_ms", "log_level", "engine")}
     if flags["dtype"] is not None:
         flags["dtype"] = _dtype(flags["dtype"])
     settings = Settings(**{k: v for k, v in flags.items() if v is not None})  # flags over PLANNER_* env
@@ -281,6 +281,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="checkpoint dir (default: the embedded demo, made on first use)")
     p.add_argument("--host", default=None, help="bind address (default 127.0.0.1; 0.0.0.0 in a container)")
     p.add_argument("--port", type=int, default=None, help="default 8000")
+    p.add_argument("--health-port", default=None, help="the probes' and /metrics' own listener (default 8002; "
+                   "0 = a free port, off = none; not with --ray)")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1, ... (default cpu)")
     p.add_argument("--dtype", choices=DTYPE_CHOICES, default=None, help="default: the config's")
     p.add_argument("--engine", choices=ENGINES, default=None, help="core generation engine (default eager)")

@@ -4,10 +4,10 @@ import time
 
 import pytest
 import torch
-import uvicorn
 
 from planner_service.checkpoint import make_demo_checkpoint
 from planner_service.server.app import create_app
+from planner_service.server.listeners import HealthServer, ServiceServer, bind, create_health_app, health_config
 from planner_service.server.settings import Settings
 from planner_service.server.transport import uvicorn_config
 
@@ -27,19 +27,25 @@ def ckpt(tmp_path_factory):
 
 
 class Served:
-    """An app served by uvicorn (the service's own config) on a free loopback port, in a thread."""
+    """An app served by uvicorn (the service's own config) on a free loopback port, in a thread; with `health`,
+    the health listener too, on another free port (`health_url`)."""
 
-    def __init__(self, app):
+    def __init__(self, app, health=False):
         self.app, self.rt = app, app.state.runtime
         sock = socket.socket()
         sock.bind(("127.0.0.1", 0))
         self.port = sock.getsockname()[1]
         self.url = f"http://127.0.0.1:{self.port}"
-        self.server = uvicorn.Server(uvicorn_config(app, self.rt.settings, log_level="warning"))
+        self.health = health_sock = None
+        if health:
+            health_sock = bind("127.0.0.1", 0, "health listener")
+            self.health_url = f"http://127.0.0.1:{health_sock.getsockname()[1]}"
+            self.health = HealthServer(health_config(create_health_app(self.rt), self.rt.settings, log_level="warning"))
+        self.server = ServiceServer(uvicorn_config(app, self.rt.settings, log_level="warning"), self.health, health_sock)
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [sock]}, daemon=True)
         self.thread.start()
         deadline = time.monotonic() + 30
-        while not self.server.started:
+        while not (self.server.started and (self.health is None or self.health.started)):
             assert time.monotonic() < deadline and self.thread.is_alive(), "server did not start"
             time.sleep(0.01)
 
@@ -57,13 +63,14 @@ class Served:
 @pytest.fixture(scope="module")
 def serve(ckpt):
     """serve(**settings) -> a running server, by default on the tiny checkpoint with one warm-up plan and a 10 s
-    default deadline (a loaded test machine must not turn plans into 503s); ready unless `ready=False`. Every
-    server is stopped when the module's tests are done; a test may stop its own earlier."""
+    default deadline (a loaded test machine must not turn plans into 503s); ready unless `ready=False`; with the
+    health listener when `health=True`. Every server is stopped when the module's tests are done; a test may stop
+    its own earlier."""
     started = []
 
-    def start(*, planner_factory=None, ready=True, **settings) -> Served:
+    def start(*, planner_factory=None, ready=True, health=False, **settings) -> Served:
         settings = {"checkpoint": ckpt, "warmup_iters": 1, "default_timeout_ms": 10_000, **settings}
-        s = Served(create_app(Settings(**settings), planner_factory))
+        s = Served(create_app(Settings(**settings), planner_factory), health)
         started.append(s)
         if ready:
             s.wait_ready()

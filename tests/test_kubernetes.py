@@ -1,5 +1,6 @@
-"""deploy/kubernetes.yaml held to what it deploys: the image's user, volume and port, the service's settings, its
-probe routes and their meaning, a grace period that covers the drain, and selectors that reach the pods."""
+"""deploy/kubernetes.yaml held to what it deploys: the image's user, volume and ports, the service's settings, its
+probe routes on the health listener and their meaning, a grace period that covers the drain, and selectors that
+reach the pods."""
 
 import re
 from pathlib import Path
@@ -45,12 +46,19 @@ def test_every_planner_variable_is_a_setting_and_the_values_validate():
     assert "PLANNER_API_TOKEN" in planner and planner["PLANNER_API_TOKEN"] is None  # from the Secret, never inline
 
 
-def test_port_user_and_checkpoint_volume_are_the_images():
-    port = int(env()["PLANNER_PORT"])
-    assert re.search(rf"EXPOSE {port}\b", DOCKERFILE)
-    (named,) = container()["ports"]
-    assert named["containerPort"] == port and DOCS["Service"]["spec"]["ports"][0]["targetPort"] == named["name"]
-    assert pod()["metadata"]["annotations"]["prometheus.io/port"] == str(port)
+def ports() -> dict:
+    return {p["name"]: p["containerPort"] for p in container()["ports"]}
+
+
+def test_ports_user_and_checkpoint_volume_are_the_images():
+    port, health_port = int(env()["PLANNER_PORT"]), int(env()["PLANNER_HEALTH_PORT"])
+    for p in (port, health_port):
+        assert re.search(rf"EXPOSE .*\b{p}\b", DOCKERFILE)
+    assert f"PLANNER_HEALTH_PORT={health_port}" in DOCKERFILE and "os.environ['PLANNER_HEALTH_PORT']" in DOCKERFILE
+    assert ports() == {"http": port, "health": health_port}
+    assert (port, health_port) == (Settings.model_fields["port"].default, Settings.model_fields["health_port"].default)
+    assert [p["targetPort"] for p in DOCS["Service"]["spec"]["ports"]] == ["http"]  # probes and scrapes reach pods
+    assert pod()["metadata"]["annotations"]["prometheus.io/port"] == str(health_port)
     uid = int(re.search(r"useradd .*--uid (\d+)", DOCKERFILE).group(1))
     assert pod()["spec"]["securityContext"]["runAsUser"] == uid
     checkpoint = re.search(r"PLANNER_CHECKPOINT=(\S+)", DOCKERFILE).group(1)
@@ -60,14 +68,15 @@ def test_port_user_and_checkpoint_volume_are_the_images():
         assert env()["HOME"] in mounts  # torch's caches need somewhere to write
 
 
-def test_probes_use_the_health_routes_for_what_they_mean(served):
+def test_probes_use_the_health_routes_on_the_health_listener_for_what_they_mean(serve):
     import httpx
 
     ready, live = container()["readinessProbe"]["httpGet"], container()["livenessProbe"]["httpGet"]
     assert (ready["path"], live["path"]) == ("/v2/health/ready", "/v2/health/live")
-    assert ready["port"] == live["port"] == container()["ports"][0]["name"]
+    assert ready["port"] == live["port"] == "health"
+    served = serve(health=True)
     for path in (ready["path"], live["path"]):  # open routes: a probe carries no token
-        assert httpx.get(served.url + path).status_code == 200
+        assert httpx.get(served.health_url + path).status_code == 200
 
 
 def test_the_grace_period_covers_the_pre_stop_pause_and_the_drain():

@@ -39,7 +39,8 @@ def server(tmp_path_factory):
     port = _free_port()
     log = tmp_path_factory.mktemp("serve") / "serve.log"
     with open(log, "w") as out:
-        proc = subprocess.Popen([str(VENV / "planner-service"), "serve", "--port", str(port), "--log-level", "warning"],
+        proc = subprocess.Popen([str(VENV / "planner-service"), "serve", "--port", str(port), "--health-port", "0",
+                                 "--log-level", "warning"],
                                 cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
     deadline = time.monotonic() + 300
     while True:

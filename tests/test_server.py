@@ -476,7 +476,8 @@ def serve_subprocess(ckpt, **env_settings):
     port = sock.getsockname()[1]
     sock.close()
     env = {**os.environ, "PLANNER_CHECKPOINT": str(ckpt), "PLANNER_PORT": str(port), "PLANNER_WARMUP_ITERS": "1",
-           "PLANNER_LOG_LEVEL": "warning", **{f"PLANNER_{k.upper()}": str(v) for k, v in env_settings.items()}}
+           "PLANNER_LOG_LEVEL": "warning", "PLANNER_HEALTH_PORT": "0",  # a free one: never a port in use
+           **{f"PLANNER_{k.upper()}": str(v) for k, v in env_settings.items()}}
     proc = subprocess.Popen([sys.executable, "-m", "planner_service.cli", "serve"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"

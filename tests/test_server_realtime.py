@@ -1,13 +1,14 @@
 """The real-time contract end to end (DESIGN.md section 7) on a real uvicorn server and a tiny checkpoint.
 
 Every answer by its deadline (503 at the deadline even while computing, work nobody waits for dropped at the
-next stage boundary, a disconnect cancels), admission before the body, bounded bodies, headers, parts and
+next stage boundary, a connection reset cancels), admission before the body, bounded bodies, headers, parts and
 decoded bytes, corrupt images refused, streaming history changed only by accepted frames in arrival order,
 strict input. Timing is made deterministic by a planner that stops at a chosen stage until the test opens it.
 """
 
 import json
 import socket
+import struct
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -160,7 +161,7 @@ def test_a_plan_still_computing_at_its_deadline_is_answered_503_then_and_its_wor
     assert _metric(after, key) == _metric(before, key) + 1
 
 
-def test_a_client_that_hangs_up_cancels_its_queued_job(srv, rt, images):
+def test_a_client_whose_connection_resets_cancels_its_queued_job(srv, rt, images):
     srv.planner.hold_at = "vis_enc"
     srv.planner.gate.clear()
     with ThreadPoolExecutor(1) as pool:
@@ -170,7 +171,10 @@ def test_a_client_that_hangs_up_cancels_its_queued_job(srv, rt, images):
         sock = connect(srv)
         sock.sendall(head + body)
         wait_for(lambda: srv.rt.worker.queued == 1)
-        sock.close()  # the vehicle gave up
+        # The vehicle gave up: a reset (SO_LINGER 0). A plain close() is only a FIN, which HTTP/1.1 allows after a
+        # complete request (a half-close): that request is still answered (tests/test_server_half_close.py).
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        sock.close()
         wait_for(lambda: 'code="499"' in metrics(srv))
         assert srv.rt.worker.queued == 0  # left the queue at once
         srv.planner.gate.set()

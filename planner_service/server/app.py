@@ -5,7 +5,8 @@ load (hash-verified, video branch stripped) -> warm-up plans -> self-check that 
 the masked uncached forward on random inputs -> start the inference worker -> ready. Until then, and from
 SIGTERM on, /v2/health/ready answers 503. Shutdown (uvicorn's graceful shutdown, then the lifespan's end)
 lets in-flight requests finish, drains the worker's queue, then exits with status 0; with status 3 when the
-drain timed out (requests were cut off or the worker did not finish), 1 when start-up failed.
+drain timed out (requests were cut off or the worker did not finish), 1 when start-up failed (a port in use
+included). The health listener (server/listeners.py) serves the probes and /metrics beside the API port.
 
 The service middleware (pure ASGI, so it sees every request, errors included) stamps the arrival time and
 request id, refuses a declared Content-Length over the limit before anything is parsed, counts responses by
@@ -17,6 +18,7 @@ in-flight requests, times every request by route template and method, and writes
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import logging
 import os
@@ -43,6 +45,8 @@ from planner_service.server.access import AccessLog
 from planner_service.server.admission import Admission, ServiceTimes
 from planner_service.server.errors import NotFound, NotReady, PayloadTooLarge, error_body, install_error_handlers
 from planner_service.server.intake import BodyBudget
+from planner_service.server.listeners import (HealthServer, ServiceServer, StartupError, bind_listeners,
+                                              create_health_app, health_config)
 from planner_service.server.metrics import UNMATCHED, Metrics
 from planner_service.server.sessions import ArrivalOrder, SessionStore
 from planner_service.server.settings import Settings
@@ -146,6 +150,10 @@ class Runtime:
             self.planner = planner
             worker.start()
             self.worker = worker
+            # Start-up's garbage collected, what is left (modules, the model) is left out of every later collection:
+            # a full one walks ~200k start-up objects for 100+ ms, a pause of the event loop and probes with it.
+            gc.collect()
+            gc.freeze()
             if self.status == "warming":
                 self.status = "ready"
             log.info("ready: %s (load %.1f s, warm-up %s ms, self-check rel diff %.2g)", json.dumps(self.model_info),
@@ -342,13 +350,16 @@ def create_app(settings: Settings | None = None, planner_factory: Callable | Non
 def serve(settings: Settings) -> int:
     """Run the service until SIGTERM/SIGINT. Exit status: 0 after a clean drain, EXIT_DRAIN_TIMED_OUT (3) when the
     drain cut work off, 1 if start-up failed."""
-    import uvicorn
-
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        api_socket, health_socket = bind_listeners(settings)
+    except StartupError as exc:
+        log.error("start-up failed: %s", exc)
+        return 1
     app = create_app(settings)
     runtime = app.state.runtime
 
-    class Server(uvicorn.Server):
+    class Server(ServiceServer):
         def handle_exit(self, sig, frame):
             runtime.begin_drain()  # readiness 503 before uvicorn stops accepting
             super().handle_exit(sig, frame)
@@ -366,9 +377,14 @@ def serve(settings: Settings) -> int:
                 for sig, handler in original.items():
                     signal.signal(sig, handler)
 
-    server = Server(uvicorn_config(app, settings))
+    health = None if health_socket is None else HealthServer(health_config(create_health_app(runtime), settings))
+    server = Server(uvicorn_config(app, settings), health=health, health_socket=health_socket)
     runtime.on_fatal = lambda: setattr(server, "should_exit", True)
-    server.run()
+    try:
+        server.run(sockets=[api_socket])
+    except SystemExit as exc:  # uvicorn's start-up failure (its status 3 is this service's timed-out drain)
+        log.error("start-up failed (uvicorn exit status %s)", exc.code)
+        return 1
     if runtime.status == "failed":
         return 1
     if not runtime.drained:

@@ -7,8 +7,9 @@
 it passes the request is answered 503 `deadline` at once, whatever the stage (`DeadlineExpired.stage`: upload,
 decode, queue, vis_enc, prefix, step), and the work behind it is dropped: a stalled upload is abandoned and its
 connection closed, a decode stops before its next image, a queued job leaves the queue, a computing one stops
-at the next stage boundary. A plan that comes back after the deadline is never answered 200. A client that
-disconnects once its body is read cancels its job the same way (answered 499 to nobody).
+at the next stage boundary. A plan that comes back after the deadline is never answered 200. A client whose
+connection is gone once its body is read (a reset, a failed write) cancels its job the same way (answered 499 to
+nobody); one that only half-closed is still answered (transport.py).
 
 `BodyBudget` bounds what bodies can hold at once, server-wide: at most `max_bodies` requests and
 `max_bytes` bytes (each request reserves its declared Content-Length, or `max_body_bytes` when chunked) from

@@ -13,7 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -34,6 +34,10 @@ class Settings(BaseSettings):
     # -- transport -------------------------------------------------------------------------------
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
+    health_port: int | None = Field(
+        8002, ge=0, le=65535, description="the health listener: /v2/health/*, /metrics with a connection cap of "
+                                          "their own (a flood of the API port cannot fail the probes); off = none")
+    health_host: str | None = Field(None, description="the health listener's bind address; None = host")
     api_token: SecretStr | None = Field(None, description="bearer token required on every route but health")
     docs_public: bool = Field(False, description="serve /docs, /redoc and /openapi.json without the bearer token")
     max_body_bytes: int = Field(32 * 2**20, gt=0, description="larger bodies get 413 before parsing")
@@ -80,3 +84,9 @@ class Settings(BaseSettings):
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     access_log: bool = Field(True, description="one INFO line per API request (logger planner_service.access), "
                                                "written off the event loop; dropped and counted if the log stalls")
+
+    @field_validator("health_port", mode="before")
+    @classmethod
+    def _health_port_off(cls, value):
+        """PLANNER_HEALTH_PORT=off (or empty): no health listener."""
+        return None if isinstance(value, str) and value.strip().lower() in ("", "off", "none") else value

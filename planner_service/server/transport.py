@@ -20,6 +20,10 @@ beyond it a request is answered 503). `http_protocol(...)` is uvicorn's h11 prot
   still arrives until the client closes its side or the same bounds are reached (a lingering close, as nginx
   and Apache do). Nothing discarded is buffered or parsed. The body's own time is the app's (bounded by the
   request's deadline).
+- Half-close. A client that closes its sending side (its FIN) once a request has fully arrived still gets the
+  answer, then the connection closes; a FIN earlier (idle, a head or body cut short) closes it at once. At the
+  TCP level a plain close() is the same FIN, so only a reset, or a write that fails, tells the app that the
+  client is gone (its work is then cancelled); after a FIN nothing is read, and a reset shows at the write.
 
 A request that is not valid HTTP/1.1 gets the service's JSON 400 (uvicorn's own is text/plain), counted as
 `malformed_request` (`on_malformed()`).
@@ -64,6 +68,7 @@ def http_protocol(header_timeout_s: float, linger_s: float, linger_idle_s: float
         _discard_left = 0
         _linger_end = _last_data = 0.0
         _head = b""  # the first bytes of the request being received (its request line, for a 400's body)
+        _half_closed = False  # the client sent its FIN after a complete request: closed once that is answered
         lingering = False
 
         def connection_made(self, transport) -> None:
@@ -106,6 +111,9 @@ def http_protocol(header_timeout_s: float, linger_s: float, linger_idle_s: float
             super().on_response_complete()
             if self.transport.is_closing():  # closed, or lingering (its own bounds)
                 return
+            if self._half_closed and self.cycle.response_complete:  # answered, and no pipelined request started
+                self._close_now()
+                return
             self._cancel_linger()
             if self.conn.their_state is h11.SEND_BODY:
                 # Answered before its body arrived: uvicorn discards the rest as it comes, within bounds.
@@ -134,8 +142,15 @@ def http_protocol(header_timeout_s: float, linger_s: float, linger_idle_s: float
                 return
             super().shutdown()
 
-        def eof_received(self) -> None:
-            return None  # the client closed its side: the transport closes (after the answer is written)
+        def eof_received(self) -> bool | None:
+            """The client closed its sending side. A request that has fully arrived is still answered (HTTP/1.1
+            lets a client half-close after its request): the write side stays open and the connection closes
+            after the answer. Otherwise (idle, a head or body cut short, lingering) the transport closes."""
+            answering = self.cycle is not None and not self.cycle.response_complete
+            if self.lingering or not answering or self.conn.their_state is not h11.DONE:
+                return None
+            self._half_closed = True
+            return True  # asyncio stops reading; a reset now shows when the answer is written
 
         def connection_lost(self, exc) -> None:
             self._disarm()
