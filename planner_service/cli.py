@@ -131,6 +131,8 @@ def _inspect(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
     from planner_service.server.app import serve
     from planner_service.server.settings import Settings
 
@@ -139,7 +141,13 @@ def _serve(args: argparse.Namespace) -> int:
                                            "default_timeout_ms", "log_level", "engine")}
     if flags["dtype"] is not None:
         flags["dtype"] = _dtype(flags["dtype"])
-    settings = Settings(**{k: v for k, v in flags.items() if v is not None})  # flags over PLANNER_* env
+    try:
+        settings = Settings(**{k: v for k, v in flags.items() if v is not None})  # flags over PLANNER_* env
+    except ValidationError as exc:  # one line per setting, never its value (it may be the token)
+        for e in exc.errors():
+            name = ".".join(str(p) for p in e["loc"])
+            print(f"error: setting {name} (PLANNER_{name.upper()}): {e['msg']}", file=sys.stderr)
+        return 1
     scale = {"replicas": args.replicas, "autoscale": args.autoscale, "address": args.address,
              "cpus_per_replica": args.cpus_per_replica}
     if not args.ray:

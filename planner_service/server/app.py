@@ -9,10 +9,10 @@ drain timed out (requests were cut off or the worker did not finish), 1 when sta
 included). The health listener (server/listeners.py) serves the probes and /metrics beside the API port.
 
 The service middleware (pure ASGI, so it sees every request, errors included) stamps the arrival time and
-request id, refuses a declared Content-Length over the limit before anything is parsed, counts responses by
-route template (`handler`), method and status, failures by reason and deadline refusals by stage, tracks
-in-flight requests, times every request by route template and method, and writes its access log line
-(server/access.py).
+request id, refuses a declared Content-Length that is not ASCII digits (400) or is over the limit (413) before
+anything is parsed, counts responses by route template (`handler`), method (a made-up one as `other`) and
+status, failures by reason and deadline refusals by stage, tracks in-flight requests, times every request by
+route template and method, and writes its access log line (server/access.py).
 """
 
 from __future__ import annotations
@@ -48,6 +48,7 @@ from planner_service.server.intake import BodyBudget
 from planner_service.server.listeners import (HealthServer, ServiceServer, StartupError, bind_listeners,
                                               create_health_app, health_config)
 from planner_service.server.metrics import UNMATCHED, Metrics
+from planner_service.server.parsing import header_int
 from planner_service.server.sessions import ArrivalOrder, SessionStore
 from planner_service.server.settings import Settings
 from planner_service.server.transport import uvicorn_config
@@ -258,11 +259,15 @@ class ServiceMiddleware:
                                          field="X-Request-ID")
             state["request_id"] = rid or uuid.uuid4().hex
             declared = headers.get(b"content-length")
-            if declared is not None and declared.isdigit() and int(declared) > limit:
+            size = header_int(declared)
+            if declared is not None and size is None:  # h11 refuses it first; another server may not
+                state["failure_reason"] = "malformed_request"
+                return await _send_error(send_wrapper, path, 400, "malformed_request", "Content-Length must be "
+                                         "1-19 ASCII digits", close=True, field="Content-Length")
+            if size is not None and size > limit:
                 state["failure_reason"] = "payload_too_large"
                 return await _send_error(send_wrapper, path, 413, PayloadTooLarge.code,
-                                         f"request body of {int(declared)} bytes exceeds the {limit}-byte limit",
-                                         close=True)
+                                         f"request body of {size} bytes exceeds the {limit}-byte limit", close=True)
             await self.app(scope, receive, send_wrapper)
         except asyncio.CancelledError:
             if self.rt.status == "draining":  # uvicorn's graceful shutdown timed out and cut this request off

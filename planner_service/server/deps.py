@@ -2,7 +2,8 @@
 
 Auth parses `Authorization` as RFC 6750 says: the scheme `Bearer` (case-insensitive, RFC 7235), exactly one
 space, then one b64token and nothing else (no second space, no trailing space); the token is compared in
-constant time (`hmac.compare_digest`). With no token configured every route is open. The health probes never
+constant time (`hmac.compare_digest`). Two `Authorization` headers are a malformed request (400), never "the
+first one wins". With no token configured every route is open. The health probes never
 depend on it; the documentation (/docs, /redoc, /openapi.json) does unless `docs_public`.
 Deadlines are `time.monotonic()` seconds counted from the request's arrival (set by the service middleware).
 The dependencies are `async def` because they only read headers: FastAPI would run plain `def` ones on a
@@ -18,9 +19,12 @@ import re
 from fastapi import Request
 
 from planner_service.server.errors import InvalidInput, MalformedRequest, Unauthorized
+from planner_service.server.settings import B64TOKEN
 
 TIMEOUT_HEADER = "x-request-timeout-ms"
-_BEARER = re.compile(r"[Bb][Ee][Aa][Rr][Ee][Rr] ([A-Za-z0-9\-._~+/]+=*)")  # RFC 6750 section 2.1 credentials
+_BEARER = re.compile(rf"[Bb][Ee][Aa][Rr][Ee][Rr] ({B64TOKEN})")  # RFC 6750 section 2.1 credentials
+# ASCII decimal only: float() also takes "1_000", "\xa012" and other Unicode digits and spaces
+_MS = re.compile(r"(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
 
 
 async def get_runtime(request: Request):
@@ -31,6 +35,8 @@ async def require_token(request: Request) -> None:
     token = request.app.state.runtime.settings.api_token
     if token is None:
         return
+    if sum(name == b"authorization" for name, _ in request.scope["headers"]) > 1:
+        raise MalformedRequest("more than one Authorization header", field="Authorization")
     match = _BEARER.fullmatch(request.headers.get("authorization", ""))
     expected = token.get_secret_value().encode()
     # compare_digest on bytes of any length is constant-time in the secret; the header's syntax is not secret.
@@ -68,10 +74,7 @@ async def header_timeout_ms(request: Request) -> float | None:
     raw = request.headers.get(TIMEOUT_HEADER)
     if raw is None:
         return None
-    try:
-        value = float(raw)
-    except ValueError:
-        value = math.nan
+    value = float(raw) if _MS.fullmatch(raw) else math.nan
     if not (math.isfinite(value) and value > 0):
         raise MalformedRequest(f"header X-Request-Timeout-Ms must be a positive number of milliseconds, got {raw!r}",
                                field="X-Request-Timeout-Ms")

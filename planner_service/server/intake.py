@@ -29,7 +29,7 @@ from fastapi import Request
 from planner_service.preprocess import DecodeStopped
 from planner_service.server.deps import deadline
 from planner_service.server.errors import Busy, ClientGone, DeadlineExpired, QueueFull
-from planner_service.server.parsing import read_body
+from planner_service.server.parsing import header_int, read_body
 from planner_service.server.worker import Job
 
 
@@ -93,8 +93,8 @@ class PlanIntake:
             raise QueueFull(f"the inference queue is full ({rt.worker.queued} waiting)",
                             headers={"Retry-After": str(rt.settings.retry_after_s)})
         self.ticket = rt.admission.admit(self.endpoint, self.admit_due, time.monotonic())
-        declared = self.request.headers.get("content-length", "")
-        size = int(declared) if declared.isdigit() else rt.settings.max_body_bytes
+        declared = header_int(self.request.headers.get("content-length"))  # malformed: the middleware's 400
+        size = rt.settings.max_body_bytes if declared is None else declared
         try:
             self._reserved = rt.bodies.reserve(size)
         except BaseException:

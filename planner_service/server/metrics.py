@@ -31,6 +31,8 @@ FAILURE_REASONS = ("malformed_request", "unauthorized", "not_found", "method_not
                    "out_of_order", "payload_too_large", "unsupported_media_type", "invalid_input", "cancelled",
                    "queue_full", "deadline", "admission", "busy", "not_ready", "session_limit", "internal")
 UNMATCHED = "unmatched"  # the handler label of a request no route serves
+# The method label's values: any other method a client makes up is `other` (one series, not one per word).
+METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "DELETE", "PATCH", "OPTIONS"})
 STAGES = ("vis_enc", "core_gen", "other")
 # Where a request was when its deadline passed (or was known to be unmeetable, at admission).
 DEADLINE_STAGES = ("admission", "upload", "decode", "queue", "vis_enc", "prefix", "step")
@@ -103,6 +105,7 @@ class Metrics:
         self.registry.register(_CudaMemoryCollector(device))
 
     def observe_request(self, handler: str, method: str, code: int, seconds: float) -> None:
+        method = method if method in METHODS else "other"
         self.requests.labels(handler, method, str(code)).inc()
         self.request_duration.labels(handler, method).observe(seconds)
 

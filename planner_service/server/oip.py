@@ -9,7 +9,9 @@ Inputs (the model metadata lists them):
 - `seed` INT64 [1], optional (random when absent, always returned).
 Every value goes through the same validation as /v1/plan (schemas.EgoState: finite, physically plausible, one-hot),
 so the same input is refused the same way. Request `parameters`: `timeout` (microseconds, Triton's name; the
-stricter of it and X-Request-Timeout-Ms wins) and `binary_data_output`.
+stricter of it and X-Request-Timeout-Ms wins) and `binary_data_output`. What a request holds is bounded before
+it is built: the JSON's values (`max_json_values`, from the checkpoint's shapes) before it is parsed, the
+inputs and outputs by the tensors a request can name, a BYTES tensor's elements by its shape as they are read.
 
 Outputs: `trajectory` FP32 [12, 3] (x, y, heading per pose, metres and radians, 0.5 s apart), `navsim_trajectory`
 FP32 [8, 3] (the first 8 poses) and `seed` INT64 [1]; the response's `parameters` carry the timing breakdown in
@@ -36,10 +38,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from planner_service.schemas import MAX_SEED, EgoState, PlanRequest
 from planner_service.server.errors import InvalidInput, MalformedRequest, UnsupportedMediaType
+from planner_service.server.parsing import check_json_values, header_int
 
 HEADER_LENGTH = "inference-header-content-length"
 DATATYPES = {"FP32": np.dtype("<f4"), "INT64": np.dtype("<i8")}  # the numeric datatypes the planner takes
 EGO_FIELDS = ("command", "velocity", "acceleration")
+INPUTS = ("images", "ego_states", "seed", *EGO_FIELDS)
 OUTPUTS = ("trajectory", "navsim_trajectory", "seed")
 CONTENT_TYPES = ("", "application/json", "application/octet-stream")
 
@@ -49,7 +53,8 @@ class _Strict(BaseModel):
 
 
 class InferParameters(_Strict):
-    timeout: int | None = Field(None, gt=0, description="deadline from arrival in microseconds (Triton's name)")
+    timeout: int | None = Field(None, gt=0, le=2**64 - 1,  # Triton's uint64; the deadline check refuses it after
+                                description="deadline from arrival in microseconds (Triton's name)")
     binary_data_output: bool | None = Field(None, description="all outputs in the binary tensor extension")
 
 
@@ -77,8 +82,16 @@ class RequestedOutput(_Strict):
 class InferRequest(_Strict):
     id: str | None = None
     parameters: InferParameters | None = None
-    inputs: list[InferInput]
-    outputs: list[RequestedOutput] | None = None
+    inputs: list[InferInput] = Field(max_length=len(INPUTS))
+    outputs: list[RequestedOutput] | None = Field(None, max_length=len(OUTPUTS))
+
+
+def max_json_values(cfg) -> int:
+    """JSON values an inference request may hold: every tensor element as JSON data (images, ego states or their
+    raw fields, seed), each tensor's rows and fields, the request's own fields; four times over."""
+    elements = cfg.history * (len(cfg.cameras) + cfg.state_dim) + 1
+    per_tensor = cfg.history + 16  # nested rows; name, datatype, shape, parameters, binary_data_size, data
+    return 4 * (elements + per_tensor * (len(INPUTS) + len(OUTPUTS)) + 16)
 
 
 def image_keys(cfg) -> list[str]:
@@ -119,11 +132,12 @@ def parse_infer(content_type: str, header_length: str | None, body: bytes, cfg) 
     if header_length is None:
         head, binary = body, b""
     else:
-        if not header_length.isdigit() or int(header_length) > len(body):
-            raise MalformedRequest(f"Inference-Header-Content-Length {header_length!r} is not a length within the "
-                                   f"{len(body)}-byte body", field="Inference-Header-Content-Length")
-        n = int(header_length)
+        n = header_int(header_length)
+        if n is None or n > len(body):
+            raise MalformedRequest(f"Inference-Header-Content-Length {header_length[:32]!r} is not a length within "
+                                   f"the {len(body)}-byte body", field="Inference-Header-Content-Length")
         head, binary = body[:n], body[n:]
+    check_json_values(head, max_json_values(cfg))
     try:
         req = InferRequest.model_validate_json(head)
     except ValidationError as exc:
@@ -153,8 +167,7 @@ def parse_infer(content_type: str, header_length: str | None, body: bytes, cfg) 
         raise MalformedRequest(f"{len(binary) - offset} binary bytes after the last tensor")
 
     history = cfg.history
-    known = {"images", "ego_states", "seed", *EGO_FIELDS}
-    unknown = sorted(tensors.keys() - known)
+    unknown = sorted(tensors.keys() - set(INPUTS))
     if unknown:
         raise InvalidInput(f"unknown input {unknown[0]!r}; inputs are images, ego_states (or command, velocity, "
                            "acceleration) and seed", field="inputs")
@@ -238,7 +251,10 @@ def _numbers(t: InferInput, blob: bytes | None, datatype: str, shape: list[int])
         if len(flat) != n or any(isinstance(v, bool) or not isinstance(v, ok) for v in flat):
             kind = "integers" if datatype == "INT64" else "numbers"
             raise InvalidInput(f"input {t.name!r}: data must be {n} JSON {kind} ({datatype} {shape})", field=t.name)
-        flat = [float(v) for v in flat] if datatype == "FP32" else flat
+        try:
+            flat = [float(v) for v in flat] if datatype == "FP32" else flat
+        except OverflowError:  # a JSON integer of hundreds of digits
+            raise InvalidInput(f"input {t.name!r}: a value is out of the FP32 range", field=t.name) from None
         if datatype == "FP32":
             flat = np.asarray(flat, np.float32).tolist()  # the tensor's precision, as the binary form gives it
     return np.asarray(flat, dtype=object).reshape(shape).tolist() if len(shape) > 1 else flat
@@ -251,6 +267,8 @@ def _bytes(t: InferInput, blob: bytes | None, shape: list[int], b64: bool = True
     if blob is not None:
         out, pos = [], 0
         while pos < len(blob):
+            if len(out) == n:  # counted as read: 4 zero bytes are an element, a 32 MB tensor 8 million of them
+                raise InvalidInput(f"input {t.name!r} holds more than {n} elements, shape {shape}", field=t.name)
             if pos + 4 > len(blob):
                 raise MalformedRequest(f"input {t.name!r}: a truncated element length", field=t.name)
             (size,) = struct.unpack_from("<I", blob, pos)

@@ -8,8 +8,9 @@ Two body forms carry the same content:
 request's deadline while it waits for them (a stalled upload is answered 503 at the deadline and its connection
 closed, never held); `split_body` is CPU work and runs on a worker thread, never on the event loop. A multipart
 body may hold at most `max_parts` parts with at most `max_part_header_bytes` of headers each: the parser stops
-at the first part over the limit (413), so a body of many tiny parts costs no more than its first few. Errors
-name the field
+at the first part over the limit (413), so a body of many tiny parts costs no more than its first few. JSON is
+refused by its count of values before it is parsed (`check_json_values`, 413): pydantic builds the whole JSON
+tree before any length check (400,000 ego states took ~450 MB and 4 s to reach the 422). Errors name the field
 (`request.ego_states.2.velocity.0`, `images.front_3`, part `rear_1`), and nothing a client sent is dropped:
 an unknown part or field is an error.
 """
@@ -19,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import binascii
+import re
 import time
 
 from pydantic import BaseModel, ValidationError
@@ -30,6 +32,26 @@ from planner_service.server.errors import (
 
 JSON_PART = "request"
 CLOSE = {"Connection": "close"}  # the body was not read to its end: the connection cannot carry another request
+MAX_JSON_VALUES = 4096  # values in a /v1 request's JSON: a plan needs about 100 (images as base64 strings)
+_DECIMAL = re.compile(rb"[0-9]{1,19}")  # a length header: ASCII digits (str.isdigit takes "\xb2", int refuses it)
+
+
+def header_int(raw: str | bytes | None) -> int | None:
+    """A length header's value as an int, or None when it is absent or not 1-19 ASCII decimal digits."""
+    if raw is None:
+        return None
+    raw = raw.encode("latin-1", "replace") if isinstance(raw, str) else raw  # starlette decodes headers so
+    return int(raw) if _DECIMAL.fullmatch(raw) else None
+
+
+def check_json_values(raw: bytes, cap: int, field: str | None = None) -> None:
+    """Refuse JSON that may hold more than `cap` values, before anything parses it. Every value but the first
+    follows a ',', '[' or '{', so their count bounds the values at C speed (base64 strings hold none of them)."""
+    n = raw.count(b",") + raw.count(b"[") + raw.count(b"{") + 1
+    if n > cap:
+        where = f"part {field!r}" if field else "the JSON"
+        raise PayloadTooLarge(f"{where} may hold {n:,d} JSON values (its ',', '[' and '{{' bytes), more than the "
+                              f"{cap:,d} a request may hold", field=field)
 
 
 async def read_body(request: Request, limit: int, deadline: float = float("inf")) -> bytes:
@@ -78,6 +100,7 @@ def split_body(content_type: str, body: bytes, multipart_model: type[BaseModel],
 
 
 def _validate(model: type[BaseModel], raw: bytes, prefix: str) -> BaseModel:
+    check_json_values(raw, MAX_JSON_VALUES, prefix or None)
     try:
         return model.model_validate_json(raw)
     except ValidationError as exc:

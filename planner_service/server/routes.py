@@ -32,7 +32,7 @@ VEHICLE_ID = Path(pattern=r"^[A-Za-z0-9_:-][A-Za-z0-9._:-]{0,63}$", description=
 _WHEN = {
     400: "body, header or image bytes unreadable", 401: "bearer token missing or wrong",
     404: "unknown model, session or route", 409: "streaming timestamp not after the vehicle's last one",
-    413: "body, part count or part headers over their limits", 415: "neither multipart/form-data nor JSON",
+    413: "body, part count, part headers or JSON values over their limits", 415: "neither multipart/form-data nor JSON",
     422: "valid syntax, invalid content", 503: "overload, deadline, admission, not ready",
 }
 

@@ -10,15 +10,19 @@ they are read, multipart part counts while parsing, decoded bytes before decodin
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+B64TOKEN = r"[A-Za-z0-9\-._~+/]+=*"  # RFC 6750 section 2.1: what a bearer credential can carry
+
 
 class Settings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="PLANNER_", extra="forbid")
+    # hide_input_in_errors: a refused api_token never reaches a log or a terminal
+    model_config = SettingsConfigDict(env_prefix="PLANNER_", extra="forbid", hide_input_in_errors=True)
 
     # -- model -----------------------------------------------------------------------------------
     checkpoint: Path | None = Field(None, description="checkpoint directory; None = the embedded default")
@@ -84,6 +88,15 @@ class Settings(BaseSettings):
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     access_log: bool = Field(True, description="one INFO line per API request (logger planner_service.access), "
                                                "written off the event loop; dropped and counted if the log stalls")
+
+    @field_validator("api_token")
+    @classmethod
+    def _bearer_syntax(cls, token: SecretStr | None) -> SecretStr | None:
+        """A token no `Authorization: Bearer` header can carry would refuse every request: refused at start-up."""
+        if token is not None and not re.fullmatch(B64TOKEN, token.get_secret_value()):
+            raise ValueError("must be an RFC 6750 bearer token: one or more of A-Z a-z 0-9 - . _ ~ + /, then "
+                             "optional '=' padding (no spaces, not empty)")
+        return token
 
     @field_validator("health_port", mode="before")
     @classmethod
