@@ -236,7 +236,8 @@ def probe(url: str, endpoints: tuple[str, ...], bodies, n: int, pids: list[int])
     return out
 
 
-def start_server(args, env: dict | None = None) -> tuple[subprocess.Popen, str]:
+def start_server(args, env: dict | None = None, cwd: str | None = None) -> tuple[subprocess.Popen, str]:
+    """`planner-service serve` on a free port, from `cwd` (its planner_service: `-m` puts the cwd first)."""
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
@@ -245,7 +246,7 @@ def start_server(args, env: dict | None = None) -> tuple[subprocess.Popen, str]:
     for flag in ("checkpoint", "dtype"):
         if getattr(args, flag):
             cmd += [f"--{flag}", getattr(args, flag)]
-    proc = subprocess.Popen(cmd, env={**os.environ, "PLANNER_MAX_QUEUE_SIZE": str(args.queue), **(env or {})})
+    proc = subprocess.Popen(cmd, cwd=cwd, env={**os.environ, "PLANNER_MAX_QUEUE_SIZE": str(args.queue), **(env or {})})
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and proc.poll() is None:

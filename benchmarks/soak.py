@@ -9,7 +9,12 @@ or `plan` (24 1080p JPEGs). Every request carries X-Request-Timeout-Ms (--timeou
 - answers by status code, late 200s (a 200 received more than --late-slack-ms after its send time plus the
   timeout: the goal is 0), 5xx other than the contract's 503 refusals (goal 0), deadline-met fraction;
 - latency p50/p99 of the 200s (from the scheduled send time) overall and per 60 s window;
-- the server's planner_deadline_exceeded_total by stage over the run.
+- the server's planner_deadline_exceeded_total by stage over the run, and from it the admission account:
+  admitted = requests not refused at arrival (503 `deadline_unmeetable` at stage admission, `busy`,
+  `queue_full`), those of them that expired after admission by stage (upload, decode: including the check after
+  parsing, queue, vis_enc, prefix, step) and their share of the admitted (goal <= 2%), and the answered share
+  (on-time 200s / requests);
+- the CPU that other processes used meanwhile, in cores (the machine may be shared).
 
     .venv/bin/python benchmarks/soak.py --vehicles 1 --endpoints stream --duration 1800 --save   # 30 min, 1 vehicle
     .venv/bin/python benchmarks/soak.py --vehicles 2 --endpoints plan stream --duration 600 --save --name overload
@@ -31,7 +36,8 @@ import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import add_output_flags, md_table, write_results  # noqa: E402
-from load import deadline_counts, multipart, outcome, pct, rss_mb, scrape, start_server, status_of  # noqa: E402
+from load import (  # noqa: E402
+    cpu_seconds, deadline_counts, multipart, outcome, pct, rss_mb, scrape, start_server, status_of)
 from load import BOUNDARY  # noqa: E402
 from planner_service.client import sample_ego_states, sample_images  # noqa: E402
 from planner_service.config import CAMERAS  # noqa: E402
@@ -45,6 +51,7 @@ async def soak(args, url: str, pid: int | None) -> dict:
                "x-request-timeout-ms": f"{args.timeout_ms:g}"}
     endpoints = [args.endpoints[v % len(args.endpoints)] for v in range(args.vehicles)]
     run_id = int(time.time())
+    pids = [p for p in (pid, os.getpid()) if p]
 
     def body(v: int, k: int) -> tuple[str, bytes]:
         if endpoints[v] == "plan":
@@ -62,11 +69,13 @@ async def soak(args, url: str, pid: int | None) -> dict:
             try:
                 r = await http.post(path, content=content, headers=headers)
                 status = status_of(r)
+                timing = r.json()["timing_ms"] if status == 200 else {}
             except httpx.TransportError as exc:
-                status = f"transport {type(exc).__name__}"
+                status, timing = f"transport {type(exc).__name__}", {}
             done = time.perf_counter()
             rows.append({"v": v, "endpoint": endpoints[v], "at_s": scheduled - t0, "status": status,
-                         "latency_ms": (done - scheduled) * 1e3, "sent_latency_ms": (done - sent) * 1e3})
+                         "latency_ms": (done - scheduled) * 1e3, "sent_latency_ms": (done - sent) * 1e3,
+                         "timing_ms": timing})
 
         async def sample_rss():
             while True:
@@ -74,7 +83,7 @@ async def soak(args, url: str, pid: int | None) -> dict:
                     rss.append((time.perf_counter() - t0, rss_mb(pid)))
                 await asyncio.sleep(args.rss_every)
 
-        before = scrape(url)
+        before, cpu0 = scrape(url), cpu_seconds(pids)
         t0 = time.perf_counter() + 0.05
         sampler = asyncio.create_task(sample_rss())
         tasks, n = [], int(round(args.duration * args.rate))
@@ -89,7 +98,28 @@ async def soak(args, url: str, pid: int | None) -> dict:
             rss.append((time.perf_counter() - t0, rss_mb(pid)))
         sampler.cancel()
         expired = deadline_counts(before, scrape(url))
-    return summarize(args, rows, rss, expired, endpoints)
+        (busy0, mine0), (busy1, mine1) = cpu0, cpu_seconds(pids)
+    other_cpu = max(0.0, (busy1 - busy0) - (mine1 - mine0)) / (time.perf_counter() - t0)
+    return {**summarize(args, rows, rss, expired, endpoints), "other_cpu_cores": other_cpu}
+
+
+def admission_account(codes: dict[str, int], expired: dict[str, int], ok: int) -> dict:
+    """Admitted = not refused at arrival; of those, the ones whose deadline passed (or was found unmeetable) after
+    admission, by stage, from the server's counter."""
+    requests = sum(codes.values())
+    refused = expired.get("admission", 0) + codes.get("503 busy", 0) + codes.get("503 queue_full", 0)
+    after = {s: n for s, n in expired.items() if s != "admission"}
+    admitted = requests - refused
+    return {"requests": requests, "refused_at_arrival": refused, "admitted": admitted,
+            "expired_after_admission": sum(after.values()), "expired_after_admission_by_stage": after,
+            "expired_after_admission_share": sum(after.values()) / max(1, admitted),
+            "answered_200": ok, "answered_share": ok / max(1, requests)}
+
+
+def _rounded(x):
+    if isinstance(x, dict):
+        return {k: _rounded(v) for k, v in x.items()}
+    return round(x) if x == x else None  # nan: nothing answered
 
 
 def summarize(args, rows, rss, expired, endpoints) -> dict:
@@ -112,16 +142,31 @@ def summarize(args, rows, rss, expired, endpoints) -> dict:
     growth = {"warm_mb": after_warmup[0], "end_mb": after_warmup[-1], "peak_mb": max(after_warmup),
               "growth_mb": after_warmup[-1] - after_warmup[0], "peak_growth_mb": max(after_warmup) - after_warmup[0],
               } if after_warmup else {}
+    per_endpoint = {e: {} for e in dict.fromkeys(endpoints)}
+    for r in rows:
+        c = per_endpoint[r["endpoint"]]
+        c[str(r["status"])] = c.get(str(r["status"]), 0) + 1
+    served = {}  # the server's own timing of the 200s: what admission's estimates track
+    for e in per_endpoint:
+        t = [r["timing_ms"] for r in rows if r["endpoint"] == e and r["timing_ms"]]
+        parts = {"model": [x["vis_enc"] + x["core_gen"] + x["other"] for x in t], "decode": [x["decode"] for x in t],
+                 "total": [x["total"] for x in t]}
+        served[e] = {k: {"p50": pct(v, 0.5), "p90": pct(v, 0.9), "max": max(v, default=float("nan"))}
+                     for k, v in parts.items()}
+    account = admission_account(codes, expired, ends.get("on_time", 0))
     return {
         "vehicles": args.vehicles, "endpoints": endpoints, "rate_hz": args.rate, "duration_s": args.duration,
-        "timeout_ms": args.timeout_ms, "requests": len(rows), "codes": codes, "outcomes": ends,
+        "timeout_ms": args.timeout_ms, "requests": len(rows), "codes": codes, "codes_by_endpoint": per_endpoint,
+        "served_timing_ms": served,
+        "outcomes": ends, "admission": account,
         "late_200": ends.get("late_200", 0), "other_5xx": other_5xx,
         "deadline_met_fraction": ends.get("on_time", 0) / max(1, len(rows)),
         "latency_ms": {"p50": pct(ok, 0.5), "p99": pct(ok, 0.99), "max": max(ok, default=float("nan"))},
         "expired_by_stage": expired, "rss_mb": [{"t_s": round(t, 1), "mb": round(m, 1)} for t, m in rss],
         "rss": growth, "windows": windows,
         "goals": {"late_200_zero": ends.get("late_200", 0) == 0, "other_5xx_zero": other_5xx == 0,
-                  "rss_growth_le_50mb": bool(growth) and growth["growth_mb"] <= 50},
+                  "rss_growth_le_50mb": bool(growth) and growth["growth_mb"] <= 50,
+                  "expired_after_admission_le_2pct": account["expired_after_admission_share"] <= 0.02},
     }
 
 
@@ -169,17 +214,29 @@ def main() -> None:
     windows = md_table(["from s", "requests", "200s", "p50 ms", "p99 ms"], [[
         w["from_s"], w["requests"], w["ok"], f"{w['p50_ms']:.0f}", f"{w['p99_ms']:.0f}"] for w in result["windows"]])
     rss_rows = md_table(["t s", "RSS MB"], [[r["t_s"], r["mb"]] for r in result["rss_mb"]])
+    adm = result["admission"]
+    account = md_table(["requests", "refused at arrival", "admitted", "expired after admission (by stage)",
+                        "of admitted", "answered 200 on time"], [[
+        adm["requests"], adm["refused_at_arrival"], adm["admitted"],
+        f"{adm['expired_after_admission']} {adm['expired_after_admission_by_stage']}",
+        f"{adm['expired_after_admission_share']:.1%}", f"{adm['answered_200']} ({adm['answered_share']:.1%})"]])
     md = (f"# Soak: {args.vehicles} vehicle(s) {' + '.join(result['endpoints'])} at {args.rate:g} Hz, "
           f"{args.duration:g} s ({os.cpu_count()} cores)\n\n"
           f"Server `{model['name']}` ({model['config']['preset']}, {model['dtype']}); X-Request-Timeout-Ms "
           f"{args.timeout_ms:g}; RSS growth from {args.warmup_s:g} s on. Goals: late 200s 0, other 5xx 0, growth "
-          f"<= 50 MB: {result['goals']}\n\n{summary}\n\nExpired by stage (server): {result['expired_by_stage']}\n\n"
+          f"<= 50 MB, expired after admission <= 2%: {result['goals']}\n\n{summary}\n\n"
+          f"Expired by stage (server): {result['expired_by_stage']}\n\nAdmission:\n\n{account}\n\n"
+          f"Server timing of the 200s (ms): {_rounded(result['served_timing_ms'])}\n\n"
+          f"By endpoint: {result['codes_by_endpoint']}; other processes' CPU meanwhile: "
+          f"{result['other_cpu_cores']:.2f} cores\n\n"
           f"Per minute:\n\n{windows}\n\nRSS:\n\n{rss_rows}\n")
     name = args.name or f"{args.vehicles}v-{int(args.duration)}s"
     write_results(f"soak-{name}", result, md, args)
     print(summary)
+    print(account)
     print(json.dumps({k: result[k] for k in ("requests", "codes", "late_200", "other_5xx", "deadline_met_fraction",
-                                             "latency_ms", "rss", "expired_by_stage", "goals")}))
+                                             "latency_ms", "rss", "expired_by_stage", "admission",
+                                             "codes_by_endpoint", "served_timing_ms", "other_cpu_cores", "goals")}))
 
 
 if __name__ == "__main__":

@@ -200,7 +200,8 @@ def test_admission_refuses_before_the_body_is_read_when_the_header_deadline_cann
     assert r.status_code == 503 and r.json()["error"]["code"] == "deadline_unmeetable"
     assert post(srv, "/v1/plan", files=multipart({"ego_states": EGO, "timeout_ms": 9000}, images)).status_code == 200
     text = metrics(srv)
-    assert _metric(text, 'planner_deadline_exceeded_total{stage="admission"}') >= 2
+    assert _metric(text, 'planner_deadline_exceeded_total{stage="admission"}') >= 1  # at arrival
+    assert _metric(text, 'planner_deadline_exceeded_total{stage="decode"}') >= 1  # after parsing: it was decoded
     assert _metric(text, 'planner_request_failures_total{reason="admission"}') >= 2
 
 

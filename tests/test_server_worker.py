@@ -1,5 +1,6 @@
-"""The inference worker and admission: micro-batching, earliest-deadline-first order, deadlines and cancellation
-checked at every stage boundary (work nobody waits for is dropped), queue bound, drain, service-time estimates."""
+"""The inference worker: micro-batching, earliest-deadline-first order, deadlines and cancellation checked at
+every stage boundary (work nobody waits for is dropped), queue bound, drain, the service times it measures
+(admission's own logic: tests/test_admission.py)."""
 
 import threading
 import time
@@ -11,7 +12,7 @@ import torch
 from planner_service.config import preset
 from planner_service.model.sv_wam import SVWAM, init_weights
 from planner_service.planner import Planner
-from planner_service.server.admission import Admission, ServiceTimes
+from planner_service.server.admission import MODEL, Admission, ServiceTimes, Ticket
 from planner_service.server.errors import ClientGone, DeadlineExpired, DeadlineUnmeetable, NotReady, QueueFull
 from planner_service.server.metrics import Metrics
 from planner_service.server.worker import InferenceWorker, Job
@@ -22,6 +23,7 @@ class GatedPlanner:
 
     def __init__(self, planner):
         self.planner, self.gate, self.waiting = planner, threading.Event(), threading.Event()
+        self.cfg = planner.cfg
         self.gate.set()
         self.batches: list[list[int]] = []
 
@@ -200,39 +202,58 @@ def test_a_batch_keeps_computing_while_one_of_its_jobs_is_still_wanted(planner, 
 def test_measured_plan_times_feed_the_service_time_estimate(planner, inputs):
     times = ServiceTimes()
     w = worker(planner, times=times)
-    w.submit(job(inputs, 8)).result(20)
+    j = job(inputs, 8)
+    j.ticket = Ticket("plan", j.deadline, 0, time.monotonic())
+    w.submit(j).result(20)
     assert times.estimate(("model", 1)) > 0
+    assert j.ticket.started is not None and j.ticket.finished  # admission no longer counts it as work ahead
     assert w.stop(10)
 
 
-# -- admission (a synthetic clock: the logic alone) ----------------------------------------------------------
-
-def test_admission_refuses_what_cannot_finish_by_its_deadline_counting_only_earlier_deadlines_ahead():
-    times = ServiceTimes(quantile=0.9)
-    for _ in range(5):
-        times.record(("model", 1), 0.2)
-    times.record(("intake", "plan"), 0.05)
-    a = Admission(times, retry_after_s=1)
-    now = 100.0
-    first = a.admit("plan", now + 0.45, now)  # empty queue: 0.05 intake + 0.2 plan fit in 450 ms
-    second = a.admit("plan", now + 0.45, now)  # 0.2 ahead + 0.2 own fit
-    with pytest.raises(DeadlineUnmeetable) as e:
-        a.admit("plan", now + 0.45, now)  # 0.4 ahead + 0.2 own do not
-    assert e.value.status == 503 and e.value.headers["Retry-After"] == "1"
-    assert a.admit("stream", now + 0.3, now)  # an earlier deadline goes first: nothing ahead of it
-    first.started = now - 0.15  # computing for 150 ms: 50 ms of it left
-    a.release(second)
-    assert a.work_ahead(now + 0.45, now) == pytest.approx(0.05 + 0.2)
-    a.release(first)
-    with pytest.raises(DeadlineUnmeetable):
-        a.admit("plan", now + 0.1, now)  # shorter than one plan, even alone
-    # Nothing of the endpoint admitted for probe_after_s: one is admitted anyway so the estimate stays current.
-    assert a.admit("plan", now + 2.6, now + 2.5).probe
-
-
-def test_admission_without_samples_admits_and_can_be_switched_off():
-    a = Admission(ServiceTimes())
-    assert a.admit("plan", 1.0, 0.99)
+def test_a_plan_stopped_at_its_deadline_is_measured_as_a_lower_bound(planner, inputs):
     times = ServiceTimes()
-    times.record(("model", 1), 5.0)
-    assert Admission(times, enabled=False).admit("plan", 1.0, 0.99)
+    j = job(inputs, 5, deadline_s=30)
+    j.ticket = Ticket("plan", j.deadline, 0, time.monotonic())
+    staged = StagePlanner(planner, lambda stage: stage == "step" and setattr(j, "deadline", time.monotonic()))
+    w = worker(staged, times=times)
+    w.submit(j)
+    with pytest.raises(DeadlineExpired):
+        j.future.result(20)
+    assert times.estimate(("model", 1)) > 0 and j.ticket.finished  # nothing finished, yet the time is measured
+    assert w.stop(10)
+
+
+def refusing_admission() -> Admission:
+    """Admission whose figures (plans of 60 s) refused a request 5 s ago."""
+    times = ServiceTimes()
+    times.record(MODEL, 60.0, time.monotonic() - 5)
+    admission = Admission(times, remeasure_after_s=2.0)
+    with pytest.raises(DeadlineUnmeetable):
+        admission.admit("plan", time.monotonic() + 1, time.monotonic())
+    return admission
+
+
+def test_the_idle_worker_times_a_plan_of_its_own_when_admission_refused_on_old_figures(planner):
+    admission, metrics = refusing_admission(), Metrics()
+    w = worker(planner, admission=admission, times=admission.times, metrics=metrics)
+    deadline = time.monotonic() + 20
+    while admission.times.estimate(MODEL) > 30 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert admission.times.estimate(MODEL) < 30  # a real plan's time, not the old 60 s
+    assert metrics.own_measurements._value.get() == 1  # once: nothing refused since
+    assert admission.admitted == 0  # its run is released
+    assert w.stop(10)
+
+
+def test_a_job_arriving_stops_the_workers_own_timing_run(planner, inputs):
+    admission, gated = refusing_admission(), GatedPlanner(planner)
+    gated.gate.clear()
+    w = worker(gated, admission=admission, times=admission.times)
+    assert gated.waiting.wait(20)  # the timing run is about to plan
+    j = job(inputs, 3)
+    w.submit(j)
+    gated.gate.set()
+    assert j.future.result(20)[0].seed == 3
+    assert gated.batches == [[0], [3]]  # the timing run started first, then stopped for the job
+    assert len(admission.times.recent(MODEL)) == 2  # the old 60 s and the job's time: the stopped run recorded nothing
+    assert w.stop(10)

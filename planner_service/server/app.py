@@ -124,6 +124,7 @@ class Runtime:
             t0 = time.monotonic()
             planner = self.planner_factory()
             self.startup["load_s"] = time.monotonic() - t0
+            self.admission.shared_cores = planner.device.type == "cpu"  # decode and plan share the cores
             self.status = "warming"
             batch_sizes = tuple(sorted({1, s.max_batch_size}))
             self.startup["warmup_ms"] = planner.warm_up(s.warmup_iters, batch_sizes) if s.warmup_iters else []
@@ -147,7 +148,8 @@ class Runtime:
             self.metrics.active_sessions.set_function(lambda: len(self.sessions))
             worker = InferenceWorker(planner, max_queue_size=s.max_queue_size, max_batch_size=s.max_batch_size,
                                      max_queue_delay_ms=s.max_queue_delay_ms, metrics=self.metrics,
-                                     retry_after_s=s.retry_after_s, name=str(planner.device), times=self.times)
+                                     retry_after_s=s.retry_after_s, name=str(planner.device), times=self.times,
+                                     admission=self.admission if s.admission else None)
             self.planner = planner
             worker.start()
             self.worker = worker

@@ -146,9 +146,13 @@ class PlanIntake:
             req, out = await asyncio.wait_for(asyncio.shield(work), self.due - time.monotonic())
         except TimeoutError:
             work.add_done_callback(_retrieve)
+            self.rt.times.record_at_least(("intake", self.endpoint), time.monotonic() - self.t_arrival)
             raise DeadlineExpired(stage="decode") from None
         except DecodeStopped:
-            raise (ClientGone() if self.gone else DeadlineExpired(stage="decode")) from None
+            if self.gone:
+                raise ClientGone() from None
+            self.rt.times.record_at_least(("intake", self.endpoint), time.monotonic() - self.t_arrival)
+            raise DeadlineExpired(stage="decode") from None
         now = time.monotonic()
         self.decode_ms = (now - t0) * 1e3
         self.due = deadline(self.request, self.header_timeout_ms, body_timeout_ms(req))  # the stricter, or default

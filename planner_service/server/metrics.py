@@ -77,6 +77,8 @@ class Metrics:
                                      "no request of the batch was still waited for", ["stage"], registry=r)
         for stage in ABORT_STAGES:
             self.plans_aborted.labels(stage)
+        self.own_measurements = Counter("planner_admission_measurements", "plans of random inputs the idle worker "
+                                        "timed because admission was refusing on old figures", registry=r)
         self.bodies_inflight = Gauge("planner_inflight_bodies", "request bodies being read or decoded", registry=r)
         self.body_bytes_inflight = Gauge("planner_inflight_body_bytes", "bytes reserved by bodies being read or "
                                          "decoded", registry=r)

@@ -14,6 +14,10 @@ still wanted; when none is, the rest of the batch's work is dropped (`planner_pl
 route whose deadline passes answers 503 at once and cancels its job (`cancel`): a queued job leaves the heap,
 a computing one is dropped at the next boundary. `job.stage` says where a job is: queue, vis_enc, prefix, step.
 
+With admission on, the idle worker also times a plan of random inputs when admission asks
+(`Admission.wants_measurement`: it refused on figures older than `remeasure_after_s`); the first job to arrive
+stops that run at its next stage boundary.
+
 `stop()` drains: it refuses new jobs, finishes every queued one, then joins the thread.
 Clocks: `time.monotonic()` seconds for deadlines and queue time.
 """
@@ -34,6 +38,8 @@ import numpy as np
 from planner_service.planner import PlanAborted
 from planner_service.server.errors import ClientGone, DeadlineExpired, NotReady, QueueFull
 
+IDLE_CHECK_S = 0.25  # how often an idle worker with admission asks whether to time a plan of its own
+
 log = logging.getLogger(__name__)
 
 
@@ -45,7 +51,7 @@ class Job:
     deadline: float  # time.monotonic() after which the job is not worth computing
     future: Future = field(default_factory=Future)  # -> (Plan, queue_ms)
     enqueued: float = field(default_factory=time.monotonic)
-    ticket: object | None = None  # admission.Ticket: told when the job starts computing
+    ticket: object | None = None  # admission.Ticket: told when the job starts and stops computing
     cancelled: bool = False
     stage: str = "queue"  # queue -> vis_enc -> prefix -> step
     request_id: str = ""  # for the log of a failed batch (the access log line carries it too)
@@ -56,7 +62,7 @@ class Job:
 
 class InferenceWorker:
     def __init__(self, planner, *, max_queue_size: int, max_batch_size: int = 1, max_queue_delay_ms: float = 0.0,
-                 metrics=None, retry_after_s: int = 1, name: str = "cpu", times=None):
+                 metrics=None, retry_after_s: int = 1, name: str = "cpu", times=None, admission=None):
         self.planner = planner
         self.max_queue_size = max_queue_size
         self.max_batch_size = max_batch_size
@@ -64,6 +70,8 @@ class InferenceWorker:
         self.metrics = metrics
         self.retry_after_s = retry_after_s
         self.times = times  # admission.ServiceTimes: records ("model", batch size) seconds
+        self.admission = admission  # admission.Admission: asks the idle worker to time a plan of its own
+        self._own_inputs = None  # (mosaics, ego states) of that timing run, built on its first use
         self._heap: list[tuple[float, int, Job]] = []  # (deadline, arrival, job)
         self._seq = itertools.count()
         self._cond = threading.Condition()  # guards the heap, _accepting and _stopping
@@ -130,7 +138,9 @@ class InferenceWorker:
     def _next_batch(self) -> list[Job] | None:
         with self._cond:
             while not self._heap and not self._stopping:
-                self._cond.wait()
+                if self.admission is not None and self.admission.wants_measurement(time.monotonic()):
+                    return []
+                self._cond.wait(None if self.admission is None else IDLE_CHECK_S)
             if not self._heap:
                 return None  # stopping and drained
             batch = [heapq.heappop(self._heap)[2]]
@@ -146,9 +156,40 @@ class InferenceWorker:
             self._observe_queue()
             return batch
 
+    @staticmethod
+    def _done(live: list[Job]) -> None:
+        for job in live:  # admission stops counting it as computing
+            if job.ticket is not None:
+                job.ticket.finished = True
+
     def _run(self) -> None:
         while (batch := self._next_batch()) is not None:
-            self._run_batch(batch)
+            if batch:
+                self._run_batch(batch)
+            else:
+                self._measure()
+
+    def _measure(self) -> None:
+        """Time one plan of random inputs for admission, which measures only what it admitted otherwise; the
+        first job to arrive stops it at the next stage boundary (then nothing is recorded)."""
+        if self._own_inputs is None:
+            x = self.planner.cfg.dummy_inputs(batch=1, seed=0)
+            self._own_inputs = (x["mosaics"].numpy(), x["ego_states"].numpy())
+        ticket = self.admission.measuring(time.monotonic())
+        start = time.monotonic()
+        try:
+            self.planner.plan(*self._own_inputs, [0], abort=lambda stage: bool(self._heap) or self._stopping)
+        except PlanAborted:
+            return
+        except Exception:  # noqa: BLE001 - the worker must outlive its own timing run
+            log.exception("the worker's timing run failed")
+            return
+        finally:
+            ticket.finished = True
+            self.admission.release(ticket)
+        self.admission.times.record(("model", 1), time.monotonic() - start)
+        if self.metrics is not None:
+            self.metrics.own_measurements.inc()
 
     def _run_batch(self, batch: list[Job]) -> None:
         start = time.monotonic()
@@ -179,16 +220,22 @@ class InferenceWorker:
             plans = self.planner.plan([j.mosaics for j in live], np.stack([j.ego_states for j in live]),
                                       [j.seed for j in live], abort=abort)
         except PlanAborted as exc:
+            self._done(live)
+            now = time.monotonic()
+            if self.times is not None and any(now >= j.deadline for j in live):  # stopped at a deadline
+                self.times.record_at_least(("model", len(live)), now - start, now)
             if m is not None:
                 m.plans_aborted.labels(exc.stage).inc()
             for job in live:
                 job.future.set_exception(ClientGone() if job.cancelled else DeadlineExpired(stage=exc.stage))
             return
         except Exception as exc:  # noqa: BLE001 - every waiting request must get an answer
+            self._done(live)
             log.exception("batch of %d plans failed (request_id=%s)", len(live), ",".join(j.request_id for j in live))
             for job in live:
                 job.future.set_exception(exc)
             return
+        self._done(live)
         if self.times is not None:
             self.times.record(("model", len(live)), time.monotonic() - start)
         if m is not None:
