@@ -1,6 +1,6 @@
 """SV-WAM checkpoints: the directory format, a verifying memory-mapped loader, the video-branch strip, the demo.
 
-A checkpoint is a directory (DESIGN.md section 4):
+A checkpoint is a directory (docs/design.md#checkpoint-format):
     config.json                      {"format_version", "name", "version", "trained", "branches",
                                       "weights_dtype", "planner": PlannerConfig.to_dict()}
     model.safetensors                or shards model-0000N-of-0000M.safetensors + model.safetensors.index.json

@@ -46,7 +46,8 @@ WAN22_LATENTS_STD = (
 
 DTYPE_NAMES = ("float32", "bfloat16", "float16")  # the one internal spelling (torch's)
 DTYPE_ALIASES = {"fp32": "float32", "bf16": "bfloat16", "fp16": "float16"}  # accepted at the edges
-STAGES = ("vis_enc", "core_gen", "other")  # the planner's stages (DESIGN.md section 6); "total" is their sum
+# The planner's stages (docs/design.md#stage-vocabulary); "total" is their sum.
+STAGES = ("vis_enc", "core_gen", "other")
 ABORT_POINTS = ("vis_enc", "prefix", "step")  # where Planner.plan asks abort(stage)
 ENGINES = ("eager", "compile", "cuda-graph")  # how the engine runs core generation
 COMMANDS = ("serve", "plan", "strip", "import-wan", "make-demo", "inspect", "verify", "bench", "check-equivalence",

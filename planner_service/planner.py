@@ -5,7 +5,7 @@ generation (`planner_service.engine`: prefix pass into the preallocated K/V cach
 -> SE(2) accumulation. Each request's noise [12, 3] comes from its own seeded CPU `torch.Generator`
 (`engine.action_noise`), so a seed gives the same trajectory whatever batch it rides in.
 
-Timings use the paper's vocabulary (DESIGN.md section 6, `config.STAGES`), milliseconds per batch, on the
+Timings use the paper's vocabulary (docs/design.md#stage-vocabulary, `config.STAGES`), milliseconds per batch, on the
 project's one stage clock (`planner_service.clock.StageClock`: CUDA events on a GPU, read after one
 synchronize at the end):
 - vis_enc: reference clip build (uint8 -> device -> patchified [-1, 1], `preprocess.reference_patches`) + VAE

@@ -1,4 +1,5 @@
-"""The real-time contract end to end (DESIGN.md section 7) on a real uvicorn server and a tiny checkpoint.
+"""The real-time contract end to end (docs/design.md#the-real-time-contract) on a real uvicorn server and a tiny
+checkpoint.
 
 Every answer by its deadline (503 at the deadline even while computing, work nobody waits for dropped at the
 next stage boundary, a connection reset cancels), admission before the body, bounded bodies, headers, parts and

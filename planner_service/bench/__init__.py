@@ -7,7 +7,7 @@ between stages on a GPU, one synchronize at the end of a run; `time.perf_counter
    own stage timings; so the figures are the service's model stages;
 2. joint action-video with the action-centered mask, future video denoised alongside and decoded;
 3. w/o mask ("Ours (w/o mask)"): full attention over the joint sequence, decoding excluded, as in the paper.
-Stages use the paper's vocabulary (DESIGN.md section 6): vis_enc, core_gen, other, vae_dec (path 2 only),
+Stages use the paper's vocabulary (docs/design.md#stage-vocabulary): vis_enc, core_gen, other, vae_dec (path 2 only),
 total. Each stage is held against its floor: FLOPs (reference/wan22.md section 4) over a matmul peak and the
 bytes it must read over a copy bandwidth, both measured in the same run.
 

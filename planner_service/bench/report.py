@@ -1,4 +1,4 @@
-"""The latency report: the paper's figures (DESIGN.md section 6), the measured paths in the layout of the
+"""The latency report: the paper's figures (docs/design.md#stage-vocabulary), the measured paths in the layout of the
 paper's H20 and H800 tables, the floor table, the engines table and an optional stacked-bar plot.
 
 What it does not know: how figures were measured; it formats a result dict (see `cli.run`).
@@ -17,7 +17,7 @@ PATHS = {  # name -> (label in the H20 table, label in the H800 table)
     "joint": (None, "Joint action-video"),
     "nomask": ("Ours (w/o mask)", None),
 }
-# DESIGN.md section 6: the paper's figures, ms; None where the paper gives none.
+# docs/design.md#stage-vocabulary: the paper's figures, ms; None where the paper gives none.
 PAPER = {
     "h20": {"device": "NVIDIA H20", "rows": {
         "nomask": {"vis_enc": 438.4, "core_gen": 392.5, "other": 17.1, "total": 848.0, "total_std": 1.8},
@@ -125,7 +125,7 @@ def markdown(result: dict) -> str:
         f"{' with compiled norms' if r['vae_compile_norms'] else ''}; {r['weights']}. "
         "Stage means in ms; total mean ± std. The action-only rows are `Planner.plan`'s own stage timings "
         "(the service's code path); the joint paths use the model's joint forward on the same clock. "
-        "Paper rows from DESIGN.md section 6.", "",
+        "Paper rows from docs/design.md#stage-vocabulary.", "",
         "## Trajectory latency (the paper's H20 table layout; future-video decoding excluded)", "",
         table_h20(r["paths"]), "",
         "## Action-only vs joint action-video (the paper's H800 table layout)", "",

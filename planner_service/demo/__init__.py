@@ -6,7 +6,8 @@
 - `cameras`: the six pinhole cameras of the rig and a numpy/OpenCV renderer at any image size;
 - `data`: samples in the planner's frame and units (history mosaics, ego states, 12 future poses, normalized
   actions, future frames) and the precomputed latent dataset the trainer reads;
-- `train`: the flow-matching trainer of the joint sequence under the action-centered mask (DESIGN.md section 8);
+- `train`: the flow-matching trainer of the joint sequence under the action-centered mask
+  (docs/design.md#training-form);
 - `evaluate`: open-loop and closed-loop evaluation;
 - `drive`: the world as a vehicle client of the real service.
 

@@ -388,7 +388,7 @@ def _model_episodes(ckpt: str, seeds: list[int], seconds: float, expert_progress
 
 def encoder_probe(data_dirs, cfg, max_samples: int = 1200, ridge: float = 10.0, seed: int = 0) -> dict:
     """How much of the road the fixed random VAE encoder keeps: a linear ridge probe from the front view's slot
-    of the last reference latent frame (as DESIGN.md section 8) to quantities the planner needs, R^2 on a
+    of the last reference latent frame (as docs/design.md#training-form) to quantities the planner needs, R^2 on a
     held-out fifth of the samples (split by episode). Labels are re-simulated from each sample's (seed, tick), with
     the disturbed expert for the perturbed episodes."""
     feats, labels, groups = [], [], []

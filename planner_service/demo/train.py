@@ -1,6 +1,6 @@
 """The demo trainer: flow matching on the joint sequence [S, V_ref, A_t, V_fut_t] under the action-centered mask.
 
-Training form (DESIGN.md section 8):
+Training form (docs/design.md#training-form):
 - x_t = (1 - t) x_0 + t eps for the normalized actions A_0 and the future latents Z_0^fut alike, one t per
   sample; targets v_a = eps_a - A_0 and v_z = eps_z - Z_0^fut; loss
   lambda_act mean||v_a_hat - v_a||^2 + lambda_vid mean||v_z_hat - v_z||^2;

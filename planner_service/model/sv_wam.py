@@ -1,6 +1,6 @@
 """SV-WAM: the Wan2.2 DiT and VAE plus state/action tokenizers and an action head, with the action-centered mask.
 
-Token sequence (DESIGN.md section 3):
+Token sequence (docs/design.md#tokens-and-the-action-centered-mask):
     training / joint   Y = [S (history), V_ref (ref_tokens), A_t (action_tokens), V_fut_t (fut_tokens)]
     deployed           Y = [S, V_ref, A_t]
 Mask: S and V_ref attend to S + V_ref only; A attends to S + V_ref + A; V_fut attends to everything. So the prefix
