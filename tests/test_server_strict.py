@@ -209,6 +209,18 @@ def test_an_image_key_with_a_non_ascii_frame_digit_is_422(served, images):
     assert r.status_code == 422 and r.json()["error"]["code"] == "unknown_image", r.text
 
 
+@pytest.mark.parametrize("length", [71, 300])
+def test_a_multipart_boundary_longer_than_rfc_2046_allows_is_400_not_500(served, length):
+    """Found by the fuzz campaign: python-multipart refuses boundaries over 256 bytes in its constructor, which
+    ran outside the parse's error mapping (a 500)."""
+    boundary = "b" * length
+    body = f"--{boundary}\r\nContent-Disposition: form-data; name=\"request\"\r\n\r\n{{}}\r\n--{boundary}--\r\n"
+    r = httpx.post(served.url + "/v1/plan", content=body.encode(), timeout=30,
+                   headers={"content-type": f"multipart/form-data; boundary={boundary}"})
+    assert r.status_code == 400 and r.json()["error"]["code"] == "malformed_request", r.text
+    assert "RFC 2046" in r.json()["error"]["message"]
+
+
 # -- authorization -------------------------------------------------------------------------------------------
 
 def test_two_authorization_headers_are_malformed_whichever_comes_first(served):

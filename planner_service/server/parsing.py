@@ -32,6 +32,7 @@ from planner_service.server.errors import (
 
 JSON_PART = "request"
 CLOSE = {"Connection": "close"}  # the body was not read to its end: the connection cannot carry another request
+MAX_BOUNDARY = 70  # RFC 2046 section 5.1.1: a multipart boundary is 1 to 70 characters
 MAX_JSON_VALUES = 4096  # values in a /v1 request's JSON: a plan needs about 100 (images as base64 strings)
 _DECIMAL = re.compile(rb"[0-9]{1,19}")  # a length header: ASCII digits (str.isdigit takes "\xb2", int refuses it)
 
@@ -118,6 +119,9 @@ def _validate(model: type[BaseModel], raw: bytes, prefix: str) -> BaseModel:
 def _multipart_parts(body: bytes, boundary: bytes | None, max_parts: int, max_header_bytes: int) -> dict[str, bytes]:
     if not boundary:
         raise MalformedRequest("multipart content type has no boundary")
+    if len(boundary) > MAX_BOUNDARY:  # python-multipart's own limit (256) raised before any part was read
+        raise MalformedRequest(f"multipart boundary of {len(boundary)} bytes: RFC 2046 allows 1 to {MAX_BOUNDARY}",
+                               field="Content-Type")
     parts: dict[str, bytes] = {}
     current: dict = {}
     count = [0]
@@ -160,11 +164,12 @@ def _multipart_parts(body: bytes, boundary: bytes | None, max_parts: int, max_he
         parts[name] = b"".join(current["data"])
 
     ended = []
-    parser = MultipartParser(boundary, {
-        "on_end": lambda: ended.append(True), "on_part_begin": on_part_begin, "on_header_field": on_header_field, "on_header_value": on_header_value,
-        "on_header_end": on_header_end, "on_part_data": on_part_data, "on_part_end": on_part_end,
-    })
     try:
+        parser = MultipartParser(boundary, {
+            "on_end": lambda: ended.append(True), "on_part_begin": on_part_begin, "on_header_field": on_header_field,
+            "on_header_value": on_header_value, "on_header_end": on_header_end, "on_part_data": on_part_data,
+            "on_part_end": on_part_end,
+        })
         parser.write(body)
         parser.finalize()
     except (MalformedRequest, InvalidInput, PayloadTooLarge):
