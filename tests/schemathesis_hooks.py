@@ -25,7 +25,8 @@ def before_call(ctx, case, kwargs):
         for part in (body, body.get("request")):
             if isinstance(part, dict) and isinstance(part.get("seed"), float) and part["seed"].is_integer():
                 part["seed"] = int(part["seed"])
-        for tensor in body.get("inputs") or ():
+        inputs = body.get("inputs")
+        for tensor in inputs if isinstance(inputs, list) else ():  # negative cases may send any JSON there
             if isinstance(tensor, dict) and tensor.get("name") == "seed" and isinstance(tensor.get("data"), list):
                 tensor["data"] = [int(v) if isinstance(v, float) and v.is_integer() else v for v in tensor["data"]]
 

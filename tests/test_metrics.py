@@ -20,6 +20,7 @@ FAMILIES = {
     "planner_request_failures": ("counter", {"reason"}),
     "planner_deadline_exceeded": ("counter", {"stage"}),
     "planner_plans_aborted": ("counter", {"stage"}),
+    "planner_admission_measurements": ("counter", set()),
     "planner_request_duration_seconds": ("histogram", {"handler", "method"}),
     "planner_queue_duration_seconds": ("histogram", set()),
     "planner_decode_duration_seconds": ("histogram", set()),

@@ -160,7 +160,7 @@ def _infer_request(keys: list[str], history: int, max_timeout_ms: float) -> dict
     seed = tensor("seed", "INT64", [1], {
         "type": "array", "minItems": 1, "maxItems": 1,
         "items": {"type": "integer", "minimum": 0, "maximum": schemas.MAX_SEED}}, "optional; returned")
-    outputs = {"type": "array", "items": {
+    outputs = {"type": "array", "maxItems": 3, "items": {  # at most one request per output
         "type": "object", "required": ["name"], "additionalProperties": False,
         "properties": {"name": {"enum": ["trajectory", "navsim_trajectory", "seed"]},
                        "parameters": {"type": "object", "additionalProperties": False,
