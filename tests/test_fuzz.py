@@ -41,7 +41,7 @@ def test_the_lossless_jpeg_crashes_the_bare_decoder_and_is_refused_by_the_servic
     in front, dies of a signal in its child; through the service's path the same bytes are refused by name."""
     data = forge.lossless_rgb(1920, 1080)
     bare = _replay(tmp_path, "raw-jpeg", {"lossless.jpg": data})["lossless.jpg"]
-    assert bare["outcome"].startswith(("signal:", "refused:")), bare
+    assert bare["outcome"].startswith("signal:"), bare  # SIGSEGV in libjpeg-turbo's reduced-scale decode
     served = _replay(tmp_path, "image", {"lossless.jpg": data})["lossless.jpg"]
     assert served["outcome"] == "refused:unsupported_format", served
 
