@@ -177,3 +177,13 @@ def test_on_shared_cores_an_arrival_whose_decode_would_make_the_computing_plan_l
         a.admit("plan", NOW + 10, NOW)  # in time itself, but its 0.1 s decode would end the running plan at 0.22
     running.deadline = NOW + 0.3
     assert a.admit("plan", NOW + 10, NOW)  # with room for the decode: admitted
+
+
+# -- at start-up ---------------------------------------------------------------------------------------------------
+
+def test_a_started_server_has_timed_each_endpoints_decode_before_any_request(serve):
+    """The first request of each endpoint is not admitted blind: start-up decoded a full-HD request of each."""
+    rt = serve().rt
+    est = rt.times.snapshot()
+    assert est["intake/plan"] > est["intake/stream"] > 0  # 24 images against 6
+    assert rt.startup["intake_ms"] == {k: round(v * 1e3, 1) for k, v in est.items() if k.startswith("intake")}

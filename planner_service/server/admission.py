@@ -20,7 +20,8 @@ and after parsing with the final deadline and its intake done. A refusal is `Dea
 Retry-After: when the work ahead will have cleared); after parsing it counts under stage `decode`, as the
 request had been admitted and decoded.
 
-Until a key has samples its estimate is 0 (admit; the first answers measure it). Admitted work is what is
+Start-up measures the model (warm-up plans) and each endpoint's decode of a full-HD request (app.py), so no
+first request is admitted blind; a key without samples estimates 0. Admitted work is what is
 measured, so after a slow spell that refused everything the figures would never come down: when admission has
 refused since the model was last measured, `remeasure_after_s` ago or more, the idle worker times a plan of
 random inputs of its own (`wants_measurement`, `measuring`: scheduled like a computing request, stopped by the

@@ -37,8 +37,9 @@ from starlette.routing import Match
 
 from planner_service import __version__
 from planner_service.allocator import retain_freed_memory
-from planner_service.preprocess import DecodePool
+from planner_service.preprocess import DecodePool, decode_camera_set, decode_frames
 from planner_service.responses import model_info
+from planner_service.samples import sample_images
 from planner_service.server import openapi as openapi_doc
 from planner_service.server import routes
 from planner_service.server.access import AccessLog
@@ -133,6 +134,8 @@ class Runtime:
                 self.times.record(("model", 1), ms / 1e3)
             if warm_ms:
                 self._check_default_deadline(statistics.median(warm_ms))
+            if s.admission and s.warmup_iters:
+                self._measure_intake(planner.cfg)
             check = planner.self_check(s.self_check_tolerance)  # cached vs explicit mask; engine vs eager
             self.startup["self_check"] = check
             if not check["ok"]:
@@ -167,6 +170,22 @@ class Runtime:
             self.status = "failed"
             if self.on_fatal is not None:
                 self.on_fatal()
+
+    def _measure_intake(self, cfg) -> None:
+        """Time the decode of a full-HD request of each endpoint, as its parse threads run it: until a client's
+        intake is measured, admission counts this much (a lower bound: no upload, no parsing) instead of 0, which
+        would admit the first request of each endpoint blind."""
+        jpeg = sample_images(history=1, cameras=cfg.cameras[:1], per_frame=False)[cfg.cameras[0]]  # ~250 KB
+        args = routes.decode_args(self, None)
+        runs = {"plan": lambda: decode_frames({f"{c}_{t}": jpeg for t in range(cfg.history) for c in cfg.cameras},
+                                              cfg, **args),
+                "stream": lambda: decode_camera_set(dict.fromkeys(cfg.cameras, jpeg), cfg, **args)}
+        for endpoint, run in runs.items():
+            t0 = time.monotonic()
+            run()
+            self.times.record(("intake", endpoint), time.monotonic() - t0)
+        self.startup["intake_ms"] = {k: round(v * 1e3, 1) for k, v in self.times.snapshot().items()
+                                     if k.startswith("intake")}
 
     def _check_default_deadline(self, plan_ms: float) -> None:
         """Say at start-up when one plan alone outlasts the default deadline (a slow device: float32 on an

@@ -164,7 +164,7 @@ async def infer(name: str, request: Request, rt=Depends(get_runtime), rid: str =
         parsed = oip.parse_infer(content_type, header_length, body, rt.planner.cfg)
         del body
         try:
-            mosaics = decode_frames(parsed.images, rt.planner.cfg, **_decode_args(rt, stop))
+            mosaics = decode_frames(parsed.images, rt.planner.cfg, **decode_args(rt, stop))
         except InputError as exc:
             key = f"{exc.camera}_{exc.frame}" if exc.camera and exc.frame is not None else None
             raise _image_error(exc, key) from None
@@ -224,7 +224,7 @@ def _split(rt, content_type: str, body: bytes, multipart_model, json_model):
                       max_part_header_bytes=st.max_part_header_bytes)
 
 
-def _decode_args(rt, stop) -> dict:
+def decode_args(rt, stop) -> dict:
     st = rt.settings
     return {"fast": st.fast_decode, "pool": rt.decode_pool, "stop": stop,
             "limits": DecodeLimits(st.max_image_decoded_bytes, st.max_request_decoded_bytes)}
@@ -239,7 +239,7 @@ def _parse_history(rt, content_type: str, body: bytes, stop=None):
         raise InvalidInput(f"ego_states must hold {cfg.history} states (oldest first), got {len(req.ego_states)}",
                            field="ego_states")
     try:
-        return req, decode_frames(images, cfg, **_decode_args(rt, stop))
+        return req, decode_frames(images, cfg, **decode_args(rt, stop))
     except InputError as exc:
         key = f"{exc.camera}_{exc.frame}" if exc.camera and exc.frame is not None else None
         raise _image_error(exc, key) from None
@@ -250,7 +250,7 @@ def _parse_step(rt, content_type: str, body: bytes, stop=None):
     req, images = _split(rt, content_type, body, schemas.VehicleFrame, schemas.VehicleFrameJSON)
     del body
     try:
-        return req, decode_camera_set(images, rt.planner.cfg, **_decode_args(rt, stop))
+        return req, decode_camera_set(images, rt.planner.cfg, **decode_args(rt, stop))
     except InputError as exc:
         raise _image_error(exc, exc.camera) from None
 
