@@ -38,23 +38,20 @@ import dataclasses
 import json
 import logging
 import statistics
-import sys
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import (  # noqa: E402
+from benchmarks.common import (
     add_output_flags, device_name, device_slug, matmul_peak_flops, md_table, memory_bandwidth, stats, time_ms,
     write_results)
 
-from planner_service.bench.paths import build_model  # noqa: E402
-from planner_service.bench.work import prefix_flops, step_bytes, step_flops  # noqa: E402
-from planner_service.config import ENGINES, PlannerConfig, dtype_name, preset, torch_dtype  # noqa: E402
-from planner_service.engine import Engine  # noqa: E402
-from planner_service.model import cpu_kernels  # noqa: E402
-from planner_service.model import dit as dit_module  # noqa: E402
-from planner_service.model.sv_wam import euler  # noqa: E402
+from planner_service.bench.paths import build_model
+from planner_service.bench.work import prefix_flops, step_bytes, step_flops
+from planner_service.config import ENGINES, PlannerConfig, dtype_name, preset, torch_dtype
+from planner_service.engine import Engine
+from planner_service.model import cpu_kernels
+from planner_service.model import dit as dit_module
+from planner_service.model.sv_wam import euler
 
 # --fusion-ab's forms: "none" is the plain model with the step kernels it serves with (on an AVX2 CPU the hand-written
 # GEMM and attention of `cpu_kernels`, `dit.small_m_kernel` and `dit.few_query_kernel`; else oneDNN's small-M GEMM,

@@ -27,21 +27,18 @@ import json
 import os
 import signal
 import socket
-import sys
 import threading
 import time
 import zlib
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import httpx
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_output_flags, md_table, write_results  # noqa: E402
-from load import BOUNDARY, multipart, rss_mb, scrape, start_server  # noqa: E402
-from planner_service.client import sample_ego_states, sample_images  # noqa: E402
-from planner_service.config import CAMERAS  # noqa: E402
+from benchmarks.common import add_output_flags, md_table, write_results
+from benchmarks.load import BOUNDARY, multipart, rss_mb, scrape, start_server
+from planner_service.client import sample_ego_states, sample_images
+from planner_service.config import CAMERAS
 
 EGO = sample_ego_states()
 HEADERS = {"content-type": f"multipart/form-data; boundary={BOUNDARY}"}

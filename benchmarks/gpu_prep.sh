@@ -7,7 +7,7 @@
 #   Python 3.12 with torch (CUDA), numpy, safetensors, opencv-python-headless, prometheus-client, httpx, h11, anyio
 #   and click (IMAGE_HAS), but not FastAPI, pydantic, uvicorn or simplejpeg, so neither the harness nor the service
 #   imports there without these.
-# - base/<commit>/: the files `benchmarks/vae_ab.py --base` reads at that revision (the GPU script's VAE A/B).
+# - base/<commit>/: the files `python -m benchmarks.experiments.vae_ab --base` reads at that revision (the GPU script's VAE A/B).
 # `benchmarks/latency_gpu.sh` installs the wheels with pip --no-index before its first step.
 #
 #   bash benchmarks/gpu_prep.sh            # then run latency_gpu.sh there (its header has the command)

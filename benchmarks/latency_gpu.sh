@@ -12,7 +12,7 @@
 #      none, prefix and step interleaved (core.py --fusion-ab), and batching across vehicles (the prefix and a
 #      step at B = 1, 2, 4: core.py --batches);
 #   4. memory over 200 plans with the cuda-graph engine: CUDA allocator and RSS flat, the K/V cache one storage;
-#   5. the VAE encode against the revision before the channels-last norm/attention changes (vae_ab.py: both
+#   5. the VAE encode against the revision before the channels-last norm/attention changes (benchmarks.experiments.vae_ab: both
 #      sides on CUDA, same weights).
 # Steps run in that order (most wanted first) under one deadline, BUDGET_S seconds from the start: each step's
 # time limit is cut to what is left, and a step is skipped when under a minute is left. A failed step does not
@@ -79,16 +79,16 @@ nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,power.limit --format=csv 
 step imports 60 "$PY" -c "import planner_service.server.app, planner_service.bench, torch; \
 print('torch', torch.__version__, 'device', torch.cuda.get_device_name() if torch.cuda.is_available() else 'cpu')"
 [ "$status" -eq 0 ] || finish
-step latency 240 "$PY" benchmarks/latency.py --preset "$PRESET" --device "$DEVICE" --dtype "$DTYPE" \
+step latency 240 "$PY" -m benchmarks.latency --preset "$PRESET" --device "$DEVICE" --dtype "$DTYPE" \
   --warmup "$WARMUP" --samples "$SAMPLES" --engine eager --engines "$ENGINES" --out "$RES" --plot
 [ -f "$CKPT/manifest.json" ] || step make-checkpoint 200 "$PY" -m planner_service.cli make-demo \
   --preset "$PRESET" --dtype "$DTYPE" --prompt-tokens "${PROMPT_TOKENS:-32}" "$CKPT"
-step service-plan 150 "$PY" benchmarks/service_plan.py --checkpoint "$CKPT" --device "$DEVICE" --dtype "$DTYPE" \
+step service-plan 150 "$PY" -m benchmarks.service_plan --checkpoint "$CKPT" --device "$DEVICE" --dtype "$DTYPE" \
   --engine "$ENGINE" --warmup "$WARMUP" --requests "$SAMPLES" --out "$RES"
-step core-fusion 120 "$PY" benchmarks/core.py --preset "$PRESET" --device "$DEVICE" --dtypes "$DTYPE" \
+step core-fusion 120 "$PY" -m benchmarks.core --preset "$PRESET" --device "$DEVICE" --dtypes "$DTYPE" \
   --no-joint --fusion-ab --batches 1,2,4 --iters 10 --out "$RES" --name "core-$DEVICE-fusion"
-step plan-memory 90 "$PY" benchmarks/plan_memory.py --preset "$PRESET" --device "$DEVICE" --dtype "$DTYPE" \
+step plan-memory 90 "$PY" -m benchmarks.plan_memory --preset "$PRESET" --device "$DEVICE" --dtype "$DTYPE" \
   --engine "$ENGINE" --plans 200 --every 20 --out "$RES"
-step vae-ab 90 "$PY" -m benchmarks.vae_ab --preset "$PRESET" --device "$DEVICE" --dtype "$DTYPE" --base "$VAE_BASE" \
+step vae-ab 90 "$PY" -m benchmarks.experiments.vae_ab --preset "$PRESET" --device "$DEVICE" --dtype "$DTYPE" --base "$VAE_BASE" \
   --variants base,new --rounds 10 --warmup 3 --out "$RES" --name "vae-ab-$DEVICE"
 finish

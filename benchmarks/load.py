@@ -49,14 +49,12 @@ import statistics
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import httpx
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_output_flags, md_table, write_results  # noqa: E402
-from planner_service.client import sample_ego_states, sample_images  # noqa: E402
-from planner_service.config import CAMERAS  # noqa: E402
+from benchmarks.common import add_output_flags, md_table, write_results
+from planner_service.client import sample_ego_states, sample_images
+from planner_service.config import CAMERAS
 
 BOUNDARY = "loadbench0boundary"
 GOALS_MS = {"plan": 80.0, "stream": 25.0}

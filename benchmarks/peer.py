@@ -26,16 +26,14 @@ import json
 import logging
 import statistics
 import sys
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_output_flags, device_name, device_slug, md_table, stats, time_ms, write_results  # noqa: E402
+from benchmarks.common import add_output_flags, device_name, device_slug, md_table, stats, time_ms, write_results
 
-from planner_service.bench.paths import build_model  # noqa: E402
-from planner_service.config import dtype_name, preset, torch_dtype  # noqa: E402
-from planner_service.engine import Engine  # noqa: E402
+from planner_service.bench.paths import build_model
+from planner_service.config import dtype_name, preset, torch_dtype
+from planner_service.engine import Engine
 
 log = logging.getLogger("bench.peer")
 

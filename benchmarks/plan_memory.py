@@ -20,17 +20,14 @@ import argparse
 import json
 import logging
 import os
-import sys
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_output_flags, device_name, device_slug, md_table, write_results  # noqa: E402
+from benchmarks.common import add_output_flags, device_name, device_slug, md_table, write_results
 
-from planner_service.config import DTYPE_ALIASES, DTYPE_NAMES, ENGINES, preset, torch_dtype  # noqa: E402
-from planner_service.planner import Planner  # noqa: E402
+from planner_service.config import DTYPE_ALIASES, DTYPE_NAMES, ENGINES, preset, torch_dtype
+from planner_service.planner import Planner
 
 log = logging.getLogger("bench.plan_memory")
 

@@ -24,18 +24,15 @@ import argparse
 import json
 import logging
 import os
-import sys
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_output_flags, device_name, md_table, stats, time_ms, write_results  # noqa: E402
+from benchmarks.common import add_output_flags, device_name, md_table, stats, time_ms, write_results
 
-from planner_service.config import preset  # noqa: E402
-from planner_service.preprocess import decode_frames, default_pool, reference_clip  # noqa: E402
+from planner_service.config import preset
+from planner_service.preprocess import decode_frames, default_pool, reference_clip
 
 log = logging.getLogger("bench.preprocess")
 

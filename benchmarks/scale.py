@@ -32,18 +32,15 @@ import math
 import os
 import socket
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import httpx
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_output_flags, md_table, write_results  # noqa: E402
-from load import multipart, pct, status_of  # noqa: E402
-from planner_service.client import sample_ego_states, sample_images  # noqa: E402
-from planner_service.config import CAMERAS  # noqa: E402
-from planner_service.ray.router import rendezvous_rank  # noqa: E402
+from benchmarks.common import add_output_flags, md_table, write_results
+from benchmarks.load import multipart, pct, status_of
+from planner_service.client import sample_ego_states, sample_images
+from planner_service.config import CAMERAS
+from planner_service.ray.router import rendezvous_rank
 
 BOUNDARY = "loadbench0boundary"  # load.multipart's
 PAPER_PLAN_MS = {"H20 (paper)": 341.6, "H800 (paper)": 176.0}

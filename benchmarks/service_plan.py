@@ -39,12 +39,11 @@ from pathlib import Path
 
 import httpx
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_output_flags, device_name, md_table, write_results  # noqa: E402
+from benchmarks.common import add_output_flags, device_name, md_table, write_results
 
-from planner_service.client import PlannerClient  # noqa: E402
-from planner_service.config import DTYPE_ALIASES, DTYPE_NAMES, ENGINES, STAGES  # noqa: E402
-from planner_service.samples import sample_ego_states, sample_images  # noqa: E402
+from planner_service.client import PlannerClient
+from planner_service.config import DTYPE_ALIASES, DTYPE_NAMES, ENGINES, STAGES
+from planner_service.samples import sample_ego_states, sample_images
 
 log = logging.getLogger("bench.service_plan")
 

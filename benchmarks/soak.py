@@ -28,19 +28,16 @@ import asyncio
 import json
 import os
 import signal
-import sys
 import time
-from pathlib import Path
 
 import httpx
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_output_flags, md_table, write_results  # noqa: E402
-from load import (  # noqa: E402
+from benchmarks.common import add_output_flags, md_table, write_results
+from benchmarks.load import (
     cpu_seconds, deadline_counts, multipart, outcome, pct, rss_mb, scrape, start_server, status_of)
-from load import BOUNDARY  # noqa: E402
-from planner_service.client import sample_ego_states, sample_images  # noqa: E402
-from planner_service.config import CAMERAS  # noqa: E402
+from benchmarks.load import BOUNDARY
+from planner_service.client import sample_ego_states, sample_images
+from planner_service.config import CAMERAS
 
 
 async def soak(args, url: str, pid: int | None) -> dict:

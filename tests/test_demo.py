@@ -248,7 +248,7 @@ def test_state_dropout_zeroes_only_the_lateral_acceleration_of_the_dropped_sampl
 
 
 def test_the_image_use_benchmarks_forward_is_the_training_forward_and_its_weights_are_distributions():
-    from benchmarks.demo_image_use import velocity_and_attention
+    from benchmarks.experiments.demo_image_use import velocity_and_attention
     from planner_service.demo.train import joint_forward
 
     model = _tiny_model().eval()

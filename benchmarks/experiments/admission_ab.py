@@ -18,14 +18,12 @@ import asyncio
 import json
 import os
 import signal
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_output_flags, device_name, md_table, write_results  # noqa: E402
-from load import start_server  # noqa: E402
-from plan_ab import ROOT, checkout  # noqa: E402
-from soak import soak  # noqa: E402
+from benchmarks.common import add_output_flags, device_name, md_table, write_results
+from benchmarks.experiments.plan_ab import ROOT, checkout
+from benchmarks.load import start_server
+from benchmarks.soak import soak
 
 
 def run_side(root: Path, quantile: float | None, args) -> dict:

@@ -22,20 +22,18 @@ import copy
 import logging
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_output_flags, device_name, md_table, write_results  # noqa: E402
+from benchmarks.common import add_output_flags, device_name, md_table, write_results
 
-from planner_service.config import preset  # noqa: E402
-from planner_service.demo import autoencoder  # noqa: E402
-from planner_service.demo.data import split_seeds  # noqa: E402
-from planner_service.demo.evaluate import PROBE_NAMES, ridge_r2  # noqa: E402
-from planner_service.model.vae import WanVAE  # noqa: E402
-from planner_service.preprocess import reference_clip, reference_patches  # noqa: E402
+from planner_service.config import preset
+from planner_service.demo import autoencoder
+from planner_service.demo.data import split_seeds
+from planner_service.demo.evaluate import PROBE_NAMES, ridge_r2
+from planner_service.model.vae import WanVAE
+from planner_service.preprocess import reference_clip, reference_patches
 
 log = logging.getLogger("bench.demo_vae")
 

@@ -12,17 +12,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
-from pathlib import Path
 
 import torch
 from torch import nn
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_output_flags, device_name, md_table, write_results  # noqa: E402
+from benchmarks.common import add_output_flags, device_name, md_table, write_results
 
-from planner_service.model.dit import linear, pack_linear  # noqa: E402
+from planner_service.model.dit import linear, pack_linear
 
 SHAPES = ((1024, 1024), (4096, 1024), (1024, 4096), (3072, 3072), (9216, 3072), (14336, 3072), (3072, 14336))
 

@@ -19,18 +19,15 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import (  # noqa: E402
+from benchmarks.common import (
     add_output_flags, device_name, matmul_peak_flops, md_table, memory_bandwidth, write_results)
 
-from planner_service.model import cpu_kernels  # noqa: E402
+from planner_service.model import cpu_kernels
 
 SHAPES = {"5B": ((3072, 3072), (14336, 3072), (3072, 14336)),
           "small": ((1024, 1024), (4096, 1024), (1024, 4096)),

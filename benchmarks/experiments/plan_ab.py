@@ -21,10 +21,9 @@ import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_output_flags, md_table, write_results  # noqa: E402
+from benchmarks.common import add_output_flags, md_table, write_results
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 STAGES = ("vis_enc", "core_gen", "other", "total")
 
 
@@ -41,7 +40,7 @@ def checkout(rev: str) -> Path:
 
 def bench(root: Path, flags: list[str]) -> dict:
     """One harness run from `root` (cwd and PYTHONPATH, so its planner_service is the one imported: `-m` puts
-    the cwd first on sys.path); the stage stats of the action path."""
+    the cwd first on the import path); the stage stats of the action path."""
     env = {**os.environ, "PYTHONPATH": str(root)}
     code = ("import sys, planner_service; print('planner_service from', planner_service.__file__, file=sys.stderr); "
             "from planner_service.bench.cli import main; main(sys.argv[1:])")

@@ -39,7 +39,7 @@ from planner_service import preprocess
 from planner_service.model import vae as vae_new
 
 log = logging.getLogger("benchmarks.vae_ab")
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def module_at(rev: str, file: str = "planner_service/model/vae.py", name: str = "vae_base"):

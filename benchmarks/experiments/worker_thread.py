@@ -18,15 +18,12 @@ import json
 import os
 import resource
 import statistics
-import sys
 import threading
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_output_flags, device_name, md_table, write_results  # noqa: E402
+from benchmarks.common import add_output_flags, device_name, md_table, write_results
 
-from planner_service.checkpoint import default_checkpoint_dir  # noqa: E402
-from planner_service.planner import Planner  # noqa: E402
+from planner_service.checkpoint import default_checkpoint_dir
+from planner_service.planner import Planner
 
 STAGES = ("vis_enc", "core_gen", "total")
 
