@@ -1,14 +1,16 @@
 # Two entry points for a new machine: `make serve` and `make test`. Both create .venv on first use.
 PY := .venv/bin/python
-# Where no NVIDIA GPU is present, pin the CPU build of torch so pip never pulls a multi-GB CUDA wheel.
-TORCH_CPU := torch==2.13.0
+# torch is installed first, by tools/install_torch.py: where no NVIDIA GPU is present, the CPU build from the
+# PyTorch CPU wheel index (pip's configured index if that one cannot be reached), so pip never pulls the
+# multi-GB CUDA wheels; with a GPU, from pip's configured index.
+TORCH := torch==2.13.0
 
 .PHONY: install serve test
 
 .venv/installed: pyproject.toml
 	python3 -m venv .venv
 	$(PY) -m pip install -q --upgrade pip
-	if ! command -v nvidia-smi >/dev/null 2>&1; then $(PY) -m pip install -q "$(TORCH_CPU)"; fi
+	$(PY) tools/install_torch.py "$(TORCH)"
 	$(PY) -m pip install -q -e ".[dev]"
 	touch .venv/installed
 
