@@ -16,7 +16,7 @@ data (400 undecodable), strict input and bearer parsing, 57 invalid streaming fr
 retry of a streaming frame that got 503 (not 409), OIP `GET /v2` with tritonclient, and the exit status after
 SIGTERM (0 after a clean drain).
 
-    .venv/bin/python benchmarks/faults.py [--only slowloris stalled bombs parts] [--save]
+    .venv/bin/python -m benchmarks.faults [--only slowloris stalled bombs parts] [--save]
 Results: benchmarks/results/faults-cpu.{json,md} with --save (or --out DIR). The last line is one JSON object.
 """
 

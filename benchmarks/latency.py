@@ -6,8 +6,8 @@ docstring for what is measured and how. The action-only path is `Planner.plan` w
 (`--engine eager|compile|cuda-graph`). Results go to benchmarks/results/<device>-<preset>.{json,md} with
 `--save` (or to `--out DIR`); the last line printed is one JSON object.
 
-    python benchmarks/latency.py --preset small --warmup 1 --samples 5
-    python benchmarks/latency.py --preset wan2.2-ti2v-5b --paths action --warmup 1 --samples 3 --save
+    python -m benchmarks.latency --preset small --warmup 1 --samples 5
+    python -m benchmarks.latency --preset wan2.2-ti2v-5b --paths action --warmup 1 --samples 3 --save
 """
 
 import sys

@@ -33,8 +33,8 @@ computing (upload, decode or queue) and expired while computing (vis_enc, prefix
 ones are the server's own `planner_deadline_exceeded_total{stage}` over the level. Deadline-met fraction =
 200s on time / requests.
 
-    .venv/bin/python benchmarks/load.py [--vehicles 1 2] [--duration 20] [--dtype bfloat16] [--save]
-    .venv/bin/python benchmarks/load.py --url http://127.0.0.1:8000 --server-pid PID   # a running server
+    .venv/bin/python -m benchmarks.load [--vehicles 1 2] [--duration 20] [--dtype bfloat16] [--save]
+    .venv/bin/python -m benchmarks.load --url http://127.0.0.1:8000 --server-pid PID   # a running server
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ memory-mapped weights are counted as resident. `model.prepare()` (text K/V, RoPE
 Goal: peak <= bare + 1.25 x loaded weights' bytes, i.e. overhead ratio (peak - bare) / weights <= 1.25.
 Load wall time is reported too (one cold-ish run each; files were just written, so the page cache is warm).
 
-Run: .venv/bin/python benchmarks/load_memory.py
+Run: .venv/bin/python -m benchmarks.load_memory
 """
 
 from __future__ import annotations
@@ -125,7 +125,7 @@ def main() -> dict:
         "",
         md_table(["case", "shards", "dtypes", "weights MiB", "bare MiB", "peak MiB", "ratio", "peak after prepare MiB",
                   "load s"], rows),
-        "", f"Command: `python benchmarks/load_memory.py --preset {args.preset} --save --name {args.name}`",
+        "", f"Command: `python -m benchmarks.load_memory --preset {args.preset} --save --name {args.name}`",
     ])
     write_results(args.name, payload, md, args)
     return payload

@@ -15,7 +15,7 @@ Speedups are medians over rounds of peer / ours. The last line printed is one JS
 
 diffusers is a benchmark-only extra (`pip install -e .[peer]`).
 
-    python benchmarks/peer.py --layers 2 --rounds 5 --save
+    python -m benchmarks.peer --layers 2 --rounds 5 --save
 """
 
 from __future__ import annotations
@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> dict:
           f"{args.rounds} interleaved rounds, warm-up excluded; speedup = median over rounds of that path / ours. "
           "Shared 2-core machine: same-run ratios are the figures.", "",
           md_table(["path", "median ms", "min ms", "ours faster by"], rows), "",
-          f"Command: `python benchmarks/peer.py {' '.join(argv if argv is not None else sys.argv[1:])}`"]
+          f"Command: `python -m benchmarks.peer {' '.join(argv if argv is not None else sys.argv[1:])}`"]
     name = args.name or f"peer-{device_slug(dev)}-{cfg.name}-{args.layers}blocks"
     write_results(name, payload, "\n".join(md), args)
     print("\n".join(md))

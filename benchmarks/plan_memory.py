@@ -9,9 +9,9 @@ least-squares slope over all samples after warm-up, KiB a plan), the peak RSS of
 of the run (a leak raises the second; the allocator's arenas growing and trimming around the VAE's per-plan
 temporaries only oscillate between the same bounds), and the growth from the first sample to the last. The last line printed is one JSON object; results are written with --save (or --out DIR).
 
-    python benchmarks/plan_memory.py                              # the demo on CPU, 200 plans
-    python benchmarks/plan_memory.py --plans 20 --every 5         # a short smoke run
-    python benchmarks/plan_memory.py --preset wan2.2-ti2v-5b --device cuda --engine cuda-graph --save
+    python -m benchmarks.plan_memory                              # the demo on CPU, 200 plans
+    python -m benchmarks.plan_memory --plans 20 --every 5         # a short smoke run
+    python -m benchmarks.plan_memory --preset wan2.2-ti2v-5b --device cuda --engine cuda-graph --save
 """
 
 from __future__ import annotations

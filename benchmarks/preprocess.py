@@ -15,7 +15,7 @@ Each variant reports median ms for all 24 images, ms per image and compressed MB
 variants are sampled round robin.
 The last line printed is one JSON object.
 
-    python benchmarks/preprocess.py [--iters 15]
+    python -m benchmarks.preprocess [--iters 15]
 """
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ many replicas with the router's own rendezvous function and reports the most loa
 The machine is shared (2 cores, other engineers' work): each level reports the cores' worth of CPU that processes
 outside this benchmark's own process tree used meanwhile (0 = quiet). Nothing is written unless --save/--out.
 
-    .venv/bin/python benchmarks/scale.py [--replicas 1 2] [--vehicles 1 2 4] [--duration 20] [--save]
+    .venv/bin/python -m benchmarks.scale [--replicas 1 2] [--vehicles 1 2 4] [--duration 20] [--save]
 """
 
 from __future__ import annotations

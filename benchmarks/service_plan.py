@@ -16,9 +16,9 @@ benchmark's own even and odd rounds (two samples of one thing). The two agree wi
 bench interval holds 1 or the ratio is no further from 1 than the bench's own halves are. The last line printed
 is one JSON object; results are written with --save (or --out DIR).
 
-    python benchmarks/service_plan.py                                         # the demo on CPU
-    python benchmarks/service_plan.py --requests 5 --warmup 2                 # a short smoke run
-    python benchmarks/service_plan.py --checkpoint /tmp/ckpt-5b --device cuda --engine cuda-graph
+    python -m benchmarks.service_plan                                         # the demo on CPU
+    python -m benchmarks.service_plan --requests 5 --warmup 2                 # a short smoke run
+    python -m benchmarks.service_plan --checkpoint /tmp/ckpt-5b --device cuda --engine cuda-graph
 """
 
 from __future__ import annotations

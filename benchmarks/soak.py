@@ -16,8 +16,8 @@ or `plan` (24 1080p JPEGs). Every request carries X-Request-Timeout-Ms (--timeou
   (on-time 200s / requests);
 - the CPU that other processes used meanwhile, in cores (the machine may be shared).
 
-    .venv/bin/python benchmarks/soak.py --vehicles 1 --endpoints stream --duration 1800 --save   # 30 min, 1 vehicle
-    .venv/bin/python benchmarks/soak.py --vehicles 2 --endpoints plan stream --duration 600 --save --name overload
+    .venv/bin/python -m benchmarks.soak --vehicles 1 --endpoints stream --duration 1800 --save   # 30 min, 1 vehicle
+    .venv/bin/python -m benchmarks.soak --vehicles 2 --endpoints plan stream --duration 600 --save --name overload
 Results: benchmarks/results/soak-<name>.{json,md} with --save (or --out DIR). The last line is one JSON object.
 """
 

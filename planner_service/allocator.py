@@ -7,7 +7,7 @@ weights that cost the 5B encode 9.3 s against 6.0 s with freed memory kept (benc
 and one arena for all threads. The last matters because the service plans on a worker thread: a thread's own
 arena grows in 64 MiB heaps that glibc unmaps as soon as they are empty, whatever the trim threshold, so a
 worker-thread plan of the demo faulted ~13,000 pages and took 1.34x a main-thread one on a 2-core AVX2 CPU; with
-one arena, 0 faults and 1.00x (benchmarks/worker_thread.py, benchmarks/results/worker-thread-cpu-avx2-demo*.md).
+one arena, 0 faults and 1.00x (benchmarks/experiments/worker_thread.py, benchmarks/results/experiments/worker-thread-cpu-avx2-demo-float32*.md).
 Call it before the process starts its threads (the app and the CLI do; the Planner does too, for library use).
 Resident memory then stays at its peak after warm-up instead of rising and falling every plan.
 

@@ -51,7 +51,7 @@ def _strip(args: argparse.Namespace) -> int:
 
 def _import_wan(args: argparse.Namespace) -> int:
     from planner_service.checkpoint import CheckpointError
-    from planner_service.wan_import import import_wan
+    from planner_service.checkpoint.wan import import_wan
 
     try:
         info = import_wan(args.dit, args.vae, args.out, prompt_context=args.prompt_context, preset_name=args.preset,
@@ -81,7 +81,7 @@ def _make_demo(args: argparse.Namespace) -> int:
 def _open_checkpoint(path: str, check_finite: bool):
     """verify_checkpoint, or None after printing why not (and, for a Wan2.2 release folder, what to run)."""
     from planner_service.checkpoint import CheckpointError, verify_checkpoint
-    from planner_service.wan_import import import_hint
+    from planner_service.checkpoint.wan import import_hint
 
     try:
         return verify_checkpoint(path, verify_hashes=True, check_finite=check_finite)
@@ -378,7 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-limit-s", type=float, default=None,
                    help="start no closed-loop model episode after this many seconds (the report counts them)")
     p.add_argument("--probe-data", nargs="*", default=None, help="latent dataset folders for the encoder probe")
-    p.add_argument("--out", default=None, help="write NAME.json and NAME.md here (e.g. benchmarks/results/demo-eval-cpu)")
+    p.add_argument("--out", default=None, help="write NAME.json and NAME.md here (e.g. benchmarks/results/demo-eval-cpu-amx-demo-bfloat16)")
     p.set_defaults(handler=_eval_demo)
 
     p = sub.add_parser("drive", help="drive the demo world through a running service; write a GIF and a PNG strip")

@@ -7,7 +7,7 @@ rounds: --base REV (`git archive`, as plan_ab.py does) and the working tree at e
 their share of the admitted (goal <= 2%), answered on time (share of all requests), and the stream's served
 model time p50/p90: the machine's speed in that run, which swings on a shared host (hence the alternation).
 
-    .venv/bin/python benchmarks/admission_ab.py --base HEAD --quantiles 0.9 0.98 --rounds 2 --duration 120 --save
+    .venv/bin/python -m benchmarks.experiments.admission_ab --base HEAD --quantiles 0.9 0.98 --rounds 2 --duration 120 --save
 Results: benchmarks/results/admission-ab-cpu.{json,md} with --save (or --out DIR). The last line is one JSON object.
 """
 

@@ -11,7 +11,7 @@ network does with an input, not how well it generalizes), at the sampler's secon
   tokens, and the largest weight one image token gets (uniform attention over the image tokens is 1 / their
   count: weights near that average the view away).
 
-    python -m benchmarks.demo_image_use weights/demo --data runs/data/perturbed/part-0 --save --name demo-image-use-cpu
+    python -m benchmarks.experiments.demo_image_use weights/demo --data runs/data/perturbed/part-0 --save --name demo-image-use-cpu
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ hold what driving needs? What it measures, in one run on this CPU:
 - the latents' spread: across-sample std over the per-position (static) std of the front slot.
 The last line printed is one JSON object; results are written with --save (or --out DIR).
 
-    python benchmarks/demo_vae_ablation.py --minutes 20 --save
+    python -m benchmarks.experiments.demo_vae_ablation --minutes 20 --save
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def markdown(r: dict) -> str:
         f"{r['fixed']['probe_held_out']} by episode), encoder and decoder in bf16 as served:", "",
         md_table(["VAE", "recon L1 (whole clip, [-1, 1])", *[f"probe R^2 {k}" for k in PROBE_NAMES],
                   "latent std across samples / static"], rows),
-        "", f"Command: `python benchmarks/demo_vae_ablation.py {' '.join(r['argv'])}`"])
+        "", f"Command: `python -m benchmarks.experiments.demo_vae_ablation {' '.join(r['argv'])}`"])
 
 
 def main(argv=None) -> dict:

@@ -7,7 +7,7 @@ planner_service/ and benchmarks/ in a temporary folder, run with the same interp
 stage: the median over runs of each run's stage median; the speedup is the median over alternation pairs of
 base / new. Each harness run excludes its own warm-up. The last line printed is one JSON object.
 
-    python benchmarks/plan_ab.py --base 97682d8 --runs 3 -- --checkpoint weights/demo --warmup 3 --samples 20
+    python -m benchmarks.experiments.plan_ab --base 97682d8 --runs 3 -- --checkpoint weights/demo --warmup 3 --samples 20
 """
 
 from __future__ import annotations
@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> dict:
           md_table(["stage", "base ms", "new ms", "speedup"], rows), "",
           "Floor / measured (the harness's same-run floor, median over runs): "
           + ", ".join(f"{side} " + " ".join(f"{s} {v:.1%}" for s, v in f.items()) for side, f in floor_frac.items()),
-          "", f"Command: `python benchmarks/plan_ab.py {' '.join(argv)}`"]
+          "", f"Command: `python -m benchmarks.experiments.plan_ab {' '.join(argv)}`"]
     write_results(args.name, payload, "\n".join(md), args)
     print("\n".join(md))
     print(json.dumps(payload))

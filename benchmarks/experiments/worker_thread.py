@@ -8,7 +8,7 @@ of thread / main, and the minor page faults per plan on the planning thread (`RU
 allocator arena gives its freed heaps back to the OS faults in its activations anew every plan
 (`planner_service.allocator`). The last line printed is one JSON object; results are written with --save.
 
-    python benchmarks/worker_thread.py --rounds 3 --plans 8 --save --name worker-thread-cpu-demo
+    python -m benchmarks.experiments.worker_thread --rounds 3 --plans 8 --save --name worker-thread-cpu-demo
 """
 
 from __future__ import annotations
@@ -83,7 +83,7 @@ def main(argv=None) -> dict:
         "",
         md_table(["thread", *STAGES, "minor faults / plan"], rows),
         "",
-        f"Command: `python benchmarks/worker_thread.py --rounds {args.rounds} --plans {args.plans} --save "
+        f"Command: `python -m benchmarks.experiments.worker_thread --rounds {args.rounds} --plans {args.plans} --save "
         f"--name {args.name}`",
     ])
     print(md)

@@ -16,7 +16,7 @@ FLOP/byte model and floors), `paths` (the model builder and the three paths), `r
 plot), `cli` (flags, the run, result files written only with `--save` or `--out`).
 
     planner-service bench --preset small --warmup 1 --samples 5
-    python benchmarks/latency.py --preset wan2.2-ti2v-5b --paths action --warmup 1 --samples 3 --save
+    python -m benchmarks.latency --preset wan2.2-ti2v-5b --paths action --warmup 1 --samples 3 --save
 """
 
 from planner_service.bench.cli import main, parser, run  # noqa: F401

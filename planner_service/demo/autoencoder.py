@@ -1,7 +1,7 @@
 """The demo VAE trained as an autoencoder on the demo world, so its latents keep the lane (as Wan's VAE keeps
 real video), then frozen for the planner's training.
 
-Why (benchmarks/results/demo-vae-ablation-cpu.md): the seeded random encoder blurs the lane markings away, so the
+Why (benchmarks/results/experiments/demo-vae-ablation-cpu-amx-demo.md): the seeded random encoder blurs the lane markings away, so the
 lateral offset in the lane is barely linear in its latents (probe R^2 0.31) and no planner trained on it read its
 cameras (images swapped: 0.1-0.3% change of the action velocity). Trained 22 minutes on this CPU it keeps the
 offset (R^2 0.70), and a planner trained 25 minutes on its latents changes its action velocity by 35% when the

@@ -40,7 +40,8 @@ from torch import Tensor
 
 from planner_service.config import WAN_TIME_SCALE, PlannerConfig
 from planner_service.demo.data import HORIZON
-from planner_service.model.dit import grid_positions, onednn_bf16, rope_tables
+from planner_service.kernels.linear import onednn_bf16
+from planner_service.model.dit import grid_positions, rope_tables
 from planner_service.model.sv_wam import SVWAM, init_weights
 
 log = logging.getLogger(__name__)
@@ -211,7 +212,7 @@ def drop_lateral_state(state: Tensor, cfg: PlannerConfig, share: float, g: torch
     dropout as in ChauffeurNet: the current curvature alone predicts most of a lane-keeping plan, so a model
     that always sees it copies it and never learns to read the road (measured on this world: with every camera
     blanked the plan did not change); on the dropped samples only the cameras tell where the lane goes. (811
-    steps of it did not yet make the demo preset read its cameras: benchmarks/results/demo-image-use-cpu.md.)"""
+    steps of it did not yet make the demo preset read its cameras: benchmarks/results/experiments/demo-image-use-cpu-amx-demo-bfloat16.md.)"""
     from planner_service.geometry import normalize_state
 
     drop = torch.rand(state.shape[0], generator=g) < share

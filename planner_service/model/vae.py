@@ -20,7 +20,7 @@ Conventions:
   weights: the same sums without moving time into the batch axis.
 - Where a causal conv's output frame sees only leading zero frames in some taps (the first chunk), those taps
   are skipped: the same sum without multiplying zeros, a third of the first frame's conv work.
-- Speed (benchmarks/vae.py, benchmarks/vae_ab.py): activations are channels_last_3d end to end (16-bit weights,
+- Speed (benchmarks/vae.py, benchmarks/experiments/vae_ab.py): activations are channels_last_3d end to end (16-bit weights,
   and float32 on CPU, where every conv runs frame-wise as conv2d per time tap, `conv3d`; a causal conv then
   adds each tap into frame ranges of its output with oneDNN's fused add, never building [zeros, cache, chunk],
   and takes the residual block's shortcut in its last tap); each RMS_norm + SiLU runs over L2-sized blocks of
