@@ -1,4 +1,4 @@
-"""The PromQL the project ships (deploy/prometheus-rules.yaml, the README's queries) as Prometheus would take it:
+"""The PromQL the project ships (deploy/prometheus-rules.yaml, the queries of docs/operations.md) as Prometheus would take it:
 every expression parses, and every series, label and label value it selects is one the service exports, so no
 rule waits forever on a misspelt name. And `planner_ready`, the readiness the first rule watches, follows the
 service's status."""
@@ -22,7 +22,7 @@ SUFFIXES = ("_total", "_bucket", "_count", "_sum")
 
 
 def readme_queries() -> list[str]:
-    block = (ROOT / "README.md").read_text().split("```promql\n", 1)[1].split("```", 1)[0]
+    block = (ROOT / "docs" / "operations.md").read_text().split("```promql\n", 1)[1].split("```", 1)[0]
     queries: list[str] = []
     for line in block.splitlines():
         if line.startswith("#") or not line.strip():

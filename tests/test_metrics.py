@@ -125,8 +125,8 @@ def test_failure_reasons_keep_the_status_codes_apart(served):
 def test_the_readme_lists_every_series(served):
     from pathlib import Path
 
-    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
-    section = readme[readme.index("### Metrics (`GET /metrics`)"):readme.index("### Configuration")]
+    readme = (Path(__file__).resolve().parent.parent / "docs" / "operations.md").read_text()
+    section = readme[readme.index("## Metrics (`GET /metrics`)"):readme.index("## Alerts")]
     for fam in families(served).values():
         names = {fam.name, *(s.name for s in fam.samples if not s.name.endswith(("_bucket", "_count", "_sum")))}
         assert any(f"`{n}`" in section for n in names), fam.name

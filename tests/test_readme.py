@@ -1,5 +1,5 @@
-"""The README's commands run as written in a checkout where `make test` made `.venv`: its shell and Python blocks
-are extracted and run against a server this test starts (`.venv/bin/planner-service serve`, the embedded
+"""The commands of the README and the docs pages run as written in a checkout where `make test` made `.venv`: their
+shell and Python blocks are extracted and run against a server this test starts (`.venv/bin/planner-service serve`, the embedded
 default checkpoint), on a free port and with /tmp replaced by a temporary folder. The long-running commands (bench,
 benchmarks, import-wan, serve on a GPU) are run with `--help`: their programs, scripts and modules must exist as
 written; `make`, `docker` and GPU scripts are only checked to be there."""
@@ -19,9 +19,11 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-README = (ROOT / "README.md").read_text()
 VENV = ROOT / ".venv" / "bin"
-BLOCKS = re.findall(r"```(bash|python)\n(.*?)```", README, re.S)
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+# (page, language, text) of every shell and Python block
+BLOCKS = [(page.relative_to(ROOT), lang, block) for page in PAGES
+          for lang, block in re.findall(r"```(bash|python)\n(.*?)```", page.read_text(), re.S)]
 URL = "127.0.0.1:8000"
 
 pytestmark = [pytest.mark.slow,
@@ -75,9 +77,9 @@ def _commands(block: str):
 
 
 def test_every_command_is_written_as_it_runs_in_a_fresh_clone():
-    for lang, block in BLOCKS:
+    for page, lang, block in BLOCKS:
         for line, words in _commands(block) if lang == "bash" else ():
-            assert words[0] in ("make", "docker", "bash", "curl") or words[0].startswith(".venv/bin/"), line
+            assert words[0] in ("make", "docker", "bash", "curl") or words[0].startswith(".venv/bin/"), (page, line)
 
 
 def _help_command(words: list[str]) -> list[str] | None:
@@ -92,25 +94,27 @@ def _help_command(words: list[str]) -> list[str] | None:
 
 def test_long_running_commands_exist_as_written():
     checked = set()
-    for lang, block in BLOCKS:
+    for page, lang, block in BLOCKS:
         if lang != "bash" or "curl" in block:
             continue
         for line, words in _commands(block):
             if words[0] == "bash":
-                assert (ROOT / words[1]).is_file(), line
+                assert (ROOT / words[1]).is_file(), (page, line)
                 continue
             cmd = _help_command(words)
             if cmd is None or tuple(cmd) in checked:
                 continue
             checked.add(tuple(cmd))
             run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
-            assert run.returncode == 0, (line, run.stderr[-2000:])
-            assert "usage" in run.stdout.lower(), line
+            assert run.returncode == 0, (page, line, run.stderr[-2000:])
+            assert "usage" in run.stdout.lower(), (page, line)
     assert len(checked) >= 10
 
 
 def test_the_curl_example_plans_what_the_offline_plan_printed(server, tmp_path):
-    (block,) = [b for lang, b in BLOCKS if lang == "bash" and "curl" in b]
+    curl_blocks = [(page, b) for page, lang, b in BLOCKS if lang == "bash" and "curl" in b]
+    assert [page for page, _ in curl_blocks] == [Path("README.md"), Path("docs/quickstart.md")]  # one example, twice
+    (block,) = {b for _, b in curl_blocks}
     run = subprocess.run(["bash", "-euo", "pipefail", "-c", _as_run_here(block, server, tmp_path)], cwd=ROOT,
                          capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-3000:]
@@ -122,9 +126,12 @@ def test_the_curl_example_plans_what_the_offline_plan_printed(server, tmp_path):
     np.testing.assert_allclose(xy(served), xy(offline), rtol=0, atol=1e-5)
 
 
-@pytest.mark.parametrize("index", [i for i, (lang, b) in enumerate(BLOCKS) if lang == "python" and URL in b])
-def test_the_python_snippets_run_and_run_again(server, tmp_path, index):
-    code = _as_run_here(BLOCKS[index][1], server, tmp_path)
+SNIPPETS = [(page, b) for page, lang, b in BLOCKS if lang == "python" and URL in b]
+
+
+@pytest.mark.parametrize("page, snippet", SNIPPETS, ids=[f"{page}-{i}" for i, (page, _) in enumerate(SNIPPETS)])
+def test_the_python_snippets_run_and_run_again(server, tmp_path, page, snippet):
+    code = _as_run_here(snippet, server, tmp_path)
     for attempt in range(2):  # a second run within the session's TTL must not be refused as out of order
         run = subprocess.run([str(VENV / "python"), "-c", code], cwd=tmp_path, capture_output=True, text=True,
                              timeout=300, env={**os.environ, "PYTHONPATH": str(ROOT)})
