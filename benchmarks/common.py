@@ -5,7 +5,8 @@ bandwidth), because these machines are shared and noisy: ratios measured in one 
 The clock, device names, ceilings and statistics are the latency harness's own (`planner_service.bench.clock`,
 whose stage clock is the planner's), so every benchmark times the way the service does. Results go to
 `benchmarks/results/<name>.json` and `<name>.md` only when asked (`--save`, or `--out DIR`: `add_output_flags`);
-the last line a benchmark prints is one JSON object.
+the last line a benchmark prints is one JSON object. Result names are `<what>-<machine>-<preset>-<dtype>[-variant]`
+(`result_name`; benchmarks/results/index.md lists them).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from functools import cache
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +25,27 @@ from planner_service.bench.clock import (  # noqa: F401  (re-exported for the be
 from planner_service.bench.report import md_table  # noqa: F401
 
 RESULTS = Path(__file__).resolve().parent / "results"
+
+
+@cache
+def machine_slug(device: torch.device | str = "cpu") -> str:
+    """The machine in a result's name: a GPU's tag ('h100', ...), or for a CPU the best kernels torch runs there
+    ('cpu-avx2', 'cpu-avx512', 'cpu-amx' where the CPU has AMX tiles), since that decides the dtype and the figures."""
+    if torch.device(device).type != "cpu":
+        return device_slug(device)
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        flags = ""
+    if "amx_bf16" in flags:
+        return "cpu-amx"
+    capability = torch.backends.cpu.get_cpu_capability()  # "AVX2", "AVX512", "DEFAULT", ...
+    return "cpu" if capability in ("DEFAULT", "NO AVX") else f"cpu-{capability.lower()}"
+
+
+def result_name(what: str, device: torch.device | str, *parts: str | None) -> str:
+    """`<what>-<machine>-<preset>-<dtype>[-variant]`: the parts given, empty ones left out."""
+    return "-".join([what, machine_slug(device), *(str(p) for p in parts if p)])
 
 
 def add_output_flags(p: argparse.ArgumentParser) -> None:

@@ -45,7 +45,7 @@ from benchmarks.common import (
     add_output_flags, device_name, device_slug, matmul_peak_flops, md_table, memory_bandwidth, stats, time_ms,
     write_results)
 
-from planner_service.bench.paths import build_model
+from planner_service.model.seeded import seeded_model
 from planner_service.bench.work import prefix_flops, step_bytes, step_flops
 from planner_service.config import ENGINES, PlannerConfig, dtype_name, preset, torch_dtype
 from planner_service.engine import Engine
@@ -92,8 +92,8 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
     # float32 weights hold bf16 values: a bf16 checkpoint served in float32, the form the planner runs on a CPU
     # without native bf16 (`planner.serving_dtype`), whose block weights are held in bf16 (`WanDiT.hold_bf16`).
     stored = torch.bfloat16 if name == "float32" else None
-    model = build_model(cfg, torch_dtype(name), torch.device(device), ("action", "video") if joint else ("action",),
-                        stored=stored)
+    model = seeded_model(cfg, branches=("action", "video") if joint else ("action",), dtype=name, device=device,
+                         stored=stored)
     if prompt_tokens is not None:
         model.pad_prompt(prompt_tokens).prepare()
     x = cfg.dummy_inputs(batch=1, seed=0, device=device)

@@ -35,7 +35,7 @@ from concurrent.futures import ThreadPoolExecutor
 import httpx
 import numpy as np
 
-from benchmarks.common import add_output_flags, md_table, write_results
+from benchmarks.common import add_output_flags, md_table, result_name, write_results
 from benchmarks.load import BOUNDARY, multipart, rss_mb, scrape, start_server
 from planner_service.client import sample_ego_states, sample_images
 from planner_service.config import CAMERAS
@@ -371,7 +371,7 @@ def main() -> None:
           + md_table(["attack", "answers", "RSS growth MB", "ready", "good plan", "answer ms / s until closed"], rows)
           + "\n\nContract figures:\n\n```json\n" + json.dumps(
               {k: v for k, v in results.items() if k not in ATTACKS}, indent=2) + "\n```\n")
-    write_results("faults-cpu", results, md, args)
+    write_results(result_name("faults", "cpu", "demo" if args.checkpoint is None else None, args.dtype), results, md, args)
     print(json.dumps(results))
 
 

@@ -23,7 +23,7 @@ import zlib
 import httpx
 
 from benchmarks.load import BOUNDARY, multipart, rss_mb, start_server
-from benchmarks.common import add_output_flags, device_name, md_table, write_results
+from benchmarks.common import add_output_flags, device_name, md_table, result_name, write_results
 from fuzz import forge_jpeg as fj
 from planner_service.client import sample_ego_states, sample_images
 from planner_service.config import CAMERAS
@@ -187,7 +187,8 @@ def main() -> None:
           f"\nLines of /metrics added by 100 requests of made-up methods and paths: "
           f"{methods['lines_added_by_first_100']} (the series of method `other` on the unmatched handler), by 100 "
           f"more: {methods['lines_added_by_next_100']}\n"]
-    write_results("hostile-cpu", result, "\n".join(md), args)
+    write_results(result_name("hostile", "cpu", "demo" if args.checkpoint is None else None, args.dtype), result,
+                  "\n".join(md), args)
     print(json.dumps(result))
 
 

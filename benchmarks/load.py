@@ -52,7 +52,7 @@ import time
 
 import httpx
 
-from benchmarks.common import add_output_flags, md_table, write_results
+from benchmarks.common import add_output_flags, md_table, result_name, write_results
 from planner_service.client import sample_ego_states, sample_images
 from planner_service.config import CAMERAS
 
@@ -272,7 +272,7 @@ def main() -> None:
     ap.add_argument("--server-pid", type=int, default=None, help="with --url: its pid, for the CPU accounting")
     ap.add_argument("--timeout-ms", type=float, default=450.0, help="X-Request-Timeout-Ms of every request")
     ap.add_argument("--late-slack-ms", type=float, default=5.0, help="a 200 later than timeout + this is late")
-    ap.add_argument("--name", default="load-cpu", help="results file name (say where it ran)")
+    ap.add_argument("--name", default=None, help="results file name (default load-<machine>-<preset>-<dtype>)")
     add_output_flags(ap)
     args = ap.parse_args()
 
@@ -374,7 +374,7 @@ def main() -> None:
                       f"<= {g['goal_ms']:.0f} ms: {'met' if g['met'] else 'NOT met'}" for e, g in goals.items())
           + f"\n- highest error-free offered load: {sustained['plan']:g} req/s on /v1/plan, "
             f"{sustained['stream']:g} req/s streaming\n")
-    write_results(args.name, payload, md, args)
+    write_results(args.name or result_name("load", "cpu", payload["preset"], payload["dtype"]), payload, md, args)
     print(json.dumps({"goals": goals, "max_error_free_rps": sustained, "alone": probes,
                       "levels": [{k: r[k] for k in ("endpoint", "vehicles", "latency_ms", "error_rate",
                                                     "outside_model_ms", "contract")} for r in rows]}))

@@ -27,7 +27,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from benchmarks.common import add_output_flags, md_table, write_results
+from benchmarks.common import add_output_flags, md_table, result_name, write_results
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -79,7 +79,7 @@ def main() -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="small")
     parser.add_argument("--shard-mb", type=int, default=128)
-    parser.add_argument("--name", default="load-memory-cpu", help="results file stem (say where it ran)")
+    parser.add_argument("--name", default=None, help="results file stem (default load-memory-<machine>-<preset>)")
     add_output_flags(parser)
     args = parser.parse_args()
 
@@ -117,6 +117,7 @@ def main() -> dict:
         "bare_mib": bare["bare_mib"], "bare_with_module_mib": bare["bare_with_module_mib"], "cases": results, "threads": torch.get_num_threads(),
         "method": "subprocess per case, peak RSS = /proc/self/status VmHWM; every loaded page touched",
     }
+    name = args.name or result_name("load-memory", "cpu", args.preset)
     md = "\n".join([
         f"# Peak RSS of loading a sharded `{args.preset}` checkpoint for serving (CPU)",
         "",
@@ -125,9 +126,9 @@ def main() -> dict:
         "",
         md_table(["case", "shards", "dtypes", "weights MiB", "bare MiB", "peak MiB", "ratio", "peak after prepare MiB",
                   "load s"], rows),
-        "", f"Command: `python -m benchmarks.load_memory --preset {args.preset} --save --name {args.name}`",
+        "", f"Command: `python -m benchmarks.load_memory --preset {args.preset} --save --name {name}`",
     ])
-    write_results(args.name, payload, md, args)
+    write_results(name, payload, md, args)
     return payload
 
 

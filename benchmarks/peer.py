@@ -29,9 +29,9 @@ import sys
 
 import torch
 
-from benchmarks.common import add_output_flags, device_name, device_slug, md_table, stats, time_ms, write_results
+from benchmarks.common import add_output_flags, device_name, md_table, result_name, stats, time_ms, write_results
 
-from planner_service.bench.paths import build_model
+from planner_service.model.seeded import seeded_model
 from planner_service.config import dtype_name, preset, torch_dtype
 from planner_service.engine import Engine
 
@@ -58,14 +58,14 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--dtype", default="bfloat16")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--rounds", type=int, default=5)
-    p.add_argument("--name", default=None, help="result file stem (default peer-<device>-<preset>-<layers>blocks)")
+    p.add_argument("--name", default=None, help="result file stem (default peer-<machine>-<preset>-<layers>blocks-<dtype>)")
     add_output_flags(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     dtype, dev = torch_dtype(args.dtype), args.device
     cfg = preset(args.preset)
     cfg = cfg.replace(dit=dataclasses.replace(cfg.dit, num_layers=args.layers))
-    ours = build_model(cfg, dtype, torch.device(dev), ("action",))
+    ours = seeded_model(cfg, branches=("action",), dtype=dtype, device=dev)
     engine = Engine(ours, max_batch_size=1)
     engine.warm_up()
     x = cfg.dummy_inputs(batch=1, seed=0, device=dev)
@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> dict:
           "Shared 2-core machine: same-run ratios are the figures.", "",
           md_table(["path", "median ms", "min ms", "ours faster by"], rows), "",
           f"Command: `python -m benchmarks.peer {' '.join(argv if argv is not None else sys.argv[1:])}`"]
-    name = args.name or f"peer-{device_slug(dev)}-{cfg.name}-{args.layers}blocks"
+    name = args.name or result_name("peer", dev, f"{cfg.name}-{args.layers}blocks", dtype_name(args.dtype))
     write_results(name, payload, "\n".join(md), args)
     print("\n".join(md))
     print(json.dumps(payload))

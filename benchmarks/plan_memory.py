@@ -24,9 +24,9 @@ import time
 
 import torch
 
-from benchmarks.common import add_output_flags, device_name, device_slug, md_table, write_results
+from benchmarks.common import add_output_flags, device_name, md_table, result_name, write_results
 
-from planner_service.config import DTYPE_ALIASES, DTYPE_NAMES, ENGINES, preset, torch_dtype
+from planner_service.config import DTYPE_ALIASES, DTYPE_NAMES, ENGINES, preset
 from planner_service.planner import Planner
 
 log = logging.getLogger("bench.plan_memory")
@@ -48,10 +48,10 @@ def sample(planner: Planner, i: int) -> dict:
 
 def build(args) -> Planner:
     if args.preset:
-        from planner_service.bench.paths import build_model
+        from planner_service.model.seeded import seeded_model
 
         cfg = preset(args.preset)
-        model = build_model(cfg, torch_dtype(args.dtype or cfg.dtype), torch.device(args.device), ("action",))
+        model = seeded_model(cfg, branches=("action",), dtype=args.dtype or cfg.dtype, device=args.device)
         return Planner(model, cfg, engine=args.engine, max_batch_size=args.batch)
     from planner_service.checkpoint import default_checkpoint_dir
 
@@ -123,7 +123,8 @@ def main(argv=None) -> dict:
         f"{payload['rss_peak_second_half_mib']:.1f} MiB in the second; last minus first "
         f"{payload['rss_growth_mib']:+.1f} MiB. Median plan {payload['median_total_ms']:.1f} ms.",
         "", md_table(cols, shown)])
-    write_results(f"plan-memory-{device_slug(planner.device)}-{planner.cfg.name}-{planner.engine.mode}", payload, md,
+    write_results(result_name("plan-memory", planner.device, planner.cfg.name, planner.dtype_name,
+                              planner.engine.mode), payload, md,
                   args)
     print(md)
     print(json.dumps(payload))

@@ -29,7 +29,7 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 
-from benchmarks.common import add_output_flags, device_name, md_table, stats, time_ms, write_results
+from benchmarks.common import add_output_flags, device_name, md_table, result_name, stats, time_ms, write_results
 
 from planner_service.config import preset
 from planner_service.preprocess import decode_frames, default_pool, reference_clip
@@ -188,7 +188,7 @@ def main(argv=None) -> dict:
         f"reference_clip of one request {tuple(mosaics.shape)} -> {tuple(payload['reference_clip_shape'])}: "
         f"{clip_ms['median']:.1f} ms on the CPU.",
     ])
-    write_results("preprocess-cpu", payload, md, args)
+    write_results(result_name("preprocess", "cpu", "demo"), payload, md, args)
     print(json.dumps(payload))
     return payload
 

@@ -36,7 +36,7 @@ import time
 
 import httpx
 
-from benchmarks.common import add_output_flags, md_table, write_results
+from benchmarks.common import add_output_flags, md_table, result_name, write_results
 from benchmarks.load import multipart, pct, status_of
 from planner_service.client import sample_ego_states, sample_images
 from planner_service.config import CAMERAS
@@ -296,7 +296,7 @@ def main() -> None:
           "rather than a plain hash; the fluid and whole columns are the GPU counts to aim for.\n\n"
           f"{cap_table}\n")
     print(md)
-    path = write_results("scale-cpu", payload, md, args)
+    path = write_results(result_name("scale", "cpu", payload["preset"], payload["dtype"]), payload, md, args)
     if path:
         print(f"wrote {path} and {path.with_suffix('.md')}")
     print(json.dumps({"runs": [{"replicas": r["replicas"], "plan_ms_p50": r["alone"]["plan_ms_p50"],

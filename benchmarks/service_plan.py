@@ -35,11 +35,10 @@ import subprocess
 import sys
 import time
 from contextlib import contextmanager
-from pathlib import Path
 
 import httpx
 
-from benchmarks.common import add_output_flags, device_name, md_table, write_results
+from benchmarks.common import add_output_flags, device_name, md_table, result_name, write_results
 
 from planner_service.client import PlannerClient
 from planner_service.config import DTYPE_ALIASES, DTYPE_NAMES, ENGINES, STAGES
@@ -174,7 +173,9 @@ def main(argv=None) -> dict:
         f"Outside the model (service only): decode {service['stages']['decode']['median']:.1f}, queue "
         f"{service['stages']['queue']['median']:.1f}, request total {service['stages']['total']['median']:.1f} ms "
         "(medians)."])
-    write_results(f"service-plan-{Path(checkpoint).name}-{args.device}-{args.engine}", payload, md, args)
+    card = service["model"]
+    write_results(result_name("service-plan", args.device, card.get("preset"), card.get("dtype"), args.engine), payload,
+                  md, args)
     print(md)
     print(json.dumps(payload))
     return payload

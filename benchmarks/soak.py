@@ -32,7 +32,7 @@ import time
 
 import httpx
 
-from benchmarks.common import add_output_flags, md_table, write_results
+from benchmarks.common import add_output_flags, md_table, result_name, write_results
 from benchmarks.load import (
     cpu_seconds, deadline_counts, multipart, outcome, pct, rss_mb, scrape, start_server, status_of)
 from benchmarks.load import BOUNDARY
@@ -183,7 +183,7 @@ def main() -> None:
     ap.add_argument("--dtype", default=None, choices=["float32", "bfloat16"])
     ap.add_argument("--url", default=None, help="a running server instead of starting one")
     ap.add_argument("--server-pid", type=int, default=None, help="with --url: its pid, for RSS")
-    ap.add_argument("--name", default=None, help="result name: soak-<name> (default: <vehicles>v-<duration>s)")
+    ap.add_argument("--name", default=None, help="variant: soak-<machine>-<preset>-<dtype>-<name> (default: <vehicles>v-<duration>s)")
     add_output_flags(ap)
     args = ap.parse_args()
 
@@ -228,7 +228,8 @@ def main() -> None:
           f"{result['other_cpu_cores']:.2f} cores\n\n"
           f"Per minute:\n\n{windows}\n\nRSS:\n\n{rss_rows}\n")
     name = args.name or f"{args.vehicles}v-{int(args.duration)}s"
-    write_results(f"soak-{name}", result, md, args)
+    write_results(result_name("soak", "cpu", "demo" if args.checkpoint is None else None, result["dtype"], name),
+                  result, md, args)
     print(summary)
     print(account)
     print(json.dumps({k: result[k] for k in ("requests", "codes", "late_200", "other_5xx", "deadline_met_fraction",

@@ -31,7 +31,8 @@ from pathlib import Path
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from benchmarks.common import RESULTS, add_output_flags, device_name, device_slug, matmul_peak_flops, md_table, stats, sync, time_ms, write_results
+from benchmarks.common import (
+    RESULTS, add_output_flags, device_name, matmul_peak_flops, md_table, result_name, stats, sync, time_ms, write_results)
 from planner_service.config import VAEConfig, torch_dtype
 from planner_service.model.vae import RMSNorm, WanVAE, rms_norm
 
@@ -112,7 +113,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--decode-width", type=int, default=None, help="default 448 on CPU, --width on CUDA")
     p.add_argument("--decode-variants", default=None, help="default: the fastest encode variant")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--name", default=None, help="results file stem (default vae-<device>)")
+    p.add_argument("--name", default=None, help="results file stem (default vae-<machine>-wan2.2-ti2v-5b)")
     add_output_flags(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -185,7 +186,7 @@ def main(argv: list[str] | None = None) -> dict:
                f"(executed {dec_flops / 1e12:.3f} T):", "",
                md_table(["variant", "median ms", "min ms", "n", "executed TFLOP/s", "of peak"], dec_rows)]
 
-    name = args.name or f"vae-{device_slug(device)}"
+    name = args.name or result_name("vae", device, "wan2.2-ti2v-5b")
     write_results(name, payload, "\n".join(md) + kept_history(RESULTS / f"{name}.md"), args)
     print(json.dumps(payload))
     return payload

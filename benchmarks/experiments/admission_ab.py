@@ -20,7 +20,7 @@ import os
 import signal
 from pathlib import Path
 
-from benchmarks.common import add_output_flags, device_name, md_table, write_results
+from benchmarks.common import add_output_flags, device_name, md_table, result_name, write_results
 from benchmarks.experiments.plan_ab import ROOT, checkout
 from benchmarks.load import start_server
 from benchmarks.soak import soak
@@ -74,7 +74,7 @@ def main() -> None:
           "the sides in turn. Goal: at most 2% of the admitted expire after admission.\n\n"
           + md_table(["side", "round", "requests", "refused at arrival", "admitted", "expired after admission",
                       "of admitted", "answered on time", "stream model p50 / p90 ms"], rows) + "\n")
-    write_results("admission-ab-cpu", payload, md, args)
+    write_results(result_name("admission-ab", "cpu", "demo"), payload, md, args)
     print(md)
     print(json.dumps(payload))
 

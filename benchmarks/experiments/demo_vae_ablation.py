@@ -26,7 +26,7 @@ import time
 import numpy as np
 import torch
 
-from benchmarks.common import add_output_flags, device_name, md_table, write_results
+from benchmarks.common import add_output_flags, device_name, md_table, result_name, write_results
 
 from planner_service.config import preset
 from planner_service.demo import autoencoder
@@ -111,7 +111,7 @@ def main(argv=None) -> dict:
     log.info("trained: %s", result["trained"])
     if args.weights_out:
         torch.save(vae.state_dict(), args.weights_out)
-    write_results("demo-vae-ablation-cpu", result, markdown(result), args)
+    write_results(result_name("demo-vae-ablation", "cpu", "demo"), result, markdown(result), args)
     print(markdown(result))
     import json
 

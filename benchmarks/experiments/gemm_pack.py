@@ -17,7 +17,7 @@ import time
 import torch
 from torch import nn
 
-from benchmarks.common import add_output_flags, device_name, md_table, write_results
+from benchmarks.common import add_output_flags, device_name, md_table, result_name, write_results
 
 from planner_service.model.dit import linear, pack_linear
 
@@ -65,7 +65,7 @@ def main(argv=None) -> dict:
                     f"Best of {args.repeats} runs per form, same run; GB/s = weight bytes / time (the same weight "
                     "every call, so part of it may stay in cache).", "", table, "",
                     "Command: `python benchmarks/gemm_pack.py --save`"])
-    write_results("gemm-pack-cpu", result, md, args)
+    write_results(result_name("gemm-pack", "cpu", "bfloat16"), result, md, args)
     print(md)
     print(json.dumps(result))
     return result
