@@ -1,4 +1,4 @@
-# planner_service image. The checkpoint is not baked in: mount it at /checkpoint (see README "Docker").
+# planner_service image. The checkpoint is not baked in: mount it at /checkpoint (see docs/operations.md, "Docker").
 #   docker build -t planner-service .                                # CPU torch
 #   docker build --build-arg TORCH=cu126 -t planner-service:cuda .   # CUDA torch (run with --gpus, PLANNER_DEVICE=cuda)
 ARG PYTHON=3.11
