@@ -1,9 +1,11 @@
-"""`planner-service` command line: serve | plan | strip | import-wan | make-demo | inspect | verify | bench |
-check-equivalence | train-demo | eval-demo | drive.
+"""`planner-service`, the command line: one subcommand per entry of `config.COMMANDS`.
 
 Each subcommand parses its flags here and calls into the module that owns the work; heavy imports happen
-inside the handlers so `planner-service --help` stays fast. Command, dtype and engine names are the
-vocabulary's (`planner_service.config`); dtype flags take either spelling (bf16 or bfloat16).
+inside the handlers so `planner-service --help` stays fast. Command, preset, dtype and engine names are the
+vocabulary's (`planner_service.config`) and every name flag lists its choices, so a wrong name is a usage error
+(exit 2); dtype flags take either spelling (bf16 or bfloat16). Every option's help ends with its default; the
+serve flags default to their PLANNER_* settings (`server/settings.py`, whose defaults the help repeats and
+tests/test_cli.py holds it to).
 """
 
 from __future__ import annotations
@@ -11,12 +13,18 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
+from collections.abc import Callable
 
 from planner_service.allocator import retain_freed_memory
-from planner_service.config import COMMANDS, DTYPE_ALIASES, DTYPE_NAMES, ENGINES
+from planner_service.config import COMMANDS, DTYPE_ALIASES, DTYPE_NAMES, ENGINES, PRESETS
 
+DESCRIPTION = ("The SV-WAM planning service: serve it or plan offline, make, import, strip and check checkpoints, "
+               "time the inference paths, and train, evaluate and drive the demo planner.")
 DTYPE_CHOICES = [*DTYPE_NAMES, *DTYPE_ALIASES]
+PRESET_NAMES = list(PRESETS)
+LOG_LEVELS = ["debug", "info", "warning", "error"]
 EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE: what a shell reports for a writer whose reader went away
 
 
@@ -236,171 +244,220 @@ def _drive(args: argparse.Namespace) -> int:
     return drive_main(args)
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Appends "(default: X)" to an option's help, except where the help says its default in words (a None that
+    means "the config's" or a PLANNER_* setting) or the option is an on/off switch (off by default)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        if "default" in (action.help or "") or action.default is None or action.default is False:
+            return action.help
+        return super()._get_help_string(action)
+
+
+def device_arg(name: str) -> str:
+    """A torch device the planner runs on: cpu, cuda or cuda:N (argparse type; a usage error otherwise)."""
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", name):
+        raise argparse.ArgumentTypeError(f"invalid device {name!r} (choose from cpu, cuda, cuda:N)")
+    return name
+
+
+def comma_list(known) -> Callable[[str], list[str]]:
+    """argparse type: a comma list of names from `known` (a usage error naming the unknown ones)."""
+
+    def parse(text: str) -> list[str]:
+        names = [n for n in text.split(",") if n]
+        unknown = [n for n in names if n not in known]
+        if unknown:
+            raise argparse.ArgumentTypeError(f"unknown {unknown} (choose from {', '.join(known)})")
+        return names
+
+    return parse
+
+
+def _add_dtype(p: argparse.ArgumentParser, default_text: str) -> None:
+    p.add_argument("--dtype", choices=DTYPE_CHOICES, default=None, help=f"weight dtype (default: {default_text})")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="planner-service", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = argparse.ArgumentParser(prog="planner-service", description=DESCRIPTION, formatter_class=HelpFormatter,
+                                     epilog="`planner-service COMMAND --help` for a command's flags.")
+    sub = parser.add_subparsers(dest="command", required=True, title="commands", metavar="COMMAND")
 
-    p = sub.add_parser("check-equivalence", help="prove the cached action path equals the masked joint forward")
-    p.add_argument("--preset", default="tiny")
-    p.add_argument("--seed", type=int, default=0)
-    p.set_defaults(handler=_check_equivalence)
+    def command(name: str, help: str, handler, **kwargs) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help, description=help[0].upper() + help[1:] + ".",
+                           formatter_class=HelpFormatter, **kwargs)
+        p.set_defaults(handler=handler)
+        return p
 
-    p = sub.add_parser("strip", help="write the deploy form of a checkpoint: without the video branch")
-    p.add_argument("src", metavar="IN")
-    p.add_argument("dst", metavar="OUT")
-    p.add_argument("--dtype", choices=DTYPE_CHOICES, default=None, help="cast (default: keep)")
-    p.add_argument("--shard-mb", type=int, default=None, help="shard size (default: as the input)")
-    p.set_defaults(handler=_strip)
-
-    p = sub.add_parser("import-wan", help="make an SV-WAM checkpoint from official Wan2.2 weights")
-    p.add_argument("--dit", required=True, help="DiT folder: config.json + safetensors (official or diffusers)")
-    p.add_argument("--vae", required=True, help="Wan2.2_VAE.pth, a .safetensors file, or a diffusers vae/ folder")
-    p.add_argument("--prompt-context", default=None, help="text-encoder output [L, text_dim] (default: zeros)")
-    p.add_argument("--preset", default="wan2.2-ti2v-5b", help="planner config (cameras, sizes, schedule)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the fresh sv.* tensors")
-    p.add_argument("--dtype", choices=DTYPE_CHOICES, default=None, help="cast (default: keep)")
-    p.add_argument("--shard-mb", type=int, default=4096)
-    p.add_argument("out", metavar="OUT")
-    p.set_defaults(handler=_import_wan)
-
-    p = sub.add_parser("make-demo", help="write a seeded random (untrained) checkpoint with both branches")
-    p.add_argument("--preset", default="demo")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--dtype", choices=DTYPE_CHOICES, default=None)
-    p.add_argument("--shard-mb", type=int, default=None)
-    p.add_argument("--prompt-tokens", type=int, default=None, metavar="N",
-                   help="the prompt's first N rows drawn, the rest zero (Wan's padding; default: every row drawn)")
-    p.add_argument("out", metavar="OUT")
-    p.set_defaults(handler=_make_demo)
-
-    p = sub.add_parser("inspect", help="verify a checkpoint and print what it holds")
-    p.add_argument("ckpt", metavar="CKPT")
-    p.add_argument("--json", action="store_true", help="one JSON object")
-    p.add_argument("--check-finite", action="store_true", help="also read every tensor and refuse NaN/Inf")
-    p.set_defaults(handler=_inspect)
-
-    p = sub.add_parser("verify", help="verify a checkpoint: hashes, config, tensor headers, values; exit 1 if not")
-    p.add_argument("ckpt", metavar="CKPT")
-    p.add_argument("--quick", action="store_true", help="skip reading every tensor for NaN/Inf")
-    p.add_argument("--json", action="store_true", help="one JSON object")
-    p.set_defaults(handler=_verify)
-
-    p = sub.add_parser("serve", help="run the HTTP planning service (settings also from PLANNER_* env vars)")
-    p.add_argument("--checkpoint", default=None, help="checkpoint dir (default: the embedded demo, made on first use)")
-    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1; 0.0.0.0 in a container)")
-    p.add_argument("--port", type=int, default=None, help="default 8000")
-    p.add_argument("--health-port", default=None, help="the probes' and /metrics' own listener (default 8002; "
-                   "0 = a free port, off = none; not with --ray)")
-    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1, ... (default cpu)")
-    p.add_argument("--dtype", choices=DTYPE_CHOICES, default=None, help="default: the config's")
-    p.add_argument("--engine", choices=ENGINES, default=None, help="core generation engine (default eager)")
-    p.add_argument("--max-batch-size", type=int, default=None)
-    p.add_argument("--max-queue-size", type=int, default=None)
-    p.add_argument("--max-queue-delay-ms", type=float, default=None)
-    p.add_argument("--default-timeout-ms", type=float, default=None, help="deadline when a request names none")
-    p.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default=None)
+    p = command("serve", "run the HTTP planning service (each flag overrides its PLANNER_* setting)", _serve)
+    p.add_argument("--checkpoint", default=None,
+                   help="checkpoint dir (default: PLANNER_CHECKPOINT, else the embedded default weights/demo)")
+    p.add_argument("--host", default=None, help="bind address (default: PLANNER_HOST, else 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="API port (default: PLANNER_PORT, else 8000)")
+    p.add_argument("--health-port", default=None, help="the probes' and /metrics' own listener: a port, 0 = a free "
+                   "port, off = none; not with --ray (default: PLANNER_HEALTH_PORT, else 8002)")
+    p.add_argument("--device", type=device_arg, default=None, help="cpu, cuda or cuda:N (default: PLANNER_DEVICE, "
+                   "else cpu)")
+    _add_dtype(p, "PLANNER_DTYPE, else the checkpoint's; float32 where the device has no native kernels for it")
+    p.add_argument("--engine", choices=ENGINES, default=None,
+                   help="core generation engine (default: PLANNER_ENGINE, else eager)")
+    p.add_argument("--max-batch-size", type=int, default=None,
+                   help="plans the worker may run as one batch (default: PLANNER_MAX_BATCH_SIZE, else 1)")
+    p.add_argument("--max-queue-size", type=int, default=None,
+                   help="queued plans beyond this get 503 (default: PLANNER_MAX_QUEUE_SIZE, else 8)")
+    p.add_argument("--max-queue-delay-ms", type=float, default=None,
+                   help="how long the worker waits to fill a batch (default: PLANNER_MAX_QUEUE_DELAY_MS, else 0.0)")
+    p.add_argument("--default-timeout-ms", type=float, default=None, help="deadline when a request names none "
+                   "(default: PLANNER_DEFAULT_TIMEOUT_MS, else 450.0)")
+    p.add_argument("--log-level", choices=LOG_LEVELS, default=None,
+                   help="log verbosity (default: PLANNER_LOG_LEVEL, else info)")
     p.add_argument("--ray", action="store_true", help="serve through Ray Serve: replicas behind its HTTP proxy "
                    "on --host/--port (README: Scale-out on Ray Serve)")
     count = p.add_mutually_exclusive_group()
-    count.add_argument("--replicas", type=int, default=None, help="with --ray: fixed replica count (default 1)")
-    count.add_argument("--autoscale", default=None, metavar="MIN:MAX",
-                       help="with --ray: autoscale between MIN and MAX replicas on ongoing requests")
+    count.add_argument("--replicas", type=int, default=None, help="with --ray: fixed replica count (default: 1)")
+    count.add_argument("--autoscale", default=None, metavar="MIN:MAX", help="with --ray: autoscale between MIN and "
+                       "MAX replicas on ongoing requests (default: fixed, --replicas)")
     p.add_argument("--address", default=None, help="with --ray: a running Ray cluster (default: start a local one)")
     p.add_argument("--cpus-per-replica", type=float, default=None,
-                   help="with --ray: CPUs each replica reserves (default 1; a CUDA device also reserves 1 GPU)")
-    p.set_defaults(handler=_serve)
+                   help="with --ray: CPUs each replica reserves (default: 1; a CUDA device also reserves 1 GPU)")
 
-    p = sub.add_parser("plan", help="plan once offline and print the response JSON")
-    p.add_argument("--checkpoint", default=None, help="checkpoint dir (default: the embedded demo)")
+    p = command("plan", "plan once offline and print the response JSON", _plan)
+    p.add_argument("--checkpoint", default=None, help="checkpoint dir (default: the embedded default weights/demo)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--images", help="folder of the 24 images named {camera}_{t}.jpg|png (t = 0 oldest)")
     src.add_argument("--synthetic", action="store_true", help="drawn 1920x1080 road-scene JPEGs")
-    p.add_argument("--request", default=None, help="JSON request file (ego_states ...); default: 8 m/s straight")
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--dtype", choices=DTYPE_CHOICES, default=None)
+    p.add_argument("--request", default=None, help="JSON request file (ego_states ...) (default: 8 m/s straight)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of the noise and of --synthetic's images (default: the request's seed, else 0)")
+    p.add_argument("--device", type=device_arg, default="cpu", help="cpu, cuda or cuda:N")
+    _add_dtype(p, "the checkpoint's; float32 where the device has no native kernels for it")
     p.add_argument("--engine", choices=ENGINES, default="eager", help="core generation engine")
-    p.add_argument("--save-frames", default=None, metavar="DIR", help="also write the images and request.json here")
+    p.add_argument("--save-frames", default=None, metavar="DIR",
+                   help="also write the images and request.json here (default: write nothing)")
     p.add_argument("--warmup", type=int, default=1, help="plans run first, excluded from the printed timings")
-    p.set_defaults(handler=_plan)
 
-    p = sub.add_parser("train-demo", help="train a planner in the demo world (flow matching, joint masked form)")
+    p = command("strip", "write the deploy form of a checkpoint: without the video branch", _strip)
+    p.add_argument("src", metavar="IN", help="checkpoint dir to read")
+    p.add_argument("dst", metavar="OUT", help="checkpoint dir to write (must not exist)")
+    p.add_argument("--dtype", choices=DTYPE_CHOICES, default=None, help="cast to this dtype (default: keep)")
+    p.add_argument("--shard-mb", type=int, default=None, help="shard size in MiB (default: as the input)")
+
+    p = command("import-wan", "make an SV-WAM checkpoint from official Wan2.2 weights", _import_wan)
+    p.add_argument("--dit", required=True, help="DiT folder: config.json + safetensors (official or diffusers)")
+    p.add_argument("--vae", required=True, help="Wan2.2_VAE.pth, a .safetensors file, or a diffusers vae/ folder")
+    p.add_argument("--prompt-context", default=None, help="text-encoder output [L, text_dim] (default: zeros)")
+    p.add_argument("--preset", choices=PRESET_NAMES, default="wan2.2-ti2v-5b",
+                   help="planner config (cameras, sizes, schedule) the release's DiT/VAE fields complete")
+    p.add_argument("--seed", type=int, default=0, help="seed of the fresh sv.* tensors")
+    p.add_argument("--dtype", choices=DTYPE_CHOICES, default=None, help="cast to this dtype (default: keep)")
+    p.add_argument("--shard-mb", type=int, default=4096, help="shard size in MiB")
+    p.add_argument("out", metavar="OUT", help="checkpoint dir to write (must not exist)")
+
+    p = command("make-demo", "write a seeded random (untrained) checkpoint with both branches", _make_demo)
+    p.add_argument("--preset", choices=PRESET_NAMES, default="demo", help="planner config")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random weights")
+    p.add_argument("--dtype", choices=DTYPE_CHOICES, default=None,
+                   help="cast the weights, and serve them, in this dtype (default: float32 as drawn)")
+    p.add_argument("--shard-mb", type=int, default=None, help="shard size in MiB (default: one file)")
+    p.add_argument("--prompt-tokens", type=int, default=None, metavar="N",
+                   help="the prompt's first N rows drawn, the rest zero (Wan's padding; default: every row drawn)")
+    p.add_argument("out", metavar="OUT", help="checkpoint dir to write (must not exist)")
+
+    p = command("inspect", "verify a checkpoint and print what it holds", _inspect)
+    p.add_argument("ckpt", metavar="CKPT", help="checkpoint dir")
+    p.add_argument("--json", action="store_true", help="one JSON object")
+    p.add_argument("--check-finite", action="store_true", help="also read every tensor and refuse NaN/Inf")
+
+    p = command("verify", "verify a checkpoint: hashes, config, tensor headers, values; exit 1 if not", _verify)
+    p.add_argument("ckpt", metavar="CKPT", help="checkpoint dir")
+    p.add_argument("--quick", action="store_true", help="skip reading every tensor for NaN/Inf")
+    p.add_argument("--json", action="store_true", help="one JSON object")
+
+    # The bench flags are the harness's own parser (`planner-service bench --help`); they pass through untouched,
+    # which keeps torch out of this parser.
+    p = command("bench", "latency of the three inference paths beside the paper's tables (--help for flags)",
+                _bench, add_help=False, prefix_chars="+")
+    p.add_argument("bench_args", nargs="*", metavar="FLAGS", help="the flags of `planner-service bench --help`")
+
+    p = command("check-equivalence", "prove the cached action path equals the masked joint forward",
+                _check_equivalence)
+    p.add_argument("--preset", choices=PRESET_NAMES, default="tiny", help="planner config, seeded random weights")
+    p.add_argument("--seed", type=int, default=0, help="seed of the weights and inputs")
+
+    p = command("train-demo", "train a planner in the demo world (flow matching, joint masked form)", _train_demo)
     p.add_argument("out", metavar="OUT", help="run folder: data/, step-N checkpoints, history.jsonl")
-    p.add_argument("--preset", default="demo")
-    p.add_argument("--steps", type=int, default=4000)
-    p.add_argument("--time-budget-s", type=float, default=None, help="also stop (and decay the lr) by wall clock")
-    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--preset", choices=PRESET_NAMES, default="demo", help="planner config")
+    p.add_argument("--steps", type=int, default=4000, help="optimizer steps")
+    p.add_argument("--time-budget-s", type=float, default=None,
+                   help="also stop (and decay the lr) by wall clock (default: no limit)")
+    p.add_argument("--batch", type=int, default=8, help="samples per step")
     p.add_argument("--draws", type=int, default=4, help="noisy action draws per sample sharing one prefix pass")
     p.add_argument("--video-weight", type=float, default=0.25, help="lambda_vid of the future-video loss")
     p.add_argument("--video-every", type=int, default=4, help="a video-loss step every N steps (0: never)")
-    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--lr", type=float, default=3e-4, help="peak learning rate (AdamW; warm-up, then cosine to 0.1 x)")
     p.add_argument("--seed", type=int, default=0, help="model init (0 = the embedded default's encoder) and data")
     p.add_argument("--data", nargs="*", default=None, help="prepared latent dataset folders (default: make OUT/data)")
     p.add_argument("--episodes", type=int, default=200, help="training episodes to render when making the data")
-    p.add_argument("--samples-per-episode", type=int, default=12)
+    p.add_argument("--samples-per-episode", type=int, default=12, help="samples drawn from each rendered episode")
     p.add_argument("--video-share", type=float, default=0.125, help="share of samples with future latents")
     p.add_argument("--perturbed-share", type=float, default=0.0,
                    help="share of episodes recorded with the disturbed expert (off-centre states, clean labels)")
     p.add_argument("--jobs", type=int, default=1, help="processes rendering and encoding the data (1 thread each)")
-    p.add_argument("--checkpoint-every", type=int, default=500)
-    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--checkpoint-every", type=int, default=500, help="write a step-N checkpoint every N steps")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own choice)")
     p.add_argument("--state-dropout", type=float, default=0.0,
                    help="share of samples trained without the lateral-acceleration history (past-motion dropout)")
     p.add_argument("--brake-weight", type=float, default=0.0,
                    help="draw samples whose expert slows by > 1.5 m/s (1 + this) times as often (0: uniform)")
     p.add_argument("--t-shift", type=float, default=None,
                    help="shift of the training t distribution t = a u / (1 + (a - 1) u) (default: the sampler's)")
-    p.add_argument("--init", default=None, metavar="CKPT", help="continue from this checkpoint's weights (both branches)")
+    p.add_argument("--init", default=None, metavar="CKPT",
+                   help="continue from this checkpoint's weights, both branches (default: the seeded init)")
     p.add_argument("--vae-minutes", type=float, default=0.0,
                    help="first train the demo VAE as an autoencoder this long into OUT/vae.pt (0: the seeded encoder)")
-    p.add_argument("--vae-steps", type=int, default=None, help="stop the VAE training after this many steps")
-    p.add_argument("--vae", default=None, metavar="FILE", help="a trained demo VAE (OUT/vae.pt of a run) to train on")
-    p.add_argument("--dagger", default=None, metavar="CKPT",
-                   help="a DAgger round: add this planner's closed-loop rollouts, labelled by the expert, to the data")
+    p.add_argument("--vae-steps", type=int, default=None,
+                   help="stop the VAE training after this many steps (default: by --vae-minutes only)")
+    p.add_argument("--vae", default=None, metavar="FILE",
+                   help="a trained demo VAE (OUT/vae.pt of a run) to train on (default: the seeded encoder)")
+    p.add_argument("--dagger", default=None, metavar="CKPT", help="a DAgger round: add this planner's closed-loop "
+                   "rollouts, labelled by the expert, to the data (default: no DAgger round)")
     p.add_argument("--dagger-episodes", type=int, default=100, help="rollout episodes of the DAgger round")
     p.add_argument("--dagger-skip", type=int, default=0, metavar="N",
                    help="start after the first N DAgger seeds (the roads earlier rounds drove)")
     p.add_argument("--leader-episodes", type=int, default=0,
                    help="add this many following scenes of the expert (a slower vehicle ahead in its lane) to the data")
-    p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(handler=_train_demo)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
-    p = sub.add_parser("eval-demo", help="open- and closed-loop evaluation of a checkpoint in the demo world")
-    p.add_argument("ckpt", metavar="CKPT")
+    p = command("eval-demo", "open- and closed-loop evaluation of a checkpoint in the demo world", _eval_demo)
+    p.add_argument("ckpt", metavar="CKPT", help="checkpoint dir")
     p.add_argument("--scenes", type=int, default=300, help="held-out open-loop scenes")
     p.add_argument("--episodes", type=int, default=50, help="closed-loop episodes")
     p.add_argument("--seconds", type=float, default=20.0, help="closed-loop episode length")
     p.add_argument("--joint-scenes", type=int, default=8, help="scenes for the joint-vs-cached comparison")
     p.add_argument("--steps", type=int, nargs="*", default=[1, 2, 4, 10], help="Euler steps of the ablation")
-    p.add_argument("--batch", type=int, default=8)
-    p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--jobs", type=int, default=1, help="worker processes for the model's closed-loop episodes (1 thread each)")
-    p.add_argument("--time-limit-s", type=float, default=None,
-                   help="start no closed-loop model episode after this many seconds (the report counts them)")
-    p.add_argument("--probe-data", nargs="*", default=None, help="latent dataset folders for the encoder probe")
-    p.add_argument("--out", default=None, help="write NAME.json and NAME.md here (e.g. benchmarks/results/demo-eval-cpu-amx-demo-bfloat16)")
-    p.set_defaults(handler=_eval_demo)
+    p.add_argument("--batch", type=int, default=8, help="open-loop scenes planned as one batch")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own choice)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="worker processes for the model's closed-loop episodes (1 thread each)")
+    p.add_argument("--time-limit-s", type=float, default=None, help="start no closed-loop model episode after this "
+                   "many seconds; the report counts them (default: no limit)")
+    p.add_argument("--probe-data", nargs="*", default=None,
+                   help="latent dataset folders for the encoder probe (default: no probe)")
+    p.add_argument("--out", default=None, metavar="NAME", help="also write the report to NAME.json and NAME.md, e.g. "
+                   "benchmarks/results/demo-eval-cpu-amx-demo-bfloat16 (default: print the summary line only)")
 
-    p = sub.add_parser("drive", help="drive the demo world through a running service; write a GIF and a PNG strip")
-    p.add_argument("--url", default="http://127.0.0.1:8000")
-    p.add_argument("--episodes", type=int, default=1)
-    p.add_argument("--seconds", type=float, default=20.0)
+    p = command("drive", "drive the demo world through a running service; write a GIF and a PNG strip", _drive)
+    p.add_argument("--url", default="http://127.0.0.1:8000", help="the service's base URL")
+    p.add_argument("--episodes", type=int, default=1, help="episodes to drive, one world seed each")
+    p.add_argument("--seconds", type=float, default=20.0, help="episode length")
     p.add_argument("--seed", type=int, default=3_000_000, help="first episode's world seed")
-    p.add_argument("--vehicle", default="demo-car")
-    p.add_argument("--token", default=None, help="bearer token, if the service wants one")
+    p.add_argument("--vehicle", default="demo-car", help="vehicle id of the streaming session")
+    p.add_argument("--token", default=None, help="bearer token, if the service wants one (default: none)")
     p.add_argument("--timeout-ms", type=float, default=5000.0, help="each plan's deadline (a loaded CPU needs slack)")
-    p.add_argument("--out", default="drive-out", metavar="DIR")
-    p.set_defaults(handler=_drive)
+    p.add_argument("--out", default="drive-out", metavar="DIR", help="folder for episode-N.gif, .png and .json")
 
-    # The bench flags are the harness's own parser (`planner-service bench --help`); they pass through untouched,
-    # which keeps torch out of this parser.
-    p = sub.add_parser("bench", add_help=False, prefix_chars="+",
-                       help="latency of the three inference paths beside the paper's tables (--help for flags)")
-    p.add_argument("bench_args", nargs="*")
-    p.set_defaults(handler=_bench)
-
-    if set(sub.choices) != set(COMMANDS):
-        raise RuntimeError(f"the CLI's commands {sorted(sub.choices)} differ from config.COMMANDS")
+    if list(sub.choices) != list(COMMANDS):
+        raise RuntimeError(f"the CLI's commands {list(sub.choices)} differ from config.COMMANDS")
     return parser
 
 

@@ -26,6 +26,7 @@ from planner_service.bench.clock import device_name, device_slug, matmul_peak_fl
 from planner_service.bench.paths import Pipelines, build_model, time_path
 from planner_service.bench.report import DECODE_CHOICE, PAPER, PATHS, markdown, plot
 from planner_service.bench.work import cfg_steps, floors, stage_work
+from planner_service.cli import PRESET_NAMES, HelpFormatter, comma_list, device_arg
 from planner_service.config import DTYPE_ALIASES, DTYPE_NAMES, ENGINES, ConfigError, dtype_name, preset, torch_dtype
 from planner_service.planner import Planner, checkpoint_serving_dtype, serving_dtype
 
@@ -36,33 +37,39 @@ VAE_LAYOUTS = {"contiguous": torch.contiguous_format, "channels_last_3d": torch.
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="planner-service bench", description="Latency of the paper's three inference "
-                                "paths, stage by stage, beside the paper's tables and the hardware floor.")
+    p = argparse.ArgumentParser(prog="planner-service bench", formatter_class=HelpFormatter,
+                                description="Latency of the paper's three inference paths, stage by stage, beside "
+                                "the paper's tables and the hardware floor.")
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--preset", default="wan2.2-ti2v-5b", help="config preset with seeded random weights")
-    src.add_argument("--checkpoint", default=None, help="checkpoint directory instead of random weights")
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    src.add_argument("--preset", default="wan2.2-ti2v-5b", choices=PRESET_NAMES,
+                     help="config preset with seeded random weights")
+    src.add_argument("--checkpoint", default=None, help="checkpoint directory instead of random weights "
+                     "(default: --preset's seeded random weights)")
+    p.add_argument("--device", type=device_arg, default="cuda" if torch.cuda.is_available() else "cpu",
+                   help="cpu, cuda or cuda:N (default: cuda where torch sees a GPU, else cpu)")
     p.add_argument("--dtype", default=None, choices=[*DTYPE_NAMES, *DTYPE_ALIASES],
                    help="default bfloat16 (a checkpoint: its own) where the device computes it natively, else "
                         "float32, as the planner chooses")
-    p.add_argument("--batch", type=int, default=1)
-    p.add_argument("--warmup", type=int, default=5)
-    p.add_argument("--samples", type=int, default=30)
+    p.add_argument("--batch", type=int, default=1, help="plans per timed call")
+    p.add_argument("--warmup", type=int, default=5, help="untimed calls per path before the samples")
+    p.add_argument("--samples", type=int, default=30, help="timed calls per path")
     p.add_argument("--steps", type=int, default=2, help="Euler steps (the config's num_steps)")
-    p.add_argument("--paths", default="action,joint,nomask", help="comma list of action, joint, nomask")
+    p.add_argument("--paths", type=comma_list(PATHS), default=",".join(PATHS),
+                   help=f"paths to time, comma list of {', '.join(PATHS)}")
     p.add_argument("--engine", default="eager", choices=ENGINES, help="the action path's engine")
-    p.add_argument("--engines", default=None,
-                   help=f"also time the action path with these engines on the same model, comma list of {ENGINES} "
-                        "(rows action[<engine>])")
+    p.add_argument("--engines", type=comma_list(ENGINES), default=None,
+                   help=f"also time the action path with these engines on the same model, comma list of "
+                        f"{', '.join(ENGINES)}: rows action[<engine>] (default: none)")
     p.add_argument("--vae-layout", default="auto", choices=["auto", "contiguous", "channels_last_3d"],
                    help="VAE activation layout (auto: the VAE's own choice for the weight dtype)")
     p.add_argument("--vae-compile-norms", action="store_true", help="fuse the VAE's RMS_norm + SiLU (torch.compile)")
-    p.add_argument("--peak-n", type=int, default=None, help="matmul size of the peak measurement (default 8192 GPU, "
+    p.add_argument("--peak-n", type=int, default=None, help="matmul size of the peak measurement (default: 8192 GPU, "
                    "2048 CPU)")
-    p.add_argument("--bandwidth-mb", type=int, default=None, help="copy size of the bandwidth measurement")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--bandwidth-mb", type=int, default=None,
+                   help="copy size of the bandwidth measurement in MiB (default: 2048 GPU, 512 CPU)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random weights and inputs")
     p.add_argument("--save", action="store_true", help=f"write the results to {RESULTS}")
-    p.add_argument("--out", default=None, help="write the results to this folder instead")
+    p.add_argument("--out", default=None, help="write the results to this folder instead (default: print only)")
     p.add_argument("--name", default=None, help="result file stem (default <device>-<preset>)")
     p.add_argument("--plot", action="store_true", help="also write <name>.png (needs matplotlib, the dev extra)")
     return p
@@ -103,15 +110,7 @@ def _planner(model, engine: str, batch: int, info, result: dict) -> Planner:
 
 def run(args: argparse.Namespace) -> dict:
     device = torch.device(args.device)
-    paths = [p for p in args.paths.split(",") if p]
-    unknown = set(paths) - set(PATHS)
-    if unknown:
-        raise SystemExit(f"--paths: unknown {sorted(unknown)}; known: {list(PATHS)}")
-    extra = [e for e in (args.engines or "").split(",") if e]
-    if set(extra) - set(ENGINES):
-        raise SystemExit(f"--engines: unknown {sorted(set(extra) - set(ENGINES))}; known: {list(ENGINES)}")
-    if args.plot and not (args.save or args.out):
-        raise SystemExit("--plot writes a file: add --save or --out DIR")
+    paths, extra = args.paths, args.engines or []  # names checked by the parser (comma_list)
     branches = ("action", "video") if set(paths) & {"joint", "nomask"} else ("action",)
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = True  # fixed shapes: let cuDNN pick the fastest conv algorithms
@@ -219,7 +218,11 @@ def _write(result: dict, args: argparse.Namespace, device: torch.device) -> None
 
 def main(argv: list[str] | None = None) -> dict:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    result = run(parser().parse_args(argv))
+    p = parser()
+    args = p.parse_args(argv)
+    if args.plot and not (args.save or args.out):
+        p.error("--plot writes a file: add --save or --out DIR")
+    result = run(args)
     print(markdown(result))
     print(json.dumps(result))
     return result
