@@ -53,7 +53,7 @@ def serving_dtype(dtype: str | torch.dtype, device: str | torch.device) -> torch
     """The dtype a planner computes weights of `dtype` in on `device`: the same, or float32 where the device has
     no native kernels for it. On a CPU without oneDNN's bf16/fp16 (AVX2 only), torch runs 16-bit convs and
     matmuls through slow generic loops: the demo plan took 22.1 s in bf16 against 0.41 s in float32 on a 2-core
-    AVX2 CPU (benchmarks/results/dtype-cpu-avx2-demo.md). Widening is exact, so the plan is the float32 model's."""
+    AVX2 CPU (benchmarks/results/dtype-cpu-avx2-demo-bfloat16-float32.md). Widening is exact, so the plan is the float32 model's."""
     dtype, device = torch_dtype(dtype), torch.device(device)
     if dtype == torch.float32:
         return dtype

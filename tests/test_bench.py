@@ -18,6 +18,7 @@ from packaging.requirements import Requirement
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
+from benchmarks.common import result_name
 from planner_service.bench import main as bench_main
 from planner_service.bench.paths import Pipelines, build_model, decode_future
 from planner_service.bench.report import PATHS, STAGES
@@ -239,8 +240,9 @@ def test_the_prepared_gpu_run_passes_every_step_in_its_cpu_dry_run(tmp_path):
     assert not re.search(r"^== \S+ (failed|skipped)", proc.stdout, re.M), proc.stdout[-4000:]
     with tarfile.open(tmp_path / "gpu.tgz") as archive:
         names = {Path(n).name for n in archive.getnames()}
-    for name in ("imports.log", "cpu-tiny.json", "service-plan-ckpt-cpu-eager.json", "core-cpu-fusion.json",
-                 "plan-memory-cpu-tiny-eager.json", "vae-ab-cpu.json"):
+    service_plan = result_name("service-plan", "cpu", "tiny", "float32", "eager") + ".json"
+    for name in ("imports.log", "cpu-tiny.json", service_plan, "core-cpu-fusion.json",
+                 result_name("plan-memory", "cpu", "tiny", "float32", "eager") + ".json", "vae-ab-cpu.json"):
         assert name in names, f"{name} not in the archive: {sorted(names)}"
-    served = json.loads((tmp_path / "res" / "service-plan-ckpt-cpu-eager.json").read_text())["service"]["model"]
+    served = json.loads((tmp_path / "res" / service_plan).read_text())["service"]["model"]
     assert served["prompt_keys"] == 9  # the served checkpoint's 8 prompt tokens and one padding key
