@@ -62,9 +62,12 @@ class ConfigError(ValueError):
     """A configuration, setting or input shape that the planner can not run with; the message names it."""
 
 
-def dtype_name(name: str) -> str:
-    """The internal dtype name for either spelling ("bf16" or "bfloat16" -> "bfloat16"); ConfigError otherwise."""
-    name = str(name).removeprefix("torch.")
+def dtype_name(dtype) -> str:
+    """The one spelling of a dtype, torch's: a torch.dtype's own name (any dtype: "bfloat16", "int64"); a string
+    must name a serving dtype in either spelling ("bf16" or "bfloat16" -> "bfloat16"), else ConfigError."""
+    name = str(dtype).removeprefix("torch.")
+    if not isinstance(dtype, str):  # a torch.dtype (config.py does not import torch)
+        return name
     name = DTYPE_ALIASES.get(name, name)
     if name not in DTYPE_NAMES:
         raise ConfigError(f"unknown dtype {name!r}; use one of {list(DTYPE_NAMES)} (or {list(DTYPE_ALIASES)})")
@@ -261,9 +264,10 @@ class PlannerConfig:
     def prefix_tokens(self) -> int:
         return self.history + self.ref_tokens
 
-    def schedule(self) -> list[float]:
-        """Shifted flow times t_0 = 1 (noise) > ... > t_N = 0 (clean): t = a u / (1 + (a - 1) u), u = 1 - i/N."""
-        a, n = self.flow_shift, self.num_steps
+    def schedule(self, num_steps: int | None = None) -> list[float]:
+        """Shifted flow times t_0 = 1 (noise) > ... > t_N = 0 (clean): t = a u / (1 + (a - 1) u), u = 1 - i/N, with
+        a = flow_shift and N = num_steps (None: the config's; another N for step-count ablations)."""
+        a, n = self.flow_shift, self.num_steps if num_steps is None else num_steps
         return [a * u / (1 + (a - 1) * u) for u in (1 - i / n for i in range(n + 1))]
 
     def dummy_inputs(self, batch: int = 1, seed: int = 0, device="cpu") -> dict[str, Any]:

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from planner_service.allocator import retain_freed_memory
+from planner_service.checkpoint import CheckpointInfo, load_checkpoint, read_config
 from planner_service.clock import StageClock
 from planner_service.config import (
     SELF_CHECK_TOLERANCE, ConfigError, PlannerConfig, dtype_name, self_check_tolerance, torch_dtype)
@@ -42,6 +43,7 @@ from planner_service.engine import Engine, action_noise
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
 from planner_service.model import cpu_kernels
 from planner_service.model.dit import held, onednn_bf16
+from planner_service.model.sv_wam import SVWAM
 from planner_service.preprocess import reference_patches
 
 log = logging.getLogger(__name__)
@@ -67,14 +69,22 @@ def serving_dtype(dtype: str | torch.dtype, device: str | torch.device) -> torch
 
 def checkpoint_serving_dtype(path: str | Path, device: str | torch.device) -> str:
     """`serving_dtype` of a checkpoint's own dtype (its config), said in the log when it widens."""
-    from planner_service.checkpoint import read_config
-
     stored = dtype_name(read_config(path)["planner"].dtype)
-    dtype = dtype_name(str(serving_dtype(stored, device)))
+    dtype = dtype_name(serving_dtype(stored, device))
     if dtype != stored:
         log.warning("the checkpoint's weights are %s; %s has no native %s kernels, so the planner computes in %s "
                     "(set the dtype to choose)", stored, device, stored, dtype)
     return dtype
+
+
+def load_model(path: str | Path, device: str | torch.device = "cpu", dtype: str | None = None,
+               branches: tuple[str, ...] = ("action",), prepare: bool = True) -> tuple[SVWAM, CheckpointInfo]:
+    """The service's load recipe: the checkpoint hash-verified, `branches` only (the video branch is never read
+    for the default), onto `device` in `dtype` (either spelling; None: the checkpoint's, widened to float32 where
+    the device has no native kernels for it, `checkpoint_serving_dtype`), the block weights a checkpoint stores
+    in bf16 held so for a float32 model (`WanDiT.hold_bf16`); prepared unless `prepare` is False."""
+    return load_checkpoint(path, device=device, dtype=dtype or checkpoint_serving_dtype(path, device),
+                           branches=branches, verify=True, hold_bf16=True, prepare=prepare)
 
 
 class PlanAborted(Exception):
@@ -113,12 +123,8 @@ class Planner:
                         engine: str = "eager", max_batch_size: int = 1) -> "Planner":
         """Load (hash-verified, video branch stripped) onto `device` in `dtype` (either spelling; None: the
         checkpoint's, widened to float32 where the device has no native kernels for it, `serving_dtype`), with
-        the engine `engine` preallocated for `max_batch_size` requests."""
-        from planner_service.checkpoint import load_checkpoint
-
-        model, info = load_checkpoint(path, device=device, dtype=dtype or checkpoint_serving_dtype(path, device),
-                                      branches=("action",), verify=True, hold_bf16=True,
-                                      prepare=False)  # __init__ prepares
+        the engine `engine` preallocated for `max_batch_size` requests (`load_model`)."""
+        model, info = load_model(path, device, dtype, prepare=False)  # __init__ prepares
         return cls(model, model.cfg, info, engine=engine, max_batch_size=max_batch_size)
 
     @torch.inference_mode()
@@ -177,7 +183,7 @@ class Planner:
     # -- self-description ------------------------------------------------------------------------------------
     @property
     def dtype_name(self) -> str:
-        return str(self.model.compute_dtype).removeprefix("torch.")
+        return dtype_name(self.model.compute_dtype)
 
     def card(self) -> dict:
         """The model card the service reports: identity (name, version, sha256, trained), config summary, device,

@@ -18,7 +18,7 @@ def sample_images(width: int = 1920, height: int = 1080, history: int = 4, camer
     """Synthetic camera JPEGs of a drawn road scene (sky, road, lane marks moving frame to frame, texture),
     keyed `{camera}_{t}` (or by camera alone with per_frame=False, one time step); full HD at quality 90 is
     about 250 KB a frame, like a real camera JPEG. For examples, tests and the load benchmark."""
-    import cv2
+    import cv2  # heavy, and only for drawing: the light client imports this module for `sample_ego_states`
     import numpy as np
 
     rng = np.random.default_rng(seed)

@@ -20,7 +20,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from benchmarks.common import result_name
 from planner_service.bench import main as bench_main
-from planner_service.bench.paths import Pipelines, build_model, decode_future
+from planner_service.bench.paths import Pipelines, decode_future
 from planner_service.bench.report import PATHS, STAGES
 from planner_service.bench.work import joint_step_flops, prefix_flops, step_bytes, step_flops
 from planner_service.checkpoint import make_demo_checkpoint
@@ -29,6 +29,7 @@ from planner_service.config import ConfigError
 from planner_service.clock import StageClock
 from planner_service.config import preset
 from planner_service.model import cpu_kernels
+from planner_service.model.seeded import seeded_model
 from planner_service.planner import Planner
 
 CFG = preset("tiny")
@@ -37,7 +38,7 @@ SMALL_CEILINGS = ["--peak-n", "256", "--bandwidth-mb", "16"]  # the ceilings' si
 
 @pytest.fixture(scope="module")
 def model():
-    return build_model(CFG, torch.float32, torch.device("cpu"), ("action", "video"), seed=0)
+    return seeded_model(CFG)
 
 
 def counted_flops(fn) -> int:
@@ -66,7 +67,7 @@ def test_dit_flop_formulas_equal_counted_flops(model):
 
 
 def test_a_merged_prompts_work_is_counted_at_its_distinct_keys():
-    model = build_model(CFG, torch.float32, torch.device("cpu"), ("action",), seed=0)
+    model = seeded_model(CFG, branches=("action",))
     every = step_bytes(model.pad_prompt(3).prepare(merge_prompt=False))  # 3 tokens, then zeros: 4 distinct rows
     model.prepare()
     keys = model.prompt_keys

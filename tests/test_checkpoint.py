@@ -1,5 +1,7 @@
 import json
 import math
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -25,7 +27,8 @@ from planner_service.checkpoint import (
     write_manifest,
 )
 from planner_service.config import preset
-from planner_service.model.sv_wam import SVWAM, VIDEO_BRANCH_PREFIXES, init_weights, keep_fp32
+from planner_service.model.seeded import seeded_model
+from planner_service.model.sv_wam import SVWAM, VIDEO_BRANCH_PREFIXES, keep_fp32
 from planner_service.planner import Planner
 
 CFG = preset("tiny")
@@ -33,9 +36,7 @@ CFG = preset("tiny")
 
 @pytest.fixture(scope="module")
 def tiny_model():
-    with torch.device("meta"):
-        model = SVWAM(CFG)
-    return init_weights(model, seed=3).eval()
+    return seeded_model(CFG, 3)
 
 
 @pytest.fixture
@@ -418,9 +419,6 @@ def test_cli_verify_checks_hashes_headers_and_values_and_exits_1_on_a_bad_checkp
 
 
 def test_cli_output_survives_a_reader_that_closes_the_pipe(tmp_path):
-    import subprocess
-    import sys
-
     make_demo_checkpoint(tmp_path / "ckpt", preset="tiny", seed=4)
     # `true` exits at once: the pipe is closed before the command (seconds of imports) writes a byte.
     for flags in ("", "--json"):

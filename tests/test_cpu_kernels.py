@@ -230,12 +230,12 @@ def test_attention_runs_an_action_steps_queries_on_the_kernel_and_the_rest_on_sd
 
 
 def test_the_model_card_says_which_kernels_run_the_steps(monkeypatch):
-    from planner_service.bench.paths import build_model
+    from planner_service.model.seeded import seeded_model
     from planner_service.config import preset
     from planner_service.planner import Planner
 
     cfg = preset("tiny")
-    planner = Planner(build_model(cfg, torch.float32, torch.device("cpu"), ("action",), seed=0), cfg)
+    planner = Planner(seeded_model(cfg, branches=("action",)), cfg)
     assert planner.card()["step_kernels"] == ("cpu_kernels (avx2)" if cpu_kernels.available() else "torch")
     monkeypatch.setattr(cpu_kernels, "ENABLED", False)
     assert planner.step_kernels() == "torch"
@@ -420,7 +420,7 @@ def test_mixed_float32_and_bf16_block_weights_are_refused_by_the_block_kernel():
 
 @needs_kernel
 def test_an_engine_on_a_bf16_checkpoint_served_in_float32_holds_its_block_weights_in_bf16():
-    from planner_service.bench.paths import build_model
+    from planner_service.model.seeded import seeded_model
     from planner_service.config import preset
     from planner_service.engine import Engine
     from planner_service.model.sv_wam import cast_for_inference
@@ -428,7 +428,7 @@ def test_an_engine_on_a_bf16_checkpoint_served_in_float32_holds_its_block_weight
 
     cfg = preset("tiny")
     # Drawn as a checkpoint stored in bf16 and served in float32 (the block weights never whole in float32) ...
-    model = build_model(cfg, torch.float32, torch.device("cpu"), ("action", "video"), seed=3, stored=torch.bfloat16)
+    model = seeded_model(cfg, 3, stored=torch.bfloat16)
     layers = [m for block in model.dit.blocks for m in block.linears()]
     assert all(dit.held(m) and m.weight.dtype == torch.bfloat16 for m in layers)
     assert model.compute_dtype == torch.float32 and model.dit.text_embedding[0].weight.dtype == torch.float32
@@ -447,7 +447,7 @@ def test_an_engine_on_a_bf16_checkpoint_served_in_float32_holds_its_block_weight
     assert v_joint.abs().mean() > 0.1 and (v_held - v_joint).abs().max().item() <= 1e-5
     cast_for_inference(model, torch.float32)  # a cast takes the held weights too
     assert model.compute_dtype == torch.float32 and not any(dit.held(m) for m in layers)
-    seeded = build_model(cfg, torch.float32, torch.device("cpu"), ("action",), seed=3)  # float32 precision
+    seeded = seeded_model(cfg, 3, branches=("action",))  # float32 precision
     assert seeded.dit.hold_bf16() == 0
     Engine(seeded)
     assert not any(dit.held(m) for block in seeded.dit.blocks for m in block.linears())

@@ -125,9 +125,9 @@ def test_compiled_engine_serves_trajectories_equal_to_eager(ckpt):
 def test_the_compiled_engine_attends_a_padded_prompts_merged_keys_as_eager_does():
     """A real prompt is zero-padded (an imported checkpoint's): the compiled engine (the GPU's, with cuda-graph)
     takes the float32 weighted attention to its distinct rows and plans as eager and as every row kept."""
-    from planner_service.bench.paths import build_model
+    from planner_service.model.seeded import seeded_model
 
-    model = build_model(CFG, torch.float32, torch.device("cpu"), ("action",), seed=3)
+    model = seeded_model(CFG, 3, branches=("action",))
     x = CFG.dummy_inputs(batch=2, seed=8)
     every = Engine(model.pad_prompt(5).prepare(merge_prompt=False), max_batch_size=2).generate(x["state"], x["z_ref"], x["a_t"])
     assert model.prepare().prompt_keys == 6
@@ -141,11 +141,11 @@ def test_the_compiled_engine_attends_a_padded_prompts_merged_keys_as_eager_does(
 def test_packed_block_weights_give_bitwise_the_dense_engines_plan_and_keep_the_weights_identity():
     """bf16 on CPU: the eager engine packs every block Linear but the fused q/k/v matrix (no second copy), where
     oneDNN has native bf16; elsewhere (an AVX2-only CPU) it keeps them dense and plans the same."""
-    from planner_service.bench.paths import build_model
+    from planner_service.model.seeded import seeded_model
     from planner_service.model.dit import onednn_bf16
     from planner_service.planner import weights_digest
 
-    model = build_model(CFG, torch.bfloat16, torch.device("cpu"), ("action",))
+    model = seeded_model(CFG, branches=("action",), dtype=torch.bfloat16)
     x = CFG.dummy_inputs(batch=2, seed=5)
     dense = Engine(model, max_batch_size=2, fuse=False)
     model.dit.fuse_qkv()
@@ -164,9 +164,9 @@ def test_packed_block_weights_give_bitwise_the_dense_engines_plan_and_keep_the_w
 
 
 def test_float32_eager_engine_takes_the_sigmoid_form_gelu_only_and_plans_as_the_plain_engine():
-    from planner_service.bench.paths import build_model
+    from planner_service.model.seeded import seeded_model
 
-    model = build_model(CFG, torch.float32, torch.device("cpu"), ("action",))
+    model = seeded_model(CFG, branches=("action",))
     x = CFG.dummy_inputs(batch=1, seed=7)
     want = Engine(model, fuse=False).generate(x["state"], x["z_ref"], x["a_t"])
     block = model.dit.blocks[0]
@@ -180,10 +180,10 @@ def test_float32_eager_engine_takes_the_sigmoid_form_gelu_only_and_plans_as_the_
 def test_the_compiled_engine_runs_bf16_on_cpu_after_an_eager_engine_set_up_the_same_model():
     """The eager engine's oneDNN forms (GELU post-op, packed weights) are its own: a compiled engine built next on
     the same bf16 model (the benchmark's --engines) sets them back and matches eager within bf16 rounding."""
-    from planner_service.bench.paths import build_model
+    from planner_service.model.seeded import seeded_model
     from planner_service.model.dit import onednn_bf16
 
-    model = build_model(CFG, torch.bfloat16, torch.device("cpu"), ("action",))
+    model = seeded_model(CFG, branches=("action",), dtype=torch.bfloat16)
     x = CFG.dummy_inputs(batch=1, seed=6)
     want = Engine(model).generate(x["state"], x["z_ref"], x["a_t"])
     block = model.dit.blocks[0]

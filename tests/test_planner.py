@@ -4,10 +4,12 @@ import numpy as np
 import pytest
 import torch
 
+from planner_service.checkpoint import load_checkpoint, make_demo_checkpoint
 from planner_service.config import ConfigError
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
-from planner_service.planner import Planner
+from planner_service.planner import PlanAborted, Planner, serving_dtype
 from planner_service.preprocess import reference_clip
+from planner_service.responses import model_info
 
 
 @pytest.fixture(scope="module")
@@ -94,9 +96,6 @@ def test_self_check_catches_a_cache_that_disagrees_with_the_masked_forward(plann
 
 
 def test_a_bf16_checkpoint_computes_in_bf16_only_where_the_device_has_native_bf16(tmp_path):
-    from planner_service.checkpoint import make_demo_checkpoint
-    from planner_service.planner import serving_dtype
-
     native = torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
     want = torch.bfloat16 if native else torch.float32  # an AVX2-only CPU widens to float32
     assert serving_dtype("bfloat16", "cpu") == want and serving_dtype("float32", "cpu") == torch.float32
@@ -120,8 +119,6 @@ def test_bfloat16_planner_plans_and_stays_close_to_float32(ckpt, planner, inputs
 @pytest.mark.parametrize("stop_at, asked", [("vis_enc", ["vis_enc"]), ("prefix", ["vis_enc", "prefix"]),
                                              ("step", ["vis_enc", "prefix", "step"])])
 def test_abort_is_asked_before_every_stage_and_stops_the_plan_there(planner, inputs, stop_at, asked):
-    from planner_service.planner import PlanAborted
-
     seen = []
 
     def abort(stage):
@@ -137,9 +134,6 @@ def test_abort_is_asked_before_every_stage_and_stops_the_plan_there(planner, inp
 
 
 def test_a_model_built_in_memory_plans_and_describes_itself(ckpt):
-    from planner_service.checkpoint import load_checkpoint
-    from planner_service.responses import model_info
-
     model, _ = load_checkpoint(ckpt, branches=("action",))
     p = Planner(model, model.cfg)  # no checkpoint info
     x = p.cfg.dummy_inputs(batch=1, seed=0)

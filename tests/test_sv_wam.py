@@ -5,26 +5,20 @@ import json
 import pytest
 import torch
 
-from planner_service.bench.paths import build_model
 from planner_service.cli import main as cli_main
 from planner_service.config import ConfigError, preset
 from planner_service.model.dit import distinct_rows
+from planner_service.model.seeded import seeded_model
 from planner_service.model.sv_wam import (
-    SVWAM, VIDEO_BRANCH_PREFIXES, PrefixCache, cast_for_inference, check_equivalence, euler, init_weights, keep_fp32)
+    SVWAM, VIDEO_BRANCH_PREFIXES, PrefixCache, cast_for_inference, check_equivalence, euler, keep_fp32)
 
 CFG = preset("tiny")
 T = CFG.schedule()[1]  # a non-trivial flow time (0.8333)
 
 
-def build(seed=0, branches=("action", "video")):
-    with torch.device("meta"):
-        model = SVWAM(CFG, branches)
-    return init_weights(model, seed).eval().prepare()
-
-
 @pytest.fixture(scope="module")
 def model():
-    return build()
+    return seeded_model(CFG)
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +55,7 @@ def test_a_prompts_distinct_rows_come_in_order_with_their_log_counts():
 def padded_prompt_model(tokens, stored=None):
     """The tiny model with a prompt of `tokens` rows zero-padded to text_len, as Wan pads one (and a bf16 one served
     in float32 with its block weights held in bf16, where stored is bf16)."""
-    model = build_model(CFG, torch.float32, torch.device("cpu"), ("action", "video"), seed=3, stored=stored)
+    model = seeded_model(CFG, 3, stored=stored)
     return model.pad_prompt(tokens).prepare()
 
 
@@ -204,7 +198,7 @@ def test_deployed_model_gives_the_same_actions_as_the_full_model(model, inputs):
 
 
 def test_bf16_deployment_keeps_modulation_and_heads_fp32_and_stays_close():
-    model = build(seed=2)
+    model = seeded_model(CFG, 2)
     i = CFG.dummy_inputs(batch=1, seed=2)
     ref = model.action_velocity(model.encode_prefix(i["state"], i["z_ref"]), i["a_t"], T)
     cast_for_inference(model, torch.bfloat16).prepare()

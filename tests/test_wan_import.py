@@ -1,3 +1,4 @@
+import dataclasses
 import json
 from pathlib import Path
 
@@ -7,11 +8,11 @@ from safetensors.torch import save_file
 
 from planner_service import cli
 from planner_service.checkpoint import CheckpointError, load_checkpoint, verify_checkpoint
+from planner_service.checkpoint.wan import DATA, import_wan, rename_dit_key, rename_vae_key
 from planner_service.config import preset
 from planner_service.model.dit import WanDiT
 from planner_service.model.sv_wam import init_weights
 from planner_service.model.vae import WanVAE
-from planner_service.wan_import import DATA, import_wan, rename_dit_key, rename_vae_key
 
 CFG = preset("tiny")
 DIT_TABLE = json.loads((DATA / "wan22_dit_official_to_diffusers.json").read_text())
@@ -174,8 +175,6 @@ def _to_diffusers_vae(key: str, num_res_blocks: int) -> str:
 
 @pytest.mark.parametrize("num_res_blocks", [1, 3])
 def test_import_derives_the_vae_layout_from_num_res_blocks_in_both_layouts(release, tmp_path, num_res_blocks):
-    import dataclasses
-
     vae_cfg = dataclasses.replace(CFG.vae, num_res_blocks=num_res_blocks)
     vae = init_weights(WanVAE(vae_cfg), seed=13).state_dict()
     (tmp_path / "vae").mkdir()

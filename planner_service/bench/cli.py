@@ -23,12 +23,13 @@ from typing import Any
 import torch
 
 from planner_service.bench.clock import device_name, device_slug, matmul_peak_flops, memory_bandwidth
-from planner_service.bench.paths import Pipelines, build_model, time_path
+from planner_service.bench.paths import Pipelines, time_path
 from planner_service.bench.report import DECODE_CHOICE, PAPER, PATHS, markdown, plot
 from planner_service.bench.work import cfg_steps, floors, stage_work
 from planner_service.cli import PRESET_NAMES, HelpFormatter, comma_list, device_arg
-from planner_service.config import DTYPE_ALIASES, DTYPE_NAMES, ENGINES, ConfigError, dtype_name, preset, torch_dtype
-from planner_service.planner import Planner, checkpoint_serving_dtype, serving_dtype
+from planner_service.config import DTYPE_ALIASES, DTYPE_NAMES, ENGINES, ConfigError, dtype_name, preset
+from planner_service.model.seeded import seeded_model
+from planner_service.planner import Planner, load_model, serving_dtype
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +90,7 @@ def _source_version() -> dict[str, Any]:
 
 def _default_dtype(device: torch.device) -> str:
     """What the planner computes bf16 weights in on `device` (`serving_dtype`)."""
-    return dtype_name(str(serving_dtype("bfloat16", device)))
+    return dtype_name(serving_dtype("bfloat16", device))
 
 
 def _planner(model, engine: str, batch: int, info, result: dict) -> Planner:
@@ -118,22 +119,20 @@ def run(args: argparse.Namespace) -> dict:
     t0 = time.perf_counter()
     info = None
     if args.checkpoint:
-        from planner_service.checkpoint import load_checkpoint
-
-        model, info = load_checkpoint(args.checkpoint, device=device, branches=branches, verify=True, hold_bf16=True,
-                                      dtype=args.dtype or checkpoint_serving_dtype(args.checkpoint, device))
+        model, info = load_model(args.checkpoint, device, args.dtype, branches)
         weights = f"checkpoint {info.name} ({info.sha256[:12]})"
     else:
         dtype = dtype_name(args.dtype or _default_dtype(device))
         # Where bf16 would widen to float32 (no native bf16), the weights are bf16 values, as a bf16 checkpoint's.
         stored = torch.bfloat16 if args.dtype is None and dtype == "float32" else None
-        model = build_model(preset(args.preset), torch_dtype(dtype), device, branches, args.seed, stored)
+        model = seeded_model(preset(args.preset), args.seed, branches=branches, dtype=dtype, device=device,
+                             stored=stored)
         weights = f"seeded random weights (seed {args.seed}{', bf16 values' if stored else ''})"
     if args.steps != model.cfg.num_steps:
         model.cfg = model.cfg.replace(num_steps=args.steps)
         model.prepare()
     cfg = model.cfg
-    dtype = str(model.compute_dtype).removeprefix("torch.")
+    dtype = dtype_name(model.compute_dtype)
     if args.vae_layout != "auto":
         model.vae.memory_format = VAE_LAYOUTS[args.vae_layout]
     if args.vae_compile_norms:

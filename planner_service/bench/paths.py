@@ -24,41 +24,15 @@ from typing import Callable
 import torch
 from torch import Tensor
 
+from planner_service.bench.clock import stats
 from planner_service.bench.report import STAGES
 from planner_service.clock import StageClock
-from planner_service.config import ConfigError, PlannerConfig
+from planner_service.config import ConfigError
 from planner_service.engine import seeded_noise
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
-from planner_service.model.sv_wam import SVWAM, cast_for_inference, euler, held_key, init_weights, keep_fp32
+from planner_service.model.sv_wam import SVWAM, euler
 from planner_service.planner import Planner
 from planner_service.preprocess import reference_clip
-
-
-def build_model(cfg: PlannerConfig, dtype: torch.dtype, device: torch.device, branches: tuple[str, ...],
-                seed: int = 0, stored: torch.dtype | None = None) -> SVWAM:
-    """Seeded random weights: built on meta, cast on meta (so materialized straight in `dtype`, fp32 only where
-    `keep_fp32` says), filled by `init_weights`, moved and prepared. stored: the weights rounded to that dtype's
-    values first (those `keep_fp32` names stay), as a checkpoint stored in it and served in `dtype` holds them: a
-    bf16 checkpoint served in float32 on a CPU without native bf16 (`planner.serving_dtype`), whose block weights
-    are then held in bf16 as the loader holds them (`WanDiT.hold_bf16`; drawn so, never whole in float32)."""
-    hold = stored == torch.bfloat16 and dtype == torch.float32 and device.type == "cpu"
-    with torch.device("meta"):
-        model = SVWAM(cfg, branches)
-    cast_for_inference(model, dtype)
-    if hold:
-        for name, p in model.named_parameters():
-            if held_key(name):
-                p.data = p.data.to(stored)
-    init_weights(model, seed)
-    if stored is not None:
-        with torch.no_grad():
-            for name, p in model.named_parameters():
-                if p.is_floating_point() and p.dtype != stored and not keep_fp32(name):
-                    p.copy_(p.to(stored))
-    if hold and not model.dit.hold_bf16():
-        cast_for_inference(model, dtype)  # no kernels to hold them for: float32 throughout
-    model.requires_grad_(False)
-    return model.to(device).eval().prepare()
 
 
 def decode_future(model: SVWAM, z_ref: Tensor, z_fut: Tensor) -> Tensor:
@@ -121,8 +95,6 @@ class Pipelines:
 def time_path(run: Callable[[], dict[str, float]], warmup: int, samples: int) -> dict:
     """Per stage (STAGES + total): mean, std, median, min and n over `samples` runs after `warmup` runs;
     None for a stage the path does not have."""
-    from planner_service.bench.clock import stats
-
     for _ in range(warmup):
         run()
     runs = [run() for _ in range(samples)]

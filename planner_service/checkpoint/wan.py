@@ -30,13 +30,14 @@ from typing import Any
 import torch
 from safetensors import SafetensorError, safe_open
 
-from planner_service.checkpoint import BRANCHES, CheckpointError, CheckpointInfo, save_checkpoint
+from planner_service.checkpoint.format import BRANCHES, CheckpointError, CheckpointInfo
+from planner_service.checkpoint.write import save_checkpoint
 from planner_service.config import ConfigError, DiTConfig, VAEConfig, preset
 from planner_service.model.sv_wam import SVWAM, init_weights
 
 log = logging.getLogger(__name__)
 
-DATA = Path(__file__).resolve().parent / "data"
+DATA = Path(__file__).resolve().parents[1] / "data"  # package data: planner_service/data
 DEFAULT_SHARD_BYTES = 4 << 30
 _BLOCK = re.compile(r"^blocks\.(\d+)\.")
 
