@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from planner_service.checkpoint import load_checkpoint, make_demo_checkpoint
-from planner_service.config import ConfigError
+from planner_service.config import ConfigError, dtype_name
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
 from planner_service.planner import PlanAborted, Planner, serving_dtype
 from planner_service.preprocess import reference_clip
@@ -101,8 +101,15 @@ def test_a_bf16_checkpoint_computes_in_bf16_only_where_the_device_has_native_bf1
     assert serving_dtype("bfloat16", "cpu") == want and serving_dtype("float32", "cpu") == torch.float32
     make_demo_checkpoint(tmp_path / "bf16", preset="tiny", dtype="bfloat16")
     default = Planner.from_checkpoint(tmp_path / "bf16")
-    assert default.model.compute_dtype == want and default.card()["dtype"] == str(want).removeprefix("torch.")
+    assert default.model.compute_dtype == want and default.card()["dtype"] == default.dtype_name == dtype_name(want)
     assert Planner.from_checkpoint(tmp_path / "bf16", dtype="bfloat16").model.compute_dtype == torch.bfloat16
+
+
+def test_a_dtype_has_one_spelling_torchs_and_names_from_outside_are_checked():
+    assert dtype_name(torch.bfloat16) == dtype_name("bf16") == dtype_name("bfloat16") == "bfloat16"
+    assert dtype_name(torch.int64) == "int64"  # any tensor's dtype has a name (checkpoint messages)
+    with pytest.raises(ConfigError, match="unknown dtype 'int64'"):
+        dtype_name("int64")  # a string names a serving dtype
 
 
 def test_bfloat16_planner_plans_and_stays_close_to_float32(ckpt, planner, inputs):

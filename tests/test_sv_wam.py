@@ -147,6 +147,7 @@ def test_sampler_is_euler_over_the_shifted_schedule(model, inputs):
     i = inputs
     ts = CFG.schedule()
     assert ts == pytest.approx([1.0, 5 * 0.5 / (1 + 4 * 0.5), 0.0])
+    assert CFG.schedule(4) == CFG.replace(num_steps=4).schedule() and CFG.schedule(2) == ts  # ablations' step counts
     a = i["a_t"]  # two steps written out: Euler on the masked joint forward's action velocity
     a = a + (ts[1] - ts[0]) * model.joint_velocity(i["state"], i["z_ref"], a, i["z_fut"], ts[0])[0]
     a = a + (ts[2] - ts[1]) * model.joint_velocity(i["state"], i["z_ref"], a, i["z_fut"], ts[1])[0]
