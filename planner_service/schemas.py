@@ -206,6 +206,50 @@ class ModelMetadata(BaseModel):
     outputs: list[TensorMetadata]
 
 
+class TensorConfig(BaseModel):
+    name: str
+    data_type: Literal["TYPE_STRING", "TYPE_FP32", "TYPE_INT64"]
+    dims: list[int]
+    optional: bool | None = Field(None, description="inputs only: whether a request may leave it out")
+
+
+class ModelConfig(BaseModel):
+    """Triton's model configuration (the tensor specs): `max_batch_size` 0, the shapes hold no batch dimension."""
+
+    name: str
+    platform: str
+    max_batch_size: int
+    input: list[TensorConfig]
+    output: list[TensorConfig]
+
+
+class StatDuration(BaseModel):
+    count: int
+    ns: int
+
+
+class ModelStatistics(BaseModel):
+    name: str
+    version: str
+    inference_count: int = Field(description="plans run")
+    execution_count: int = Field(description="worker batches run")
+    inference_stats: dict[Literal["success", "fail", "queue", "compute_input", "compute_infer"], StatDuration]
+
+
+class InferenceStatistics(BaseModel):
+    """Triton's statistics extension: `success.ns` holds every plan answer's time, failures included (answers
+    are timed by route, not by outcome), so `fail.ns` is 0."""
+
+    model_stats: list[ModelStatistics]
+
+
+class RepositoryModel(BaseModel):
+    name: str
+    version: str
+    state: Literal["READY", "UNAVAILABLE"]
+    reason: str
+
+
 class InferOutput(BaseModel):
     name: Literal["trajectory", "navsim_trajectory", "seed"]
     datatype: Literal["FP32", "INT64"]

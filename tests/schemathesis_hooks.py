@@ -1,5 +1,7 @@
 """Schemathesis strategies for what a JSON Schema cannot say: an image part or a base64 image holds a real
-image (the contract's `contentMediaType: image/jpeg`). Loaded by `schemathesis run` (SCHEMATHESIS_HOOKS)."""
+image (the contract's `contentMediaType: image/jpeg`), of the size the served checkpoint takes (the schema's
+`x-image`: its minimum size), so the same hooks run against the tiny test checkpoint and the default one.
+Loaded by `schemathesis run` (SCHEMATHESIS_HOOKS)."""
 
 import base64
 import time
@@ -9,11 +11,22 @@ from hypothesis import strategies as st
 
 from planner_service.client import sample_ego_states, sample_images
 
-JPEGS = list(sample_images(130, 74).values())  # covers the tiny preset's resize
 
-schemathesis.openapi.media_type("image/jpeg", st.sampled_from(JPEGS))
-schemathesis.openapi.media_type("image/png", st.sampled_from(JPEGS))  # JPEG bytes in a PNG part decode too
-schemathesis.openapi.format("byte", st.sampled_from([base64.b64encode(j).decode() for j in JPEGS]))
+def served_image_size(raw_schema: dict) -> tuple[int, int]:
+    """The smallest image the served checkpoint takes, from the schema: /v1/plan's first image part's `x-image`."""
+    form = raw_schema["paths"]["/v1/plan"]["post"]["requestBody"]["content"]["multipart/form-data"]["schema"]
+    image = next(v for k, v in form["properties"].items() if k != "request")["x-image"]
+    return image["min_width"], image["min_height"]
+
+
+@schemathesis.hook
+def after_load_schema(ctx, schema):
+    """JPEGs at twice the served minimum size (a 16:9 frame covers the resize exactly at any scale)."""
+    w, h = served_image_size(schema.raw_schema)
+    jpegs = list(sample_images(2 * w, 2 * h).values())
+    schemathesis.openapi.media_type("image/jpeg", st.sampled_from(jpegs))
+    schemathesis.openapi.media_type("image/png", st.sampled_from(jpegs))  # JPEG bytes in a PNG part decode too
+    schemathesis.openapi.format("byte", st.sampled_from([base64.b64encode(j).decode() for j in jpegs]))
 
 
 @schemathesis.hook

@@ -47,6 +47,51 @@ def test_docs_and_redoc_are_served_behind_the_token_unless_the_operator_opens_th
         settings.docs_public = False
 
 
+def test_docs_pages_load_their_assets_from_the_server_never_a_cdn(served):
+    """Air-gapped /docs and /redoc: every script, stylesheet and icon they name is a path of this server, served
+    200 (behind the same token as the pages); nothing else is served from the assets path."""
+    for page, wanted in (("/docs", {"swagger-ui-bundle.js", "swagger-ui.css", "favicon.png"}),
+                         ("/redoc", {"redoc.standalone.js", "favicon.png"})):
+        html = httpx.get(served.url + page, headers=AUTH).text
+        assert not re.search(r"(https?:)?//", html.replace("http-equiv", "")), page  # no URL with a host
+        refs = set(re.findall(r'(?:src|href)=["\']?([^"\' >]+)', html)) | set(re.findall(r"url: '([^']+)'", html))
+        assets = {r for r in refs if r.startswith("/docs/assets/")}
+        assert {a.rsplit("/", 1)[1] for a in assets} == wanted, (page, refs)
+        for asset in assets:
+            assert httpx.get(served.url + asset).status_code == 401, asset
+            r = httpx.get(served.url + asset, headers=AUTH)
+            assert r.status_code == 200 and len(r.content) > 1000, asset
+    js = httpx.get(served.url + "/docs/assets/swagger-ui-bundle.js", headers=AUTH)
+    assert js.headers["content-type"].startswith("text/javascript") and b"SwaggerUIBundle" in js.content
+    assert httpx.get(served.url + "/docs/assets/..%2Fcore.py", headers=AUTH).status_code == 404
+    assert httpx.get(served.url + "/docs/assets/index.html", headers=AUTH).status_code == 404
+
+
+def test_image_constraints_of_the_served_checkpoint_are_in_the_schema(served, spec):
+    """Minimum size (the served checkpoint's resize size), formats, byte limits: in each image's schema, as
+    `x-image` for tools and in its description; multipart parts declare JPEG/PNG and at least one byte."""
+    cfg, st = served.rt.planner.cfg, served.rt.settings
+    want = {"formats": ["image/jpeg", "image/png"], "min_width": cfg.resize_width, "min_height": cfg.resize_height,
+            "max_pixels": 8192 * 8192, "max_decoded_bytes": st.max_image_decoded_bytes,
+            "max_request_decoded_bytes": st.max_request_decoded_bytes, "max_body_bytes": st.max_body_bytes}
+    size = f"at least {cfg.resize_width}x{cfg.resize_height} pixels"
+    for path in ("/v1/plan", "/v1/vehicles/{vehicle_id}/plan"):
+        body = spec["paths"][path]["post"]["requestBody"]
+        assert str(st.max_body_bytes) in body["description"], path
+        form = body["content"]["multipart/form-data"]
+        parts = {k: v for k, v in form["schema"]["properties"].items() if k != "request"}
+        for key, part in parts.items():
+            assert part["x-image"] == want and part["minLength"] == 1 and part["format"] == "binary", key
+            assert size in part["description"] and "PNG" in part["description"], key
+            assert form["encoding"][key] == {"contentType": "image/jpeg, image/png"}, key
+    models = spec["components"]["schemas"]
+    infer_images = models["InferRequest"]["properties"]["inputs"]["prefixItems"][0]["properties"]["data"]["items"]
+    for image in (*models["PlanRequestJSON"]["properties"]["images"]["properties"].values(),
+                  *models["VehicleFrameJSON"]["properties"]["images"]["properties"].values(), infer_images):
+        assert image["x-image"] == want and image["contentEncoding"] == "base64" and image["minLength"] >= 4
+        assert size in image["description"]
+
+
 def _responses(spec, path, method):
     return set(spec["paths"][path][method]["responses"])
 
@@ -84,7 +129,8 @@ def test_bearer_scheme_and_the_headers_are_documented(spec):
             names = {p["name"] for p in op.get("parameters", []) if p["in"] == "header"}
             assert ("X-Request-ID" in names) != probe, path
             assert ("X-Request-Timeout-Ms" in names) == (path in ("/v1/plan", "/v1/vehicles/{vehicle_id}/plan",
-                                                                  "/v2/models/{name}/infer")), path
+                                                                  "/v2/models/{name}/infer",
+                                                                  "/v2/models/{name}/versions/{version}/infer")), path
             if not probe:
                 for answer in op["responses"].values():
                     assert "X-Request-ID" in answer["headers"], path

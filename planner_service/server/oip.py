@@ -9,7 +9,10 @@ Inputs (the model metadata lists them):
 - `seed` INT64 [1], optional (random when absent, always returned).
 Every value goes through the same validation as /v1/plan (schemas.EgoState: finite, physically plausible, one-hot),
 so the same input is refused the same way. Request `parameters`: `timeout` (microseconds, Triton's name; the
-stricter of it and X-Request-Timeout-Ms wins) and `binary_data_output`. What a request holds is bounded before
+stricter of it and X-Request-Timeout-Ms wins) and `binary_data_output`. Every field of the request is strict, as
+/v1's numbers are: an integer is a JSON integer (not "10", 1e7 or 10.0), a boolean is true or false (not "true" or
+1); anything else is a 422 naming the field. `model_name`, which KServe's client puts in the body, must name the
+served model when given (routes.py answers another name as it answers one in the path: 404). What a request holds is bounded before
 it is built: the JSON's values (`max_json_values`, from the checkpoint's shapes) before it is parsed, the
 inputs and outputs by the tensors a request can name, a BYTES tensor's elements by its shape as they are read.
 
@@ -49,7 +52,7 @@ CONTENT_TYPES = ("", "application/json", "application/octet-stream")
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # no coercion: "10" is not 10, 1 is not true
 
 
 class InferParameters(_Strict):
@@ -80,7 +83,9 @@ class RequestedOutput(_Strict):
 
 
 class InferRequest(_Strict):
+    model_config = ConfigDict(protected_namespaces=())
     id: str | None = None
+    model_name: str | None = Field(None, description="the model the path names, if given (KServe's client sends it)")
     parameters: InferParameters | None = None
     inputs: list[InferInput] = Field(max_length=len(INPUTS))
     outputs: list[RequestedOutput] | None = Field(None, max_length=len(OUTPUTS))
@@ -117,11 +122,12 @@ def metadata_outputs(cfg) -> list[dict]:
 
 class Parsed:
     """An inference request as the planner's inputs: `request` (a PlanRequest: ego states, seed, timeout_ms),
-    `images` {key: bytes}, the outputs wanted and which of them go binary."""
+    `images` {key: bytes}, the outputs wanted and which of them go binary, the body's `model_name` if any."""
 
     def __init__(self, request: PlanRequest, images: dict[str, bytes], outputs: list[str], binary: set[str],
-                 request_id: str | None):
+                 request_id: str | None, model_name: str | None = None):
         self.request, self.images, self.outputs, self.binary, self.id = request, images, outputs, binary, request_id
+        self.model_name = model_name
 
 
 def parse_infer(content_type: str, header_length: str | None, body: bytes, cfg) -> Parsed:
@@ -224,7 +230,7 @@ def parse_infer(content_type: str, header_length: str | None, body: bytes, cfg) 
         per = o.parameters.binary_data if o.parameters else None
         if per if per is not None else bool(params.binary_data_output):
             binary.add(o.name)
-    return Parsed(request, images, names, binary, req.id)
+    return Parsed(request, images, names, binary, req.id, req.model_name)
 
 
 def _check(t: InferInput, datatype: str, shape: list[int]) -> None:

@@ -1,5 +1,6 @@
 """HTTP routes: the /v1 planning API, Open Inference Protocol health, metadata and inference, /metrics, and the
-documentation (/openapi.json, /docs, /redoc; the document itself is built in openapi.py).
+documentation (/openapi.json, /docs, /redoc, their assets served from the installed package, never a CDN; the
+document itself is built in openapi.py).
 
 Handlers are transport only: admit, read the body, hand parsing and image decoding to a thread, enqueue the
 job on the inference worker and await it, shape the response (`intake.PlanIntake` holds the deadline over all
@@ -10,16 +11,17 @@ vehicle's history only once validated and accepted by the worker's queue (sessio
 from __future__ import annotations
 
 import time
+from importlib.resources import files
 
 import numpy as np
 from fastapi import APIRouter, Depends, Path, Request, Response
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
-from fastapi.responses import JSONResponse, PlainTextResponse
+from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse
 
 from planner_service import __version__, schemas
 from planner_service.preprocess import DecodeLimits, InputError, decode_camera_set, decode_frames
 from planner_service.responses import response_fields
-from planner_service.server import oip
+from planner_service.server import oip, triton
 from planner_service.server.deps import get_runtime, header_timeout_ms, request_id, require_docs_token, require_token
 from planner_service.server.errors import DeadlineExpired, InvalidInput, MalformedRequest, NotFound
 from planner_service.server.intake import PlanIntake
@@ -45,6 +47,9 @@ def _answers(*codes: int, protocol: bool = False) -> dict:
 
 
 _PLAN_ERRORS = _answers(400, 401, 413, 415, 422, 503)
+DOCS_ASSETS = "/docs/assets"
+_DOCS_FILES = {"swagger-ui-bundle.js": "text/javascript", "swagger-ui.css": "text/css",
+               "redoc.standalone.js": "text/javascript", "favicon.png": "image/png"}
 
 api = APIRouter(dependencies=[Depends(require_token)])
 probes = APIRouter()
@@ -122,8 +127,8 @@ async def model(rt=Depends(get_runtime)):
 
 @api.get("/v2", tags=["model"], responses={200: {"model": schemas.ServerMetadata}, **_answers(401, protocol=True)})
 async def server_metadata():
-    """Open Inference Protocol server metadata."""
-    return {"name": "planner_service", "version": __version__, "extensions": []}
+    """Open Inference Protocol server metadata; `extensions`: the Triton extensions served (triton.py)."""
+    return {"name": "planner_service", "version": __version__, "extensions": triton.EXTENSIONS}
 
 
 @probes.get("/v2/health/live", tags=["health"], responses={
@@ -141,8 +146,21 @@ async def ready(rt=Depends(get_runtime)):
     return JSONResponse({"ready": rt.ready, "status": rt.status}, status_code=200 if rt.ready else 503)
 
 
-@api.get("/v2/models/{name}", tags=["model"],
-         responses={200: {"model": schemas.ModelMetadata}, **_answers(401, 404, 503, protocol=True)})
+_STATS = {200: {"model": schemas.InferenceStatistics}, **_answers(401, 404, 503, protocol=True)}
+
+
+@api.get("/v2/models/stats", tags=["model"], responses=_STATS)  # before /v2/models/{name}, which it would match
+async def all_model_stats(rt=Depends(get_runtime)):
+    """Triton's statistics extension: every model's (the one served)."""
+    rt.require_serving()
+    info = rt.model_info
+    return {"model_stats": [triton.model_stats(info["name"], info["version"], rt.metrics)]}
+
+
+_METADATA = {200: {"model": schemas.ModelMetadata}, **_answers(401, 404, 503, protocol=True)}
+
+
+@api.get("/v2/models/{name}", tags=["model"], responses=_METADATA)
 async def model_metadata(name: str, rt=Depends(get_runtime)):
     rt.require_model(name)
     cfg = rt.planner.cfg
@@ -150,19 +168,79 @@ async def model_metadata(name: str, rt=Depends(get_runtime)):
             "inputs": oip.metadata_inputs(cfg), "outputs": oip.metadata_outputs(cfg)}
 
 
-@api.post("/v2/models/{name}/infer", tags=["inference"], responses={
-    200: {"model": schemas.InferResponse, "description": "JSON outputs, or the binary tensor extension when asked "
-          "(application/octet-stream with Inference-Header-Content-Length)"},
-    **_answers(400, 401, 404, 413, 415, 422, 503, protocol=True)})
+@api.get("/v2/models/{name}/versions/{version}", tags=["model"], responses=_METADATA)
+async def model_version_metadata(name: str, version: str, rt=Depends(get_runtime)):
+    require_version(rt, name, version)
+    return await model_metadata(name, rt)
+
+
+_CONFIG = {200: {"model": schemas.ModelConfig}, **_answers(401, 404, 503, protocol=True)}
+
+
+@api.get("/v2/models/{name}/config", tags=["model"], responses=_CONFIG)
+async def model_config(name: str, rt=Depends(get_runtime)):
+    """Triton's model configuration extension: the tensor specs."""
+    rt.require_model(name)
+    return triton.model_config(name, rt.planner.cfg)
+
+
+@api.get("/v2/models/{name}/versions/{version}/config", tags=["model"], responses=_CONFIG)
+async def model_version_config(name: str, version: str, rt=Depends(get_runtime)):
+    require_version(rt, name, version)
+    return triton.model_config(name, rt.planner.cfg)
+
+
+@api.get("/v2/models/{name}/stats", tags=["model"], responses=_STATS)
+async def model_stats(name: str, rt=Depends(get_runtime)):
+    """Triton's statistics extension: counts and cumulative ns per stage (triton.py says what each holds)."""
+    rt.require_model(name)
+    return {"model_stats": [triton.model_stats(name, rt.model_info["version"], rt.metrics)]}
+
+
+@api.get("/v2/models/{name}/versions/{version}/stats", tags=["model"], responses=_STATS)
+async def model_version_stats(name: str, version: str, rt=Depends(get_runtime)):
+    require_version(rt, name, version)
+    return {"model_stats": [triton.model_stats(name, version, rt.metrics)]}
+
+
+@api.post("/v2/repository/index", tags=["model"], responses={
+    200: {"model": list[schemas.RepositoryModel]}, **_answers(400, 401, 413, 422, 503, protocol=True)})
+async def repository_index(request: Request, rt=Depends(get_runtime)):
+    """The model repository index: the served model (load and unload are not served)."""
+    rt.require_serving()
+    info = rt.model_info
+    return triton.repository_index(info["name"], info["version"], rt.ready, await request.body())
+
+
+_INFER = {200: {"model": schemas.InferResponse, "description": "JSON outputs, or the binary tensor extension when "
+                "asked (application/octet-stream with Inference-Header-Content-Length)"},
+          **_answers(400, 401, 404, 413, 415, 422, 503, protocol=True)}
+
+
+@api.post("/v2/models/{name}/infer", tags=["inference"], responses=_INFER)
 async def infer(name: str, request: Request, rt=Depends(get_runtime), rid: str = Depends(request_id),
                 timeout_ms: float | None = Depends(header_timeout_ms)):
     """Open Inference Protocol inference: the /v1/plan planner, deadlines, admission and errors, as tensors."""
     rt.require_model(name)
+    return await _infer(request, rt, rid, timeout_ms)
+
+
+@api.post("/v2/models/{name}/versions/{version}/infer", tags=["inference"], responses=_INFER)
+async def infer_version(name: str, version: str, request: Request, rt=Depends(get_runtime),
+                        rid: str = Depends(request_id), timeout_ms: float | None = Depends(header_timeout_ms)):
+    """Inference of the named version (the served one)."""
+    require_version(rt, name, version)
+    return await _infer(request, rt, rid, timeout_ms)
+
+
+async def _infer(request: Request, rt, rid: str, timeout_ms: float | None) -> Response:
     header_length = request.headers.get(oip.HEADER_LENGTH)
 
     def parse(rt, content_type, body, stop=None):
         parsed = oip.parse_infer(content_type, header_length, body, rt.planner.cfg)
         del body
+        if parsed.model_name is not None:  # KServe's client names the model in the body too: the same 404
+            rt.require_model(parsed.model_name)
         try:
             mosaics = decode_frames(parsed.images, rt.planner.cfg, **decode_args(rt, stop))
         except InputError as exc:
@@ -183,12 +261,28 @@ async def infer(name: str, request: Request, rt=Depends(get_runtime), rid: str =
     return Response(body, headers=headers)
 
 
-@api.get("/v2/models/{name}/ready", tags=["health"], responses={
-    200: {"model": schemas.ModelReady}, 503: {"model": schemas.ModelReady, "description": "not ready"},
-    **_answers(401, 404, protocol=True)})
+_READY = {200: {"model": schemas.ModelReady}, 503: {"model": schemas.ModelReady, "description": "not ready"},
+          **_answers(401, 404, protocol=True)}
+
+
+@api.get("/v2/models/{name}/ready", tags=["health"], responses=_READY)
 async def model_ready(name: str, rt=Depends(get_runtime)):
     rt.require_model(name)
     return JSONResponse({"name": name, "ready": rt.ready}, status_code=200 if rt.ready else 503)
+
+
+@api.get("/v2/models/{name}/versions/{version}/ready", tags=["health"], responses=_READY)
+async def model_version_ready(name: str, version: str, rt=Depends(get_runtime)):
+    require_version(rt, name, version)
+    return JSONResponse({"name": name, "ready": rt.ready}, status_code=200 if rt.ready else 503)
+
+
+def require_version(rt, name: str, version: str) -> None:
+    """404 for another model or another version than the served one."""
+    rt.require_model(name)
+    served = rt.model_info["version"]
+    if version != served:
+        raise NotFound(f"unknown version {version!r} of model {name!r}; this server serves version {served!r}")
 
 
 @api.get("/metrics", tags=["metrics"], response_class=PlainTextResponse, responses={
@@ -208,12 +302,28 @@ async def openapi(request: Request):
 
 @docs.get("/docs", include_in_schema=False)
 async def swagger_ui(request: Request):
-    return get_swagger_ui_html(openapi_url="/openapi.json", title=f"{request.app.title} - Swagger UI")
+    return get_swagger_ui_html(openapi_url="/openapi.json", title=f"{request.app.title} - Swagger UI",
+                               swagger_js_url=f"{DOCS_ASSETS}/swagger-ui-bundle.js",
+                               swagger_css_url=f"{DOCS_ASSETS}/swagger-ui.css",
+                               swagger_favicon_url=f"{DOCS_ASSETS}/favicon.png")
 
 
 @docs.get("/redoc", include_in_schema=False)
 async def redoc(request: Request):
-    return get_redoc_html(openapi_url="/openapi.json", title=f"{request.app.title} - ReDoc")
+    return get_redoc_html(openapi_url="/openapi.json", title=f"{request.app.title} - ReDoc",
+                          redoc_js_url=f"{DOCS_ASSETS}/redoc.standalone.js",
+                          redoc_favicon_url=f"{DOCS_ASSETS}/favicon.png", with_google_fonts=False)
+
+
+@docs.get(DOCS_ASSETS + "/{asset}", include_in_schema=False)
+async def docs_asset(asset: str):
+    """Swagger UI's and ReDoc's files from the installed package (fastapi-offline), never a CDN: /docs works
+    air-gapped. Only the files the pages name."""
+    media_type = _DOCS_FILES.get(asset)
+    if media_type is None:
+        raise NotFound(f"no documentation asset {asset!r}")
+    return FileResponse(files("fastapi_offline").joinpath("static", asset), media_type=media_type,
+                        headers={"Cache-Control": "public, max-age=86400"})
 
 
 # -- shared steps ---------------------------------------------------------------------------------------
