@@ -3,6 +3,7 @@ tritonclient's InferInput/infer (binary tensor extension) and plain JSON, the /v
 the same seed, the same refusals with the protocol's error body."""
 
 import base64
+import json
 
 import httpx
 import numpy as np
@@ -148,3 +149,84 @@ def test_unknown_model_and_unmeetable_deadline_are_refused_like_the_plan(served,
         assert r.status_code == 503, r.text
     finally:
         client.close()
+
+
+def kserve_body(name, images, binary: bool, model_name=None):
+    """The body kserve 0.21.0's `InferRequest.to_rest()` sends (checked against that client in a separate
+    environment: it pins protobuf<7, which this one's ray and grpc packages do not allow): `id`, `model_name` and
+    the inputs; with binary data each input's `binary_data_size` and the tensors after the JSON, JSON form's BYTES
+    as text (base64 images). Returns (body, headers)."""
+    ego = ego_matrix()
+    tensors = [("images", "BYTES", [24], ordered(images)), ("ego_states", "FP32", [4, 8], ego),
+               ("seed", "INT64", [1], np.asarray([5], np.int64))]
+    inputs, raw = [], []
+    for tname, datatype, shape, value in tensors:
+        t = {"name": tname, "shape": shape, "datatype": datatype}
+        if binary:
+            blob = (b"".join(len(b).to_bytes(4, "little") + b for b in value) if datatype == "BYTES"
+                    else value.tobytes())
+            t["parameters"] = {"binary_data_size": len(blob)}
+            raw.append(blob)
+        else:
+            t["data"] = ([base64.b64encode(b).decode() for b in value] if datatype == "BYTES"
+                         else value.reshape(-1).tolist())
+        inputs.append(t)
+    head = json.dumps({"id": "kserve-1", "model_name": model_name or name, "inputs": inputs}).encode()
+    if not binary:
+        return head, {"content-type": "application/json"}
+    return head + b"".join(raw), {"content-type": "application/octet-stream",
+                                  "inference-header-content-length": str(len(head))}
+
+
+@pytest.mark.parametrize("binary", [False, True], ids=["json", "binary"])
+def test_kserve_clients_body_with_model_name_plans_and_another_name_is_404(served, images, binary):
+    name = served.rt.model_info["name"]
+    url = f"{served.url}/v2/models/{name}/infer"
+    body, headers = kserve_body(name, images, binary)
+    r = httpx.post(url, content=body, headers=headers, timeout=30)
+    assert r.status_code == 200, r.text
+    out = {o["name"]: o for o in r.json()["outputs"]}
+    assert r.json()["model_name"] == name and r.json()["id"] == "kserve-1" and out["seed"]["data"] == [5]
+    np.testing.assert_array_equal(np.asarray(out["trajectory"]["data"], np.float32).reshape(12, 3),
+                                  reference(served, images, 5))
+    # the body names another model than the path: the same 404 as a path naming it
+    body, headers = kserve_body(name, images, binary, model_name="other")
+    r = httpx.post(url, content=body, headers=headers, timeout=30)
+    path_404 = httpx.post(f"{served.url}/v2/models/other/infer", content=body, headers=headers, timeout=30)
+    assert r.status_code == path_404.status_code == 404 and r.json() == path_404.json(), r.text
+    assert r.json()["error"] == f"unknown model 'other'; this server serves {name!r}"
+
+
+@pytest.mark.parametrize("parameters, field", [
+    ({"timeout": "10000000"}, "parameters.timeout"), ({"timeout": 10000000.0}, "parameters.timeout"),
+    ({"timeout": 1e7}, "parameters.timeout"), ({"timeout": True}, "parameters.timeout"),
+    ({"binary_data_output": "true"}, "parameters.binary_data_output"),
+    ({"binary_data_output": 1}, "parameters.binary_data_output"),
+])
+def test_oip_parameters_are_strict_json_types_never_coerced(served, images, parameters, field):
+    """As /v1's numbers: an integer is a JSON integer (1e7 and 10000000.0 are JSON floats: refused), a boolean
+    true or false; a 422 whose message names the field."""
+    name = served.rt.model_info["name"]
+    body = json.loads(kserve_body(name, images, binary=False)[0])
+    raw = json.dumps({**body, "parameters": parameters})
+    if parameters.get("timeout") == 1e7:
+        raw = raw.replace("10000000.0", "1e7")  # the exponent form as a client may write it
+    r = httpx.post(f"{served.url}/v2/models/{name}/infer", content=raw, timeout=30,
+                   headers={"content-type": "application/json"})
+    assert r.status_code == 422, r.text
+    assert r.json()["error"].startswith(f"{field}: Input should be a valid"), r.text
+
+
+@pytest.mark.parametrize("edit, field", [
+    (lambda b: b["inputs"][2].update(shape=["1"]), "inputs.2.shape.0"),
+    (lambda b: b["inputs"][2].update(shape=[1.0]), "inputs.2.shape.0"),
+    (lambda b: b.update(outputs=[{"name": "seed", "parameters": {"binary_data": "false"}}]),
+     "outputs.0.parameters.binary_data"),
+    (lambda b: b.update(model_name=7), "model_name"),
+])
+def test_every_field_of_an_inference_request_is_strict(served, images, edit, field):
+    name = served.rt.model_info["name"]
+    body = json.loads(kserve_body(name, images, binary=False)[0])
+    edit(body)
+    r = httpx.post(f"{served.url}/v2/models/{name}/infer", json=body, timeout=30)
+    assert r.status_code == 422 and r.json()["error"].startswith(f"{field}: "), r.text
