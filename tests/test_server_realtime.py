@@ -479,7 +479,8 @@ def test_v2_server_metadata_and_protocol_error_bodies(srv, rt):
     from planner_service import __version__
 
     assert httpx.get(srv.url + "/v2").json() == {"name": "planner_service", "version": __version__,
-                                                 "extensions": []}
+                                                 "extensions": ["binary_tensor_data", "model_configuration",
+                                                                "statistics"]}
     r = httpx.get(srv.url + "/v2/models/nope")
     assert r.status_code == 404 and r.json() == {"error": "unknown model 'nope'; this server serves "
                                                           f"{rt.model_info['name']!r}"}
@@ -495,7 +496,7 @@ def test_tritonclient_drives_health_readiness_and_metadata(srv, rt):
         name = rt.model_info["name"]
         assert client.is_server_live() and client.is_server_ready()
         meta = client.get_server_metadata()
-        assert meta["name"] == "planner_service" and meta["extensions"] == []
+        assert meta["name"] == "planner_service" and "binary_tensor_data" in meta["extensions"]
         model = client.get_model_metadata(name)
         assert model["name"] == name and model["outputs"][0]["shape"] == [12, 3]
         assert client.is_model_ready(name) and not client.is_model_ready("nope")
