@@ -10,11 +10,24 @@ import numpy as np
 import pytest
 import torch
 
-from planner_service.config import preset
+from planner_service.checkpoint import (WEIGHTS_DIR, default_checkpoint_dir, read_config, read_state_dict,
+                                        strip_checkpoint, verify_checkpoint)
+from planner_service.cli import main
+from planner_service.config import ConfigError, preset
+from planner_service.demo import autoencoder
+from planner_service.demo.action_attention import velocity_and_attention
 from planner_service.demo.cameras import Scene, rig, render_views, view_rig
-from planner_service.demo.data import sample_at, targets
+from planner_service.demo.closed_loop import closed_loop, drive_episode, expert_plan
+from planner_service.demo.data import LatentDataset, build_dataset, relative_pose, sample_at, split_seeds, targets
+from planner_service.demo.evaluate import evaluate, markdown
+from planner_service.demo.export import export_checkpoint
+from planner_service.demo.runner import ModelRunner
+from planner_service.demo.tracker import tracker
+from planner_service.demo.train import (AY, TrainConfig, braking, drop_lateral_state, epoch_order, flow_loss,
+                                        flow_times, make_optimizer, rollout_episodes, training_model)
 from planner_service.demo.world import Frame, World, expert_episode, expert_future, perturbed_episode
-from planner_service.geometry import denormalize_actions, integrate_se2, normalize_actions
+from planner_service.geometry import denormalize_actions, integrate_se2, normalize_actions, normalize_state
+from planner_service.planner import Planner, serving_dtype
 from planner_service.preprocess import reference_clip
 
 TINY = preset("tiny")
@@ -128,29 +141,50 @@ def test_sample_is_in_the_planners_shapes_and_units():
 
 
 def _tiny_model():
-    from planner_service.demo.train import TrainConfig, build_model
-
-    return build_model(TrainConfig(preset="tiny"), TINY.replace(dtype="float32"))
+    return training_model(TrainConfig(preset="tiny"), TINY.replace(dtype="float32"))
 
 
 def test_training_forward_equals_the_models_masked_joint_forward():
-    from planner_service.demo.train import joint_forward
-
     model = _tiny_model().eval().prepare()
     x = TINY.dummy_inputs(batch=2)
     a = torch.stack([x["a_t"], x["a_t"].flip(1)], 1)  # two draws per sample
     t = torch.tensor([[0.8333, 0.3], [0.8333, 0.7]])
     with torch.no_grad():
-        va, vz = joint_forward(model, x["state"], x["z_ref"], a, t, x["z_fut"])
+        va, vz = model.training_velocity(x["state"], x["z_ref"], a, t, x["z_fut"])
         ra, rz = model.joint_velocity(x["state"], x["z_ref"], x["a_t"], x["z_fut"], 0.8333, mask="tensor")
         rb, _ = model.joint_velocity(x["state"][1:], x["z_ref"][1:], x["a_t"][1:].flip(1), None, 0.7, mask="tensor")
     assert (va[:, 0] - ra).abs().max() < 1e-5 and (vz - rz).abs().max() < 1e-5
     assert (va[1:, 1] - rb).abs().max() < 1e-5
 
 
-def test_one_training_step_lowers_the_loss_on_a_fixed_batch():
-    from planner_service.demo.train import TrainConfig, flow_loss, make_optimizer
+def test_the_training_forwards_key_ranges_are_its_mask_tensor():
+    model = _tiny_model().eval()
+    x = TINY.dummy_inputs(batch=2, seed=4)
+    t = torch.tensor([[0.9], [0.2]])
+    with torch.no_grad():
+        va, vz = model.training_velocity(x["state"], x["z_ref"], x["a_t"][:, None], t, x["z_fut"])
+        ta, tz = model.training_velocity(x["state"], x["z_ref"], x["a_t"][:, None], t, x["z_fut"], mask="tensor")
+    assert (va - ta).abs().max() < 1e-5 and (vz - tz).abs().max() < 1e-5
+    # one draw: the draws' mask is the joint sequence's action-centered mask
+    assert torch.equal(model.attention_mask(True, draws=1), model.attention_mask(True))
 
+
+def test_the_training_forward_trains_every_parameter_but_the_frozen_vae():
+    """Gradients reach the text and time embeddings too (the inference forms read them from `prepare()`, built
+    without gradients), and the VAE's encoder is frozen."""
+    model = _tiny_model().train()
+    x = TINY.dummy_inputs(batch=2, seed=5)
+    a = torch.stack([x["a_t"], -x["a_t"]], 1)
+    va, vz = model.training_velocity(x["state"], x["z_ref"], a, torch.tensor([[0.9, 0.4], [0.5, 0.1]]), x["z_fut"])
+    (va.square().mean() + vz.square().mean()).backward()
+    for name, p in model.named_parameters():
+        if name.startswith("vae."):
+            assert p.grad is None and not p.requires_grad, name
+        else:
+            assert p.grad is not None and p.grad.abs().max() > 0, name
+
+
+def test_one_training_step_lowers_the_loss_on_a_fixed_batch():
     torch.manual_seed(0)
     model = _tiny_model().train()
     opt = make_optimizer(model, TrainConfig(lr=1e-3, weight_decay=0.0))
@@ -170,10 +204,6 @@ def test_one_training_step_lowers_the_loss_on_a_fixed_batch():
 
 @pytest.mark.slow
 def test_a_train_demo_checkpoint_loads_strips_and_serves(tmp_path, capsys):
-    from planner_service.checkpoint import read_config, strip_checkpoint, verify_checkpoint
-    from planner_service.cli import main
-    from planner_service.planner import Planner, serving_dtype
-
     out = tmp_path / "run"
     assert main(["train-demo", str(out), "--preset", "tiny", "--steps", "3", "--episodes", "1",
                  "--samples-per-episode", "2", "--video-share", "0.5", "--batch", "2", "--draws", "2",
@@ -192,8 +222,6 @@ def test_a_train_demo_checkpoint_loads_strips_and_serves(tmp_path, capsys):
     assert read_config(tmp_path / "more" / "latest")["training"]["init"] == str(ckpt)
     follow = json.loads((tmp_path / "more" / "follow" / "part-0" / "meta.json").read_text())
     assert follow["slow_leader"] is True and follow["seeds"] == [600_000] and follow["samples"] == 2
-    from planner_service.demo.train import export_checkpoint
-
     exported = verify_checkpoint(export_checkpoint(ckpt, tmp_path / "bf16"))
     assert exported.weights_dtype == "bfloat16" and exported.trained and exported.branches == ("action", "video")
     report = strip_checkpoint(ckpt, tmp_path / "deploy")
@@ -207,8 +235,6 @@ def test_a_train_demo_checkpoint_loads_strips_and_serves(tmp_path, capsys):
 
 
 def test_the_tracker_follows_a_straight_plan():
-    from planner_service.demo.evaluate import tracker
-
     plan = np.stack([np.arange(1, 13) * 5.0, np.zeros(12), np.zeros(12)], -1)
     kappa, a = tracker(plan, 10.0)
     assert abs(kappa) < 1e-9 and abs(a) < 1e-6
@@ -219,8 +245,6 @@ def test_the_tracker_follows_a_straight_plan():
 
 
 def test_the_embedded_default_is_the_trained_demo_and_verifies():
-    from planner_service.checkpoint import WEIGHTS_DIR, default_checkpoint_dir, read_config, verify_checkpoint
-
     path = default_checkpoint_dir()
     assert path == WEIGHTS_DIR / "demo"
     info = verify_checkpoint(path)  # every file's sha256 against the manifest
@@ -232,9 +256,6 @@ def test_the_embedded_default_is_the_trained_demo_and_verifies():
 
 
 def test_state_dropout_zeroes_only_the_lateral_acceleration_of_the_dropped_samples():
-    from planner_service.demo.train import AY, drop_lateral_state
-    from planner_service.geometry import normalize_state
-
     raw = torch.tensor([[0, 1, 0, 0, 10.0, 0, 0.5, 1.2]]).repeat(64, 4, 1)  # (64, history, 8)
     state = normalize_state(raw, DEMO)
     out = drop_lateral_state(state, DEMO, 0.5, torch.Generator().manual_seed(0))
@@ -247,26 +268,21 @@ def test_state_dropout_zeroes_only_the_lateral_acceleration_of_the_dropped_sampl
     assert torch.equal(drop_lateral_state(state, DEMO, 0.0, torch.Generator()), state)
 
 
-def test_the_image_use_benchmarks_forward_is_the_training_forward_and_its_weights_are_distributions():
-    from benchmarks.experiments.demo_image_use import velocity_and_attention
-    from planner_service.demo.train import joint_forward
-
+def test_the_action_attention_probe_runs_the_training_forward_and_its_weights_are_distributions():
     model = _tiny_model().eval()
     x = TINY.dummy_inputs(batch=2, seed=3)
     t = TINY.schedule()[1]
     with torch.no_grad():
-        ref, _ = joint_forward(model, x["state"], x["z_ref"], x["a_t"][:, None], torch.full((2, 1), t))
+        ref, _ = model.training_velocity(x["state"], x["z_ref"], x["a_t"][:, None], torch.full((2, 1), t))
     v, weights = velocity_and_attention(model, x["state"], x["z_ref"], x["a_t"], t)
     assert (v - ref[:, 0]).abs().max() < 1e-5
     assert len(weights) == TINY.dit.num_layers
     for w in weights:
-        assert w.shape[-1] == TINY.prefix_tokens + TINY.action_tokens
+        assert w.shape == (2, TINY.dit.num_heads, TINY.action_tokens, TINY.prefix_tokens + TINY.action_tokens)
         assert torch.allclose(w.sum(-1), torch.ones(()), atol=1e-5)
 
 
 def test_training_times_follow_the_samplers_schedule_or_the_chosen_shift():
-    from planner_service.demo.train import flow_times
-
     g = torch.Generator().manual_seed(0)
     t5, t50 = flow_times(20000, DEMO.flow_shift, g), flow_times(20000, 50.0, g)
     assert ((t5 >= 0) & (t5 <= 1)).all() and ((t50 >= 0) & (t50 <= 1)).all()
@@ -276,11 +292,8 @@ def test_training_times_follow_the_samplers_schedule_or_the_chosen_shift():
 
 
 def test_a_perturbed_dataset_holds_the_clean_experts_labels_of_the_disturbed_states(tmp_path):
-    from planner_service.demo.data import LatentDataset, build_dataset
-    from planner_service.demo.train import encoder_model
-
-    meta = build_dataset(tmp_path, encoder_model(TINY).vae, TINY, [21], samples_per_episode=2, video_share=0.5,
-                         perturbed_share=1.0)
+    meta = build_dataset(tmp_path, autoencoder.encoder_model(TINY).vae, TINY, [21], samples_per_episode=2,
+                         video_share=0.5, perturbed_share=1.0)
     assert meta["perturbed_episodes"] == 1 and meta["samples"] == 2 and meta["video_samples"] == 1
     shard = torch.load(tmp_path / "shard-000021.pt", weights_only=True)
     assert shard["perturbed"].all()
@@ -294,8 +307,6 @@ def test_a_perturbed_dataset_holds_the_clean_experts_labels_of_the_disturbed_sta
 
 
 def test_the_demo_vae_trained_as_an_autoencoder_reconstructs_better_and_its_statistics_round_trip(tmp_path):
-    from planner_service.demo import autoencoder
-
     data = autoencoder.mosaic_histories(TINY, [3, 4], [3, 6])
     vae, history = autoencoder.train(TINY, data, minutes=5, batch=4, max_steps=40, seed=1)
     assert history[0]["step"] == 1 and history[-1]["step"] == 40
@@ -317,10 +328,6 @@ def test_the_demo_vae_trained_as_an_autoencoder_reconstructs_better_and_its_stat
 
 @pytest.mark.slow
 def test_train_demo_with_a_trained_vae_serves_its_weights_and_statistics(tmp_path):
-    from planner_service.checkpoint import read_config, read_state_dict
-    from planner_service.cli import main
-    from planner_service.demo import autoencoder
-
     out = tmp_path / "run"
     assert main(["train-demo", str(out), "--preset", "tiny", "--steps", "2", "--episodes", "1",
                  "--samples-per-episode", "2", "--batch", "2", "--draws", "2", "--vae-minutes", "1",
@@ -334,10 +341,6 @@ def test_train_demo_with_a_trained_vae_serves_its_weights_and_statistics(tmp_pat
 
 
 def test_a_dagger_round_records_the_models_own_states_labelled_by_the_expert(ckpt, tmp_path):
-    from planner_service.demo.data import LatentDataset, build_dataset
-    from planner_service.demo.evaluate import ModelRunner, drive_episode
-    from planner_service.demo.train import encoder_model, rollout_episodes
-
     runner = ModelRunner(ckpt)
     cfg = runner.cfg
     # the expert's futures are recorded on copies: the same driving with and without them
@@ -356,7 +359,7 @@ def test_a_dagger_round_records_the_models_own_states_labelled_by_the_expert(ckp
     assert [f.ego for f in ep.futures[0]] == [f.ego for f in expert.frames[1:13]]
     assert all(fut[0].t == pytest.approx(f.t + 0.5) for f, fut in zip(ep.frames, ep.futures))
     records = []
-    meta = build_dataset(tmp_path, encoder_model(cfg).vae, cfg, [7], video_share=0.5,
+    meta = build_dataset(tmp_path, autoencoder.encoder_model(cfg).vae, cfg, [7], video_share=0.5,
                          episode_fn=rollout_episodes(ckpt, seconds=2.0, stride=2, records=records))
     assert len(records) == 1 and records[0]["seed"] == 7
     shard = torch.load(tmp_path / "shard-000007.pt", weights_only=True)
@@ -370,8 +373,6 @@ def test_a_dagger_round_records_the_models_own_states_labelled_by_the_expert(ckp
 
 
 def test_the_expert_drives_the_closed_loop_without_a_failure_and_scores_one():
-    from planner_service.demo.evaluate import closed_loop
-
     res = closed_loop("expert", [3, 4], TINY, seconds=6.0)
     assert res["episodes"] == 2 and res["failure_rate"] == 0 and res["lane_keeping"] == 1.0 and res["score"] == 1.0
     assert all(e["ticks"] == 12 and e["progress_m"] > 20 for e in res["per_episode"])
@@ -383,9 +384,6 @@ def test_the_expert_drives_the_closed_loop_without_a_failure_and_scores_one():
 def test_the_tracker_on_the_experts_own_plans_drives_curves_and_lane_changes_without_a_failure():
     """The closed loop's tracker is not what fails: fed the expert's 12 next poses each tick (seed 0 and 2 change
     lanes, seed 4 has a curve of radius ~31 m), it keeps the road, the lanes and nearly the expert's progress."""
-    from planner_service.demo.evaluate import closed_loop, expert_plan
-    from planner_service.demo.world import World
-
     seeds = [0, 2, 4]
     expert = closed_loop("expert", seeds, TINY, seconds=20.0)
     res = closed_loop("expert_plans", seeds, TINY, seconds=20.0,
@@ -398,8 +396,6 @@ def test_the_tracker_on_the_experts_own_plans_drives_curves_and_lane_changes_wit
 
 
 def test_braking_samples_are_the_slowing_ones_and_the_weighted_epoch_draws_them_that_much_more_often():
-    from planner_service.demo.train import braking, epoch_order
-
     dt = TINY.action_dt
 
     def actions(speeds):  # straight ahead at these per-step speeds (m/s)
@@ -418,8 +414,6 @@ def test_braking_samples_are_the_slowing_ones_and_the_weighted_epoch_draws_them_
 
 
 def test_a_following_scene_adds_one_slower_vehicle_ahead_and_the_expert_brakes_behind_it_safely():
-    from planner_service.demo.data import relative_pose
-
     for seed in range(600_000, 600_008):
         plain, follow = World(seed), World(seed, slow_leader=True)
         assert np.array_equal(plain.road.k, follow.road.k)
@@ -441,9 +435,6 @@ def test_a_following_scene_adds_one_slower_vehicle_ahead_and_the_expert_brakes_b
 
 
 def test_eval_demo_checks_joint_against_cached_on_two_branches_and_says_so_when_stripped(ckpt, tmp_path):
-    from planner_service.checkpoint import strip_checkpoint
-    from planner_service.demo.evaluate import evaluate, markdown
-
     kw = dict(scenes_n=2, episodes=1, seconds=1.0, steps=[2], joint_scenes=1, batch=2)
     full = evaluate(ckpt, **kw)
     assert full["joint_vs_cached"]["within_tolerance"] and "joint_vs_cached_skipped" not in full
@@ -456,9 +447,6 @@ def test_eval_demo_checks_joint_against_cached_on_two_branches_and_says_so_when_
 
 
 def test_seed_splits_are_disjoint_and_a_later_dagger_round_can_start_on_new_roads():
-    from planner_service.config import ConfigError
-    from planner_service.demo.data import split_seeds
-
     splits = [set(split_seeds(s, 1000)) for s in ("train", "dagger", "follow", "eval", "closed")]
     assert sum(map(len, splits)) == len(set().union(*splits))
     assert split_seeds("dagger", 3, skip=60) == [500_060, 500_061, 500_062]

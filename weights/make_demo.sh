@@ -31,6 +31,6 @@ $T $R/p12 $V --data $D --init $R/p11/latest --dagger $R/p11/latest --dagger-epis
 
 # both branches (the joint-vs-cached check runs on it), then the deploy form that is committed (strip
 # refuses to overwrite a checkpoint)
-.venv/bin/python -c "from planner_service.demo.train import export_checkpoint as e; e('$R/p12/latest', '$R/export12')"
+.venv/bin/python -c "from planner_service.demo.export import export_checkpoint as e; e('$R/p12/latest', '$R/export12')"
 .venv/bin/planner-service eval-demo $R/export12 --jobs 2 --out $R/eval-export12
 .venv/bin/planner-service strip $R/export12 $R/demo --dtype bf16   # then: rm -r weights/demo && mv $R/demo weights/demo

@@ -6,9 +6,13 @@
 - `cameras`: the six pinhole cameras of the rig and a numpy/OpenCV renderer at any image size;
 - `data`: samples in the planner's frame and units (history mosaics, ego states, 12 future poses, normalized
   actions, future frames) and the precomputed latent dataset the trainer reads;
+- `autoencoder`: the demo VAE trained as an autoencoder, and the frozen encoder a run's data is encoded with;
 - `train`: the flow-matching trainer of the joint sequence under the action-centered mask
-  (docs/design.md#training-form);
-- `evaluate`: open-loop and closed-loop evaluation;
+  (docs/design.md#training-form; the forward is the model's `SVWAM.training_velocity`); `export`: a run's
+  checkpoint re-written for distribution;
+- `evaluate`: the whole evaluation, from `open_loop` (held-out scenes), `closed_loop` (held-out episodes through
+  the `tracker`), `metrics` (the figures) and `runner` (the evaluated planner at the model level);
+  `action_attention`: where the action queries look;
 - `drive`: the world as a vehicle client of the real service.
 
 Nothing in the serving path imports this package. Units: metres, seconds, radians; world frame x east, y north;

@@ -1,11 +1,11 @@
 """The demo VAE trained as an autoencoder on the demo world, so its latents keep the lane (as Wan's VAE keeps
 real video), then frozen for the planner's training.
 
-Why (benchmarks/results/experiments/demo-vae-ablation-cpu-amx-demo.md): the seeded random encoder blurs the lane markings away, so the
-lateral offset in the lane is barely linear in its latents (probe R^2 0.31) and no planner trained on it read its
-cameras (images swapped: 0.1-0.3% change of the action velocity). Trained 22 minutes on this CPU it keeps the
-offset (R^2 0.70), and a planner trained 25 minutes on its latents changes its action velocity by 35% when the
-images are swapped.
+Why (benchmarks/results/experiments/demo-vae-ablation-cpu-amx-demo.md): the seeded random encoder blurs the lane
+markings away, so the lateral offset in the lane is barely linear in its latents (probe R^2 0.31) and no planner
+trained on it read its cameras (images swapped: 0.1-0.3% change of the action velocity). Trained 22 minutes on
+this CPU it keeps the offset (R^2 0.70), and a planner trained 25 minutes on its latents changes its action
+velocity by 35% when the images are swapped.
 
 What it does: L1 reconstruction of 5-frame clips (the planner's reference clip, frame 0 repeated) cropped from
 six-view mosaics of the disturbed expert's episodes; AdamW, float32 (oneDNN's bf16 conv3d backward corrupted the
@@ -25,7 +25,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from planner_service.config import PlannerConfig
+from planner_service.config import PlannerConfig, torch_dtype
+from planner_service.demo.cameras import Scene, render_mosaic, view_rig
+from planner_service.demo.data import split_seeds, targets
+from planner_service.demo.world import perturbed_episode
+from planner_service.model.seeded import seeded_model
+from planner_service.model.sv_wam import SVWAM, cast_for_inference
 from planner_service.model.vae import FeatureCache, RMSNorm, WanVAE, patchify, rms_norm_rows, unpatchify
 from planner_service.preprocess import reference_clip
 
@@ -61,15 +66,20 @@ def decode_mu(vae: WanVAE, mu: torch.Tensor) -> torch.Tensor:
     return unpatchify(torch.cat(outs, 2))
 
 
-def seeded_vae(cfg: PlannerConfig) -> WanVAE:
-    """The embedded default's seeded VAE in float32: the encoder every fixed-encoder demo checkpoint serves, and the
-    decoder the same seed gives a model with the video branch."""
-    from planner_service.demo.train import encoder_model
-    from planner_service.model.sv_wam import SVWAM, init_weights
+def encoder_model(cfg: PlannerConfig, seed: int = 0, vae: str | None = None) -> SVWAM:
+    """The frozen VAE encoder of a run, in the config's dtype (as the planner runs it): the seeded init of `seed`,
+    or the trained demo VAE `vae` (`save`; cfg must carry its statistics, `train.demo_config`)."""
+    model = seeded_model(cfg, seed, branches=("action",), inference=False)
+    if vae:
+        sd = load(vae, cfg)[1]
+        model.vae.load_state_dict({k: v for k, v in sd.items() if k.startswith(("encoder.", "conv1."))})
+    return cast_for_inference(model, torch_dtype(cfg.dtype)).eval()
 
-    with torch.device("meta"):
-        joint = SVWAM(cfg, branches=("action", "video"))
-    vae = init_weights(joint, 0).vae.float()
+
+def seeded_vae(cfg: PlannerConfig) -> WanVAE:
+    """The embedded default's seeded VAE in float32: the encoder every fixed-encoder demo checkpoint serves (its
+    weights as served, in the config's dtype), and the decoder the same seed gives a model with the video branch."""
+    vae = seeded_model(cfg, 0, inference=False).vae.float()
     vae.load_state_dict({k: v.float() for k, v in encoder_model(cfg, 0).vae.state_dict().items()}, strict=False)
     return vae.eval()
 
@@ -77,10 +87,6 @@ def seeded_vae(cfg: PlannerConfig) -> WanVAE:
 def mosaic_histories(cfg: PlannerConfig, seeds: list[int], ticks: list[int]) -> list[dict]:
     """Mosaic histories (history, H, W, 3) uint8 at `ticks` of the disturbed expert's episodes, with the probe's
     labels (curvature 10-40 m ahead x 100, lateral offset in the lane, the expert's lateral position at 4 s)."""
-    from planner_service.demo.cameras import Scene, render_mosaic, view_rig
-    from planner_service.demo.data import targets
-    from planner_service.demo.world import perturbed_episode
-
     out, cams, n = [], view_rig(cfg), cfg.history
     for seed in seeds:
         ep = perturbed_episode(seed, max(ticks) + 1, 12)
@@ -158,8 +164,6 @@ def load(path: str | Path, cfg: PlannerConfig) -> tuple[PlannerConfig, dict[str,
 def make(path: str | Path, cfg: PlannerConfig, minutes: float, episodes: int = 60, seed: int = 0,
          max_steps: int | None = None) -> Path:
     """Render `episodes` training episodes, train, calibrate the statistics, save to `path` (unless it exists)."""
-    from planner_service.demo.data import split_seeds
-
     path = Path(path)
     if path.exists():
         return path

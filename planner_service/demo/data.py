@@ -35,6 +35,7 @@ from planner_service.config import PlannerConfig, require
 from planner_service.demo.cameras import Scene, render_mosaic, view_rig
 from planner_service.demo.world import COMMANDS, Episode, Perturbation, expert_episode, perturbed_episode
 from planner_service.geometry import normalize_actions, normalize_state
+from planner_service.preprocess import reference_clip
 
 log = logging.getLogger(__name__)
 
@@ -94,8 +95,6 @@ def sample_at(ep: Episode, k: int, cfg: PlannerConfig, mosaics: list[np.ndarray]
 
 def clip_tensor(frames: np.ndarray) -> torch.Tensor:
     """uint8 (T, H, W, 3) -> float32 (1, 3, 1 + T, H, W) in [-1, 1], the first frame repeated (the planner's clip)."""
-    from planner_service.preprocess import reference_clip
-
     return reference_clip(frames[None])
 
 

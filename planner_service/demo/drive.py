@@ -2,8 +2,9 @@
 
 Per 2 Hz tick the world renders six 1920x1080 JPEGs (the rig of `planner_service.demo.cameras`), posts them with
 the ego state and the tick's timestamp to `/v1/vehicles/{id}/plan` (the streaming API: the service keeps the
-history), and the ego follows the returned trajectory with the evaluator's tracker for 0.5 s. The first
-history - 1 ticks are driven by the expert while the service fills its history, as in the closed-loop evaluation.
+history), and the ego follows the returned trajectory for 0.5 s with the closed loop's tracker
+(`planner_service.demo.tracker`). The first history - 1 ticks are driven by the expert while the service fills its
+history, as in the closed-loop evaluation.
 
 Written to `--out`: `episode-N.gif` (per tick: the six views and a bird's-eye view of the road with the plan in
 blue and the expert's path from the same state in green), `episode-N.png` (one tick of that, full size) and
@@ -22,9 +23,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from planner_service.client import PlannerClient
 from planner_service.config import CAMERAS
 from planner_service.demo.cameras import Scene, jpeg_views, rig
 from planner_service.demo.data import relative_pose
+from planner_service.demo.tracker import tracker
 from planner_service.demo.world import (CAR_LENGTH, CAR_WIDTH, FRAME_DT, LANE_WIDTH, REAR_OVERHANG,
                                         SUBSTEPS, World)
 
@@ -123,8 +126,6 @@ def ego_state_json(frame) -> dict:
 
 def drive_episode(client, seed: int, seconds: float, vehicle: str, out: Path, index: int,
                   history: int = 4, timeout_ms: float | None = None) -> dict:
-    from planner_service.demo.evaluate import tracker
-
     w = World(seed)
     scene = Scene(w.road)
     cams = rig()
@@ -170,8 +171,6 @@ def drive_episode(client, seed: int, seconds: float, vehicle: str, out: Path, in
 
 
 def main(args) -> int:
-    from planner_service.client import PlannerClient
-
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -9,13 +9,13 @@ Training form (docs/design.md#training-form):
 - prefix tokens S, V_ref at t = 0; A_t and V_fut_t at t; V_fut on the 3D RoPE grid after V_ref;
 - the mask: S and V_ref see S + V_ref, A sees S + V_ref + A, V_fut sees everything.
 
-`joint_forward` is the training forward with gradients, built from the model's public pieces (embeddings,
-patchify, the blocks' modules, the action head, the video head). It takes `draws` noisy action sets per
-sample: draw 0 is the joint sequence's A (the one V_fut attends to); further draws are extra action queries
-against the same prefix, each seeing S + V_ref + its own actions only, which under the mask is exactly the
-action part of another joint sequence with the same prefix. Prefix compute is shared, so the action loss gets
-several noise/t draws for the price of one prefix. Video supervision runs on the samples that carry future
-latents, every `video_every`-th step (the action loss of a step does not depend on V_fut, by the mask).
+The forward is the model's own joint training form, `SVWAM.training_velocity` (the real DiT blocks, with
+gradients). It takes `draws` noisy action sets per sample: draw 0 is the joint sequence's A (the one V_fut attends
+to); further draws are extra action queries against the same prefix, each seeing S + V_ref + its own actions only,
+which under the mask is exactly the action part of another joint sequence with the same prefix. Prefix compute is
+shared, so the action loss gets several noise/t draws for the price of one prefix. Video supervision runs on the
+samples that carry future latents, every `video_every`-th step (the action loss of a step does not depend on V_fut,
+by the mask).
 
 AdamW, bf16 autocast on a CPU with native bf16, float32 elsewhere (fp32 master weights, the model's fp32 residual
 stream), gradient clipping, a weight EMA that the checkpoints hold; the VAE (encoder fixed; see the evaluation
@@ -29,6 +29,7 @@ import dataclasses
 import json
 import logging
 import math
+import multiprocessing
 import sys
 import time
 from dataclasses import dataclass
@@ -38,11 +39,17 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from planner_service.config import WAN_TIME_SCALE, PlannerConfig
-from planner_service.demo.data import HORIZON
+from planner_service.checkpoint import read_state_dict, save_checkpoint
+from planner_service.config import PlannerConfig, preset
+from planner_service.demo import autoencoder
+from planner_service.demo.closed_loop import drive_episode
+from planner_service.demo.data import HORIZON, LatentDataset, build_dataset, split_seeds
+from planner_service.demo.runner import ModelRunner
+from planner_service.demo.world import FRAME_DT
+from planner_service.geometry import denormalize_actions, normalize_state
 from planner_service.kernels.linear import onednn_bf16
-from planner_service.model.dit import grid_positions, rope_tables
-from planner_service.model.sv_wam import SVWAM, init_weights
+from planner_service.model.seeded import seeded_model
+from planner_service.model.sv_wam import SVWAM
 
 log = logging.getLogger(__name__)
 
@@ -81,100 +88,6 @@ def flow_times(n: int, shift: float, g: torch.Generator) -> Tensor:
     return shift * u / (1 + (shift - 1) * u)
 
 
-def _positions(cfg: PlannerConfig, with_video: bool) -> Tensor:
-    zeros = torch.zeros(cfg.history, 3, dtype=torch.long)
-    parts = [zeros, grid_positions(cfg.ref_latent_frames, *cfg.token_hw)]
-    if with_video:
-        parts.append(grid_positions(cfg.fut_latent_frames, *cfg.token_hw, first_frame=cfg.ref_latent_frames))
-    return torch.cat(parts)  # prefix (+ future); actions have no rotation
-
-
-def _modulated(block, e0: Tensor):
-    """The block's six modulation terms (shift, scale, gate for self-attention; the same for the FFN), fp32."""
-    return (block.modulation + e0).unbind(2)  # e0 (B, L|1, 6, D) -> six (B, L|1, D)
-
-
-def _block(block, xs: list[Tensor], e0s: list[Tensor], ropes: list[Tensor | None], text_kv, attend) -> list[Tensor]:
-    """One DiT block over token groups xs (each (B_i, L_i, D)) whose self-attention pattern `attend` builds from
-    the groups' (q, k, v); the rest of the block (cross-attention, FFN) is per token, as in `Block.forward`."""
-    mods = [_modulated(block, e0) for e0 in e0s]
-    qkv = []
-    for x, (sh, sc, _, _, _, _), rope in zip(xs, mods, ropes):
-        h = torch.addcmul(sh, block.norm1(x), 1 + sc)
-        qkv.append(block.self_attn.qkv(h, rope))
-    ys = attend(qkv)
-    out = []
-    for x, y, (_, _, g_sa, sh_ff, sc_ff, g_ff) in zip(xs, ys, mods):
-        x = torch.addcmul(x, g_sa, block.self_attn.out(y))
-        x = x + block.cross_attn(block.norm3(x), text_kv)
-        h = torch.addcmul(sh_ff, block.norm2(x), 1 + sc_ff)
-        ffn = block.ffn
-        x = torch.addcmul(x, g_ff, ffn[2](ffn[1](ffn[0](h.to(ffn[0].weight.dtype)))).float())
-        out.append(x)
-    return out
-
-
-def joint_forward(model: SVWAM, state: Tensor, z_ref: Tensor, a_t: Tensor, t: Tensor,
-                  z_fut: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
-    """Training forward with gradients. state (B, history, 8) normalized, z_ref (B, C, 2, h, w), a_t (B, K, A, 3)
-    noisy actions of K draws, t (B, K) their flow times, z_fut (B, C, 3, h, w) noisy future latents at t[:, 0]
-    or None -> (action velocities (B, K, A, 3), video velocity (B, C, 3, h, w) or None)."""
-    cfg, dit, sv = model.cfg, model.dit, model.sv
-    b, k, n_a, _ = a_t.shape
-    dev = model.device
-    text_kv = dit.text_kv(sv.prompt_context[None])  # with gradients through the text embedding
-    e_0, e0_0 = dit.embed_time(torch.zeros(1, device=dev))  # (1, D), (1, 6, D): the prefix at t = 0
-    e_t, e0_t = dit.embed_time(WAN_TIME_SCALE * t.reshape(-1).to(dev, torch.float32))  # (B*K, D), (B*K, 6, D)
-    with_video = z_fut is not None
-    rope = rope_tables(cfg.dit, _positions(cfg, with_video)).to(dev)
-    lp = cfg.prefix_tokens
-    xp = model.embed_prefix(state, z_ref)  # (B, Lp, D)
-    xa = model.embed_suffix(a_t.reshape(b * k, n_a, -1))  # (B*K, A, D)
-    groups = [xp, xa]
-    e0s = [e0_0[:, None], e0_t[:, None]]  # (1, 1, 6, D), (B*K, 1, 6, D)
-    ropes = [rope[:lp], None]
-    if with_video:
-        xf, grid = dit.patchify(z_fut.to(dev))  # (B, Lf, D)
-        groups.append(xf)
-        e0s.append(e0_t.view(b, k, 6, -1)[:, :1])  # draw 0's time: (B, 1, 6, D)
-        ropes.append(rope[lp:])
-
-    half = torch.is_autocast_enabled("cpu") or torch.is_autocast_enabled(dev.type)
-    own_draw = torch.block_diag(*[torch.ones(n_a, n_a, dtype=torch.bool)] * k)  # (K*A, K*A)
-    draw_mask = torch.cat([torch.ones(k * n_a, lp, dtype=torch.bool), own_draw], 1).to(dev)  # (K*A, Lp + K*A)
-
-    def attend(qkv):
-        if half:  # SDPA is not on autocast's list: run it in bf16 too (the fused CPU kernel accumulates in fp32)
-            qkv = [tuple(x.to(torch.bfloat16) for x in group) for group in qkv]
-        (qp, kp, vp), (qa, ka, va) = qkv[0], qkv[1]
-        h, dh = qp.shape[1], qp.shape[3]
-        yp = F.scaled_dot_product_attention(qp, kp, vp)  # prefix sees the prefix
-
-        def draws_as_rows(x):  # (B*K, H, A, dh) -> (B, H, K*A, dh): a sample's draws share one prefix
-            return x.view(b, k, h, n_a, dh).transpose(1, 2).reshape(b, h, k * n_a, dh)
-
-        # The K draws' queries in one attention over [prefix, all K draws] with each draw's own block unmasked:
-        # the prefix K/V is read once per sample, never copied K times (4x faster forward + backward here).
-        ya = F.scaled_dot_product_attention(draws_as_rows(qa), torch.cat([kp, draws_as_rows(ka)], 2),
-                                            torch.cat([vp, draws_as_rows(va)], 2), attn_mask=draw_mask)
-        ya = ya.view(b, h, k, n_a, dh).transpose(1, 2).reshape(b * k, h, n_a, dh)
-        out = [yp, ya]
-        if with_video:
-            qf, kf, vf = qkv[2]
-            a0k = ka.view(b, k, h, n_a, dh)[:, 0]
-            a0v = va.view(b, k, h, n_a, dh)[:, 0]
-            out.append(F.scaled_dot_product_attention(qf, torch.cat([kp, a0k, kf], 2), torch.cat([vp, a0v, vf], 2)))
-        return out
-
-    for block, kv in zip(dit.blocks, text_kv):
-        groups = _block(block, groups, e0s, ropes, kv, attend)
-    v_a = sv.action_head(groups[1], e_t[:, None]).view(b, k, n_a, -1)
-    if not with_video:
-        return v_a, None
-    e_f = e_t.view(b, k, -1)[:, :1]  # (B, 1, D)
-    return v_a, dit.unpatchify(dit.head(groups[2], e_f), grid)
-
-
 def flow_loss(model: SVWAM, batch: dict, draws: int, g: torch.Generator, video_weight: float = 0.0,
               with_video: bool = False, t_shift: float | None = None) -> tuple[Tensor, dict]:
     """The section-8 loss on one batch (normalized states/actions, latents); returns (loss, parts). t_shift:
@@ -192,7 +105,7 @@ def flow_loss(model: SVWAM, batch: dict, draws: int, g: torch.Generator, video_w
         eps_z = torch.randn(z0.shape, generator=g)
         tz = t[:, 0].view(b, 1, 1, 1, 1)
         z_t = (1 - tz) * z0 + tz * eps_z
-    v_a, v_z = joint_forward(model, batch["state"], batch["z_ref"], a_t, t, z_t)
+    v_a, v_z = model.training_velocity(batch["state"], batch["z_ref"], a_t, t, z_t)
     loss_a = F.mse_loss(v_a.float(), eps - a0[:, None])
     parts = {"action": float(loss_a.detach())}
     loss = loss_a
@@ -212,9 +125,8 @@ def drop_lateral_state(state: Tensor, cfg: PlannerConfig, share: float, g: torch
     dropout as in ChauffeurNet: the current curvature alone predicts most of a lane-keeping plan, so a model
     that always sees it copies it and never learns to read the road (measured on this world: with every camera
     blanked the plan did not change); on the dropped samples only the cameras tell where the lane goes. (811
-    steps of it did not yet make the demo preset read its cameras: benchmarks/results/experiments/demo-image-use-cpu-amx-demo-bfloat16.md.)"""
-    from planner_service.geometry import normalize_state
-
+    steps of it did not yet make the demo preset read its cameras:
+    benchmarks/results/experiments/demo-image-use-cpu-amx-demo-bfloat16.md.)"""
     drop = torch.rand(state.shape[0], generator=g) < share
     if not drop.any():
         return state
@@ -231,8 +143,6 @@ def braking(actions: Tensor, cfg: PlannerConfig) -> Tensor:
     """(N,) bool: samples whose expert future (normalized actions (N, A, 3)) slows by more than BRAKE_DROP from its
     first step's speed (per-step forward distance over action_dt) to its slowest step: behind a slower leader or
     before a curve, the states the closed loop's collisions come from."""
-    from planner_service.geometry import denormalize_actions
-
     v = denormalize_actions(actions.float(), cfg)[..., 0] / cfg.action_dt  # (N, A) m/s
     return v[:, 0] - v.min(dim=1).values > BRAKE_DROP
 
@@ -248,20 +158,15 @@ def epoch_order(data, cfg: PlannerConfig, brake_weight: float, g: torch.Generato
 
 def demo_config(tc: TrainConfig) -> PlannerConfig:
     """The run's config: the preset's, with the trained VAE's latent statistics when `tc.vae` names one."""
-    from planner_service.config import preset
-    from planner_service.demo import autoencoder
-
     cfg = preset(tc.preset)
     return autoencoder.load(tc.vae, cfg)[0] if tc.vae else cfg
 
 
-def build_model(tc: TrainConfig, cfg: PlannerConfig) -> SVWAM:
-    with torch.device("meta"):
-        model = SVWAM(cfg, branches=("action", "video"))
-    init_weights(model, tc.seed)
+def training_model(tc: TrainConfig, cfg: PlannerConfig) -> SVWAM:
+    """The trainer's model: both branches, float32, trainable, the seeded init of `tc.seed` (`seeded_model`) with
+    the trained demo VAE's weights where `tc.vae` names one; the VAE frozen."""
+    model = seeded_model(cfg, tc.seed, inference=False)
     if tc.vae:
-        from planner_service.demo import autoencoder
-
         model.vae.load_state_dict(autoencoder.load(tc.vae, cfg)[1])
     model.vae.requires_grad_(False)
     return model
@@ -270,8 +175,6 @@ def build_model(tc: TrainConfig, cfg: PlannerConfig) -> SVWAM:
 def load_weights(model: SVWAM, ckpt: str | Path):
     """Every tensor of a checkpoint (both branches, verified) into the training model in float32, strictly;
     returns its CheckpointInfo."""
-    from planner_service.checkpoint import read_state_dict
-
     sd, info = read_state_dict(ckpt, ("action", "video"), "cpu", dtype=torch.float32)
     model.load_state_dict({k: v.clone() for k, v in sd.items()})  # owned copies, not views of the mapped file
     return info
@@ -297,8 +200,6 @@ def lr_at(tc: TrainConfig, progress: float, step: int) -> float:
 def save(model: SVWAM, ema: dict[str, Tensor] | None, cfg: PlannerConfig, out: Path, tc: TrainConfig,
          step: int, extra: dict) -> Path:
     """A checkpoint of the EMA weights (or the live ones), both branches, trained: true, the training config."""
-    from planner_service.checkpoint import save_checkpoint
-
     sd = model.state_dict()
     if ema is not None:
         sd = {k: ema.get(k, v) for k, v in sd.items()}
@@ -316,8 +217,6 @@ def save(model: SVWAM, ema: dict[str, Tensor] | None, cfg: PlannerConfig, out: P
 
 def train(tc: TrainConfig, data_dirs, out: str | Path, progress_bar: bool = True) -> Path:
     """Train on the latent dataset in `data_dirs`; periodic checkpoints under out/step-N; returns the last."""
-    from planner_service.demo.data import LatentDataset
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if tc.threads:
@@ -330,7 +229,7 @@ def train(tc: TrainConfig, data_dirs, out: str | Path, progress_bar: bool = True
     data = LatentDataset(data_dirs)
     log.info("dataset: %d samples, %d with future latents", len(data), len(data.fut_index))
     torch.manual_seed(tc.seed)
-    model = build_model(tc, cfg).train()
+    model = training_model(tc, cfg).train()
     if tc.init:
         load_weights(model, tc.init)
         log.info("weights from %s", tc.init)
@@ -412,30 +311,10 @@ def _write_history(out: Path, history: list[dict]) -> None:
             f.write(json.dumps(rec) + "\n")
 
 
-def encoder_model(cfg: PlannerConfig, seed: int = 0, vae: str | None = None) -> SVWAM:
-    """The frozen VAE encoder of a run, in the config's dtype (as the planner runs it): the seeded init of `seed`,
-    or the trained demo VAE `vae` (`autoencoder.save`; cfg must carry its statistics, `demo_config`)."""
-    from planner_service.config import torch_dtype
-    from planner_service.model.sv_wam import cast_for_inference
-
-    with torch.device("meta"):
-        model = SVWAM(cfg, branches=("action",))
-    init_weights(model, seed)
-    if vae:
-        from planner_service.demo import autoencoder
-
-        sd = autoencoder.load(vae, cfg)[1]
-        model.vae.load_state_dict({k: v for k, v in sd.items() if k.startswith(("encoder.", "conv1."))})
-    return cast_for_inference(model, torch_dtype(cfg.dtype)).eval()
-
-
 def rollout_episodes(ckpt: str | Path, seconds: float = 20.0, stride: int = 2, records: list | None = None):
     """episode_fn for `data.build_dataset`: the closed-loop episode of `ckpt`'s planner on a seed (the eval's
-    loop, `evaluate.drive_episode`), every `stride`-th tick a sample labelled with the clean expert's future
+    loop, `closed_loop.drive_episode`), every `stride`-th tick a sample labelled with the clean expert's future
     from the state the plans drove into. Each episode's record (failure, ticks) goes to `records`."""
-    from planner_service.demo.evaluate import ModelRunner, drive_episode
-    from planner_service.demo.world import FRAME_DT
-
     runner = ModelRunner(ckpt)
     ticks = round(seconds / FRAME_DT)
 
@@ -452,15 +331,13 @@ def _dataset_part(args: tuple) -> dict:
     """One worker's share of the data (one thread): build_dataset over its seeds; with `policy` (a checkpoint)
     the episodes are that planner's closed-loop rollouts (a DAgger round), their records in rollouts.json."""
     out, tc, seeds, kwargs = args
-    from planner_service.demo.data import build_dataset
-
     torch.set_num_threads(1)
     cfg = demo_config(tc)
     kwargs = dict(kwargs)
     policy, records = kwargs.pop("policy", None), []
     if policy:
         kwargs["episode_fn"] = rollout_episodes(policy, records=records)
-    meta = build_dataset(out, encoder_model(cfg, tc.seed, tc.vae).vae, cfg, seeds, **kwargs)
+    meta = build_dataset(out, autoencoder.encoder_model(cfg, tc.seed, tc.vae).vae, cfg, seeds, **kwargs)
     if policy:
         (Path(out) / "rollouts.json").write_text(json.dumps({"policy": str(policy), "episodes": records}) + "\n")
     return meta
@@ -477,8 +354,6 @@ def make_data(out: str | Path, tc: TrainConfig, seeds: list[int], jobs: int = 1,
     if len(todo) == 1:
         _dataset_part(todo[0])
     elif todo:
-        import multiprocessing
-
         with multiprocessing.get_context("spawn").Pool(len(todo)) as pool:
             pool.map(_dataset_part, todo)
     return [str(p) for p in parts]
@@ -495,13 +370,8 @@ def run(out: str | Path, tc: TrainConfig, data: list[str] | None = None, episode
     `dagger_skip`, so a later round can drive new roads), labelled by the expert; with `leader_episodes`, add that
     many of the expert's following scenes (a slower vehicle ahead in its lane, `World(slow_leader=True)`) under
     out/follow; then train; returns the last checkpoint."""
-    from planner_service.demo.data import split_seeds
-
     out = Path(out)
     if vae_minutes > 0 and not tc.vae:
-        from planner_service.config import preset
-        from planner_service.demo import autoencoder
-
         path = autoencoder.make(out / "vae.pt", preset(tc.preset), vae_minutes, seed=tc.seed, max_steps=vae_steps)
         tc = dataclasses.replace(tc, vae=str(path))
     if not data:
@@ -515,17 +385,3 @@ def run(out: str | Path, tc: TrainConfig, data: list[str] | None = None, episode
         data = [*data, *make_data(out / "follow", tc, split_seeds("follow", leader_episodes), jobs,
                                   samples_per_episode=samples_per_episode, video_share=video_share, slow_leader=True)]
     return train(tc, data, out, progress_bar=progress_bar)
-
-
-def export_checkpoint(src: str | Path, dst: str | Path, dtype: str = "bfloat16",
-                      branches: tuple[str, ...] = ("action", "video")) -> Path:
-    """A trained checkpoint re-written in `dtype` (keep_fp32 tensors stay float32) with `branches` and its training
-    config: how the embedded default `weights/demo` is made from a run's last checkpoint (both branches, so the
-    joint masked form can be checked and training continued; the service strips the video branch at load)."""
-    from planner_service.checkpoint import read_config, read_state_dict, save_checkpoint
-
-    info_cfg = read_config(src)
-    sd, info = read_state_dict(src, branches, "cpu", dtype=None, verify=True)
-    save_checkpoint(sd, info.config, dst, branches, trained=info.trained, dtype=dtype, name=info.name,
-                    version=info.version, training=info_cfg.get("training"))
-    return Path(dst)

@@ -180,14 +180,7 @@ class SVWAM(nn.Module):
         weights or moving the model."""
         cfg, dev = self.cfg, self.device
         ctx = self.sv.prompt_context[None]  # (1, text_len, text_dim)
-        n_s, n_a = cfg.history, cfg.action_tokens
-        fr, (th, tw) = cfg.ref_latent_frames, cfg.token_hw
-        zeros = lambda n: torch.zeros(n, 3, dtype=torch.long)  # noqa: E731  S and A: no rotation
-        positions = torch.cat([
-            zeros(n_s), grid_positions(fr, th, tw),
-            zeros(n_a), grid_positions(cfg.fut_latent_frames, th, tw, first_frame=fr),
-        ])  # (L_joint, 3) in the joint order [S, V_ref, A, V_fut]
-        rope = rope_tables(cfg.dit, positions).to(dev)
+        rope = rope_tables(cfg.dit, self.token_positions()).to(dev)  # (L_joint, Dh/2), order [S, V_ref, A, V_fut]
         rows, log_count = distinct_rows(ctx[0]) if merge_prompt else (ctx[0], None)
         self._prepared = {"text_kv": self.dit.text_kv(rows[None], log_count), "rope": rope, "time": {}}
         for t in [0.0, *cfg.schedule()[:-1]]:
@@ -225,6 +218,17 @@ class SVWAM(nn.Module):
 
     def _rope(self, start: int, end: int) -> Tensor:
         return self._state()["rope"][start:end]
+
+    def token_positions(self, draws: int = 1, with_video: bool = True) -> Tensor:
+        """(L, 3) integer RoPE positions (f, h, w) of [S, V_ref, A x draws (, V_fut)]: V_ref on Wan's 3D grid from
+        frame 0, V_fut on the frames after it, S and A at (0, 0, 0), i.e. no rotation."""
+        cfg = self.cfg
+        fr, (th, tw) = cfg.ref_latent_frames, cfg.token_hw
+        zeros = lambda n: torch.zeros(n, 3, dtype=torch.long)  # noqa: E731  S and A: no rotation
+        parts = [zeros(cfg.history), grid_positions(fr, th, tw), zeros(draws * cfg.action_tokens)]
+        if with_video:
+            parts.append(grid_positions(cfg.fut_latent_frames, th, tw, first_frame=fr))
+        return torch.cat(parts)
 
     # -- embeddings: prefix and suffix ----------------------------------------------------------------
     def embed_prefix(self, state: Tensor, z_ref: Tensor) -> Tensor:
@@ -291,14 +295,21 @@ class SVWAM(nn.Module):
             out["future"] = slice(lp + cfg.action_tokens, lp + cfg.action_tokens + cfg.fut_tokens)
         return out
 
-    def attention_mask(self, with_video: bool) -> Tensor:
-        """Action-centered mask (L, L) bool, True = query row may attend key column."""
-        lay = self.layout(with_video)
-        n = (lay["future"] if with_video else lay["action"]).stop
-        lp, act = lay["ref"].stop, lay["action"]
-        mask = torch.ones(n, n, dtype=torch.bool)
-        mask[:lp, lp:] = False  # the prefix sees only itself
-        mask[act, act.stop:] = False  # actions never see future video
+    def attention_mask(self, with_video: bool, draws: int = 1) -> Tensor:
+        """Action-centered mask (L, L) bool, True = query row may attend key column, over [S, V_ref, A (, V_fut)];
+        with several `draws` over [S, V_ref, A^0 .. A^(draws-1) (, V_fut)] (`training_velocity`): each draw sees
+        the prefix and itself, V_fut sees the prefix, A^0 and itself."""
+        cfg = self.cfg
+        lp, n_a = cfg.prefix_tokens, cfg.action_tokens
+        end = lp + draws * n_a
+        n = end + (cfg.fut_tokens if with_video else 0)
+        mask = torch.zeros(n, n, dtype=torch.bool)
+        mask[:, :lp] = True  # every token sees the prefix; the prefix sees only itself
+        for d in range(draws):
+            act = slice(lp + d * n_a, lp + (d + 1) * n_a)
+            mask[act, act] = True  # a draw sees itself, never another draw or the future video
+        mask[end:, lp:lp + n_a] = True  # the future video sees A^0 ...
+        mask[end:, end:] = True  # ... and itself
         return mask.to(self.device)
 
     def key_ends(self, with_video: bool) -> tuple[tuple[int, int], ...]:
@@ -348,6 +359,57 @@ class SVWAM(nn.Module):
             return v_a, None
         out = self.dit.head(x[:, lay["future"]], e[:, lay["future"]])
         return v_a, self.dit.unpatchify(out, grid)
+
+    # -- training form: the joint sequence with gradients, several action draws per prefix ---------------
+    def training_velocity(self, state: Tensor, z_ref: Tensor, a_t: Tensor, t: Tensor, z_fut: Tensor | None = None,
+                          mask: str = "ranges") -> tuple[Tensor, Tensor | None]:
+        """The joint forward with gradients (training): [S, V_ref, A^0 .. A^(K-1) (, V_fut_t)] through the blocks.
+
+        state (B, history, state_dim) normalized, z_ref (B, C, ref_latent_frames, h, w), a_t (B, K, A, action_dim)
+        K noisy action draws, t (B, K) their flow times, z_fut (B, C, fut_latent_frames, h, w) noisy at t[:, 0] or
+        None -> (action velocities (B, K, A, action_dim), video velocity (B, C, fut_latent_frames, h, w) or None).
+        Draw 0 is the joint sequence's A (the one V_fut attends to); each further draw sees S + V_ref and itself
+        only (`attention_mask(draws=K)`), which under the mask is the action part of another joint sequence with the
+        same prefix: K noise/t draws for the price of one prefix, whose K/V every draw reads without a copy.
+        Unlike `joint_velocity` it reads nothing `prepare()` built: text K/V (every prompt row), time embeddings and
+        RoPE are computed here, with gradients through the text and time embeddings. A model as built (no kernels
+        installed: those are inference forms). mask="ranges": block-causal key ranges where they express the mask
+        (one draw), else the mask tensor; "tensor": the mask tensor always.
+        """
+        require(mask in ("ranges", "tensor"), f"mask must be 'ranges' or 'tensor', got {mask!r}")
+        cfg, dit = self.cfg, self.dit
+        b, k, n_a, _ = a_t.shape
+        require(tuple(t.shape) == (b, k), f"t must be (B, K) = {(b, k)}, got {tuple(t.shape)}")
+        with_video = z_fut is not None
+        lp = cfg.prefix_tokens
+        _, e0_0 = dit.embed_time(torch.zeros(1, device=self.device))  # (1, 6, D): the prefix at t = 0
+        e_t, e0_t = dit.embed_time(WAN_TIME_SCALE * t.reshape(-1).to(self.device, torch.float32))  # (B*K, [6,] D)
+        six = e0_t.shape[1:]  # (6, D)
+        parts = [self.embed_prefix(state, z_ref), self.embed_suffix(a_t.reshape(b * k, n_a, -1)).view(b, k * n_a, -1)]
+        e0 = [e0_0.expand(b, lp, *six), e0_t[:, None].expand(-1, n_a, -1, -1).reshape(b, k * n_a, *six)]
+        if with_video:
+            require(dit.head is not None, "the joint form needs the video branch")
+            v_fut, grid = dit.patchify(z_fut.to(self.device))  # (B, Lf, D)
+            require(grid == (cfg.fut_latent_frames, *cfg.token_hw),
+                    f"z_fut token grid {grid} does not match the config")
+            parts.append(v_fut)
+            e0.append(e0_t.view(b, k, *six)[:, :1].expand(-1, v_fut.shape[1], -1, -1))  # draw 0's time
+        x = torch.cat(parts, dim=1)  # (B, L, D)
+        e0 = torch.cat(e0, dim=1)  # (B, L, 6, D) per token: t = 0 for the prefix, each draw's t, draw 0's for V_fut
+        rope = rope_tables(cfg.dit, self.token_positions(k, with_video)).to(self.device)
+        if mask == "ranges" and k == 1:
+            attend = {"key_ends": self.key_ends(with_video)}
+        else:
+            attend = {"mask": self.attention_mask(with_video, draws=k)}
+        text_kv = dit.text_kv(self.sv.prompt_context[None])  # every row, with gradients through the text embedding
+        for block, kv in zip(dit.blocks, text_kv):
+            x = block(x, e0, rope, kv, **attend)
+        acts = slice(lp, lp + k * n_a)
+        v_a = self.sv.action_head(x[:, acts].reshape(b * k, n_a, -1), e_t[:, None]).view(b, k, n_a, -1)
+        if not with_video:
+            return v_a, None
+        out = dit.head(x[:, acts.stop:], e_t.view(b, k, -1)[:, :1])  # draw 0's time embedding (B, 1, D)
+        return v_a, dit.unpatchify(out, grid)
 
 
 @torch.no_grad()
