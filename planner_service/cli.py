@@ -164,6 +164,9 @@ def _serve(args: argparse.Namespace) -> int:
             print(f"error: {', '.join(given)}: only with --ray", file=sys.stderr)
             return 2
         return serve(settings)
+    from planner_service.ray import binding
+
+    binding.prepare(settings.host, args.address)  # before Ray is imported: it reads the switch then
     from planner_service.ray.deploy import parse_autoscale, run
 
     try:

@@ -7,7 +7,8 @@ entry is Ray Serve's proxy on `settings.host:port`, route prefix `/`, with the s
 (proxy.py; Ray reads it from `RAY_SERVE_HTTP_PROXY_CALLBACK_IMPORT_PATH` when its proxy starts, so it must be in the
 environment where the cluster starts: `run` sets it for the local cluster it starts). Replica counts are fixed
 (`replicas`) or autoscaled on ongoing requests per replica (`autoscale=(min, max)`,
-`target_ongoing_requests`); a config file's deployment options override the code's.
+`target_ongoing_requests`); a config file's deployment options override the code's. A local cluster listens on
+the service's host when that is loopback, never on every interface (binding.py); one that cannot is refused.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import threading
 
 from ray import serve
 
+from planner_service.ray import binding
 from planner_service.ray.metrics import MetricsHub
 from planner_service.ray.replica import PlannerReplica
 from planner_service.server.settings import Settings
@@ -84,7 +86,15 @@ def run(settings: Settings, *, replicas: int | None = None, autoscale: tuple[int
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if address is None:
         os.environ.setdefault(PROXY_CALLBACK_ENV, PROXY_CALLBACK)  # read by the proxy this cluster starts
-    ray.init(address=address, include_dashboard=False if address is None else None)
+        binding.prepare(settings.host, address)  # for the cluster's processes (this one read it at import)
+    ray.init(**binding.init_options(settings.host, address))
+    node = ray.util.get_node_ip_address()
+    if address is None and binding.is_loopback(settings.host) and not binding.is_loopback(node):
+        log.error("start-up failed: Ray's node address is %s, so its ports would listen beyond loopback although "
+                  "--host is %s; run with %s=0 in the environment (planner-service serve --ray sets it)",
+                  node, settings.host, binding.SINGLE_NODE_ENV)
+        ray.shutdown()
+        return 1
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):  # after ray.init, which installs its own
         signal.signal(sig, lambda *_: stop.set())

@@ -16,6 +16,8 @@ from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.parser import text_string_to_metric_families
 from ray import serve
 
+from planner_service.ray import binding
+
 
 def merge(texts: dict[str, bytes]) -> bytes:
     """Prometheus texts by replica -> one text, each sample labelled `replica`, families merged by name."""
@@ -47,6 +49,7 @@ class MetricsHub:
     """The latest metrics text of every planner replica (one small CPU-less replica per application)."""
 
     def __init__(self, stale_s: float = 30.0):
+        binding.bind_replica_grpc_to_node()  # before Serve starts this replica's gRPC server
         self.stale_s = stale_s
         self.texts: dict[str, tuple[float, bytes]] = {}  # replica -> (time.monotonic() of the push, text)
 

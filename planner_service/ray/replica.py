@@ -23,6 +23,7 @@ import logging
 from ray import serve
 from ray.serve.config import RequestRouterConfig
 
+from planner_service.ray import binding
 from planner_service.ray.metrics import merge
 from planner_service.ray.proxy import REPLICA_HEADER
 from planner_service.ray.router import VehicleAffinityRouter
@@ -120,6 +121,7 @@ class PlannerReplica:
     """A Serve replica serving `create_app(Settings(**settings))`; `hub` is the MetricsHub's handle."""
 
     def __init__(self, settings: dict, hub=None, metrics_push_s: float = 5.0):
+        binding.bind_replica_grpc_to_node()  # before Serve starts this replica's gRPC server
         self.name = serve.get_replica_context().replica_id.unique_id
         app = create_app(Settings(**settings))
         self.runtime = app.state.runtime
