@@ -53,9 +53,12 @@ spec:
         metrics-export-port: "8080"
       template:
         spec:
+          securityContext: &pod-security {runAsNonRoot: true, runAsUser: 10001}   # the image's `planner` user
           containers:
             - name: ray-head
               image: planner-service:ray-cuda
+              securityContext: &container-security   # Ray writes only under /tmp (its sessions, HOME) and /dev/shm
+                {allowPrivilegeEscalation: false, readOnlyRootFilesystem: true, capabilities: {drop: [ALL]}}
               env: &planner-env
                 - name: RAY_SERVE_HTTP_PROXY_CALLBACK_IMPORT_PATH   # read when this node's proxy starts
                   value: planner_service.ray.proxy:middlewares
@@ -70,6 +73,11 @@ spec:
               resources:
                 requests: {cpu: "4", memory: 16Gi}
                 limits: {cpu: "4", memory: 16Gi}
+              volumeMounts:
+                - {name: scratch, mountPath: /tmp}
+          volumes:
+            - name: scratch
+              emptyDir: {sizeLimit: 8Gi}
     workerGroupSpecs:
       - groupName: gpu
         replicas: 2
@@ -80,9 +88,11 @@ spec:
         template:
           spec:
             terminationGracePeriodSeconds: 60   # above the replicas' graceful_shutdown_timeout_s (35)
+            securityContext: *pod-security
             containers:
               - name: ray-worker
                 image: planner-service:ray-cuda
+                securityContext: *container-security
                 env: *planner-env
                 ports:
                   - {name: serve, containerPort: 8000}
@@ -92,6 +102,7 @@ spec:
                   limits: {cpu: "8", memory: 48Gi, nvidia.com/gpu: 1}
                 volumeMounts:
                   - {name: checkpoint, mountPath: /checkpoint, readOnly: true}
+                  - {name: scratch, mountPath: /tmp}
                 readinessProbe:   # this node's proxy reaches a ready planner replica (weights verified, self-check passed)
                   httpGet: {path: /v2/health/ready, port: 8000}
                   initialDelaySeconds: 10
@@ -107,3 +118,5 @@ spec:
             volumes:
               - name: checkpoint
                 persistentVolumeClaim: {claimName: planner-checkpoint, readOnly: true}
+              - name: scratch
+                emptyDir: {sizeLimit: 8Gi}

@@ -86,3 +86,20 @@ def test_the_grace_period_covers_the_pre_stop_pause_and_the_drain():
     affinity = DOCS["Service"]["spec"]
     assert affinity["sessionAffinity"] == "ClientIP"
     assert affinity["sessionAffinityConfig"]["clientIP"]["timeoutSeconds"] > Settings.model_fields["session_ttl_s"].default
+
+
+def test_rayservice_pods_run_as_the_images_user_without_privileges_and_write_only_scratch():
+    """deploy/rayservice.yaml's head and worker pods: kubernetes.yaml's pod and container securityContext, and a
+    writable /tmp (Ray's session directory, HOME of deploy/Dockerfile.ray) on a read-only root filesystem."""
+    manifest = yaml.safe_load((ROOT / "deploy" / "rayservice.yaml").read_text())
+    cluster = manifest["spec"]["rayClusterConfig"]
+    templates = [cluster["headGroupSpec"]["template"], *(g["template"] for g in cluster["workerGroupSpecs"])]
+    assert "HOME=/tmp" in (ROOT / "deploy" / "Dockerfile.ray").read_text()
+    for template in templates:
+        spec = template["spec"]
+        assert spec["securityContext"] == pod()["spec"]["securityContext"]
+        scratch = {v["name"] for v in spec["volumes"] if "emptyDir" in v}
+        for c in spec["containers"]:
+            assert c["securityContext"] == container()["securityContext"], c["name"]
+            assert c["securityContext"]["readOnlyRootFilesystem"]
+            assert any(m["mountPath"] == "/tmp" and m["name"] in scratch for m in c["volumeMounts"]), c["name"]
