@@ -1,4 +1,5 @@
-"""HTTP routes: the /v1 planning API, Open Inference Protocol health, metadata and inference, /metrics, and the
+"""HTTP routes: the /v1 planning API, Open Inference Protocol health, metadata and inference (per version too) with
+Triton's model configuration, statistics and repository index (triton.py), /metrics, and the
 documentation (/openapi.json, /docs, /redoc, their assets served from the installed package, never a CDN; the
 document itself is built in openapi.py).
 
