@@ -21,54 +21,23 @@ import json
 import logging
 
 import torch
-import torch.nn.functional as F
 
 from benchmarks.common import add_output_flags, md_table, write_results
-from planner_service.config import WAN_TIME_SCALE
-from planner_service.model.dit import rope_tables
+from planner_service.checkpoint import read_config
+from planner_service.demo.action_attention import velocity_and_attention
+from planner_service.demo.data import LatentDataset
+from planner_service.demo.train import TrainConfig, load_weights, training_model
 
 log = logging.getLogger("benchmarks.demo_image_use")
 
 
 def load(ckpt: str):
-    from planner_service.checkpoint import read_config
-    from planner_service.demo.train import TrainConfig, build_model, load_weights
-
     cfg = read_config(ckpt)["planner"].replace(dtype="float32")
-    model = build_model(TrainConfig(preset=cfg.name), cfg).eval()
+    model = training_model(TrainConfig(preset=cfg.name), cfg).eval()
     return model, load_weights(model, ckpt)
 
 
-@torch.no_grad()
-def velocity_and_attention(model, state, z_ref, a_t, t: float) -> tuple[torch.Tensor, list[torch.Tensor]]:
-    """The training forward of the action branch (`train.joint_forward`, one draw, no video) that also returns each
-    block's action-query attention weights (B, H, A, L_prefix + A)."""
-    from planner_service.demo.train import _block, _positions
-
-    cfg, dit, sv = model.cfg, model.dit, model.sv
-    b = state.shape[0]
-    text_kv = dit.text_kv(sv.prompt_context[None])
-    _, e0_0 = dit.embed_time(torch.zeros(1))
-    e_t, e0_t = dit.embed_time(torch.full((b,), WAN_TIME_SCALE * t))
-    rope = rope_tables(cfg.dit, _positions(cfg, False))
-    groups = [model.embed_prefix(state, z_ref), model.embed_suffix(a_t)]
-    weights = []
-
-    def attend(qkv):
-        (qp, kp, vp), (qa, ka, va) = qkv
-        k, v = torch.cat([kp, ka], 2), torch.cat([vp, va], 2)
-        w = torch.softmax((qa @ k.transpose(-1, -2)) * qa.shape[-1] ** -0.5, -1)  # (B, H, A, Lp + A)
-        weights.append(w)
-        return [F.scaled_dot_product_attention(qp, kp, vp), w @ v]
-
-    for block, kv in zip(dit.blocks, text_kv):
-        groups = _block(block, groups, [e0_0[:, None], e0_t[:, None]], [rope[:cfg.prefix_tokens], None], kv, attend)
-    return sv.action_head(groups[1], e_t[:, None]), weights
-
-
 def measure(ckpt: str, data_dirs: list[str], samples: int, seed: int = 0) -> dict:
-    from planner_service.demo.data import LatentDataset
-
     model, info = load(ckpt)
     cfg = model.cfg
     data = LatentDataset(data_dirs)

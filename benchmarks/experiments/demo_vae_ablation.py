@@ -31,7 +31,7 @@ from benchmarks.common import add_output_flags, device_name, md_table, result_na
 from planner_service.config import preset
 from planner_service.demo import autoencoder
 from planner_service.demo.data import split_seeds
-from planner_service.demo.evaluate import PROBE_NAMES, ridge_r2
+from planner_service.demo.metrics import PROBE_NAMES, ridge_r2
 from planner_service.model.vae import WanVAE
 from planner_service.preprocess import reference_clip, reference_patches
 
