@@ -49,17 +49,18 @@ from planner_service.model.seeded import seeded_model
 from planner_service.bench.work import prefix_flops, step_bytes, step_flops
 from planner_service.config import ENGINES, PlannerConfig, dtype_name, preset, torch_dtype
 from planner_service.engine import Engine
-from planner_service.model import cpu_kernels
-from planner_service.model import dit as dit_module
+from planner_service import kernels
+from planner_service.kernels.block import block_linears
 from planner_service.model.sv_wam import euler
 
-# --fusion-ab's forms: "none" is the plain model with the step kernels it serves with (on an AVX2 CPU the hand-written
-# GEMM and attention of `cpu_kernels`, `dit.small_m_kernel` and `dit.few_query_kernel`; else oneDNN's small-M GEMM,
-# `dit.small_m_onednn`: not fusions, always on where they apply); the first form runs the few-row GEMMs through torch
-# (MKL), the second the GEMMs through oneDNN and the attention through torch's, where the hand-written ones would run,
-# the third the hand-written GEMM and attention op by op, without the one-call block (`dit.block_kernel`), the fourth
-# the model with its block weights in float32 instead of held in bf16 (`WanDiT.hold_bf16`, where the weights are bf16
-# values: the float32 models here are, as a bf16 checkpoint served in float32).
+# --fusion-ab's forms, each one `kernels.install` with its options: "none" is the model with the step kernels it serves
+# with (on an AVX2 CPU the hand-written GEMM and attention, `kernels.linear.small_m_kernel` and
+# `kernels.attention.few_query_kernel`; else oneDNN's small-M GEMM, `kernels.linear.small_m_onednn`: not fusions,
+# always on where they apply); the first form runs the few-row GEMMs through torch (MKL), the second the GEMMs through
+# oneDNN and the attention through torch's, where the hand-written ones would run, the third the hand-written GEMM and
+# attention op by op, without the one-call block (`kernels.block.block_kernel`), the fourth the model with its block
+# weights in float32 instead of held in bf16 (`kernels.hold_bf16`, where the weights are bf16 values: the float32
+# models here are, as a bf16 checkpoint served in float32).
 FORMS = ("none, torch small-M GEMMs", "none, oneDNN GEMMs + torch attention", "none, kernels op by op",
          "none, float32 block weights", "none", "qkv", "gelu", "qkv+gelu", "qkv+gelu+pack")
 
@@ -146,28 +147,26 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
     out["step_over_roofline_floor"] = out["step_ms"]["median"] / out["step_roofline_floor_ms"]
     if fusion_ab and engine_mode == "eager":
         fp32 = model.compute_dtype == torch.float32
-        held = [m for b in model.dit.blocks for m in b.linears() if dit_module.held(m)]
-        widened = {m: (m.weight, torch.nn.Parameter(m.weight.float(), requires_grad=False)) for m in held}  # once
+        held = [m for b in model.dit.blocks for m in block_linears(b) if getattr(m, "held", False)]
+        engine.release()  # the forms below install their own kernels into the model, one at a time
 
         def fuse(qkv: bool, gelu: bool, pack: bool = False, small_m: bool = True, kernel: bool = True,
                  block: bool = True, bf16: bool = True):
             def set_forms():
-                dit_module.SMALL_M_ONEDNN = small_m and torch.backends.mkldnn.is_available()
-                cpu_kernels.ENABLED = small_m and kernel
-                dit_module.BLOCK_KERNEL = block
-                for m, (w16, w32) in widened.items():
-                    m.weight, m.held_bf16 = (w16, True) if bf16 else (w32, False)
-                model.dit.pack_weights(False), model.dit.fuse_qkv(qkv), model.dit.fuse_gelu(gelu)
-                model.dit.pack_weights(pack)
+                kernels.uninstall(model)
+                kernels.install(model, "eager", fuse_qkv=qkv, fuse_gelu=gelu, pack=pack, cpu_kernels=small_m and kernel,
+                                small_m_onednn=small_m and torch.backends.mkldnn.is_available(), block_kernel=block,
+                                hold_bf16=bf16 if fp32 else None)
             return set_forms
         forms = dict(zip(FORMS, (fuse(False, False, small_m=False), fuse(False, False, kernel=False),
                                  fuse(False, False, block=False), fuse(False, False, bf16=False), fuse(False, False),
                                  fuse(True, False), fuse(False, True), fuse(True, True), fuse(True, True, True))))
-        if not widened:  # nothing held in bf16 to widen
+        if not held:  # nothing held in bf16 to widen
             forms.pop("none, float32 block weights")
         ab = interleaved({f"{part} {k}": (f, fn) for part, fn in (("prefix", prefix), ("step", step))
                           for k, f in forms.items()}, device, max(iters, 5))
-        fuse(not fp32, True, not fp32)()  # back to what the eager engine sets up
+        kernels.uninstall(model)
+        engine = Engine(model, max_batch_size=1, mode=engine_mode)  # back to what the eager engine sets up
         out["fusion_ab"] = {k: stats(v) for k, v in ab.items()}
         out["fusion_ab"]["speedup_vs_none"] = {f"{part} {k}": ratio_of_rounds(ab[f"{part} none"], ab[f"{part} {k}"])
                                                for part in ("prefix", "step") for k in forms}
@@ -180,6 +179,7 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
         out["prompt_ab"]["speedup_vs_every_row"] = {part: ratio_of_rounds(ab[f"{part} every row"], ab[f"{part} merged"])
                                                    for part in ("prefix", "step")}
     if batches:
+        engine.release()  # batch_scaling's eager engine sets the model up its own way
         out["batches"] = batch_scaling(model, cfg, device, batches, max(iters, 5))
     med = lambda k: out[k]["median"]  # noqa: E731
     out["speedup_cached_vs_recompute"] = med("core_gen_recompute_ms") / med("core_gen_cached_ms")

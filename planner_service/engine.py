@@ -13,17 +13,18 @@ Modes (`config.ENGINES`, the `PLANNER_ENGINE` setting, `--engine`):
   rows hold whatever the buffers held; rows never mix), so warm-up compiles every shape that serving meets;
 - "cuda-graph": prefix + all steps captured as one CUDA graph per graph size at warm-up, replayed on the
   static buffers. CUDA only; refused with a ConfigError elsewhere.
-Load-time fusions (`fuse=True`, the default), where they pay (benchmarks/core.py --fusion-ab): for 16-bit
-weights every self-attention's q, k, v as one GEMM (`WanDiT.fuse_qkv`: the three weights become row blocks of
-one matrix, official keys and shapes unchanged, nothing saved fused; float32 measured ~6% slower fused), and for
-the eager engine on CPU with bf16 weights every other block weight in oneDNN's blocked layout, packed once in
-place of the dense matrix (`WanDiT.pack_weights`: 12-row GEMMs no longer reorder their weight at every call);
-for the eager engine on CPU the FFN's tanh GELU in its fast form (`WanDiT.fuse_gelu`: inside its first GEMM with
-bf16 weights, the sigmoid form in place with float32 ones); for the eager engine with float32 block weights that
-hold bf16 values (a bf16 checkpoint served in float32 on a CPU without native bf16, where the loader did not keep
-them in bf16 already), those weights held in bf16 (`WanDiT.hold_bf16`: half their memory and half the bytes a step
-reads, bitwise the same outputs); the other engines get them back in float32 (their graphs would widen every
-weight).
+Kernels (`planner_service.kernels.install`, one step at construction, `mode` and `fuse` passed on): the engine
+installs the CPU kernels and the load-time fusions into the model it is given, where they pay (benchmarks/core.py
+--fusion-ab): for 16-bit weights q, k, v as one GEMM (float32 measured ~6% slower fused); for the eager engine on
+CPU with bf16 weights every other block weight in oneDNN's blocked layout (12-row GEMMs no longer reorder their
+weight at every call) and the FFN's tanh GELU in its fast form (inside its first GEMM with bf16 weights, the sigmoid
+form in place with float32 ones); for the eager engine with float32 block weights that hold bf16 values, those
+weights held in bf16 (half their memory and half the bytes a step reads, bitwise the same outputs); the other
+engines get them back in float32 (their graphs would widen every weight).
+
+The engine changes no model another engine prepared differently: a model already set up with the same options is
+shared as it is; one set up with other options is refused (ConfigError). `release()` gives the model back: the
+last engine to release it sets it back to the plain model (every change undone).
 
 The abort check (`check(stage)`, raising to stop) is asked before the prefix and before every step; in
 "cuda-graph" prefix and steps are one captured unit and it is asked once, before the unit ("prefix").
@@ -36,11 +37,12 @@ the output is the normalized actions at t = 0, float32 (B, action_tokens, action
 from __future__ import annotations
 
 import logging
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 import torch
 from torch import Tensor
 
+from planner_service import kernels
 from planner_service.config import ConfigError, PlannerConfig, engine_name
 from planner_service.model.sv_wam import SVWAM, PrefixCache, euler
 
@@ -72,7 +74,9 @@ def graph_sizes(max_batch_size: int) -> tuple[int, ...]:
 
 
 class Engine:
-    def __init__(self, model: SVWAM, max_batch_size: int = 1, mode: str = "eager", fuse: bool = True):
+    def __init__(self, model: SVWAM, max_batch_size: int = 1, mode: str = "eager", fuse: bool = True,
+                 kernel_options: Mapping[str, bool] | None = None):
+        """kernel_options: `kernels.Options` fields passed on to `kernels.install` (the benchmarks' A/B forms)."""
         self.mode = engine_name(mode)
         if max_batch_size < 1:
             raise ConfigError(f"max_batch_size must be at least 1, got {max_batch_size}")
@@ -81,18 +85,8 @@ class Engine:
                               "(use engine 'eager' or 'compile')")
         self.model = model
         self.cfg = model.cfg
-        if fuse:
-            # The fused GELU forms (oneDNN's post-op for bf16 on CPU; the sigmoid form for float32 on CPU) and
-            # the packed weights (bf16 on CPU) are eager's: inductor fuses the GELU itself and cannot lower the
-            # oneDNN forms. A model an eager engine set up before (the benchmark's --engines runs several on one
-            # model, one after the other) is set back to the plain form.
-            eager = self.mode == "eager"
-            model.dit.fuse_gelu(on=eager)
-            if model.compute_dtype != torch.float32:  # float32 steps measured ~6% slower with these
-                model.dit.fuse_qkv()  # before compiling: the graphs read the fused matrix
-                model.dit.pack_weights(on=eager)
-            elif (held := model.dit.hold_bf16(on=eager)):
-                log.info("block weights held in bf16 for float32 compute (%.0f MB)", held / 2**20)
+        # refused where another engine set the model up otherwise
+        self.kernels = kernels.install(model, mode=self.mode, fuse=fuse, **(kernel_options or {}))
         if model.prompt_keys < self.cfg.dit.text_len:
             log.info("the prompt's %d rows attend as %d keys (its zero padding merged into one)",
                      self.cfg.dit.text_len, model.prompt_keys)
@@ -105,6 +99,12 @@ class Engine:
                               torch.compile(model.action_velocity, dynamic=False))
         self._graphs: dict[int, tuple[torch.cuda.CUDAGraph, Tensor]] = {}
         self.setup_caches()
+
+    def release(self) -> None:
+        """Give the model back: the last engine on it sets it back to the plain model (its kernels uninstalled)."""
+        if self.kernels is not None:
+            self.kernels.release()
+            self.kernels = None
 
     # -- set up once ---------------------------------------------------------------------------------------
     def setup_caches(self) -> None:

@@ -34,6 +34,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from planner_service import kernels
 from planner_service.allocator import retain_freed_memory
 from planner_service.checkpoint import CheckpointInfo, load_checkpoint, read_config
 from planner_service.clock import StageClock
@@ -41,8 +42,9 @@ from planner_service.config import (
     SELF_CHECK_TOLERANCE, ConfigError, PlannerConfig, dtype_name, self_check_tolerance, torch_dtype)
 from planner_service.engine import Engine, action_noise
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_state
-from planner_service.model import cpu_kernels
-from planner_service.model.dit import held, onednn_bf16
+from planner_service.kernels import build as kernel_build
+from planner_service.kernels.block import step_layers
+from planner_service.kernels.linear import onednn_bf16
 from planner_service.model.sv_wam import SVWAM
 from planner_service.preprocess import reference_patches
 
@@ -213,12 +215,13 @@ class Planner:
 
     def step_kernels(self) -> str:
         """Which kernels run the action steps' few-row GEMMs and attention: the hand-written AVX2 ones of
-        `model/cpu_kernels.py` (CPU float32 on an AVX2 CPU with them built; on the block weights held in bf16 where
-        the loader or the engine kept them so, `WanDiT.hold_bf16`), else torch's."""
+        `planner_service/kernels` (CPU float32 on an AVX2 CPU with them built and installed; on the block weights held
+        in bf16 where the loader or the engine kept them so, `kernels.hold_bf16`), else torch's."""
         fp32_cpu = self.device.type == "cpu" and self.model.compute_dtype == torch.float32
-        if not (fp32_cpu and cpu_kernels.available()):
+        installed = kernels.installed(self.model)
+        if not (fp32_cpu and installed is not None and installed.options.cpu_kernels and kernel_build.available()):
             return "torch"
-        bf16 = all(held(m) for block in self.model.dit.blocks for m in block.step_layers())
+        bf16 = all(getattr(m, "held", False) for block in self.model.dit.blocks for m in step_layers(block))
         return "cpu_kernels (avx2, bf16 block weights)" if bf16 else "cpu_kernels (avx2)"
 
     @torch.inference_mode()

@@ -28,7 +28,6 @@ from planner_service.cli import main as cli_main
 from planner_service.config import ConfigError
 from planner_service.clock import StageClock
 from planner_service.config import preset
-from planner_service.model import cpu_kernels
 from planner_service.model.seeded import seeded_model
 from planner_service.planner import Planner
 
@@ -43,13 +42,9 @@ def model():
 
 def counted_flops(fn) -> int:
     # The math SDPA backend is plain matmuls, which the counter sees (the fused CPU kernel it does not, nor the
-    # hand-written step kernels called through ctypes: switched off while counting).
-    enabled, cpu_kernels.ENABLED = cpu_kernels.ENABLED, False
-    try:
-        with sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
-            fn()
-    finally:
-        cpu_kernels.ENABLED = enabled
+    # hand-written step kernels called through ctypes: the models counted here have no kernels installed).
+    with sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
+        fn()
     return counter.get_total_flops()
 
 

@@ -1,5 +1,5 @@
-"""The action steps' hand-written float32 CPU kernels (model/cpu_kernels.c), the few-row GEMM and the few-query
-attention: their results, their build and load, their use by `linear` and `attention`."""
+"""The action steps' hand-written float32 CPU kernels (kernels/cpu_kernels.c), the few-row GEMM and the few-query
+attention: their results, their build and load, their use by the installed Linear, attention and block forms."""
 
 from __future__ import annotations
 
@@ -9,9 +9,22 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from planner_service.model import cpu_kernels, dit
+from planner_service import kernels
+from planner_service.config import DiTConfig
+from planner_service.kernels import build, cpu
+from planner_service.kernels import linear as kernel_linear
+from planner_service.kernels.block import block_kernel, block_linears, block_tensors
+from planner_service.kernels.linear import KERNEL_ROWS, KernelLinear, small_m_kernel
+from planner_service.model import dit
 
-needs_kernel = pytest.mark.skipif(not cpu_kernels.available(), reason="not an AVX2 CPU, or no C compiler")
+needs_kernel = pytest.mark.skipif(not build.available(), reason="not an AVX2 CPU, or no C compiler")
+
+
+def kernel_layer(n_in: int, n_out: int) -> KernelLinear:
+    """A Linear with the kernels' forms on, as `kernels.install` sets them."""
+    layer = KernelLinear(n_in, n_out)
+    layer.c_kernel = layer.onednn = True
+    return layer
 
 
 def reference(x, w, b):
@@ -33,8 +46,8 @@ def same_at_every_thread_count(fn) -> bool:
 
 def test_an_avx2_cpu_with_a_compiler_gets_the_kernel():
     # Guards the skips below: where the kernel can be built it must be, not silently fall back.
-    if cpu_kernels.supported() and cpu_kernels.compiler():
-        assert cpu_kernels.available()
+    if build.supported() and build.compiler():
+        assert build.available()
 
 
 @needs_kernel
@@ -46,7 +59,7 @@ def test_the_kernel_equals_the_float64_product(rows, n, k):
     x, w, b = torch.randn(rows, k, generator=g), torch.randn(n, k, generator=g), torch.randn(n, generator=g)
     for bias in (b, None):
         ref = reference(x, w, bias)
-        err = (cpu_kernels.linear(x, w, bias).double() - ref).abs().max().item()
+        err = (cpu.linear(x, w, bias).double() - ref).abs().max().item()
         assert err <= 1e-6 * (1 + k ** 0.5 * 4), (rows, n, k, err)  # a float32 sum of k products of N(0, 1) terms
 
 
@@ -55,7 +68,7 @@ def test_the_kernel_takes_strided_rows_and_leading_dims():
     g = torch.Generator().manual_seed(0)
     x = torch.randn(2, 6, 1100, generator=g)[..., :1030]  # rows 1100 floats apart
     w, b = torch.randn(70, 1030, generator=g), torch.randn(70, generator=g)
-    y = cpu_kernels.linear(x, w, b)
+    y = cpu.linear(x, w, b)
     assert y.shape == (2, 6, 70)
     torch.testing.assert_close(y.double(), reference(x, w, b), rtol=0, atol=1e-4)
 
@@ -65,7 +78,7 @@ def test_the_kernel_repeats_bitwise_whatever_the_thread_count():
     # Each output is one thread's sum in a fixed order, so the number of threads cannot change a bit.
     g = torch.Generator().manual_seed(1)
     x, w, b = torch.randn(12, 3000, generator=g), torch.randn(515, 3000, generator=g), torch.randn(515, generator=g)
-    assert same_at_every_thread_count(lambda: cpu_kernels.linear(x, w, b))
+    assert same_at_every_thread_count(lambda: cpu.linear(x, w, b))
 
 
 def bf16_valued(*shape, generator):
@@ -82,67 +95,66 @@ def test_the_kernel_on_a_bf16_weight_is_bitwise_the_kernel_on_its_float32_wideni
     g = torch.Generator().manual_seed(rows + n + k)
     x, w, b = torch.randn(rows, k, generator=g), bf16_valued(n, k, generator=g), torch.randn(n, generator=g)
     for bias in (b, None):
-        assert torch.equal(cpu_kernels.linear(x, w.bfloat16(), bias), cpu_kernels.linear(x, w, bias))
+        assert torch.equal(cpu.linear(x, w.bfloat16(), bias), cpu.linear(x, w, bias))
 
 
 @needs_kernel
 def test_the_kernel_on_a_bf16_weight_repeats_bitwise_whatever_the_thread_count():
     g = torch.Generator().manual_seed(2)
     x, w = torch.randn(12, 3008, generator=g), torch.randn(516, 3008, generator=g).bfloat16()
-    assert same_at_every_thread_count(lambda: cpu_kernels.linear(x, w, None))
+    assert same_at_every_thread_count(lambda: cpu.linear(x, w, None))
 
 
 @pytest.fixture
 def fresh_library(monkeypatch, tmp_path):
-    """cpu_kernels' library looked up afresh in an empty folder (and the process's own restored afterwards)."""
+    """The kernels' library looked up afresh in an empty folder (and the process's own restored afterwards)."""
     monkeypatch.setenv("PLANNER_KERNEL_DIR", str(tmp_path))
-    cpu_kernels.library.cache_clear()
+    build.library.cache_clear()
     yield tmp_path
     monkeypatch.undo()
-    cpu_kernels.library.cache_clear()
+    build.library.cache_clear()
 
 
 @needs_kernel
 def test_the_kernel_is_built_once_then_loaded(fresh_library, monkeypatch):
-    assert cpu_kernels.library() is not None
-    built = cpu_kernels.library_path()
+    assert build.library() is not None
+    built = build.library_path()
     assert built.parent == fresh_library and built.exists()
     assert [p.name for p in fresh_library.iterdir()] == [built.name]  # no temporary left behind
     assert built.stat().st_mode & 0o444 == 0o444  # loadable by another user (the image's)
-    cpu_kernels.library.cache_clear()
+    build.library.cache_clear()
     monkeypatch.setenv("CC", "/nonexistent/cc")  # a built library needs no compiler
-    assert cpu_kernels.library() is not None
+    assert build.library() is not None
 
 
 @needs_kernel
 def test_a_failed_build_falls_back_to_torchs_kernels_and_says_so(fresh_library, monkeypatch, caplog):
     monkeypatch.setenv("CC", "false")  # a compiler that fails
-    with caplog.at_level(logging.WARNING, logger=cpu_kernels.__name__):
-        assert not cpu_kernels.available()
+    with caplog.at_level(logging.WARNING, logger=build.__name__):
+        assert not build.available()
     assert "stay on torch's kernels" in caplog.text
     assert list(fresh_library.iterdir()) == []  # nothing half-written is left to be loaded later
-    layer = torch.nn.Linear(1024, 1024)
+    layer = kernel_layer(1024, 1024)
     x = torch.randn(1, 12, 1024)
     with torch.no_grad():
-        assert not dit.small_m_kernel(layer.weight, x)
-        torch.testing.assert_close(dit.linear(layer, x), F.linear(x, layer.weight, layer.bias), rtol=1e-5, atol=1e-5)
+        assert not small_m_kernel(layer.weight, x)
+        torch.testing.assert_close(layer(x), F.linear(x, layer.weight, layer.bias), rtol=1e-5, atol=1e-5)
 
 
 @needs_kernel
 def test_linear_runs_few_float32_inference_rows_on_the_kernel():
     torch.manual_seed(0)
-    layer = torch.nn.Linear(256, 300)
-    step, prefix = torch.randn(1, 12, 256), torch.randn(1, dit.KERNEL_ROWS + 1, 256)
+    layer = kernel_layer(256, 300)
+    step, prefix = torch.randn(1, 12, 256), torch.randn(1, KERNEL_ROWS + 1, 256)
     with torch.no_grad():
-        assert dit.small_m_kernel(layer.weight, step)
-        assert not dit.small_m_kernel(layer.weight, prefix)
-        assert not dit.small_m_kernel(layer.weight.bfloat16(), step.bfloat16())
-        assert not dit.small_m_kernel(layer.weight.bfloat16(), step)  # a bf16 model's: computes in bf16
-        assert dit.small_m_kernel(layer.weight.bfloat16(), step, held=True)
-        torch.testing.assert_close(dit.linear(layer, step), F.linear(step, layer.weight, layer.bias),
-                                   rtol=1e-5, atol=1e-5)
-    assert not dit.small_m_kernel(layer.weight, step)  # gradients: torch's linear (the kernel has no backward)
-    dit.linear(layer, step).sum().backward()
+        assert small_m_kernel(layer.weight, step)
+        assert not small_m_kernel(layer.weight, prefix)
+        assert not small_m_kernel(layer.weight.bfloat16(), step.bfloat16())
+        assert not small_m_kernel(layer.weight.bfloat16(), step)  # a bf16 model's: computes in bf16
+        assert small_m_kernel(layer.weight.bfloat16(), step, held=True)
+        torch.testing.assert_close(layer(step), F.linear(step, layer.weight, layer.bias), rtol=1e-5, atol=1e-5)
+    assert not small_m_kernel(layer.weight, step)  # gradients: torch's linear (the kernel has no backward)
+    layer(step).sum().backward()
     assert layer.weight.grad is not None
 
 
@@ -159,8 +171,8 @@ def test_the_attention_kernel_equals_the_float64_softmax_attention(b, h, m, keys
     k_buf, v_buf = torch.randn(b, h, keys + 9, d, generator=g), torch.randn(b, h, keys + 9, d, generator=g)
     k, v = k_buf[:, :, :keys], v_buf[:, :, :keys]  # a cache's filled rows: views with the buffer's strides
     q = 3 * torch.randn(b, m, h, d, generator=g).transpose(1, 2)  # (B, H, M, D) view of (B, M, H, D)
-    assert cpu_kernels.attention_fits(q, k, v)
-    out = cpu_kernels.attention(q, k, v)
+    assert cpu.attention_fits(q, k, v)
+    out = cpu.attention(q, k, v)
     assert out.shape == (b, h, m, d) and out.transpose(1, 2).is_contiguous()
     ref = sdpa64(q, k, v)
     torch_err = (F.scaled_dot_product_attention(q, k, v).double() - ref).abs().max().item()
@@ -173,7 +185,7 @@ def test_the_attention_kernel_takes_one_prompt_for_a_batch():
     g = torch.Generator().manual_seed(3)
     q = torch.randn(3, 2, 12, 64, generator=g)
     k, v = (torch.randn(1, 2, 40, 64, generator=g).expand(3, -1, -1, -1) for _ in range(2))
-    torch.testing.assert_close(cpu_kernels.attention(q, k, v).double(), sdpa64(q, k, v), rtol=0, atol=2e-6)
+    torch.testing.assert_close(cpu.attention(q, k, v).double(), sdpa64(q, k, v), rtol=0, atol=2e-6)
 
 
 @needs_kernel
@@ -187,27 +199,33 @@ def test_the_attention_kernel_with_log_counts_is_the_attention_to_every_repeated
     counts[-1] += pads  # the last row stands for the padding
     q = 3 * torch.randn(b, 2, m, 64, generator=g)
     kb, vb = k.expand(b, -1, -1, -1), v.expand(b, -1, -1, -1)  # the kernel takes one K/V per query batch row
-    assert cpu_kernels.attention_fits(q, kb, vb, counts.log())
-    assert b == 1 or not cpu_kernels.attention_fits(q, k, v)  # unexpanded: the kernel would read past k and v
-    out = cpu_kernels.attention(q, kb, vb, counts.log())
+    assert cpu.attention_fits(q, kb, vb, counts.log())
+    assert b == 1 or not cpu.attention_fits(q, k, v)  # unexpanded: the kernel would read past k and v
+    out = cpu.attention(q, kb, vb, counts.log())
     every = lambda t: t.repeat_interleave(counts.long(), dim=2).expand(b, -1, -1, -1)  # noqa: E731
     ref = sdpa64(q, every(k), every(v))
     torch.testing.assert_close(out.double(), ref, rtol=0, atol=2e-6)
     torch.testing.assert_close(dit.weighted_attention(q, k, v, counts.log()).double(), ref, rtol=0, atol=2e-6)
-    assert torch.equal(cpu_kernels.attention(q, kb, vb, torch.zeros(distinct)), cpu_kernels.attention(q, kb, vb))
+    assert torch.equal(cpu.attention(q, kb, vb, torch.zeros(distinct)), cpu.attention(q, kb, vb))
 
 
 def test_attention_layouts_the_kernel_does_not_take():
     q, k = torch.randn(1, 2, 12, 64), torch.randn(1, 2, 30, 64)
-    assert cpu_kernels.attention_fits(q, k, k)
-    assert not cpu_kernels.attention_fits(q[..., :48], k[..., :48], k[..., :48])  # D % 32
-    assert not cpu_kernels.attention_fits(q.transpose(-1, -2).contiguous().transpose(-1, -2), k, k)  # strided rows
-    assert not cpu_kernels.attention_fits(q.bfloat16(), k.bfloat16(), k.bfloat16())
-    assert not cpu_kernels.attention_fits(q, k[:, :, :0], k[:, :, :0])  # no keys
-    assert cpu_kernels.attention_fits(q, k, k, torch.zeros(30))
-    assert not cpu_kernels.attention_fits(q, k, k, torch.zeros(29))  # a bias per key
-    assert not cpu_kernels.attention_fits(q, k, k, torch.zeros(30, dtype=torch.float64))
-    assert not cpu_kernels.attention_fits(q, k, k, torch.zeros(60)[::2])
+    assert cpu.attention_fits(q, k, k)
+    assert not cpu.attention_fits(q[..., :48], k[..., :48], k[..., :48])  # D % 32
+    assert not cpu.attention_fits(q.transpose(-1, -2).contiguous().transpose(-1, -2), k, k)  # strided rows
+    assert not cpu.attention_fits(q.bfloat16(), k.bfloat16(), k.bfloat16())
+    assert not cpu.attention_fits(q, k[:, :, :0], k[:, :, :0])  # no keys
+    assert cpu.attention_fits(q, k, k, torch.zeros(30))
+    assert not cpu.attention_fits(q, k, k, torch.zeros(29))  # a bias per key
+    assert not cpu.attention_fits(q, k, k, torch.zeros(30, dtype=torch.float64))
+    assert not cpu.attention_fits(q, k, k, torch.zeros(60)[::2])
+
+
+def kernel_attention(dim: int, heads: int) -> dit.SelfAttention:
+    attn = dit.SelfAttention(DiTConfig(dim=dim, num_heads=heads, num_layers=1))
+    kernels.install(attn)
+    return attn
 
 
 @needs_kernel
@@ -215,41 +233,42 @@ def test_attention_runs_an_action_steps_queries_on_the_kernel_and_the_rest_on_sd
     g = torch.Generator().manual_seed(4)
     q, k, v = (torch.randn(1, 2, n, 64, generator=g) for n in (12, 40, 40))
     calls = []
-    kernel = cpu_kernels.attention
-    monkeypatch.setattr(cpu_kernels, "attention", lambda *a: calls.append(1) or kernel(*a))
+    kernel = cpu.attention
+    monkeypatch.setattr(cpu, "attention", lambda *a: calls.append(1) or kernel(*a))
+    attn = kernel_attention(dim=128, heads=2)
     with torch.no_grad():
-        step = dit.attention(q, k, v)
+        step = attn.attend(q, k, v)
         assert calls == [1]
         torch.testing.assert_close(step.double(), sdpa64(q, k, v), rtol=0, atol=2e-6)
-        dit.attention(q, k, v, mask=torch.ones(12, 40, dtype=torch.bool))  # a mask: SDPA
-        dit.attention(torch.randn(1, 2, dit.KERNEL_ROWS + 1, 64), k, v)  # prefix-sized: SDPA
+        attn.attend(q, k, v, mask=torch.ones(12, 40, dtype=torch.bool))  # a mask: SDPA
+        attn.attend(torch.randn(1, 2, KERNEL_ROWS + 1, 64), k, v)  # prefix-sized: SDPA
         assert calls == [1]
     q.requires_grad_(True)
-    dit.attention(q, k, v).sum().backward()  # gradients: SDPA
+    attn.attend(q, k, v).sum().backward()  # gradients: SDPA
     assert calls == [1] and q.grad is not None
 
 
-def test_the_model_card_says_which_kernels_run_the_steps(monkeypatch):
+def test_the_model_card_says_which_kernels_run_the_steps():
     from planner_service.model.seeded import seeded_model
     from planner_service.config import preset
     from planner_service.planner import Planner
 
     cfg = preset("tiny")
     planner = Planner(seeded_model(cfg, branches=("action",)), cfg)
-    assert planner.card()["step_kernels"] == ("cpu_kernels (avx2)" if cpu_kernels.available() else "torch")
-    monkeypatch.setattr(cpu_kernels, "ENABLED", False)
+    assert planner.card()["step_kernels"] == ("cpu_kernels (avx2)" if build.available() else "torch")
+    planner.engine.release()
+    kernels.install(planner.model, cpu_kernels=False)  # the kernels installed without the C ones
     assert planner.step_kernels() == "torch"
 
 
 def random_block(dim, heads, ffn, seed):
     """A Block with every tensor drawn (norm weights near 1, modulation small), as a trained one has them."""
-    from planner_service.config import DiTConfig
-
     torch.manual_seed(seed)
     block = dit.Block(DiTConfig(dim=dim, ffn_dim=ffn, num_heads=heads, num_layers=1)).eval().requires_grad_(False)
     for name, p in block.named_parameters():
         p.copy_(1 + 0.1 * torch.randn_like(p) if "norm" in name and "weight" in name
                 else 0.2 * torch.randn_like(p) if name == "modulation" else torch.randn_like(p) / p.shape[-1] ** 0.5)
+    kernels.install(block, fuse=False)  # the kernels' forms (the GELU unfused, as the plain block runs it)
     return block
 
 
@@ -276,17 +295,17 @@ def run_block(block, x, e0, k_buf, v_buf, text_kv, start):
     (64, 2, 128, 1, 12, 1, 1), (256, 4, 1024, 2, 12, 1, 1), (256, 4, 1024, 2, 12, 2, 2), (96, 3, 198, 3, 5, 1, 1),
     (128, 1, 64, 4, 12, 4, 1)])
 @pytest.mark.parametrize("merged", [False, True])
-def test_the_block_kernel_is_the_block_to_float32_rounding(dim, heads, ffn, b, m, e0_b, text_b, merged, monkeypatch):
+def test_the_block_kernel_is_the_block_to_float32_rounding(dim, heads, ffn, b, m, e0_b, text_b, merged):
     # One call of cpu_block_step against the same block op by op on torch's float32 ops (the block computes its
     # norms in float32, so float64 is not a form it runs in): the same output and cache rows [start, start + m) to
     # float32 rounding, every other cache row untouched; with a merged prompt too (its keys' log counts).
     block, keys = random_block(dim, heads, ffn, seed=dim + b), 37
     x, e0, k_buf, v_buf, text_kv = block_inputs(block, b, m, e0_b, text_b, keys, seed=m, merged=merged)
-    assert dit.block_kernel(block, x, e0, (k_buf, v_buf, keys), text_kv) is not None
+    assert block_kernel(block, x, e0, (k_buf, v_buf, keys), text_kv) is not None
     kernel_k, kernel_v, torch_k, torch_v = k_buf.clone(), v_buf.clone(), k_buf.clone(), v_buf.clone()
     with torch.no_grad():
         out = run_block(block, x, e0, kernel_k, kernel_v, text_kv, keys)
-        monkeypatch.setattr(cpu_kernels, "ENABLED", False)
+        kernels.uninstall(block)  # the plain block: torch's ops
         ref = run_block(block, x, e0, torch_k, torch_v, text_kv, keys)
     assert out.shape == x.shape and ref.abs().mean() > 0.3  # outputs O(1): the tolerances below mean something
     torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
@@ -311,21 +330,23 @@ def test_an_action_steps_block_runs_as_one_kernel_call_and_the_rest_op_by_op(mon
     block = random_block(64, 2, 128, seed=7)
     x, e0, k_buf, v_buf, text_kv = block_inputs(block, 1, 12, 1, 1, 30, seed=8)
     calls = []
-    kernel = cpu_kernels.block_step
-    monkeypatch.setattr(cpu_kernels, "block_step", lambda *a: calls.append(1) or kernel(*a))
+    kernel = cpu.block_step
+    monkeypatch.setattr(cpu, "block_step", lambda *a: calls.append(1) or kernel(*a))
     cache = (k_buf, v_buf, 30)
     with torch.no_grad():
         run_block(block, x, e0, k_buf, v_buf, text_kv, 30)
         assert calls == [1]
         block(x, e0, None, text_kv, cache=cache, kv_only=True)  # the prefix's last layer
         block(x, e0, torch.ones(12, 16, dtype=torch.complex64), text_kv, cache=cache)  # rotated rows (the prefix)
-        big = torch.randn(1, dit.KERNEL_ROWS + 1, 64)
+        big = torch.randn(1, KERNEL_ROWS + 1, 64)
         block(big, e0, None, text_kv, cache=(torch.zeros(1, 2, 100, 32),) * 2 + (0,))  # prefix-sized
         block(x, e0, None, text_kv, mask=torch.ones(12, 12, dtype=torch.bool))  # no cache
-        monkeypatch.setattr(dit, "BLOCK_KERNEL", False)
-        run_block(block, x, e0, k_buf, v_buf, text_kv, 30)  # the benchmark's switch
+        kernels.uninstall(block)
+        kernels.install(block, fuse=False, block_kernel=False)  # the benchmark's option
+        run_block(block, x, e0, k_buf, v_buf, text_kv, 30)
         assert calls == [1]
-    monkeypatch.setattr(dit, "BLOCK_KERNEL", True)
+    kernels.uninstall(block)
+    kernels.install(block, fuse=False)
     block.requires_grad_(True)
     run_block(block, x, e0, k_buf.clone(), v_buf.clone(), text_kv, 30).sum().backward()  # gradients: op by op
     assert calls == [1] and block.ffn[0].weight.grad is not None
@@ -334,8 +355,8 @@ def test_an_action_steps_block_runs_as_one_kernel_call_and_the_rest_op_by_op(mon
 def test_block_layouts_the_kernel_does_not_take():
     block = random_block(64, 2, 128, seed=9)
     x, e0, k_buf, v_buf, text_kv = block_inputs(block, 2, 12, 1, 1, 30, seed=10)
-    fits = lambda **kw: cpu_kernels.block_fits(  # noqa: E731
-        kw.get("tensors", block.kernel_tensors()), kw.get("heads", 2), kw.get("x", x), kw.get("e0", e0),
+    fits = lambda **kw: cpu.block_fits(  # noqa: E731
+        kw.get("tensors", block_tensors(block)), kw.get("heads", 2), kw.get("x", x), kw.get("e0", e0),
         kw.get("k", k_buf), v_buf, kw.get("start", 30), *text_kv[:2], kw.get("bias", None))
     assert fits()
     assert fits(bias=torch.zeros(20)) and not fits(bias=torch.zeros(19))  # a merged prompt: a log count per key
@@ -344,7 +365,7 @@ def test_block_layouts_the_kernel_does_not_take():
     assert not fits(start=k_buf.shape[2] - 11)  # no room for 12 rows after start
     assert not fits(k=k_buf[:1])  # a cache for another batch
     assert not fits(x=x.bfloat16())
-    weights = list(block.kernel_tensors())
+    weights = list(block_tensors(block))
     weights[1] = weights[1].t().contiguous().t()  # a strided weight
     assert not fits(tensors=tuple(weights))
 
@@ -358,10 +379,11 @@ def test_the_cached_steps_run_every_block_on_the_kernel_and_still_equal_the_mask
     with torch.device("meta"):
         model = SVWAM(cfg)
     model = init_weights(model, 0).eval().prepare()
+    kernels.install(model)
     i, t = cfg.dummy_inputs(batch=3, seed=1), cfg.schedule()[1]
     calls = []
-    kernel = cpu_kernels.block_step
-    monkeypatch.setattr(cpu_kernels, "block_step", lambda *a: calls.append(1) or kernel(*a))
+    kernel = cpu.block_step
+    monkeypatch.setattr(cpu, "block_step", lambda *a: calls.append(1) or kernel(*a))
     with torch.no_grad():
         v_cached = model.action_velocity(model.encode_prefix(i["state"], i["z_ref"]), i["a_t"], t)
         assert len(calls) == cfg.dit.num_layers
@@ -379,10 +401,9 @@ def bf16_valued_block(dim, heads, ffn, seed):
 
 
 def hold(block, on=True):
-    """The block's Linears held in bf16 (or back in float32), as `WanDiT.hold_bf16` holds every block's."""
-    for m in block.linears():
-        m.weight = torch.nn.Parameter(m.weight.to(torch.bfloat16 if on else torch.float32), requires_grad=False)
-        m.held_bf16 = on
+    """The block's Linears held in bf16 (or back in float32), as `kernels.hold_bf16` holds every block's."""
+    layers = list(block_linears(block))
+    assert kernel_linear.hold_bf16(layers, on) == (2 * sum(m.weight.numel() for m in layers) if on else 0)
 
 
 @needs_kernel
@@ -394,11 +415,11 @@ def test_the_block_kernel_on_weights_held_in_bf16_is_bitwise_the_block_kernel_on
         plain_k, plain_v = k_buf.clone(), v_buf.clone()
         plain = run_block(block, x, e0, plain_k, plain_v, text_kv, keys)
         hold(block)
-        assert dit.block_kernel(block, x, e0, (k_buf, v_buf, keys), text_kv) is not None
+        assert block_kernel(block, x, e0, (k_buf, v_buf, keys), text_kv) is not None
         held_k, held_v = k_buf.clone(), v_buf.clone()
         held = run_block(block, x, e0, held_k, held_v, text_kv, keys)
         # No cache, op by op: a step's few rows take the GEMM kernel on bf16; the prefix's many each weight widened.
-        prefix = torch.randn(1, dit.KERNEL_ROWS + 12, dim, generator=torch.Generator().manual_seed(m))
+        prefix = torch.randn(1, KERNEL_ROWS + 12, dim, generator=torch.Generator().manual_seed(m))
         rope = lambda rows: torch.ones(rows.shape[1], dim // heads // 2, dtype=torch.complex64)  # noqa: E731
         op_by_op = [block(r, e0[:1], rope(r), text_kv) for r in (x[:1], prefix)]
         hold(block, False)
@@ -412,10 +433,10 @@ def test_mixed_float32_and_bf16_block_weights_are_refused_by_the_block_kernel():
     block = bf16_valued_block(64, 2, 128, seed=12)
     x, e0, k_buf, v_buf, text_kv = block_inputs(block, 1, 12, 1, 1, 30, seed=13)
     hold(block)
-    tensors = list(block.kernel_tensors())
-    assert cpu_kernels.block_fits(tuple(tensors), 2, x, e0, k_buf, v_buf, 30, *text_kv)
+    tensors = list(block_tensors(block))
+    assert cpu.block_fits(tuple(tensors), 2, x, e0, k_buf, v_buf, 30, *text_kv)
     tensors[1] = block.self_attn.q.weight.float()  # one float32 weight among the bf16 ones
-    assert not cpu_kernels.block_fits(tuple(tensors), 2, x, e0, k_buf, v_buf, 30, *text_kv)
+    assert not cpu.block_fits(tuple(tensors), 2, x, e0, k_buf, v_buf, 30, *text_kv)
 
 
 @needs_kernel
@@ -429,28 +450,30 @@ def test_an_engine_on_a_bf16_checkpoint_served_in_float32_holds_its_block_weight
     cfg = preset("tiny")
     # Drawn as a checkpoint stored in bf16 and served in float32 (the block weights never whole in float32) ...
     model = seeded_model(cfg, 3, stored=torch.bfloat16)
-    layers = [m for block in model.dit.blocks for m in block.linears()]
-    assert all(dit.held(m) and m.weight.dtype == torch.bfloat16 for m in layers)
+    layers = [m for block in model.dit.blocks for m in block_linears(block)]
+    assert all(m.held and m.weight.dtype == torch.bfloat16 for m in layers)
     assert model.compute_dtype == torch.float32 and model.dit.text_embedding[0].weight.dtype == torch.float32
     i, t = cfg.dummy_inputs(batch=2, seed=4), cfg.schedule()[0]
     with torch.no_grad():
         engine = Engine(model, max_batch_size=2)
         v_held = engine.prefix_velocity(i["state"], i["z_ref"], i["a_t"], t)
         v_joint, _ = model.joint_velocity(i["state"], i["z_ref"], i["a_t"], i["z_fut"], t, mask="tensor")
-        assert Planner(model, cfg).step_kernels() == "cpu_kernels (avx2, bf16 block weights)"
-        assert model.dit.hold_bf16(False) == 0 and not any(dit.held(m) for m in layers)
+        planner = Planner(model, cfg)  # the engine's kernels, shared
+        assert planner.step_kernels() == "cpu_kernels (avx2, bf16 block weights)"
+        assert kernel_linear.hold_bf16(layers, False) == 0 and not any(m.held for m in layers)
         assert all(m.weight.dtype == torch.float32 for m in layers)
         v_float32 = engine.prefix_velocity(i["state"], i["z_ref"], i["a_t"], t)
         # ... and an engine over float32 weights of bf16 values holds them itself.
+        planner.engine.release(), engine.release()
         held_bytes = Engine(model, max_batch_size=2).model.dit.blocks[0].ffn[0].weight.element_size()
     assert torch.equal(v_held, v_float32) and held_bytes == 2
     assert v_joint.abs().mean() > 0.1 and (v_held - v_joint).abs().max().item() <= 1e-5
     cast_for_inference(model, torch.float32)  # a cast takes the held weights too
-    assert model.compute_dtype == torch.float32 and not any(dit.held(m) for m in layers)
+    assert model.compute_dtype == torch.float32 and not any(m.held for m in layers)
     seeded = seeded_model(cfg, 3, branches=("action",))  # float32 precision
-    assert seeded.dit.hold_bf16() == 0
+    assert kernels.hold_bf16(seeded) == 0
     Engine(seeded)
-    assert not any(dit.held(m) for block in seeded.dit.blocks for m in block.linears())
+    assert not any(getattr(m, "held", False) for block in seeded.dit.blocks for m in block_linears(block))
 
 
 @needs_kernel
@@ -494,8 +517,8 @@ def test_the_vae_norm_kernel_equals_the_float64_norm(rows, c, silu):
     x, gamma = 10 * torch.randn(rows, c, generator=g), torch.rand(c, generator=g) + 0.5
     x[0] = 0
     y = torch.full_like(x, float("nan"))
-    assert cpu_kernels.rms_norm_fits(x, y, gamma)
-    cpu_kernels.rms_norm_rows(x, y, gamma, silu)
+    assert cpu.rms_norm_fits(x, y, gamma)
+    cpu.rms_norm_rows(x, y, gamma, silu)
     torch.testing.assert_close(y.double(), rms_norm64(x, gamma, silu), rtol=2e-6, atol=1e-7)
 
 
@@ -504,29 +527,30 @@ def test_the_vae_norm_kernel_repeats_bitwise_whatever_the_thread_count():
     x, gamma = torch.randn(50000, 8), torch.rand(8) + 0.5
     def norm():
         out = torch.empty_like(x)
-        cpu_kernels.rms_norm_rows(x, out, gamma, True)
+        cpu.rms_norm_rows(x, out, gamma, True)
         return out
     assert same_at_every_thread_count(norm)
 
 
 @needs_kernel
 def test_the_vaes_float32_channels_last_norm_runs_on_the_kernel_and_the_rest_on_torch(monkeypatch):
-    from planner_service.model import vae
+    from planner_service.kernels.vae import rms_norm_rows
+    from planner_service.model import vae_layers as vae
 
     calls = []
-    kernel = cpu_kernels.rms_norm_rows
-    monkeypatch.setattr(cpu_kernels, "rms_norm_rows", lambda *a: calls.append(1) or kernel(*a))
+    kernel = cpu.rms_norm_rows
+    monkeypatch.setattr(cpu, "rms_norm_rows", lambda *a: calls.append(1) or kernel(*a))
     cl = torch.channels_last_3d
     x, g = torch.randn(2, 16, 3, 4, 5).contiguous(memory_format=cl), torch.rand(16, 1, 1, 1) + 0.5
     prefix = torch.randn(2, 16, 2, 4, 5)
     with torch.no_grad():
-        out = vae.rms_norm_rows(x, g, True, prefix)
+        out = rms_norm_rows(x, g, True, prefix)
         assert calls == [1, 1]  # one pass per batch row, written after the prefix frames
         torch.testing.assert_close(out, vae.rms_norm(x, g, True, prefix), rtol=2e-6, atol=1e-7)
-        vae.rms_norm_rows(x.bfloat16(), g.bfloat16(), True)  # 16-bit: torch's blocks
-        vae.rms_norm_rows(torch.randn(1, 12, 2, 4, 5).contiguous(memory_format=cl), torch.rand(12, 1, 1, 1), True)
-        vae.rms_norm_rows(x.contiguous(), g, True)  # not channels-last: the reference norm
+        rms_norm_rows(x.bfloat16(), g.bfloat16(), True)  # 16-bit: torch's blocks
+        rms_norm_rows(torch.randn(1, 12, 2, 4, 5).contiguous(memory_format=cl), torch.rand(12, 1, 1, 1), True)
+        rms_norm_rows(x.contiguous(), g, True)  # not channels-last: the reference norm
         assert calls == [1, 1]
     x.requires_grad_(True)
-    vae.rms_norm_rows(x, g, True).sum().backward()  # gradients: the reference norm
+    rms_norm_rows(x, g, True).sum().backward()  # gradients: the reference norm
     assert calls == [1, 1] and x.grad is not None

@@ -11,8 +11,11 @@ import torch.nn.functional as F
 from torch import nn
 
 from planner_service.config import ConfigError, DiTConfig, preset
+from planner_service import kernels
+from planner_service.kernels import linear as kernel_linear
+from planner_service.kernels.linear import KernelLinear, gelu_tanh_, linear_gelu, onednn_bf16, pack_linear
 from planner_service.model.dit import (
-    WanDiT, apply_rope, gelu_tanh_, grid_positions, linear_gelu, rope_inv_freqs, rope_tables, sinusoidal_embedding)
+    WanDiT, apply_rope, grid_positions, rope_inv_freqs, rope_tables, sinusoidal_embedding)
 from planner_service.model.sv_wam import init_weights
 
 FIXTURES = Path(__file__).parent / "fixtures"
@@ -207,6 +210,13 @@ def test_official_named_state_dict_loads_unchanged():
     assert torch.equal(dst.forward_video(lat, t, ctx), src.forward_video(lat, t, ctx))
 
 
+def kernel_layer(n_in: int, n_out: int, c_kernel: bool = True) -> KernelLinear:
+    """A Linear with the kernels' forms on, as `kernels.install` sets them."""
+    layer = KernelLinear(n_in, n_out)
+    layer.c_kernel, layer.onednn = c_kernel, True
+    return layer
+
+
 @torch.no_grad()
 def test_fused_qkv_keeps_the_official_state_dict_and_the_official_forward():
     model = tiny_dit(seed=5)
@@ -216,7 +226,7 @@ def test_fused_qkv_keeps_the_official_state_dict_and_the_official_forward():
     ctx = torch.randn(1, 5, TINY.text_dim)
     keys = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     want = reference_forward(model, lat, t, ctx, pad_to=12)
-    model.fuse_qkv()
+    installed = kernels.install(model, fuse_qkv=True)
     attn = model.blocks[0].self_attn
     assert attn.k.weight.data_ptr() == attn.qkv_weight[TINY.dim:].data_ptr()  # views: no second copy
     assert {k: tuple(v.shape) for k, v in model.state_dict().items()} == keys
@@ -224,28 +234,26 @@ def test_fused_qkv_keeps_the_official_state_dict_and_the_official_forward():
     other = tiny_dit(seed=6)
     model.load_state_dict(other.state_dict())  # writes through the views into the fused matrix
     assert (model.forward_video(lat, t, ctx) - other.forward_video(lat, t, ctx)).abs().max() < 1e-5
-    model.fuse_qkv(False)
-    assert attn.qkv_weight is None and attn.k.weight.data_ptr() != attn.q.weight.data_ptr()
+    installed.uninstall()
+    assert getattr(attn, "qkv_weight", None) is None and attn.k.weight.data_ptr() != attn.q.weight.data_ptr()
 
 
 @torch.no_grad()
 def test_fused_ffn_gelu_matches_gelu_after_the_bf16_linear():
     torch.manual_seed(0)
-    lin = torch.nn.Linear(64, 256).bfloat16()
+    lin = kernel_layer(64, 256).bfloat16()
     x = torch.randn(3, 12, 64)
     want = F.gelu(lin(x.bfloat16()).float(), approximate="tanh")  # GELU of the float32-rounded-once GEMM
-    got = linear_gelu(lin, x, fused=True).float()
+    got = linear_gelu(lin, x).float()
     assert got.shape == want.shape
     assert (got - want).abs().max() <= 0.01 * want.abs().max()  # bf16 rounding, one ulp
     fp32 = lin.float()  # float32 on CPU: the sigmoid form of the same GELU
-    torch.testing.assert_close(linear_gelu(fp32, x, fused=True), F.gelu(fp32(x), approximate="tanh"),
+    torch.testing.assert_close(linear_gelu(fp32, x), F.gelu(fp32(x), approximate="tanh"),
                                rtol=1e-6, atol=1e-6)
 
 
 def test_sigmoid_form_of_the_tanh_gelu_is_the_same_function_over_the_whole_range(monkeypatch):
-    from planner_service.model import dit
-
-    monkeypatch.setattr(dit, "GELU_BLOCK", 3 * 8)  # 3 rows a block, a ragged last block
+    monkeypatch.setattr(kernel_linear, "GELU_BLOCK", 3 * 8)  # 3 rows a block, a ragged last block
     h = torch.cat([torch.linspace(-12, 12, 20001), torch.tensor([0.0, -0.0, -1e4, 1e4, -1e30, 1e30, 3e38])])
     h = h.view(-1, 8)  # (2501, 8)
     want = F.gelu(h.double(), approximate="tanh").float()
@@ -255,35 +263,32 @@ def test_sigmoid_form_of_the_tanh_gelu_is_the_same_function_over_the_whole_range
 
 
 def test_a_packed_linear_gives_bitwise_the_dense_output_and_unpacks_to_the_same_matrix():
-    from planner_service.model.dit import linear, linear_gelu, onednn_bf16, pack_linear
-
-    layer = nn.Linear(64, 96).to(torch.bfloat16)
+    layer = kernel_layer(64, 96).to(torch.bfloat16)
     dense = layer.weight.detach().clone()
     x = torch.randn(2, 12, 64)
-    want, want_gelu = linear(layer, x), linear_gelu(layer, x, fused=True)
+    want, want_gelu = layer(x), linear_gelu(layer, x)
     pack_linear(layer)
     assert layer.weight.is_mkldnn == onednn_bf16()  # an AVX2-only CPU keeps it dense
     assert tuple(layer.weight.shape) == (96, 64)
-    assert torch.equal(linear(layer, x), want) and torch.equal(linear_gelu(layer, x, fused=True), want_gelu)
+    assert torch.equal(layer(x), want) and torch.equal(linear_gelu(layer, x), want_gelu)
     pack_linear(layer, False)
     assert not layer.weight.is_mkldnn and torch.equal(layer.weight, dense)
-    fp32 = nn.Linear(8, 8)
+    fp32 = kernel_layer(8, 8)
     pack_linear(fp32)
     assert not fp32.weight.is_mkldnn  # float32 weights stay dense
 
 
 def test_few_rows_against_a_large_float32_weight_run_on_onednn_and_equal_the_torch_linear():
-    from planner_service.model import dit
-
+    small_m_onednn = kernel_linear.small_m_onednn
     torch.manual_seed(0)
-    big = torch.nn.Linear(1024, 1024)  # SMALL_M_WEIGHT elements: the small preset's width
-    small = torch.nn.Linear(256, 256)
+    big = kernel_layer(1024, 1024, c_kernel=False)  # SMALL_M_WEIGHT elements: the small preset's width
+    small = kernel_layer(256, 256)
     step, prefix = torch.randn(1, 12, 1024), torch.randn(1, 100, 1024)
     with torch.no_grad():
-        assert dit.small_m_onednn(big.weight, step) == torch.backends.mkldnn.is_available()
-        assert not dit.small_m_onednn(big.weight, prefix) and not dit.small_m_onednn(small.weight, step[..., :256])
-        assert not dit.small_m_onednn(big.weight.bfloat16(), step.bfloat16())
-        torch.testing.assert_close(dit.linear(big, step), F.linear(step, big.weight, big.bias), rtol=1e-5, atol=1e-5)
-    assert not dit.small_m_onednn(big.weight, step)  # gradients: torch's linear (oneDNN's kernel has no backward)
-    dit.linear(big, step).sum().backward()
+        assert small_m_onednn(big.weight, step) == torch.backends.mkldnn.is_available()
+        assert not small_m_onednn(big.weight, prefix) and not small_m_onednn(small.weight, step[..., :256])
+        assert not small_m_onednn(big.weight.bfloat16(), step.bfloat16())
+        torch.testing.assert_close(big(step), F.linear(step, big.weight, big.bias), rtol=1e-5, atol=1e-5)
+    assert not small_m_onednn(big.weight, step)  # gradients: torch's linear (oneDNN's kernel has no backward)
+    big(step).sum().backward()
     assert big.weight.grad is not None

@@ -6,8 +6,10 @@ import pytest
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
+from planner_service import kernels
 from planner_service.config import ConfigError, preset
 from planner_service.engine import Engine, action_noise, graph_sizes
+from planner_service.kernels.linear import FusedGeluFFN
 from planner_service.model.sv_wam import SVWAM, init_weights
 from planner_service.planner import Planner
 
@@ -129,9 +131,12 @@ def test_the_compiled_engine_attends_a_padded_prompts_merged_keys_as_eager_does(
 
     model = seeded_model(CFG, 3, branches=("action",))
     x = CFG.dummy_inputs(batch=2, seed=8)
-    every = Engine(model.pad_prompt(5).prepare(merge_prompt=False), max_batch_size=2).generate(x["state"], x["z_ref"], x["a_t"])
+    first = Engine(model.pad_prompt(5).prepare(merge_prompt=False), max_batch_size=2)
+    every = first.generate(x["state"], x["z_ref"], x["a_t"])
     assert model.prepare().prompt_keys == 6
-    eager = Engine(model, max_batch_size=2).generate(x["state"], x["z_ref"], x["a_t"])
+    engine = Engine(model, max_batch_size=2)  # the same kernels: the first engine's, shared
+    eager = engine.generate(x["state"], x["z_ref"], x["a_t"])
+    first.release(), engine.release()  # both eager engines let go: the plain model, set up anew by the next
     compiled = Engine(model, mode="compile", max_batch_size=2).generate(x["state"], x["z_ref"], x["a_t"])
     assert every.abs().mean() > 0.1  # O(1): the tolerances mean something
     torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
@@ -142,24 +147,24 @@ def test_packed_block_weights_give_bitwise_the_dense_engines_plan_and_keep_the_w
     """bf16 on CPU: the eager engine packs every block Linear but the fused q/k/v matrix (no second copy), where
     oneDNN has native bf16; elsewhere (an AVX2-only CPU) it keeps them dense and plans the same."""
     from planner_service.model.seeded import seeded_model
-    from planner_service.model.dit import onednn_bf16
+    from planner_service.kernels.linear import onednn_bf16
     from planner_service.planner import weights_digest
 
     model = seeded_model(CFG, branches=("action",), dtype=torch.bfloat16)
     x = CFG.dummy_inputs(batch=2, seed=5)
-    dense = Engine(model, max_batch_size=2, fuse=False)
-    model.dit.fuse_qkv()
-    model.dit.fuse_gelu()
     digest = weights_digest(model)
+    dense = Engine(model, max_batch_size=2, kernel_options={"pack": False})  # q/k/v and the GELU fused, dense
     want = dense.generate(x["state"], x["z_ref"], x["a_t"])
-    packed = Engine(model, max_batch_size=2)  # fuses (already fused) and packs
+    assert not model.dit.blocks[0].ffn[0].weight.is_mkldnn and weights_digest(model) == digest
+    dense.release()
+    packed = Engine(model, max_batch_size=2)  # fuses and packs
     block = model.dit.blocks[0]
     assert block.ffn[0].weight.is_mkldnn == block.cross_attn.o.weight.is_mkldnn == onednn_bf16()
     assert not block.self_attn.qkv_weight.is_mkldnn and not block.self_attn.q.weight.is_mkldnn
     assert tuple(block.ffn[0].weight.shape) == (CFG.dit.ffn_dim, CFG.dit.dim)
     assert torch.equal(packed.generate(x["state"], x["z_ref"], x["a_t"]), want)
     assert weights_digest(model) == digest  # a packed weight is digested as its plain matrix
-    model.dit.pack_weights(False)
+    packed.release()
     assert not block.ffn[0].weight.is_mkldnn and weights_digest(model) == digest
 
 
@@ -168,30 +173,92 @@ def test_float32_eager_engine_takes_the_sigmoid_form_gelu_only_and_plans_as_the_
 
     model = seeded_model(CFG, branches=("action",))
     x = CFG.dummy_inputs(batch=1, seed=7)
-    want = Engine(model, fuse=False).generate(x["state"], x["z_ref"], x["a_t"])
+    plain = Engine(model, fuse=False)
+    want = plain.generate(x["state"], x["z_ref"], x["a_t"])
     block = model.dit.blocks[0]
-    assert not block.fused_gelu
+    assert not isinstance(block.ffn, FusedGeluFFN)
+    plain.release()
     got = Engine(model).generate(x["state"], x["z_ref"], x["a_t"])
-    assert block.fused_gelu and block.self_attn.qkv_weight is None and not block.ffn[0].weight.is_mkldnn
+    assert isinstance(block.ffn, FusedGeluFFN) and block.self_attn.qkv_weight is None
+    assert not block.ffn[0].weight.is_mkldnn
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.slow
 def test_the_compiled_engine_runs_bf16_on_cpu_after_an_eager_engine_set_up_the_same_model():
-    """The eager engine's oneDNN forms (GELU post-op, packed weights) are its own: a compiled engine built next on
-    the same bf16 model (the benchmark's --engines) sets them back and matches eager within bf16 rounding."""
+    """The eager engine's oneDNN forms (GELU post-op, packed weights) are its own: released, they are set back, and a
+    compiled engine built next on the same bf16 model (the benchmark's --engines) matches eager within bf16
+    rounding."""
     from planner_service.model.seeded import seeded_model
-    from planner_service.model.dit import onednn_bf16
+    from planner_service.kernels.linear import onednn_bf16
 
     model = seeded_model(CFG, branches=("action",), dtype=torch.bfloat16)
     x = CFG.dummy_inputs(batch=1, seed=6)
-    want = Engine(model).generate(x["state"], x["z_ref"], x["a_t"])
+    eager = Engine(model)
+    want = eager.generate(x["state"], x["z_ref"], x["a_t"])
     block = model.dit.blocks[0]
-    assert block.ffn[0].weight.is_mkldnn == onednn_bf16() and block.fused_gelu
+    assert block.ffn[0].weight.is_mkldnn == onednn_bf16() and isinstance(block.ffn, FusedGeluFFN)
+    eager.release()
     compiled = Engine(model, mode="compile")
-    assert not block.ffn[0].weight.is_mkldnn and not block.fused_gelu
+    assert not block.ffn[0].weight.is_mkldnn and not isinstance(block.ffn, FusedGeluFFN)
     got = compiled.generate(x["state"], x["z_ref"], x["a_t"])
     assert torch.isfinite(got).all()
     assert (got - want).abs().max() <= 0.05 * want.abs().max()
+    compiled.release()
     Engine(model)  # and back: eager packs again
-    assert block.ffn[0].weight.is_mkldnn == onednn_bf16() and block.fused_gelu
+    assert block.ffn[0].weight.is_mkldnn == onednn_bf16() and isinstance(block.ffn, FusedGeluFFN)
+
+
+def module_classes(model) -> dict[str, type]:
+    return {name: type(m) for name, m in model.named_modules()}
+
+
+def test_the_model_without_kernels_is_the_plain_pytorch_reference_the_kernels_are_checked_against():
+    """A model nobody installed kernels into runs torch's own modules only (the official forward); installed, the
+    same state dict runs the kernel forms within float32 rounding of it; uninstalled, it is that plain model again,
+    bitwise."""
+    from planner_service.model.seeded import seeded_model
+
+    model = seeded_model(CFG, 2, branches=("action",))
+    plain_classes, keys = module_classes(model), list(model.state_dict())
+    assert kernels.installed(model) is None
+    assert all(c.__module__.startswith(("torch.", "planner_service.model.")) for c in plain_classes.values())
+    x = CFG.dummy_inputs(batch=2, seed=9)
+    run = lambda: model.sample_actions(x["state"], x["z_ref"], x["a_t"])  # noqa: E731
+    reference = run()
+    engine = Engine(model, max_batch_size=2)
+    installed = module_classes(model)
+    assert any(c.__module__.startswith("planner_service.kernels.") for c in installed.values())
+    assert list(model.state_dict()) == keys  # the official keys, whatever runs them
+    assert reference.abs().mean() > 0.1  # O(1): the tolerance means something
+    torch.testing.assert_close(engine.generate(x["state"], x["z_ref"], x["a_t"]), reference, rtol=1e-5, atol=1e-5)
+    engine.release()
+    assert kernels.installed(model) is None and module_classes(model) == plain_classes
+    assert torch.equal(run(), reference)
+
+
+def test_a_second_engine_cannot_silently_change_a_model_prepared_by_another():
+    """An engine set up with other options is refused and changes nothing; one with the same options shares the
+    first engine's kernels; the model goes back to plain only when the last of them releases it."""
+    from planner_service.model.seeded import seeded_model
+    from planner_service.planner import weights_digest
+
+    model = seeded_model(CFG, 4, branches=("action",), dtype=torch.bfloat16)
+    x = CFG.dummy_inputs(batch=1, seed=10)
+    first = Engine(model)
+    want = first.generate(x["state"], x["z_ref"], x["a_t"])
+    classes, digest = module_classes(model), weights_digest(model)
+    layouts = [p.is_mkldnn for p in model.parameters()]
+    for other in ({"mode": "compile"}, {"fuse": False}, {"kernel_options": {"block_kernel": False}}):
+        with pytest.raises(ConfigError, match="installed for another engine"):
+            Engine(model, **other)
+        assert module_classes(model) == classes and [p.is_mkldnn for p in model.parameters()] == layouts
+    assert weights_digest(model) == digest and torch.equal(first.generate(x["state"], x["z_ref"], x["a_t"]), want)
+    second = Engine(model)  # the same set-up: shared, nothing changes
+    assert second.kernels is first.kernels and first.kernels.users == 2
+    second.release()
+    assert kernels.installed(model) is first.kernels and module_classes(model) == classes
+    assert torch.equal(first.generate(x["state"], x["z_ref"], x["a_t"]), want)
+    first.release()
+    assert kernels.installed(model) is None
+    Engine(model, mode="compile")  # released: another set-up may take it

@@ -7,11 +7,14 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from planner_service import kernels
 from planner_service.config import VAEConfig
-from planner_service.model import cpu_kernels
-from planner_service.model import vae as vae_module
-from planner_service.model.vae import (AvgDown3D, AttentionBlock, CausalConv3d, DupUp3D, FeatureCache, WanVAE,
-                                       _pad_right_bottom, patchify, rms_norm, rms_norm_rows, unpatchify)
+from planner_service.kernels import build as kernel_build
+from planner_service.kernels import vae as kernel_vae
+from planner_service.kernels.vae import rms_norm_rows
+from planner_service.model.vae import WanVAE, patchify, unpatchify
+from planner_service.model.vae_layers import (AttentionBlock, AvgDown3D, CausalConv3d, DupUp3D, FeatureCache,
+                                              _pad_right_bottom, rms_norm)
 
 FIXTURE = Path(__file__).parent / "fixtures" / "wan22_vae_keys.json"
 TINY = VAEConfig(dim=8, dec_dim=8)
@@ -27,6 +30,13 @@ def _one_thread():
     torch.set_num_threads(n)
 
 
+def with_kernels(module):
+    """The module with the kernels' forms installed (frame-wise float32 convs, oneDNN's conv + add, split taps,
+    blocked norms): what serving runs."""
+    kernels.install(module)
+    return module
+
+
 @pytest.fixture(scope="module")
 def vae():
     torch.manual_seed(0)
@@ -35,7 +45,7 @@ def vae():
         for name, p in model.named_parameters():
             if name.endswith("gamma"):
                 p.uniform_(0.5, 1.5)
-    return model
+    return with_kernels(model)
 
 
 def _video(t, h=32, w=64, b=1, seed=1):
@@ -69,7 +79,7 @@ def test_meta_build_then_assign_load_encodes_like_the_source_model(vae):
     with torch.device("meta"):
         loaded = WanVAE(TINY)
     loaded.load_state_dict(vae.state_dict(), strict=True, assign=True)
-    loaded = loaded.to("cpu")
+    loaded = with_kernels(loaded.to("cpu"))  # the fixture's forms
     x = _video(5)
     assert torch.equal(loaded.encode(x), vae.encode(x))
 
@@ -106,13 +116,15 @@ def test_avgdown_output_channel_o_averages_channel_o_div_2_at_time_offset_o_mod_
         torch.testing.assert_close(y[0, o], ref)
 
 
-@pytest.mark.parametrize("onednn_add", [True, False])
+@pytest.mark.parametrize("form", ["kernels", "kernels without oneDNN's add", "plain"])
 @pytest.mark.parametrize("chunks", [[1, 4, 4], [1, 1, 1, 1, 1, 1, 1, 1, 1], [2, 3, 4], [9]])
-def test_causal_conv_fed_in_chunks_with_cache_equals_one_causal_conv_over_the_sequence(monkeypatch, chunks,
-                                                                                        onednn_add):
-    monkeypatch.setattr(vae_module, "_ONEDNN_CONV_ADD", onednn_add and vae_module._ONEDNN_CONV_ADD)
+def test_causal_conv_fed_in_chunks_with_cache_equals_one_causal_conv_over_the_sequence(monkeypatch, chunks, form):
+    # (the capability probe patched: a torch built without oneDNN's conv + add)
+    monkeypatch.setattr(kernel_vae, "ONEDNN_CONV_ADD", form == "kernels" and kernel_vae.ONEDNN_CONV_ADD)
     torch.manual_seed(0)
     conv = CausalConv3d(4, 5, 3, padding=1)
+    if form != "plain":
+        with_kernels(conv)
     x = torch.randn(1, 4, sum(chunks), 6, 7)
     # Reference: 2 zero frames in front only, 1 pixel on every spatial side, one conv over all frames.
     ref = F.conv3d(F.pad(x, (1, 1, 1, 1, 2, 0)), conv.weight, conv.bias)
@@ -127,7 +139,7 @@ def test_causal_conv_fed_in_chunks_with_cache_equals_one_causal_conv_over_the_se
 @pytest.mark.parametrize("batch", [1, 2])
 def test_causal_conv_with_a_residual_is_the_conv_plus_the_residual_in_every_chunk(batch):
     torch.manual_seed(0)
-    conv = CausalConv3d(4, 5, 3, padding=1)
+    conv = with_kernels(CausalConv3d(4, 5, 3, padding=1))
     x = torch.randn(batch, 4, 5, 6, 7).contiguous(memory_format=torch.channels_last_3d)
     res = torch.randn(batch, 5, 5, 6, 7).contiguous(memory_format=torch.channels_last_3d)
     ref = F.conv3d(F.pad(x, (1, 1, 1, 1, 2, 0)), conv.weight, conv.bias) + res
@@ -141,7 +153,7 @@ def test_causal_conv_with_a_residual_is_the_conv_plus_the_residual_in_every_chun
 
 def test_float32_causal_conv_with_a_residual_has_the_gradients_of_the_3d_conv():
     torch.manual_seed(0)
-    conv = CausalConv3d(4, 5, 3, padding=1)
+    conv = with_kernels(CausalConv3d(4, 5, 3, padding=1))
     x = torch.randn(1, 4, 5, 6, 7, requires_grad=True)
     res = torch.randn(1, 5, 5, 6, 7, requires_grad=True)
     grads = []
@@ -159,10 +171,10 @@ def test_float32_causal_conv_with_a_residual_has_the_gradients_of_the_3d_conv():
 
 def test_causal_conv_as_a_sum_over_time_taps_equals_the_3d_conv():
     torch.manual_seed(0)
-    conv = CausalConv3d(6, 5, 3, padding=1)
+    conv = with_kernels(CausalConv3d(6, 5, 3, padding=1))
     frames = torch.randn(1, 6, 5, 4, 7)
     ref = F.conv3d(frames, conv.weight, conv.bias, padding=(0, 1, 1))
-    torch.testing.assert_close(conv._tap_sum(frames, conv.weight), ref, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(conv.tap_sum(frames, conv.weight), ref, rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("kernel, stride, padding, batch, frames", [
@@ -177,15 +189,15 @@ def test_framewise_float32_conv_equals_conv3d_and_keeps_channels_last(kernel, st
     x = torch.randn(batch, 6, frames, 9, 10).contiguous(memory_format=torch.channels_last_3d)
     w, b = torch.randn(5, 6, *kernel), torch.randn(5)
     ref = F.conv3d(x, w, b, stride, padding)
-    out = vae_module.conv3d(x, w, b, stride, padding)  # one conv2d per time tap over the frames
+    out = kernel_vae.conv3d(x, w, b, stride, padding)  # one conv2d per time tap over the frames
     assert out.shape == ref.shape and out.is_contiguous(memory_format=torch.channels_last_3d)
     torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(vae_module.conv3d(x.contiguous(), w, b, stride, padding), ref, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(kernel_vae.conv3d(x.contiguous(), w, b, stride, padding), ref, rtol=1e-5, atol=1e-5)
 
 
 def test_wide_bf16_causal_conv_on_cpu_matches_float32_reference():
     torch.manual_seed(0)
-    conv = CausalConv3d(512, 4, 3, padding=1)  # wide enough to take the per-tap path in bf16 on CPU
+    conv = with_kernels(CausalConv3d(512, 4, 3, padding=1))  # wide enough to take the per-tap path in bf16 on CPU
     x = torch.randn(1, 512, 5, 3, 4)
     ref = F.conv3d(F.pad(x, (1, 1, 1, 1, 2, 0)), conv.weight, conv.bias)
     cache = FeatureCache()
@@ -196,19 +208,18 @@ def test_wide_bf16_causal_conv_on_cpu_matches_float32_reference():
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])  # float32 runs in the output block itself
 @pytest.mark.parametrize("silu,prefix_frames,batch", [(True, 2, 1), (False, 0, 2), (True, 1, 2)])
-def test_row_blocked_norm_equals_the_reference_norm(monkeypatch, silu, prefix_frames, batch, dtype):
-    monkeypatch.setattr(vae_module, "NORM_BLOCK", 7 * 24)  # 24 channels: 7 rows a block, a ragged last block
+def test_row_blocked_norm_equals_the_reference_norm(silu, prefix_frames, batch, dtype):
     torch.manual_seed(0)
     cl = torch.channels_last_3d
     x = torch.randn(batch, 24, 3, 5, 6).to(dtype).contiguous(memory_format=cl)
     g = torch.rand(24, 1, 1, 1) + 0.5
     prefix = torch.randn(batch, 24, prefix_frames, 5, 6).to(dtype) if prefix_frames else None
-    out = rms_norm_rows(x, g, silu, prefix)
+    out = rms_norm_rows(x, g, silu, prefix, block=7 * 24)  # 24 channels: 7 rows a block, a ragged last block
     assert out.is_contiguous(memory_format=cl)
     want = rms_norm(x, g, silu, prefix)
     if dtype == torch.bfloat16:
         assert torch.equal(out, want)
-    elif cpu_kernels.available():  # float32 on an AVX2 CPU: the hand-written kernel's one pass, to float32 rounding
+    elif kernel_build.available():  # float32 on an AVX2 CPU: the hand-written kernel's one pass, to float32 rounding
         torch.testing.assert_close(out, want, rtol=2e-6, atol=1e-7)
     else:  # float32 SiLU's vectorized loop ends each block with a tail that rounds its last bit differently
         torch.testing.assert_close(out, want, rtol=1e-6, atol=1e-7)

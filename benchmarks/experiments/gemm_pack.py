@@ -2,7 +2,7 @@
 
 What it measures: the DiT's Linear shapes at the small and 5B widths, at an action step's 12 rows and the prefix's
 1180 rows, best of --repeats runs of --iters calls each, both forms in the same run; the weight bytes read per
-second at 12 rows. The packed form is what the eager engine serves on CPU (`WanDiT.pack_weights`). The last line
+second at 12 rows. The packed form is what the eager engine serves on CPU (`kernels.install`'s `pack`). The last line
 printed is one JSON object; results are written with --save (or --out DIR).
 
     python benchmarks/gemm_pack.py --save
@@ -15,11 +15,10 @@ import json
 import time
 
 import torch
-from torch import nn
 
 from benchmarks.common import add_output_flags, device_name, md_table, result_name, write_results
 
-from planner_service.model.dit import linear, pack_linear
+from planner_service.kernels.linear import KernelLinear, pack_linear
 
 SHAPES = ((1024, 1024), (4096, 1024), (1024, 4096), (3072, 3072), (9216, 3072), (14336, 3072), (3072, 14336))
 
@@ -45,15 +44,15 @@ def main(argv=None) -> dict:
     rows = [int(r) for r in args.rows.split(",")]
     out = []
     for n_out, n_in in SHAPES:
-        dense = nn.Linear(n_in, n_out).to(torch.bfloat16)
-        packed = nn.Linear(n_in, n_out).to(torch.bfloat16)
+        dense = KernelLinear(n_in, n_out).to(torch.bfloat16)
+        packed = KernelLinear(n_in, n_out).to(torch.bfloat16)
         packed.load_state_dict(dense.state_dict())
         pack_linear(packed)
         for m in rows:
             x = torch.randn(1, m, n_in, dtype=torch.bfloat16)
             iters = max(2, int(2e8 / (m * n_in * n_out + 1e7)))
-            ms_dense = best_ms(lambda: linear(dense, x), iters, args.repeats)
-            ms_packed = best_ms(lambda: linear(packed, x), iters, args.repeats)
+            ms_dense = best_ms(lambda: dense(x), iters, args.repeats)
+            ms_packed = best_ms(lambda: packed(x), iters, args.repeats)
             out.append({"out": n_out, "in": n_in, "rows": m, "dense_ms": ms_dense, "packed_ms": ms_packed,
                         "speedup": ms_dense / ms_packed, "weight_mb": n_out * n_in * 2 / 1e6})
     result = {"device": device_name("cpu"), "threads": torch.get_num_threads(), "results": out}

@@ -1,7 +1,7 @@
 """An action step's float32 GEMMs on CPU, four kernels side by side: torch's `F.linear` (MKL), oneDNN's GEMM on the
-plain weight (`dit.small_m_onednn`), the hand-written kernel (`cpu_kernels.linear`, what `dit.linear` serves with on
-AVX2), and the same kernel on the weight in bf16 (what the block kernel reads where a bf16 checkpoint is served in
-float32: `dit.WanDiT.hold_bf16`). The weights are bf16 values, as such a checkpoint's; the two hand-written forms
+plain weight (`kernels.linear.small_m_onednn`), the hand-written kernel (`kernels.cpu.linear`, what `KernelLinear`
+serves with on AVX2), and the same kernel on the weight in bf16 (what the block kernel reads where a bf16 checkpoint
+is served in float32: `kernels.hold_bf16`). The weights are bf16 values, as such a checkpoint's; the two hand-written forms
 give the same bits (checked here too).
 
 What it measures: the DiT's Linear shapes at the 5B, small and demo widths at a few rows (12: one vehicle's action
@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from benchmarks.common import (
     add_output_flags, device_name, matmul_peak_flops, md_table, memory_bandwidth, write_results)
 
-from planner_service.model import cpu_kernels
+from planner_service.kernels import build, cpu
 
 SHAPES = {"5B": ((3072, 3072), (14336, 3072), (3072, 14336)),
           "small": ((1024, 1024), (4096, 1024), (1024, 4096)),
@@ -42,9 +42,9 @@ def kernels(bf16: dict) -> dict:
     """name -> fn(x, w, b); bf16: id(w) -> w in bf16, filled per shape."""
     out = {"mkl": F.linear,
            "onednn": lambda x, w, b: torch.ops.mkldnn._linear_pointwise(x, w, b, "none", [], "")}
-    if cpu_kernels.available():
-        out["kernel"] = cpu_kernels.linear
-        out[BF16] = lambda x, w, b: cpu_kernels.linear(x, bf16[id(w)], b)
+    if build.available():
+        out["kernel"] = cpu.linear
+        out[BF16] = lambda x, w, b: cpu.linear(x, bf16[id(w)], b)
     return out
 
 

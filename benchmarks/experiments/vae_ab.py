@@ -36,6 +36,7 @@ import torch
 from benchmarks.common import add_output_flags, device_name, md_table, stats, sync, write_results
 from planner_service.config import preset, torch_dtype
 from planner_service import preprocess
+from planner_service import kernels
 from planner_service.model import vae as vae_new
 
 log = logging.getLogger("benchmarks.vae_ab")
@@ -64,6 +65,8 @@ def build(variant: str, cfg, state: dict, base_mod, dtype: torch.dtype, device: 
     model = mod.WanVAE(cfg, decoder=False).eval()
     model.load_state_dict(state)
     model.to(device=device, dtype=dtype)
+    if variant != "base":
+        kernels.install(model)  # the serving forms (the base tree had them built in)
     if variant == "new-refnorm":
         for m in model.modules():
             if isinstance(m, vae_new.RMSNorm):

@@ -20,6 +20,7 @@ from typing import Callable, Iterable, Mapping
 import torch
 from safetensors import safe_open
 
+from planner_service import kernels
 from planner_service.checkpoint.format import (
     CheckpointError, CheckpointInfo, TensorEntry, check_branches, disk_dtype, is_video_key, parse_dtype)
 from planner_service.checkpoint.read import open_checkpoint
@@ -114,7 +115,7 @@ def load_checkpoint(
     model.load_state_dict(sd, strict=True, assign=True)
     model.requires_grad_(False).eval()
     if kept:
-        if (held := model.dit.hold_bf16()):
+        if (held := kernels.hold_bf16(model)):
             log.info("block weights held in bf16 for float32 compute (%.0f MB)", held / 2**20)
         else:
             cast_for_inference(model, dtype)  # where holding does not apply (no kernels): float32 throughout

@@ -31,7 +31,7 @@ from planner_service.demo.data import split_seeds, targets
 from planner_service.demo.world import perturbed_episode
 from planner_service.model.seeded import seeded_model
 from planner_service.model.sv_wam import SVWAM, cast_for_inference
-from planner_service.model.vae import FeatureCache, RMSNorm, WanVAE, patchify, rms_norm_rows, unpatchify
+from planner_service.model.vae import FeatureCache, RMSNorm, WanVAE, patchify, rms_norm, unpatchify
 from planner_service.preprocess import reference_clip
 
 log = logging.getLogger(__name__)
@@ -134,7 +134,7 @@ def train(cfg: PlannerConfig, data: list[dict], minutes: float, batch: int = 8, 
             l1 = loss.item()
             history.append({"step": step, "l1": round(l1, 4), "seconds": round(time.time() - t0, 1)})
             log.info("VAE step %d, L1 %.4f, %.0f s", step, l1, time.time() - t0)
-    set_norms(vae, rms_norm_rows)
+    set_norms(vae, rms_norm)  # the model's own (the kernels set their form on install)
     return vae.eval(), history
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import torch
 
+from planner_service import kernels
 from planner_service.config import PlannerConfig, torch_dtype
 from planner_service.model.sv_wam import SVWAM, cast_for_inference, held_key, init_weights, keep_fp32
 
@@ -44,7 +45,7 @@ def seeded_model(cfg: PlannerConfig, seed: int = 0, *, branches: tuple[str, ...]
             for name, p in model.named_parameters():
                 if p.is_floating_point() and p.dtype != stored and not keep_fp32(name):
                     p.copy_(p.to(stored))
-    if hold and not model.dit.hold_bf16():
+    if hold and not kernels.hold_bf16(model):
         cast_for_inference(model, dtype)  # no kernels to hold them for: float32 throughout
     if not inference:
         return model.to(device)

@@ -28,11 +28,10 @@ from dataclasses import dataclass
 from typing import Callable, Sequence, TypeVar
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from planner_service.config import EQUIVALENCE_TOLERANCE, WAN_TIME_SCALE, ConfigError, PlannerConfig, preset, require
-from planner_service.model.dit import LayerNorm, WanDiT, distinct_rows, grid_positions, linear, rope_tables
+from planner_service.model.dit import LayerNorm, Linear, WanDiT, distinct_rows, grid_positions, rope_tables
 from planner_service.model.vae import WanVAE
 
 VIDEO_BRANCH_PREFIXES = ("dit.head.", "vae.decoder.", "vae.conv2.")
@@ -70,7 +69,7 @@ HELD_KEY = re.compile(r"dit\.blocks\.\d+\.(self_attn\.[qkvo]|cross_attn\.[qkvo]|
 
 
 def held_key(key: str) -> bool:
-    """The weights `WanDiT.hold_bf16` holds in bf16 for a float32 model (every block Linear's): a loader keeps them
+    """The weights `kernels.hold_bf16` holds in bf16 for a float32 model (every block Linear's): a loader keeps them
     as the checkpoint stores them."""
     return HELD_KEY.fullmatch(key) is not None
 
@@ -80,13 +79,12 @@ class TokenEmbedder(nn.Module):
 
     def __init__(self, in_dim: int, dim: int, num_tokens: int):
         super().__init__()
-        self.mlp = nn.Sequential(nn.Linear(in_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+        self.mlp = nn.Sequential(Linear(in_dim, dim), nn.SiLU(), Linear(dim, dim))
         self.pos = nn.Parameter(torch.zeros(num_tokens, dim))
 
     def forward(self, x: Tensor) -> Tensor:
-        # `linear`: a few float32 tokens take the step's few-row GEMM on CPU (`small_m_kernel`, `small_m_onednn`)
-        h = F.silu(linear(self.mlp[0], x.float()))
-        return linear(self.mlp[2], h) + self.pos  # (B, N, in) -> (B, N, D)
+        # `dit.Linear`: with the kernels installed a few float32 tokens take the step's few-row GEMM on CPU
+        return self.mlp(x.float()) + self.pos  # (B, N, in) -> (B, N, D)
 
 
 class ActionHead(nn.Module):
@@ -146,7 +144,7 @@ class PrefixCache:
         return PrefixCache(self.k[:, :batch], self.v[:, :batch], self.prefix_len)
 
     def layer(self, i: int, start: int) -> tuple[Tensor, Tensor, int]:
-        """(k_buf, v_buf, start) of layer i as `dit.attention` takes it: (B, H, T, Dh) each."""
+        """(k_buf, v_buf, start) of layer i as `dit.SelfAttention.attend` takes it: (B, H, T, Dh) each."""
         return self.k[i], self.v[i], start
 
 
@@ -182,7 +180,8 @@ class SVWAM(nn.Module):
         ctx = self.sv.prompt_context[None]  # (1, text_len, text_dim)
         rope = rope_tables(cfg.dit, self.token_positions()).to(dev)  # (L_joint, Dh/2), order [S, V_ref, A, V_fut]
         rows, log_count = distinct_rows(ctx[0]) if merge_prompt else (ctx[0], None)
-        self._prepared = {"text_kv": self.dit.text_kv(rows[None], log_count), "rope": rope, "time": {}}
+        self._prepared = {"text_kv": self.dit.text_kv(rows[None], log_count), "rope": rope, "time": {},
+                          "merge_prompt": merge_prompt}
         for t in [0.0, *cfg.schedule()[:-1]]:
             self._time(t)
         return self
@@ -193,6 +192,11 @@ class SVWAM(nn.Module):
         checkpoint's form; seeded weights draw every row). Call prepare() after."""
         self.sv.prompt_context[tokens:] = 0
         return self
+
+    def reprepare(self) -> None:
+        """prepare() again as it was last called, where it was (after kernels changed how the model computes)."""
+        if self._prepared is not None:
+            self.prepare(self._prepared["merge_prompt"])
 
     @property
     def prompt_keys(self) -> int:
@@ -442,15 +446,12 @@ def init_weights(model: nn.Module, seed: int = 0, std_scale: float = 1.0) -> nn.
 
 
 def cast_for_inference(model: SVWAM, dtype: torch.dtype) -> SVWAM:
-    """Cast parameters to dtype except the ones `keep_fp32` names (fp32 modulation/residual, as official); held
-    bf16 weights (`WanDiT.hold_bf16`) take it too."""
-    fused = model.dit.blocks[0].self_attn.qkv_weight is not None
-    model.dit.hold_bf16(on=False)
+    """Cast parameters to dtype except the ones `keep_fp32` names (fp32 modulation/residual, as official); bf16
+    weights held for float32 compute (`kernels.hold_bf16`) take it too. Cast before installing kernels
+    (`kernels.install`): a fused q/k/v matrix is not recast."""
     for name, p in model.named_parameters():
         if p.is_floating_point():
             p.data = p.data.to(torch.float32 if keep_fp32(name) else dtype)
-    if fused:
-        model.dit.fuse_qkv()  # the casts gave q, k, v their own storage: fuse the cast weights again
     model._prepared = None
     return model
 

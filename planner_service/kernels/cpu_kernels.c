@@ -1,4 +1,4 @@
-/* An action step's float32 kernels on an x86 CPU with AVX2 and FMA, loaded by cpu_kernels.py with ctypes (no Python
+/* An action step's float32 kernels on an x86 CPU with AVX2 and FMA, loaded by kernels/build.py with ctypes (no Python
  * or torch headers):
  * - cpu_gemm_small_m: y = x w^T (+ bias) for a few rows x (M x K) against a large row-major weight w (N x K,
  *   nn.Linear's layout); cpu_gemm_small_m_bf16 the same against a bf16 weight in that layout;
@@ -126,7 +126,7 @@ static void tile_nx1(const float *x, const float *w, long ldw, long rows, float 
 
 /* ---- bf16 weights, widened to float32 a tile's block at a time ----
  *
- * A bf16 checkpoint served in float32 keeps its block weights in bf16 (`dit.hold_bf16`): half the bytes a step
+ * A bf16 checkpoint served in float32 keeps its block weights in bf16 (`kernels.hold_bf16`): half the bytes a step
  * streams, and widening is exact. Each tile's K block (its 4 rows of nn.Linear's row-major bf16 weight) is widened
  * into L1 and the float32 tiles above run on it, so the results are bitwise those on the float32 weight. */
 
@@ -267,7 +267,7 @@ static inline __m256 sigmoid8(__m256 z) {
     return _mm256_blendv_ps(r, _mm256_mul_ps(e, r), z);  /* z's sign bit picks */
 }
 
-/* GELU(tanh) as h sigmoid(2u), 2u = K (h + 0.044715 h^3), K = 2 sqrt(2 / pi) (`dit.gelu_tanh_`'s form); c0 = K,
+/* GELU(tanh) as h sigmoid(2u), 2u = K (h + 0.044715 h^3), K = 2 sqrt(2 / pi) (`gelu_tanh_`'s form); c0 = K,
  * c1 = 0.044715 K. */
 static inline __m256 gelu8(__m256 h, __m256 c0, __m256 c1) {
     return _mm256_mul_ps(h, sigmoid8(_mm256_mul_ps(_mm256_fmadd_ps(_mm256_mul_ps(h, h), c1, c0), h)));
@@ -431,7 +431,7 @@ int cpu_attention_few_queries(const float *q, long q_sb, long q_sh, long q_sm,
  * A step's block is ~10 GEMMs and attentions around ~30 small ops on 12 rows (norms, modulation, gates, copies into
  * the cache); run one by one from Python, the small ops and the calls cost ~1 ms a block at the small preset's
  * widths, a fifth of a step. Here they run in C between the same kernels, the same arithmetic as `dit.Block.forward`
- * in float32 (the GELU in `dit.gelu_tanh_`'s sigmoid form). */
+ * in float32 (the GELU in `kernels.linear.gelu_tanh_`'s sigmoid form). */
 
 static inline float sum_span(const float *x, long n) {  /* n % 8 == 0 */
     __m256 a = _mm256_setzero_ps();
@@ -490,7 +490,7 @@ static void add_rows(float *x, const float *y, long R, long M, long D, const flo
     }
 }
 
-/* The block's tensors, in the order `dit.Block.kernel_tensors` lists them. */
+/* The block's tensors, in the order `kernels.block.block_tensors` lists them. */
 enum { MODULATION, SA_WQ, SA_BQ, SA_WK, SA_BK, SA_WV, SA_BV, SA_WO, SA_BO, SA_NORM_Q, SA_NORM_K, NORM3_W, NORM3_B,
        CA_WQ, CA_BQ, CA_WO, CA_BO, CA_NORM_Q, FFN_W1, FFN_B1, FFN_W2, FFN_B2, BLOCK_TENSORS };
 
