@@ -70,6 +70,9 @@ def build(app, runtime) -> dict:
                 continue
             op["security"] = [{"bearer": []}] if secured else []
             params = op.setdefault("parameters", [])
+            for param in params:
+                if param["name"] == "version" and runtime.model_info is not None:  # the one version served
+                    param["schema"] = {"type": "string", "enum": [runtime.model_info["version"]]}
             params.append(REQUEST_ID)
             if path in PLAN_ROUTES:
                 params.append({"name": "X-Request-Timeout-Ms", "in": "header", "required": False,
