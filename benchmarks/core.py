@@ -11,8 +11,8 @@ What it measures, per dtype, in one run on one device (seeded random weights; la
   projections, plus the prefix K/V cache) over a copy bandwidth measured in the same run, and its FLOPs at that
   matmul peak; the roofline floor is the higher of the two;
 - with --fusion-ab (eager engine), the engine's load-time fusions (on by default) one by one: none, the fused
-  q/k/v GEMM (`WanDiT.fuse_qkv`), the FFN GELU inside its GEMM as well (`WanDiT.fuse_gelu`), and the other block
-  weights packed in oneDNN's layout as well (`WanDiT.pack_weights`, bf16 on CPU): prefix and
+  q/k/v GEMM (`kernels.install`'s fuse_qkv), the FFN GELU inside its GEMM as well (fuse_gelu), and the other block
+  weights packed in oneDNN's layout as well (pack, bf16 on CPU): prefix and
   step timed in interleaved rounds, fusions toggled between them, on the same model;
 - with --prompt-tokens N, the model's prompt is N tokens zero-padded to text_len, as Wan pads one (the other
   figures' prompt fills every row: the most keys a cross-attention can read): its padding attends as one key
@@ -91,7 +91,7 @@ def bench_dtype(cfg: PlannerConfig, name: str, device: str, joint: bool, warmup:
                 prompt_tokens: int | None = None) -> dict:
     name = dtype_name(name)
     # float32 weights hold bf16 values: a bf16 checkpoint served in float32, the form the planner runs on a CPU
-    # without native bf16 (`planner.serving_dtype`), whose block weights are held in bf16 (`WanDiT.hold_bf16`).
+    # without native bf16 (`planner.serving_dtype`), whose block weights are held in bf16 (`kernels.hold_bf16`).
     stored = torch.bfloat16 if name == "float32" else None
     model = seeded_model(cfg, branches=("action", "video") if joint else ("action",), dtype=name, device=device,
                          stored=stored)

@@ -8,7 +8,7 @@ each case in a fresh subprocess that reports its own peak RSS (VmHWM from /proc/
   video branch is stripped in memory and every kept tensor is converted (read one tensor at a time);
 - deploy-bf16 -> bf16: the stripped bf16 deploy checkpoint, loaded zero-copy from the memory-mapped shards;
 - deploy-bf16 -> float32: the same checkpoint for a float32 model, as a CPU without native bf16 serves it, with its
-  block weights held in bf16 (`hold_bf16`, the planner's load: `WanDiT.hold_bf16`) and widened (everything float32).
+  block weights held in bf16 (`hold_bf16`, the planner's load: `kernels.hold_bf16`) and widened (everything float32).
 Every case verifies SHA-256 against the manifest and then touches every page of every loaded tensor, so
 memory-mapped weights are counted as resident. `model.prepare()` (text K/V, RoPE tables) is reported apart.
 Goal: peak <= bare + 1.25 x loaded weights' bytes, i.e. overhead ratio (peak - bare) / weights <= 1.25.

@@ -84,7 +84,7 @@ def load_model(path: str | Path, device: str | torch.device = "cpu", dtype: str 
     """The service's load recipe: the checkpoint hash-verified, `branches` only (the video branch is never read
     for the default), onto `device` in `dtype` (either spelling; None: the checkpoint's, widened to float32 where
     the device has no native kernels for it, `checkpoint_serving_dtype`), the block weights a checkpoint stores
-    in bf16 held so for a float32 model (`WanDiT.hold_bf16`); prepared unless `prepare` is False."""
+    in bf16 held so for a float32 model (`kernels.hold_bf16`); prepared unless `prepare` is False."""
     return load_checkpoint(path, device=device, dtype=dtype or checkpoint_serving_dtype(path, device),
                            branches=branches, verify=True, hold_bf16=True, prepare=prepare)
 

@@ -96,7 +96,7 @@ def prefix_bytes(model: SVWAM, batch: int = 1) -> int:
 
 def step_bytes(model: SVWAM, batch: int = 1) -> int:
     """Bytes one cached action step reads: every block weight but the text K/V projections (as held: float32,
-    or bf16 where `WanDiT.hold_bf16` holds them), the action tokenizer and head, the prompt's K/V and the K/V cache
+    or bf16 where `kernels.hold_bf16` holds them), the action tokenizer and head, the prompt's K/V and the K/V cache
     (prefix + action rows)."""
     blocks = model.dit.blocks
     return (sum(_nbytes(b, _not_text_kv) for b in blocks) + _nbytes(model.sv.action_embedder)

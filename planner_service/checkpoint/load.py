@@ -99,7 +99,7 @@ def load_checkpoint(
     `verify` checks every file's SHA-256 against the manifest (sizes, headers, keys, shapes and dtypes are
     always checked). `prepare` runs `model.prepare()` so the model is ready to serve. `hold_bf16`: with dtype
     float32 on CPU, the block weights a checkpoint stores in bf16 stay bf16 for the float32 model
-    (`WanDiT.hold_bf16`: bitwise the same outputs, half their float32 memory, never widened whole), where it
+    (`kernels.hold_bf16`: bitwise the same outputs, half their float32 memory, never widened whole), where it
     applies; else they are widened as the rest.
     """
     path = Path(path)

@@ -26,7 +26,7 @@ def seeded_model(cfg: PlannerConfig, seed: int = 0, *, branches: tuple[str, ...]
     stored: the weights rounded to that dtype's values first (those `keep_fp32` names stay), as a checkpoint stored
     in it and served in `dtype` holds them: a bf16 checkpoint served in float32 on a CPU without native bf16
     (`planner.serving_dtype`), whose block weights are then held in bf16 as the loader holds them
-    (`WanDiT.hold_bf16`; drawn so, never whole in float32). inference: frozen, eval mode and prepared (ready for
+    (`kernels.hold_bf16`; drawn so, never whole in float32). inference: frozen, eval mode and prepared (ready for
     `Planner` or the engine); False leaves the model as drawn, trainable and in train mode.
     """
     dtype, device = torch_dtype(dtype), torch.device(device)
