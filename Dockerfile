@@ -17,12 +17,12 @@ COPY pyproject.toml README.md ./
 COPY planner_service ./planner_service
 RUN pip install . && useradd --system --uid 10001 --no-create-home planner && mkdir /checkpoint
 
-# The action steps' float32 kernels for AVX2 CPUs (planner_service/kernels/build.py), built here with a
+# The action steps' float32 kernels for AVX2 CPUs (planner_service/kernels), built here with a
 # compiler that is then removed; on other CPUs, or in the CUDA image, they are simply not used.
 ENV PLANNER_KERNEL_DIR=/opt/planner-kernels
 RUN if [ "${TORCH}" = "cpu" ]; then \
       apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev libgomp1 \
-      && python -m planner_service.kernels.build \
+      && python -m planner_service.kernels \
       && apt-get purge -y --auto-remove gcc libc6-dev && rm -rf /var/lib/apt/lists/*; fi
 
 USER planner

@@ -33,6 +33,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from benchmarks.common import (
     RESULTS, add_output_flags, device_name, matmul_peak_flops, md_table, result_name, stats, sync, time_ms, write_results)
+from planner_service import kernels
 from planner_service.config import VAEConfig, torch_dtype
 from planner_service.model.vae import RMSNorm, WanVAE, rms_norm
 
@@ -69,6 +70,7 @@ def set_variant(model: WanVAE, name: str, device: str) -> torch.dtype:
     dtype, layout, *fused = name.split("-")
     model.to(device=device, dtype=torch_dtype(dtype))  # variant names use the short spellings (fp32, bf16)
     model.memory_format = LAYOUTS[layout]
+    kernels.install(model)  # the CPU forms of the convs (as the planner's engine installs them)
     if fused:
         model.compile_norms()
     else:

@@ -164,6 +164,7 @@ def run(args: argparse.Namespace) -> dict:
         key = path if engine in (None, args.engine) else f"action[{engine}]"
         if engine not in (None, args.engine):
             try:
+                pipes.planner.engine.release()  # the next engine sets the model up its own way (`kernels.install`)
                 pipes.planner = _planner(model, engine, args.batch, info, result)
             except Exception as e:  # noqa: BLE001  an extra engine's failure must not lose the other figures
                 log.exception("engine %s failed; skipped", engine)

@@ -31,7 +31,9 @@ from planner_service.demo.data import split_seeds, targets
 from planner_service.demo.world import perturbed_episode
 from planner_service.model.seeded import seeded_model
 from planner_service.model.sv_wam import SVWAM, cast_for_inference
-from planner_service.model.vae import FeatureCache, RMSNorm, WanVAE, patchify, rms_norm, unpatchify
+from planner_service import kernels
+from planner_service.kernels.vae import rms_norm_rows
+from planner_service.model.vae import FeatureCache, RMSNorm, WanVAE, patchify, unpatchify
 from planner_service.preprocess import reference_clip
 
 log = logging.getLogger(__name__)
@@ -73,7 +75,9 @@ def encoder_model(cfg: PlannerConfig, seed: int = 0, vae: str | None = None) -> 
     if vae:
         sd = load(vae, cfg)[1]
         model.vae.load_state_dict({k: v for k, v in sd.items() if k.startswith(("encoder.", "conv1."))})
-    return cast_for_inference(model, torch_dtype(cfg.dtype)).eval()
+    model = cast_for_inference(model, torch_dtype(cfg.dtype)).eval()
+    kernels.install(model.vae)  # the CPU forms of its convs and norms, as the planner's engine installs them
+    return model
 
 
 def seeded_vae(cfg: PlannerConfig) -> WanVAE:
@@ -110,6 +114,7 @@ def train(cfg: PlannerConfig, data: list[dict], minutes: float, batch: int = 8, 
     """Train the seeded VAE on random crops (5 frames x crop) of `data`'s mosaic clips for `minutes` (or
     `max_steps`); returns it in eval mode with the serving norms, and the loss history."""
     vae = seeded_vae(cfg).train()
+    kernels.install(vae)  # the CPU forms of its convs
     set_norms(vae, norm_for_training)
     opt = torch.optim.AdamW(vae.parameters(), lr=lr, weight_decay=0.0)
     g = torch.Generator().manual_seed(seed)
@@ -134,7 +139,7 @@ def train(cfg: PlannerConfig, data: list[dict], minutes: float, batch: int = 8, 
             l1 = loss.item()
             history.append({"step": step, "l1": round(l1, 4), "seconds": round(time.time() - t0, 1)})
             log.info("VAE step %d, L1 %.4f, %.0f s", step, l1, time.time() - t0)
-    set_norms(vae, rms_norm)  # the model's own (the kernels set their form on install)
+    set_norms(vae, rms_norm_rows)
     return vae.eval(), history
 
 

@@ -3,7 +3,7 @@ compiler, loaded with ctypes.
 
 The library lands in PLANNER_KERNEL_DIR (default `$XDG_CACHE_HOME/planner_service`, else `~/.cache/planner_service`),
 named by a digest of the source and the flags, so a changed kernel is rebuilt and a built one is loaded in
-milliseconds, with no compiler needed then. `python -m planner_service.kernels.build` builds it ahead (the Docker
+milliseconds, with no compiler needed then. `python -m planner_service.kernels` builds it ahead (the Docker
 image does, then drops the compiler). Where the CPU is not AVX2 (`supported`: on AVX512 and AMX CPUs, where the
 kernels were never measured, oneDNN and torch's attention stay), there is no C compiler, the build fails or the cache
 folder cannot be written, `library()` is None (logged once) and the model keeps torch's ops: the same results to
@@ -110,12 +110,3 @@ def library() -> ctypes.CDLL | None:
 def available() -> bool:
     """Whether the kernels run here (built or loaded for this CPU)."""
     return library() is not None
-
-
-if __name__ == "__main__":  # build ahead (whatever this CPU is: the library is checked where it is loaded)
-    cc = compiler()
-    if cc is None:
-        raise SystemExit("no C compiler (cc, gcc or $CC)")
-    path = library_path()
-    build(cc, path)
-    print(path)
