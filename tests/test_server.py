@@ -455,6 +455,7 @@ def test_expired_deadline_is_503_at_the_deadline_and_never_computed(gated, image
     gated.wait_ready()
     planner = gated.box["planner"]
     planner.gate.clear()
+    gated.rt.admission.enabled = False  # the deadline's own path: admission's estimates would refuse it at arrival
     with ThreadPoolExecutor(2) as pool:
         running = pool.submit(post, gated, "/v1/plan", files=multipart({"ego_states": EGO, "seed": 1}, images))
         assert planner.waiting.wait(10)
