@@ -12,10 +12,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import re
 import sys
 from collections.abc import Callable
+from pathlib import Path
 
 from planner_service.allocator import retain_freed_memory
 from planner_service.config import COMMANDS, DTYPE_ALIASES, DTYPE_NAMES, ENGINES, PRESETS
@@ -185,8 +187,6 @@ def _dtype(name: str | None) -> str | None:
 
 
 def _plan(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from planner_service.checkpoint import CheckpointError, default_checkpoint_dir
     from planner_service.offline import plan_offline, read_images
     from planner_service.planner import Planner
@@ -215,8 +215,6 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _train_demo(args: argparse.Namespace) -> int:
-    import logging
-
     from planner_service.demo.train import TrainConfig, run
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
