@@ -25,10 +25,10 @@ What it measures, per dtype, in one run on one device (seeded random weights; la
 Warm-up (and compilation) is excluded; times are read on the planner's stage clock. The last line printed is
 one JSON object; results are written with --save (or --out DIR).
 
-    python benchmarks/core.py --preset small --dtypes bfloat16,float32
-    python benchmarks/core.py --preset wan2.2-ti2v-5b --dtypes bfloat16 --no-joint --iters 2 --save
-    python benchmarks/core.py --preset demo --dtypes float32 --no-joint --batches 1,2,4 --iters 9
-    python benchmarks/core.py --preset small --dtypes float32 --no-joint --prompt-tokens 32 --iters 9
+    python -m benchmarks.core --preset small --dtypes bfloat16,float32
+    python -m benchmarks.core --preset wan2.2-ti2v-5b --dtypes bfloat16 --no-joint --iters 2 --save
+    python -m benchmarks.core --preset demo --dtypes float32 --no-joint --batches 1,2,4 --iters 9
+    python -m benchmarks.core --preset small --dtypes float32 --no-joint --prompt-tokens 32 --iters 9
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ What it measures: the DiT's Linear shapes at the small and 5B widths, at an acti
 second at 12 rows. The packed form is what the eager engine serves on CPU (`kernels.install`'s `pack`). The last line
 printed is one JSON object; results are written with --save (or --out DIR).
 
-    python benchmarks/gemm_pack.py --save
+    python -m benchmarks.experiments.gemm_pack --save
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ def main(argv=None) -> dict:
     md = "\n".join([f"# bf16 GEMM, dense vs packed weight, {device_name('cpu')}", "",
                     f"Best of {args.repeats} runs per form, same run; GB/s = weight bytes / time (the same weight "
                     "every call, so part of it may stay in cache).", "", table, "",
-                    "Command: `python benchmarks/gemm_pack.py --save`"])
+                    "Command: `python -m benchmarks.experiments.gemm_pack --save`"])
     write_results(result_name("gemm-pack", "cpu", "bfloat16"), result, md, args)
     print(md)
     print(json.dumps(result))

@@ -11,7 +11,7 @@ kernel's time over the kernel's. The float32 matmul peak and the copy bandwidth 
 each shape's floor, max(FLOPs / peak, weight bytes / bandwidth), sits beside it (for the bf16 weights, at 2 bytes a
 weight).
 
-    python benchmarks/gemm_small_m.py --save --name gemm-small-m-cpu-avx2
+    python -m benchmarks.experiments.gemm_small_m --save --name gemm-small-m-cpu-avx2
 """
 
 from __future__ import annotations
@@ -128,7 +128,7 @@ def main(argv=None) -> dict:
             f"{n} {max(r[n]['max_abs_err'] for r in out):.1e}" for n in names) + "."
         + (f" The kernel on bf16 weights gives the kernel's bits at {sum(bitwise)} of {len(bitwise)} shapes; its floor"
            " counts 2 bytes a weight." if bitwise else ""), "",
-        "Command: `python benchmarks/gemm_small_m.py" + (f" --rows {args.rows}" if args.rows != "12,24,48" else "")
+        "Command: `python -m benchmarks.experiments.gemm_small_m" + (f" --rows {args.rows}" if args.rows != "12,24,48" else "")
         + (f" --widths {args.widths}" if args.widths != "5B,small,demo" else "")
         + f" --rounds {args.rounds} --save --name {args.name}`"])
     write_results(args.name, result, md, args)

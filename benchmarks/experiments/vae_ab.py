@@ -13,9 +13,9 @@ tree), `new-refnorm` (the working tree with the whole-tensor reference RMS_norm,
 With --from-mosaics each variant times the planner's Vis. Enc. instead: uint8 mosaics -> `reference_patches` (the
 base side's from preprocess.py at --base) -> `encode_patches`.
 
-    python -m benchmarks.vae_ab --preset demo --rounds 9
-    python -m benchmarks.vae_ab --preset wan2.2-ti2v-5b --rounds 4 --save --name vae-ab-cpu-5b
-    python -m benchmarks.vae_ab --preset demo --dtype float32 --from-mosaics --rounds 21
+    python -m benchmarks.experiments.vae_ab --preset demo --rounds 9
+    python -m benchmarks.experiments.vae_ab --preset wan2.2-ti2v-5b --rounds 4 --save --name vae-ab-cpu-5b
+    python -m benchmarks.experiments.vae_ab --preset demo --dtype float32 --from-mosaics --rounds 21
 """
 
 from __future__ import annotations
@@ -65,8 +65,7 @@ def build(variant: str, cfg, state: dict, base_mod, dtype: torch.dtype, device: 
     model = mod.WanVAE(cfg, decoder=False).eval()
     model.load_state_dict(state)
     model.to(device=device, dtype=dtype)
-    if variant != "base":
-        kernels.install(model)  # the serving forms (the base tree had them built in)
+    kernels.install(model)  # the serving forms (a base from before planner_service/kernels has its own built in)
     if variant == "new-refnorm":
         for m in model.modules():
             if isinstance(m, vae_new.RMSNorm):
@@ -190,7 +189,7 @@ def main(argv: list[str] | None = None) -> dict:
           "per-round ratios is the figure to quote.", "",
           md_table(["variant", "median ms", "min ms", "std ms", "n", f"speedup vs {first} (median of rounds)",
                     f"latents vs {first}", "latents vs float32"], rows), "",
-          f"Command: `python -m benchmarks.vae_ab {' '.join(argv if argv is not None else sys.argv[1:])}`"]
+          f"Command: `python -m benchmarks.experiments.vae_ab {' '.join(argv if argv is not None else sys.argv[1:])}`"]
     name = args.name or f"vae-ab-{args.device}-{args.preset}"
     write_results(name, result, "\n".join(md), args)
     print("\n".join(md))
