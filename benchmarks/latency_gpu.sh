@@ -28,7 +28,7 @@
 #   RES=/some/dir bash benchmarks/latency_gpu.sh        # default RES=benchmarks/results
 # A dry run on a CPU checks the arguments, imports and packaging, seconds per step:
 #   PY=.venv/bin/python RES=/tmp/gpu-dry DEVICE=cpu PRESET=tiny DTYPE=float32 ENGINE=eager ENGINES=compile \
-#     SAMPLES=3 WARMUP=1 PROMPT_TOKENS=8 bash benchmarks/latency_gpu.sh      # (the tiny preset's prompt: 16 rows)
+#     SAMPLES=3 WARMUP=1 ITERS=2 PLANS=20 PROMPT_TOKENS=8 bash benchmarks/latency_gpu.sh      # (the tiny preset's prompt: 16 rows)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 start=$SECONDS
@@ -42,6 +42,8 @@ ENGINE="${ENGINE:-cuda-graph}"      # the service's engine, and the memory run's
 ENGINES="${ENGINES:-cuda-graph,compile}"  # the latency run's engines beside eager
 SAMPLES="${SAMPLES:-30}"
 WARMUP="${WARMUP:-5}"
+ITERS="${ITERS:-10}"    # core-fusion rounds, and the VAE A/B's
+PLANS="${PLANS:-200}"   # plan-memory's plans (its samples every PLANS / 10)
 CKPT="${CKPT:-/tmp/planner-ckpt-$PRESET}"
 VAE_BASE="${VAE_BASE:-$(ls -d .gpu/base/*/ 2>/dev/null | head -1)}"  # the VAE A/B's base: gpu_prep.sh's copy,
 VAE_BASE="${VAE_BASE:-a8447c6~1}"                                    # else the revision (needs git history)
@@ -86,9 +88,9 @@ step latency 240 "$PY" -m benchmarks.latency --preset "$PRESET" --device "$DEVIC
 step service-plan 150 "$PY" -m benchmarks.service_plan --checkpoint "$CKPT" --device "$DEVICE" --dtype "$DTYPE" \
   --engine "$ENGINE" --warmup "$WARMUP" --requests "$SAMPLES" --out "$RES"
 step core-fusion 120 "$PY" -m benchmarks.core --preset "$PRESET" --device "$DEVICE" --dtypes "$DTYPE" \
-  --no-joint --fusion-ab --batches 1,2,4 --iters 10 --out "$RES" --name "core-$DEVICE-fusion"
+  --no-joint --fusion-ab --batches 1,2,4 --iters "$ITERS" --out "$RES" --name "core-$DEVICE-fusion"
 step plan-memory 90 "$PY" -m benchmarks.plan_memory --preset "$PRESET" --device "$DEVICE" --dtype "$DTYPE" \
-  --engine "$ENGINE" --plans 200 --every 20 --out "$RES"
+  --engine "$ENGINE" --plans "$PLANS" --every "$((PLANS / 10))" --out "$RES"
 step vae-ab 90 "$PY" -m benchmarks.experiments.vae_ab --preset "$PRESET" --device "$DEVICE" --dtype "$DTYPE" --base "$VAE_BASE" \
-  --variants base,new --rounds 10 --warmup 3 --out "$RES" --name "vae-ab-$DEVICE"
+  --variants base,new --rounds "$ITERS" --warmup 3 --out "$RES" --name "vae-ab-$DEVICE"
 finish

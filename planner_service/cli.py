@@ -227,6 +227,7 @@ def _train_demo(args: argparse.Namespace) -> int:
     last = run(args.out, tc, data=args.data, episodes=args.episodes, samples_per_episode=args.samples_per_episode,
                video_share=args.video_share, perturbed_share=args.perturbed_share, jobs=args.jobs,
                progress_bar=not args.no_progress, vae_minutes=args.vae_minutes, vae_steps=args.vae_steps,
+               vae_episodes=args.vae_episodes,
                dagger=args.dagger, dagger_episodes=args.dagger_episodes, dagger_skip=args.dagger_skip,
                leader_episodes=args.leader_episodes)
     print(f"wrote {last}")
@@ -418,6 +419,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="first train the demo VAE as an autoencoder this long into OUT/vae.pt (0: the seeded encoder)")
     p.add_argument("--vae-steps", type=int, default=None,
                    help="stop the VAE training after this many steps (default: by --vae-minutes only)")
+    p.add_argument("--vae-episodes", type=int, default=60,
+                   help="training episodes rendered for the VAE (default: %(default)s)")
     p.add_argument("--vae", default=None, metavar="FILE",
                    help="a trained demo VAE (OUT/vae.pt of a run) to train on (default: the seeded encoder)")
     p.add_argument("--dagger", default=None, metavar="CKPT", help="a DAgger round: add this planner's closed-loop "

@@ -331,7 +331,7 @@ def test_train_demo_with_a_trained_vae_serves_its_weights_and_statistics(tmp_pat
     out = tmp_path / "run"
     assert main(["train-demo", str(out), "--preset", "tiny", "--steps", "2", "--episodes", "1",
                  "--samples-per-episode", "2", "--batch", "2", "--draws", "2", "--vae-minutes", "1",
-                 "--vae-steps", "3", "--no-progress"]) == 0
+                 "--vae-steps", "3", "--vae-episodes", "2", "--no-progress"]) == 0
     cfg, sd = autoencoder.load(out / "vae.pt", TINY)
     ckpt_cfg = read_config(out / "latest")["planner"]
     assert ckpt_cfg.vae == cfg.vae  # the checkpoint's config carries the trained VAE's statistics

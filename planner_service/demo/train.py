@@ -361,10 +361,10 @@ def make_data(out: str | Path, tc: TrainConfig, seeds: list[int], jobs: int = 1,
 
 def run(out: str | Path, tc: TrainConfig, data: list[str] | None = None, episodes: int = 200,
         samples_per_episode: int = 12, video_share: float = 0.125, perturbed_share: float = 0.0, jobs: int = 1,
-        progress_bar: bool = True, vae_minutes: float = 0.0, vae_steps: int | None = None,
+        progress_bar: bool = True, vae_minutes: float = 0.0, vae_steps: int | None = None, vae_episodes: int = 60,
         dagger: str | None = None, dagger_episodes: int = 0, dagger_skip: int = 0, leader_episodes: int = 0) -> Path:
     """`planner-service train-demo`: with `vae_minutes` > 0 (and no `tc.vae`), first train the demo VAE as an
-    autoencoder into out/vae.pt (`autoencoder.make`); make the latent dataset under out/data (training seeds,
+    autoencoder into out/vae.pt (`autoencoder.make`, on `vae_episodes` rendered episodes); make the latent dataset under out/data (training seeds,
     `jobs` processes) unless `data` names prepared ones; with `dagger` (a checkpoint), add a DAgger round's data
     under out/dagger: that planner's closed-loop rollouts on `dagger_episodes` seeds of their own (after the first
     `dagger_skip`, so a later round can drive new roads), labelled by the expert; with `leader_episodes`, add that
@@ -372,7 +372,8 @@ def run(out: str | Path, tc: TrainConfig, data: list[str] | None = None, episode
     out/follow; then train; returns the last checkpoint."""
     out = Path(out)
     if vae_minutes > 0 and not tc.vae:
-        path = autoencoder.make(out / "vae.pt", preset(tc.preset), vae_minutes, seed=tc.seed, max_steps=vae_steps)
+        path = autoencoder.make(out / "vae.pt", preset(tc.preset), vae_minutes, episodes=vae_episodes, seed=tc.seed,
+                                 max_steps=vae_steps)
         tc = dataclasses.replace(tc, vae=str(path))
     if not data:
         data = make_data(out / "data", tc, split_seeds("train", episodes), jobs,
