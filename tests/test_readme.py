@@ -7,16 +7,20 @@ written; `make`, `docker` and GPU scripts are only checked to be there."""
 import json
 import os
 import re
+import runpy
 import shlex
 import signal
 import socket
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
+
+from planner_service.cli import main as cli_main
 
 ROOT = Path(__file__).resolve().parent.parent
 VENV = ROOT / ".venv" / "bin"
@@ -82,17 +86,23 @@ def test_every_command_is_written_as_it_runs_in_a_fresh_clone():
             assert words[0] in ("make", "docker", "bash", "curl") or words[0].startswith(".venv/bin/"), (page, line)
 
 
-def _help_command(words: list[str]) -> list[str] | None:
-    """The command's program with --help, keeping the subcommand, script or module that names what runs."""
+def _help_command(words: list[str]) -> tuple[str, str, list[str]] | None:
+    """(how it runs: "cli", "module" or "script"; what: the subcommand, module or script; argv) with --help, keeping
+    the subcommand, script or module that names what runs."""
     program = words[0]
     if program == ".venv/bin/planner-service":
-        return [program, words[1], "--help"]
+        return "cli", words[1], [words[1], "--help"]
     if program == ".venv/bin/python":
-        return [program, *words[1:3], "--help"] if words[1] == "-m" else [program, words[1], "--help"]
+        return ("module", words[2], [words[2], "--help"]) if words[1] == "-m" else \
+            ("script", words[1], [words[1], "--help"])
     return None
 
 
-def test_long_running_commands_exist_as_written():
+@pytest.mark.filterwarnings("ignore:.*found in sys.modules:RuntimeWarning")
+def test_long_running_commands_exist_as_written(monkeypatch, capsys):
+    """Each command's --help, in this process the way its entry point runs it (the console script's `main`, `-m`'s
+    runpy.run_module, a script's run_path): the same parsers in seconds rather than one interpreter each."""
+    monkeypatch.chdir(ROOT)
     checked = set()
     for page, lang, block in BLOCKS:
         if lang != "bash" or "curl" in block:
@@ -102,12 +112,21 @@ def test_long_running_commands_exist_as_written():
                 assert (ROOT / words[1]).is_file(), (page, line)
                 continue
             cmd = _help_command(words)
-            if cmd is None or tuple(cmd) in checked:
+            if cmd is None or (cmd[0], cmd[1]) in checked:
                 continue
-            checked.add(tuple(cmd))
-            run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
-            assert run.returncode == 0, (page, line, run.stderr[-2000:])
-            assert "usage" in run.stdout.lower(), (page, line)
+            checked.add((cmd[0], cmd[1]))
+            kind, what, argv = cmd
+            assert (ROOT / words[0]).exists(), (page, line)  # the console script or interpreter, as written
+            monkeypatch.setattr(sys, "argv", argv)
+            with pytest.raises(SystemExit) as exit_:
+                if kind == "cli":
+                    sys.exit(cli_main(argv))
+                elif kind == "module":
+                    runpy.run_module(what, run_name="__main__", alter_sys=True)
+                else:
+                    runpy.run_path(str(ROOT / what), run_name="__main__")
+            assert exit_.value.code in (0, None), (page, line)
+            assert "usage" in capsys.readouterr().out.lower(), (page, line)
     assert len(checked) >= 10
 
 
