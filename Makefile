@@ -19,5 +19,7 @@ install: .venv/installed
 serve: install
 	.venv/bin/planner-service serve
 
+# One pytest worker per core; a test file runs whole on one worker, so its module fixtures (servers, the Ray
+# cluster) start once.
 test: install
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadfile
