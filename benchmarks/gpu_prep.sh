@@ -21,7 +21,7 @@ IMAGE_HAS=(torch numpy safetensors opencv-python-headless prometheus-client http
 # What it lacks (tests/test_bench.py holds this list to the package's dependencies and theirs).
 WHEELS=(
   fastapi starlette annotated-doc opentelemetry-api pydantic pydantic-core pydantic-settings python-dotenv
-  annotated-types typing-inspection typing-extensions uvicorn python-multipart simplejpeg
+  annotated-types typing-inspection typing-extensions uvicorn python-multipart simplejpeg fastapi-offline
 )
 version='import importlib.metadata as m, sys; print("\n".join(f"{n}=={m.version(n)}" for n in sys.argv[1:]))'
 mapfile -t pins < <("$PY" -c "$version" "${WHEELS[@]}")

@@ -11,6 +11,7 @@ import threading
 import httpx
 import pytest
 
+from planner_service.planner import Planner
 from planner_service.server.access import AccessLog, logfmt_value
 from planner_service.server.app import Runtime
 from planner_service.server.settings import Settings
@@ -159,7 +160,6 @@ class FailingPlanner:
 
 def test_a_plan_that_fails_is_500_internal_and_its_request_id_is_in_the_error_log_and_the_access_line(
         serve, ckpt, caplog_access):
-    from planner_service.planner import Planner
 
     planner = FailingPlanner(Planner.from_checkpoint(ckpt))
     srv = serve(planner_factory=lambda: planner)

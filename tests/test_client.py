@@ -14,10 +14,13 @@ import cv2
 import numpy as np
 import pytest
 
-from planner_service.client import encode_image, sample_ego_states, sample_images
+from planner_service.checkpoint import load_checkpoint
+from planner_service.client import PlannerClient, PlannerTimeout, encode_image, sample_ego_states, sample_images
 from planner_service.config import CAMERAS, preset
+from planner_service.offline import plan_offline
+from planner_service.planner import Planner
 from planner_service.preprocess import decode_frames
-from planner_service.schemas import PlanRequest
+from planner_service.schemas import PlanRequest, PlanResponse
 
 
 def test_an_rgb_array_is_encoded_as_a_jpeg_that_decodes_back_in_rgb_order():
@@ -108,11 +111,6 @@ def test_everything_the_client_imports_is_a_base_dependency():
 
 
 def test_offline_plan_answers_the_response_model_of_an_in_memory_planner(ckpt, tmp_path):
-    from planner_service.checkpoint import load_checkpoint
-    from planner_service.offline import plan_offline
-    from planner_service.planner import Planner
-    from planner_service.schemas import PlanResponse
-
     model, _ = load_checkpoint(ckpt, branches=("action",))
     planner = Planner(model, model.cfg)
     images = sample_images(130, 74, cameras=planner.cfg.cameras)
@@ -127,7 +125,6 @@ def test_a_plan_with_a_deadline_gives_up_near_it_when_the_server_never_answers()
     import threading
     import time
 
-    from planner_service.client import PlannerClient, PlannerTimeout
 
     listener = socket.create_server(("127.0.0.1", 0))  # accepts, reads, never answers: a stalled server
     held = []

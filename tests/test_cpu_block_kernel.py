@@ -18,7 +18,7 @@ from planner_service.kernels.linear import KERNEL_ROWS
 from planner_service.kernels.vae import rms_norm_rows
 from planner_service.model import dit
 from planner_service.model.seeded import seeded_model
-from planner_service.model.sv_wam import SVWAM, cast_for_inference, held_key, init_weights
+from planner_service.model.sv_wam import cast_for_inference, held_key
 from planner_service.planner import Planner
 from test_cpu_kernels import needs_kernel, same_at_every_thread_count
 
@@ -135,9 +135,7 @@ def test_block_layouts_the_kernel_does_not_take():
 @needs_kernel
 def test_the_cached_steps_run_every_block_on_the_kernel_and_still_equal_the_masked_joint_forward(monkeypatch):
     cfg = preset("tiny")
-    with torch.device("meta"):
-        model = SVWAM(cfg)
-    model = init_weights(model, 0).eval().prepare()
+    model = seeded_model(cfg, 0)
     kernels.install(model)
     i, t = cfg.dummy_inputs(batch=3, seed=1), cfg.schedule()[1]
     calls = []
@@ -232,9 +230,7 @@ def test_an_engine_on_a_bf16_checkpoint_served_in_float32_holds_its_block_weight
 @needs_kernel
 def test_a_bf16_checkpoint_loaded_for_float32_keeps_its_block_weights_in_bf16(tmp_path):
     cfg = preset("tiny")
-    with torch.device("meta"):
-        model = SVWAM(cfg)
-    save_checkpoint(init_weights(model, seed=5), cfg, tmp_path / "ck", dtype="bfloat16")
+    save_checkpoint(seeded_model(cfg, 5, inference=False), cfg, tmp_path / "ck", dtype="bfloat16")
     held, info = load_checkpoint(tmp_path / "ck", dtype="float32", hold_bf16=True)
     plain, _ = load_checkpoint(tmp_path / "ck", dtype="float32")
     for (name, p), q in zip(held.named_parameters(), plain.parameters()):

@@ -8,7 +8,6 @@ from pathlib import Path
 import pytest
 import torch
 import torch.nn.functional as F
-from torch import nn
 
 from planner_service.config import ConfigError, DiTConfig, preset
 from planner_service import kernels

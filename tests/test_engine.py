@@ -9,18 +9,16 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from planner_service import kernels
 from planner_service.config import ConfigError, preset
 from planner_service.engine import Engine, action_noise, graph_sizes
-from planner_service.kernels.linear import FusedGeluFFN
-from planner_service.model.sv_wam import SVWAM, init_weights
-from planner_service.planner import Planner
+from planner_service.kernels.linear import FusedGeluFFN, onednn_bf16
+from planner_service.model.seeded import seeded_model
+from planner_service.planner import Planner, weights_digest
 
 CFG = preset("tiny")
 
 
 @pytest.fixture(scope="module")
 def model():
-    with torch.device("meta"):
-        m = SVWAM(CFG, ("action",))
-    return init_weights(m, seed=1).eval().prepare()
+    return seeded_model(CFG, 1, branches=("action",))
 
 
 class Allocations(TorchDispatchMode):
@@ -127,7 +125,6 @@ def test_compiled_engine_serves_trajectories_equal_to_eager(ckpt):
 def test_the_compiled_engine_attends_a_padded_prompts_merged_keys_as_eager_does():
     """A real prompt is zero-padded (an imported checkpoint's): the compiled engine (the GPU's, with cuda-graph)
     takes the float32 weighted attention to its distinct rows and plans as eager and as every row kept."""
-    from planner_service.model.seeded import seeded_model
 
     model = seeded_model(CFG, 3, branches=("action",))
     x = CFG.dummy_inputs(batch=2, seed=8)
@@ -146,9 +143,6 @@ def test_the_compiled_engine_attends_a_padded_prompts_merged_keys_as_eager_does(
 def test_packed_block_weights_give_bitwise_the_dense_engines_plan_and_keep_the_weights_identity():
     """bf16 on CPU: the eager engine packs every block Linear but the fused q/k/v matrix (no second copy), where
     oneDNN has native bf16; elsewhere (an AVX2-only CPU) it keeps them dense and plans the same."""
-    from planner_service.model.seeded import seeded_model
-    from planner_service.kernels.linear import onednn_bf16
-    from planner_service.planner import weights_digest
 
     model = seeded_model(CFG, branches=("action",), dtype=torch.bfloat16)
     x = CFG.dummy_inputs(batch=2, seed=5)
@@ -169,8 +163,6 @@ def test_packed_block_weights_give_bitwise_the_dense_engines_plan_and_keep_the_w
 
 
 def test_float32_eager_engine_takes_the_sigmoid_form_gelu_only_and_plans_as_the_plain_engine():
-    from planner_service.model.seeded import seeded_model
-
     model = seeded_model(CFG, branches=("action",))
     x = CFG.dummy_inputs(batch=1, seed=7)
     plain = Engine(model, fuse=False)
@@ -189,8 +181,6 @@ def test_the_compiled_engine_runs_bf16_on_cpu_after_an_eager_engine_set_up_the_s
     """The eager engine's oneDNN forms (GELU post-op, packed weights) are its own: released, they are set back, and a
     compiled engine built next on the same bf16 model (the benchmark's --engines) matches eager within bf16
     rounding."""
-    from planner_service.model.seeded import seeded_model
-    from planner_service.kernels.linear import onednn_bf16
 
     model = seeded_model(CFG, branches=("action",), dtype=torch.bfloat16)
     x = CFG.dummy_inputs(batch=1, seed=6)
@@ -217,7 +207,6 @@ def test_the_model_without_kernels_is_the_plain_pytorch_reference_the_kernels_ar
     """A model nobody installed kernels into runs torch's own modules only (the official forward); installed, the
     same state dict runs the kernel forms within float32 rounding of it; uninstalled, it is that plain model again,
     bitwise."""
-    from planner_service.model.seeded import seeded_model
 
     model = seeded_model(CFG, 2, branches=("action",))
     plain_classes, keys = module_classes(model), list(model.state_dict())
@@ -240,8 +229,6 @@ def test_the_model_without_kernels_is_the_plain_pytorch_reference_the_kernels_ar
 def test_a_second_engine_cannot_silently_change_a_model_prepared_by_another():
     """An engine set up with other options is refused and changes nothing; one with the same options shares the
     first engine's kernels; the model goes back to plain only when the last of them releases it."""
-    from planner_service.model.seeded import seeded_model
-    from planner_service.planner import weights_digest
 
     model = seeded_model(CFG, 4, branches=("action",), dtype=torch.bfloat16)
     x = CFG.dummy_inputs(batch=1, seed=10)

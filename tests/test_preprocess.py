@@ -10,7 +10,8 @@ import torch
 from planner_service.config import preset
 from planner_service.model.vae import patchify
 from planner_service.preprocess import (
-    MAX_PIXELS, InputError, decode_camera_set, decode_frames, decode_view, mosaic, reference_clip, reference_patches)
+    MAX_PIXELS, DecodeLimits, DecodePool, DecodeStopped, InputError, decode_camera_set, decode_frames, decode_view,
+    mosaic, reference_clip, reference_patches)
 
 TINY = preset("tiny")  # views 64x32, resize 65x37
 
@@ -329,8 +330,6 @@ def test_a_progressive_jpeg_counts_its_whole_image_coefficient_buffer():
 
 
 def test_the_request_budget_sums_every_image_before_any_is_decoded():
-    from planner_service.preprocess import DecodeLimits
-
     images = {f"{c}_{t}": png(scene(130, 74, seed=t)) for t in range(TINY.history) for c in TINY.cameras}
     per_image = 130 * 74 * 3 + TINY.resize_width * TINY.resize_height * 3  # decoded + resized (a 16:9 image)
     with pytest.raises(InputError) as e:
@@ -342,8 +341,6 @@ def test_the_request_budget_sums_every_image_before_any_is_decoded():
 
 
 def test_decode_stops_before_the_next_image_once_the_request_is_not_wanted():
-    from planner_service.preprocess import DecodeStopped
-
     images = {f"{c}_{t}": jpeg(scene(130, 74, seed=t)) for t in range(TINY.history) for c in TINY.cameras}
     answers = []
 
@@ -359,7 +356,6 @@ def test_decode_stops_before_the_next_image_once_the_request_is_not_wanted():
 def test_decode_pool_backlog_is_bounded_and_a_waiting_request_gives_up_when_stopped():
     import threading
 
-    from planner_service.preprocess import DecodePool, DecodeStopped
 
     pool = DecodePool(threads=2, max_pending=24)
     images = {f"{c}_{t}": jpeg(scene(130, 74, seed=t)) for t in range(TINY.history) for c in TINY.cameras}

@@ -30,6 +30,9 @@ from planner_service.ray.deploy import (  # noqa: E402
     APP_NAME, PROXY_CALLBACK, PROXY_CALLBACK_ENV, app_builder, build, parse_autoscale, replica_options)
 from planner_service.ray.metrics import merge  # noqa: E402
 from planner_service.ray.router import rendezvous_rank, vehicle_id  # noqa: E402
+from planner_service.server.metrics import Metrics
+from planner_service.cli import main
+from planner_service.server.app import create_app
 
 W, H = 130, 74  # covers the tiny preset's 65x37 resize
 EGO = sample_ego_states()
@@ -73,8 +76,6 @@ def test_autoscale_and_replica_options():
 
 
 def test_merged_metrics_label_every_sample_with_its_replica():
-    from planner_service.server.metrics import Metrics
-
     a, b = Metrics(), Metrics()
     a.observe_request("/v1/plan", "POST", 200, 0.1)
     b.observe_request("/v1/plan", "POST", 503, 0.2)
@@ -109,8 +110,6 @@ def test_serve_config_and_rayservice_manifest_deploy_this_application():
 
 
 def test_cli_scale_flags_need_ray(capsys):
-    from planner_service.cli import main
-
     assert main(["serve", "--replicas", "2"]) == 2
     assert "--replicas: only with --ray" in capsys.readouterr().err
     assert main(["serve", "--ray", "--autoscale", "3:1"]) == 2
@@ -146,8 +145,8 @@ def cluster():
 
 @pytest.fixture(scope="module")
 def settings(ckpt):
-    return Settings(checkpoint=ckpt, warmup_iters=1, default_timeout_ms=10_000, max_queue_size=64,
-                    api_token=SecretStr(TOKEN))  # a loaded test machine: generous deadlines
+    return Settings(checkpoint=ckpt, warmup_iters=1, default_timeout_ms=30_000, max_timeout_ms=30_000,
+                    max_queue_size=64, api_token=SecretStr(TOKEN))  # a loaded test machine: generous deadlines
 
 
 @pytest.fixture(scope="module")
@@ -215,7 +214,6 @@ def spread(ids: set[str], per_replica: int) -> list[str]:
 def test_plans_through_the_proxy_equal_the_single_process_server(cluster, settings, images):
     from fastapi.testclient import TestClient
 
-    from planner_service.server.app import create_app
 
     deploy(settings, replicas=2)
     assert len(wait_replicas(2)) == 2
@@ -384,7 +382,8 @@ def test_autoscaling_up_and_down_under_load_answers_no_5xx_and_keeps_sessions(cl
     def planning():
         codes = []
         while loaded.is_set():
-            codes.append(plan(cluster, images, len(codes)).status_code)
+            r = plan(cluster, images, len(codes))
+            codes.append(r.status_code if r.status_code == 200 else (r.status_code, r.text[:200]))
         return codes
 
     with ThreadPoolExecutor(10) as pool:
@@ -405,7 +404,7 @@ def test_autoscaling_up_and_down_under_load_answers_no_5xx_and_keeps_sessions(cl
             streaming.clear()
             for f in streams:
                 f.result()
-    assert plan_codes and set(plan_codes) == {200}, sorted(set(plan_codes))
+    assert plan_codes and set(plan_codes) == {200}, [c for c in plan_codes if c != 200][:5]
     bad = [entry for entry in log if entry[1] != 200]
     assert not bad, bad[:3]
     last, held = {}, {}  # vehicle -> its last replica; (vehicle, replica) -> timestamp of its last frame there

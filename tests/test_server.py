@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 from pydantic import SecretStr
 
+from planner_service.cli import main
 from planner_service.client import PlannerClient, PlannerError, sample_ego_states, sample_images
-from planner_service.config import CAMERAS
+from planner_service.config import CAMERAS, preset
+from planner_service.model.seeded import seeded_model
 from planner_service.planner import Planner
 
 W, H = 130, 74  # covers the tiny preset's 65x37 resize
@@ -107,8 +109,6 @@ def test_base64_json_body_plans_exactly_like_multipart(served, client, images):
 
 
 def test_offline_plan_command_prints_what_the_server_answers(client, images, ckpt, tmp_path, capsys):
-    from planner_service.cli import main
-
     for key, data in images.items():
         (tmp_path / f"{key}.jpg").write_bytes(data)
     (tmp_path / "request.json").write_text(json.dumps({"ego_states": EGO, "seed": 8}))
@@ -363,11 +363,8 @@ def test_openapi_documents_the_response_models_and_both_body_forms(served):
 # -- the engine setting ---------------------------------------------------------------------------------------
 
 def test_model_card_of_a_planner_built_in_memory_is_served(serve, images):
-    from planner_service.config import preset
-    from planner_service.model.sv_wam import SVWAM, init_weights
-
     cfg = preset("tiny")
-    planner = Planner(init_weights(SVWAM(cfg, branches=("action",)), 0), cfg)
+    planner = Planner(seeded_model(cfg, 0, branches=("action",)), cfg)
     s = serve(checkpoint=None, warmup_iters=0, planner_factory=lambda: planner)
     try:
         with PlannerClient(s.url) as c:

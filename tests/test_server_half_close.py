@@ -5,7 +5,7 @@ it, and a client whose connection resets still cancels its work (tests/test_serv
 import json
 import socket
 
-from test_server import EGO, H, W, multipart
+from test_server import EGO, H, W
 from test_server_realtime import raw_request, read_response
 
 from planner_service.client import sample_images

@@ -11,6 +11,7 @@ import pytest
 
 from planner_service.client import PlannerClient, sample_ego_states, sample_images
 from planner_service.config import CAMERAS
+from planner_service.schemas import EgoState
 
 http = pytest.importorskip("tritonclient.http")
 
@@ -29,8 +30,6 @@ def ordered(images) -> list[bytes]:
 
 
 def ego_matrix() -> np.ndarray:
-    from planner_service.schemas import EgoState
-
     return np.asarray([EgoState.model_validate(s).vector() for s in EGO], np.float32)  # (4, 8)
 
 

@@ -11,6 +11,10 @@ from pydantic import SecretStr
 
 from test_server import EGO, multipart
 from test_server_realtime import images, post, rt, srv  # noqa: F401 - images, rt, srv: fixtures
+from planner_service import __version__
+from planner_service.server.deps import deadline, require_token
+from planner_service.server.errors import Unauthorized
+from planner_service.server.settings import Settings
 
 
 # -- 5. strict input -----------------------------------------------------------------------------------------
@@ -34,8 +38,6 @@ def test_numbers_must_be_json_numbers_and_integers_integers(srv, rt, images, edi
 def test_bearer_credentials_follow_rfc_6750_exactly(srv, rt):
     from starlette.requests import Request
 
-    from planner_service.server.deps import require_token
-    from planner_service.server.errors import Unauthorized
 
     settings = rt.settings
     try:
@@ -61,8 +63,6 @@ def test_bearer_credentials_follow_rfc_6750_exactly(srv, rt):
 # -- 6. Open Inference Protocol v2 ---------------------------------------------------------------------------
 
 def test_v2_server_metadata_and_protocol_error_bodies(srv, rt):
-    from planner_service import __version__
-
     assert httpx.get(srv.url + "/v2").json() == {"name": "planner_service", "version": __version__,
                                                  "extensions": ["binary_tensor_data", "model_configuration",
                                                                 "statistics"]}
@@ -116,8 +116,6 @@ def test_the_server_decides_by_the_response_margin_before_the_clients_deadline()
     (and an overloaded event loop's wait before it sees the request) still fit inside the client's deadline."""
     from types import SimpleNamespace
 
-    from planner_service.server.deps import deadline
-    from planner_service.server.settings import Settings
 
     settings = Settings(response_margin_ms=15.0, default_timeout_ms=450.0)
     request = SimpleNamespace(app=SimpleNamespace(state=SimpleNamespace(runtime=SimpleNamespace(settings=settings))),

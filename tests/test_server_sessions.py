@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from planner_service.server.errors import OutOfOrder, SessionLimit
-from planner_service.server.sessions import SessionStore
+from planner_service.server.sessions import ArrivalOrder, SessionStore
 
 
 class Clock:
@@ -135,7 +135,6 @@ def test_a_retry_of_a_frame_that_got_no_plan_replaces_it_and_a_served_frame_is_n
 def test_frames_take_their_turn_in_arrival_order_even_when_a_later_one_is_ready_first():
     import asyncio
 
-    from planner_service.server.sessions import ArrivalOrder
 
     async def scenario():
         order, log = ArrivalOrder(), []

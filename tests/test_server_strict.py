@@ -11,12 +11,12 @@ import string
 import tracemalloc
 
 import httpx
-import numpy as np
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 from pydantic import SecretStr, ValidationError
 
 from planner_service import schemas
+from planner_service.cli import main
 from planner_service.client import sample_ego_states, sample_images
 from planner_service.config import CAMERAS
 from planner_service.server import oip
@@ -251,8 +251,6 @@ def test_tokens_of_every_b64token_character_are_accepted():
 
 
 def test_serve_with_an_invalid_token_exits_1_with_a_readable_message(monkeypatch, capsys):
-    from planner_service.cli import main
-
     monkeypatch.setenv("PLANNER_API_TOKEN", "two words")
     assert main(["serve"]) == 1
     err = capsys.readouterr().err

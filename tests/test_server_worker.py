@@ -7,10 +7,9 @@ import time
 
 import numpy as np
 import pytest
-import torch
 
 from planner_service.config import preset
-from planner_service.model.sv_wam import SVWAM, init_weights
+from planner_service.model.seeded import seeded_model
 from planner_service.planner import Planner
 from planner_service.server.admission import MODEL, Admission, ServiceTimes, Ticket
 from planner_service.server.errors import ClientGone, DeadlineExpired, DeadlineUnmeetable, NotReady, QueueFull
@@ -38,9 +37,7 @@ class GatedPlanner:
 @pytest.fixture(scope="module")
 def planner():
     cfg = preset("tiny")
-    with torch.device("meta"):
-        model = SVWAM(cfg, branches=("action",))
-    return Planner(init_weights(model, 0), cfg)
+    return Planner(seeded_model(cfg, 0, branches=("action",)), cfg)
 
 
 @pytest.fixture(scope="module")
