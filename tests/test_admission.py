@@ -2,6 +2,8 @@
 from stopped work), the predicted schedule (intake on the plan's cores or beside them), refusals at arrival and
 after parsing, and when the idle worker re-measures. No timing: every time is given."""
 
+import time
+
 import pytest
 
 from planner_service.server.admission import MODEL, Admission, ServiceTimes, Ticket, schedule
@@ -187,3 +189,19 @@ def test_a_started_server_has_timed_each_endpoints_decode_before_any_request(ser
     est = rt.times.snapshot()
     assert est["intake/plan"] > est["intake/stream"] > 0  # 24 images against 6
     assert rt.startup["intake_ms"] == {k: round(v * 1e3, 1) for k, v in est.items() if k.startswith("intake")}
+
+
+def test_after_a_refusing_spell_on_a_stale_intake_figure_the_idle_worker_times_the_intake_again(serve):
+    """Only admitted requests measure their intake: a pessimistic figure that refuses everything would stand for
+    ever, so the worker's own timing run re-times the decode of each endpoint too."""
+    rt = serve().rt
+    old = time.monotonic() - 60
+    rt.times.clear()  # the only figures: a slow spell's, a minute old
+    rt.times.record(("intake", "stream"), 30.0, now=old)
+    rt.times.record(MODEL, 30.0, now=old)
+    with pytest.raises(DeadlineUnmeetable):
+        rt.admission.admit("stream", time.monotonic() + 0.5, time.monotonic())
+    deadline = time.monotonic() + 30
+    while rt.times.estimate(("intake", "stream")) >= 30.0 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert rt.times.estimate(("intake", "stream")) < 30.0 and rt.times.estimate(MODEL) < 30.0

@@ -231,13 +231,15 @@ def refusing_admission() -> Admission:
 
 
 def test_the_idle_worker_times_a_plan_of_its_own_when_admission_refused_on_old_figures(planner):
-    admission, metrics = refusing_admission(), Metrics()
-    w = worker(planner, admission=admission, times=admission.times, metrics=metrics)
+    admission, metrics, intake_runs = refusing_admission(), Metrics(), []
+    w = worker(planner, admission=admission, times=admission.times, metrics=metrics,
+               measure_intake=lambda: intake_runs.append(admission.times.last_at(MODEL)))
     deadline = time.monotonic() + 20
     while admission.times.estimate(MODEL) > 30 and time.monotonic() < deadline:
         time.sleep(0.05)
     assert admission.times.estimate(MODEL) < 30  # a real plan's time, not the old 60 s
     assert metrics.own_measurements._value.get() == 1  # once: nothing refused since
+    assert intake_runs == [admission.times.last_at(MODEL)]  # the intake timed too, right after the model
     assert admission.admitted == 0  # its run is released
     assert w.stop(10)
 

@@ -13,6 +13,7 @@ from typing import Callable
 
 import torch
 from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
 
 from planner_service.config import PlannerConfig
 from planner_service.model.sv_wam import SVWAM
@@ -115,8 +116,6 @@ def joint_step_bytes(model: SVWAM) -> int:
 def vae_flops(cfg: PlannerConfig, batch: int = 1) -> dict[str, float]:
     """Encode of the reference clip and decode of [z_ref, z_fut], counted with FlopCounterMode on the meta device
     (convolutions and attention matmuls; norms and activations not counted), as wan22.md section 4.2 counts."""
-    from torch.utils.flop_counter import FlopCounterMode
-
     with torch.device("meta"):
         vae = WanVAE(cfg.vae, decoder=True)
     lh, lw = cfg.latent_hw

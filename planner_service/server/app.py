@@ -152,7 +152,8 @@ class Runtime:
             worker = InferenceWorker(planner, max_queue_size=s.max_queue_size, max_batch_size=s.max_batch_size,
                                      max_queue_delay_ms=s.max_queue_delay_ms, metrics=self.metrics,
                                      retry_after_s=s.retry_after_s, name=str(planner.device), times=self.times,
-                                     admission=self.admission if s.admission else None)
+                                     admission=self.admission if s.admission else None,
+                                     measure_intake=lambda: self._measure_intake(planner.cfg))
             self.planner = planner
             worker.start()
             self.worker = worker
@@ -172,15 +173,18 @@ class Runtime:
                 self.on_fatal()
 
     def _measure_intake(self, cfg) -> None:
-        """Time the decode of a full-HD request of each endpoint, as its parse threads run it: until a client's
-        intake is measured, admission counts this much (a lower bound: no upload, no parsing) instead of 0, which
-        would admit the first request of each endpoint blind."""
+        """Time the decode of a full-HD request of each endpoint, as its parse threads run it (the second of two
+        runs: the first warms the pool): until a client's intake is measured, admission counts this much (a lower
+        bound: no upload, no parsing) instead of 0, which would admit the first request of each endpoint blind. The
+        worker runs it again with its own timing plan (admission refused on old figures): only admitted requests
+        measure their intake, so after a refusing spell the figures would otherwise never come down."""
         jpeg = sample_images(history=1, cameras=cfg.cameras[:1], per_frame=False)[cfg.cameras[0]]  # ~250 KB
         args = routes.decode_args(self, None)
         runs = {"plan": lambda: decode_frames({f"{c}_{t}": jpeg for t in range(cfg.history) for c in cfg.cameras},
                                               cfg, **args),
                 "stream": lambda: decode_camera_set(dict.fromkeys(cfg.cameras, jpeg), cfg, **args)}
         for endpoint, run in runs.items():
+            run()
             t0 = time.monotonic()
             run()
             self.times.record(("intake", endpoint), time.monotonic() - t0)

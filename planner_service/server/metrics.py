@@ -11,6 +11,7 @@ failure reason, a pipeline stage. Never a vehicle id or request id. The registry
 from __future__ import annotations
 
 import platform
+from importlib.metadata import version
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disable_created_metrics, generate_latest
 from prometheus_client.core import GaugeMetricFamily
@@ -117,8 +118,6 @@ class Metrics:
 
 def _torch_version() -> str:
     try:
-        from importlib.metadata import version
-
         return version("torch")
     except Exception:  # noqa: BLE001 - a build label, never a reason to fail
         return "unknown"

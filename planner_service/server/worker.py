@@ -62,7 +62,8 @@ class Job:
 
 class InferenceWorker:
     def __init__(self, planner, *, max_queue_size: int, max_batch_size: int = 1, max_queue_delay_ms: float = 0.0,
-                 metrics=None, retry_after_s: int = 1, name: str = "cpu", times=None, admission=None):
+                 metrics=None, retry_after_s: int = 1, name: str = "cpu", times=None, admission=None,
+                 measure_intake=None):
         self.planner = planner
         self.max_queue_size = max_queue_size
         self.max_batch_size = max_batch_size
@@ -71,6 +72,7 @@ class InferenceWorker:
         self.retry_after_s = retry_after_s
         self.times = times  # admission.ServiceTimes: records ("model", batch size) seconds
         self.admission = admission  # admission.Admission: asks the idle worker to time a plan of its own
+        self.measure_intake = measure_intake  # with it, the intake too (the runtime's decode of a sample request)
         self._own_inputs = None  # (mosaics, ego states) of that timing run, built on its first use
         self._heap: list[tuple[float, int, Job]] = []  # (deadline, arrival, job)
         self._seq = itertools.count()
@@ -188,6 +190,11 @@ class InferenceWorker:
             ticket.finished = True
             self.admission.release(ticket)
         self.admission.times.record(("model", 1), time.monotonic() - start)
+        if self.measure_intake is not None and not self._heap:
+            try:
+                self.measure_intake()
+            except Exception:  # noqa: BLE001 - the worker must outlive its own timing run
+                log.exception("the worker's intake timing failed")
         if self.metrics is not None:
             self.metrics.own_measurements.inc()
 
