@@ -7,9 +7,10 @@ apiVersion: ray.io/v1
 kind: RayService
 metadata:
   name: planner
+# Health: KubeRay (1.1 on) leaves a Serve application's health to Ray Serve, which asks each replica's
+# `check_health` (the runtime's readiness), and a pod's to its probes; a slow first start (the checkpoint loads,
+# verifies and warms up) keeps replicas out of traffic until ready, with nothing to tune here.
 spec:
-  serviceUnhealthySecondThreshold: 900   # first start: the checkpoint loads, verifies and warms up
-  deploymentUnhealthySecondThreshold: 300
   serveConfigV2: |
     proxy_location: EveryNode
     http_options:

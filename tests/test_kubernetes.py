@@ -103,3 +103,10 @@ def test_rayservice_pods_run_as_the_images_user_without_privileges_and_write_onl
             assert c["securityContext"] == container()["securityContext"], c["name"]
             assert c["securityContext"]["readOnlyRootFilesystem"]
             assert any(m["mountPath"] == "/tmp" and m["name"] in scratch for m in c["volumeMounts"]), c["name"]
+
+
+def test_rayservice_sets_no_field_kuberay_no_longer_reads():
+    """serviceUnhealthySecondThreshold and deploymentUnhealthySecondThreshold are deprecated and ignored since
+    KubeRay 1.1: a manifest setting them promises an effect that does not happen."""
+    spec = yaml.safe_load((ROOT / "deploy" / "rayservice.yaml").read_text())["spec"]
+    assert not {"serviceUnhealthySecondThreshold", "deploymentUnhealthySecondThreshold"} & set(spec)
