@@ -109,6 +109,7 @@ class Runtime:
             raise NotFound(f"unknown model {name!r}; this server serves {self.model_info['name']!r}")
 
     def _load_checkpoint(self):
+        # torch and the model load here, on the loader thread, not at import: liveness answers meanwhile.
         from planner_service.checkpoint import default_checkpoint_dir
         from planner_service.planner import Planner
 
