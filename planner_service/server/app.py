@@ -37,6 +37,8 @@ from starlette.routing import Match
 
 from planner_service import __version__
 from planner_service.allocator import retain_freed_memory
+from planner_service.checkpoint import default_checkpoint_dir
+from planner_service.planner import Planner
 from planner_service.preprocess import DecodePool, decode_camera_set, decode_frames
 from planner_service.responses import model_info
 from planner_service.samples import sample_images
@@ -109,10 +111,6 @@ class Runtime:
             raise NotFound(f"unknown model {name!r}; this server serves {self.model_info['name']!r}")
 
     def _load_checkpoint(self):
-        # torch and the model load here, on the loader thread, not at import: liveness answers meanwhile.
-        from planner_service.checkpoint import default_checkpoint_dir
-        from planner_service.planner import Planner
-
         path = self.settings.checkpoint or default_checkpoint_dir()
         s = self.settings
         log.info("loading checkpoint %s on %s (engine %s)", path, s.device, s.engine)
