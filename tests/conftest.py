@@ -55,6 +55,12 @@ class Served:
             assert time.monotonic() < deadline and self.rt.status != "failed", self.rt.status
             time.sleep(0.02)
 
+    def wait_failed(self, timeout=30):
+        deadline = time.monotonic() + timeout
+        while self.rt.status != "failed":
+            assert time.monotonic() < deadline, self.rt.status
+            time.sleep(0.02)
+
     def stop(self):
         self.server.should_exit = True
         self.thread.join(30)

@@ -379,10 +379,7 @@ def test_model_card_of_a_planner_built_in_memory_is_served(serve, images):
 def test_engine_cuda_graph_on_a_cpu_fails_start_up_clearly(serve, caplog):
     s = serve(warmup_iters=0, engine="cuda-graph", ready=False)
     try:
-        deadline = time.monotonic() + 30
-        while s.rt.status != "failed":
-            assert time.monotonic() < deadline, s.rt.status
-            time.sleep(0.02)
+        s.wait_failed()
         assert httpx.get(s.url + "/v2/health/ready").status_code == 503
         assert "engine 'cuda-graph' needs a CUDA device" in caplog.text
     finally:

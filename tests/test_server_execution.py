@@ -64,10 +64,7 @@ def test_a_checkpoint_that_fails_verification_leaves_the_server_unready_and_not_
         f.write(bytes([last[0] ^ 1]))
     s = serve(checkpoint=bad, warmup_iters=0, ready=False)
     try:
-        deadline = time.monotonic() + 30
-        while s.rt.status != "failed":
-            assert time.monotonic() < deadline, s.rt.status
-            time.sleep(0.02)
+        s.wait_failed()
         assert httpx.get(s.url + "/v2/health/live").status_code == 503
         assert httpx.get(s.url + "/v2/health/ready").status_code == 503
         assert post(s, "/v1/plan", json={}).json()["error"]["code"] == "not_ready"

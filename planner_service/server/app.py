@@ -86,6 +86,7 @@ class Runtime:
         self.decode_pool = DecodePool(s.decode_threads, s.decode_backlog_images, s.max_inflight_decoded_bytes)
         self.parse_pool = ThreadPoolExecutor(s.max_inflight_bodies, thread_name_prefix="parse")
         self.order = ArrivalOrder()
+        self._sample_jpeg: bytes | None = None  # the full-HD frame intake is timed on (`_measure_intake`)
         self.access = AccessLog(s.access_log, dropped=m.access_log_dropped)
         m.decode_pending.set_function(lambda: self.decode_pool.pending)
         m.ready.set_function(lambda: float(self.ready))
@@ -134,7 +135,7 @@ class Runtime:
             if warm_ms:
                 self._check_default_deadline(statistics.median(warm_ms))
             if s.admission and s.warmup_iters:
-                self._measure_intake(planner.cfg)
+                self._measure_intake(planner.cfg, warm_up=True)
             check = planner.self_check(s.self_check_tolerance)  # cached vs explicit mask; engine vs eager
             self.startup["self_check"] = check
             if not check["ok"]:
@@ -171,19 +172,22 @@ class Runtime:
             if self.on_fatal is not None:
                 self.on_fatal()
 
-    def _measure_intake(self, cfg) -> None:
-        """Time the decode of a full-HD request of each endpoint, as its parse threads run it (the second of two
-        runs: the first warms the pool): until a client's intake is measured, admission counts this much (a lower
+    def _measure_intake(self, cfg, warm_up: bool = False) -> None:
+        """Time the decode of a full-HD request of each endpoint, as its parse threads run it (at start-up the
+        second of two runs, `warm_up`: the first warms the pool): until a client's intake is measured, admission counts this much (a lower
         bound: no upload, no parsing) instead of 0, which would admit the first request of each endpoint blind. The
         worker runs it again with its own timing plan (admission refused on old figures): only admitted requests
         measure their intake, so after a refusing spell the figures would otherwise never come down."""
-        jpeg = sample_images(history=1, cameras=cfg.cameras[:1], per_frame=False)[cfg.cameras[0]]  # ~250 KB
+        if self._sample_jpeg is None:  # drawn once: the worker's re-timing decodes the same bytes
+            self._sample_jpeg = sample_images(history=1, cameras=cfg.cameras[:1], per_frame=False)[cfg.cameras[0]]
+        jpeg = self._sample_jpeg  # ~250 KB
         args = routes.decode_args(self, None)
         runs = {"plan": lambda: decode_frames({f"{c}_{t}": jpeg for t in range(cfg.history) for c in cfg.cameras},
                                               cfg, **args),
                 "stream": lambda: decode_camera_set(dict.fromkeys(cfg.cameras, jpeg), cfg, **args)}
         for endpoint, run in runs.items():
-            run()
+            if warm_up:
+                run()
             t0 = time.monotonic()
             run()
             self.times.record(("intake", endpoint), time.monotonic() - t0)
