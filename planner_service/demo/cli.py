@@ -1,0 +1,123 @@
+"""The demo world's commands: `train-demo`, `eval-demo` and `drive` (their flags and handlers).
+
+`planner_service.cli` registers them through `add_demo_commands`; the demo modules are imported only when one of
+these commands runs, so the service's own commands never load the demo world.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from planner_service.config import PRESETS
+
+PRESET_NAMES = list(PRESETS)
+
+
+def _train_demo(args: argparse.Namespace) -> int:
+    from planner_service.demo.train import TrainConfig, run
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    tc = TrainConfig(preset=args.preset, steps=args.steps, time_budget_s=args.time_budget_s, batch=args.batch,
+                     draws=args.draws, video_weight=args.video_weight, video_every=args.video_every, lr=args.lr,
+                     seed=args.seed, data_seed=args.seed, checkpoint_every=args.checkpoint_every,
+                     threads=args.threads, warmup=min(100, max(1, args.steps // 10)), init=args.init,
+                     state_dropout=args.state_dropout, t_shift=args.t_shift, vae=args.vae,
+                     brake_weight=args.brake_weight)
+    last = run(args.out, tc, data=args.data, episodes=args.episodes, samples_per_episode=args.samples_per_episode,
+               video_share=args.video_share, perturbed_share=args.perturbed_share, jobs=args.jobs,
+               progress_bar=not args.no_progress, vae_minutes=args.vae_minutes, vae_steps=args.vae_steps,
+               vae_episodes=args.vae_episodes,
+               dagger=args.dagger, dagger_episodes=args.dagger_episodes, dagger_skip=args.dagger_skip,
+               leader_episodes=args.leader_episodes)
+    print(f"wrote {last}")
+    return 0
+
+
+def _eval_demo(args: argparse.Namespace) -> int:
+    from planner_service.demo.evaluate import main as eval_main
+
+    return eval_main(args)
+
+
+def _drive(args: argparse.Namespace) -> int:
+    from planner_service.demo.drive import main as drive_main
+
+    return drive_main(args)
+
+
+def add_demo_commands(command) -> None:
+    """Adds the demo's commands through `command(name, help, handler) -> ArgumentParser` (the CLI's own)."""
+    p = command("train-demo", "train a planner in the demo world (flow matching, joint masked form)", _train_demo)
+    p.add_argument("out", metavar="OUT", help="run folder: data/, step-N checkpoints, history.jsonl")
+    p.add_argument("--preset", choices=PRESET_NAMES, default="demo", help="planner config")
+    p.add_argument("--steps", type=int, default=4000, help="optimizer steps")
+    p.add_argument("--time-budget-s", type=float, default=None,
+                   help="also stop (and decay the lr) by wall clock (default: no limit)")
+    p.add_argument("--batch", type=int, default=8, help="samples per step")
+    p.add_argument("--draws", type=int, default=4, help="noisy action draws per sample sharing one prefix pass")
+    p.add_argument("--video-weight", type=float, default=0.25, help="lambda_vid of the future-video loss")
+    p.add_argument("--video-every", type=int, default=4, help="a video-loss step every N steps (0: never)")
+    p.add_argument("--lr", type=float, default=3e-4, help="peak learning rate (AdamW; warm-up, then cosine to 0.1 x)")
+    p.add_argument("--seed", type=int, default=0, help="model init (0 = the embedded default's encoder) and data")
+    p.add_argument("--data", nargs="*", default=None, help="prepared latent dataset folders (default: make OUT/data)")
+    p.add_argument("--episodes", type=int, default=200, help="training episodes to render when making the data")
+    p.add_argument("--samples-per-episode", type=int, default=12, help="samples drawn from each rendered episode")
+    p.add_argument("--video-share", type=float, default=0.125, help="share of samples with future latents")
+    p.add_argument("--perturbed-share", type=float, default=0.0,
+                   help="share of episodes recorded with the disturbed expert (off-centre states, clean labels)")
+    p.add_argument("--jobs", type=int, default=1, help="processes rendering and encoding the data (1 thread each)")
+    p.add_argument("--checkpoint-every", type=int, default=500, help="write a step-N checkpoint every N steps")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own choice)")
+    p.add_argument("--state-dropout", type=float, default=0.0,
+                   help="share of samples trained without the lateral-acceleration history (past-motion dropout)")
+    p.add_argument("--brake-weight", type=float, default=0.0,
+                   help="draw samples whose expert slows by > 1.5 m/s (1 + this) times as often (0: uniform)")
+    p.add_argument("--t-shift", type=float, default=None,
+                   help="shift of the training t distribution t = a u / (1 + (a - 1) u) (default: the sampler's)")
+    p.add_argument("--init", default=None, metavar="CKPT",
+                   help="continue from this checkpoint's weights, both branches (default: the seeded init)")
+    p.add_argument("--vae-minutes", type=float, default=0.0,
+                   help="first train the demo VAE as an autoencoder this long into OUT/vae.pt (0: the seeded encoder)")
+    p.add_argument("--vae-steps", type=int, default=None,
+                   help="stop the VAE training after this many steps (default: by --vae-minutes only)")
+    p.add_argument("--vae-episodes", type=int, default=60,
+                   help="training episodes rendered for the VAE (default: %(default)s)")
+    p.add_argument("--vae", default=None, metavar="FILE",
+                   help="a trained demo VAE (OUT/vae.pt of a run) to train on (default: the seeded encoder)")
+    p.add_argument("--dagger", default=None, metavar="CKPT", help="a DAgger round: add this planner's closed-loop "
+                   "rollouts, labelled by the expert, to the data (default: no DAgger round)")
+    p.add_argument("--dagger-episodes", type=int, default=100, help="rollout episodes of the DAgger round")
+    p.add_argument("--dagger-skip", type=int, default=0, metavar="N",
+                   help="start after the first N DAgger seeds (the roads earlier rounds drove)")
+    p.add_argument("--leader-episodes", type=int, default=0,
+                   help="add this many following scenes of the expert (a slower vehicle ahead in its lane) to the data")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    p = command("eval-demo", "open- and closed-loop evaluation of a checkpoint in the demo world", _eval_demo)
+    p.add_argument("ckpt", metavar="CKPT", help="checkpoint dir")
+    p.add_argument("--scenes", type=int, default=300, help="held-out open-loop scenes")
+    p.add_argument("--episodes", type=int, default=50, help="closed-loop episodes")
+    p.add_argument("--seconds", type=float, default=20.0, help="closed-loop episode length")
+    p.add_argument("--joint-scenes", type=int, default=8, help="scenes for the joint-vs-cached comparison")
+    p.add_argument("--steps", type=int, nargs="*", default=[1, 2, 4, 10], help="Euler steps of the ablation")
+    p.add_argument("--batch", type=int, default=8, help="open-loop scenes planned as one batch")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own choice)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="worker processes for the model's closed-loop episodes (1 thread each)")
+    p.add_argument("--time-limit-s", type=float, default=None, help="start no closed-loop model episode after this "
+                   "many seconds; the report counts them (default: no limit)")
+    p.add_argument("--probe-data", nargs="*", default=None,
+                   help="latent dataset folders for the encoder probe (default: no probe)")
+    p.add_argument("--out", default=None, metavar="NAME", help="also write the report to NAME.json and NAME.md, e.g. "
+                   "benchmarks/results/demo-eval-cpu-amx-demo-bfloat16 (default: print the summary line only)")
+
+    p = command("drive", "drive the demo world through a running service; write a GIF and a PNG strip", _drive)
+    p.add_argument("--url", default="http://127.0.0.1:8000", help="the service's base URL")
+    p.add_argument("--episodes", type=int, default=1, help="episodes to drive, one world seed each")
+    p.add_argument("--seconds", type=float, default=20.0, help="episode length")
+    p.add_argument("--seed", type=int, default=3_000_000, help="first episode's world seed")
+    p.add_argument("--vehicle", default="demo-car", help="vehicle id of the streaming session")
+    p.add_argument("--token", default=None, help="bearer token, if the service wants one (default: none)")
+    p.add_argument("--timeout-ms", type=float, default=5000.0, help="each plan's deadline (a loaded CPU needs slack)")
+    p.add_argument("--out", default="drive-out", metavar="DIR", help="folder for episode-N.gif, .png and .json")
