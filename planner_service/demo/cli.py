@@ -112,12 +112,20 @@ def add_demo_commands(command) -> None:
     p.add_argument("--out", default=None, metavar="NAME", help="also write the report to NAME.json and NAME.md, e.g. "
                    "benchmarks/results/demo-eval-cpu-amx-demo-bfloat16 (default: print the summary line only)")
 
-    p = command("drive", "drive the demo world through a running service; write a GIF and a PNG strip", _drive)
-    p.add_argument("--url", default="http://127.0.0.1:8000", help="the service's base URL")
-    p.add_argument("--episodes", type=int, default=1, help="episodes to drive, one world seed each")
-    p.add_argument("--seconds", type=float, default=20.0, help="episode length")
-    p.add_argument("--seed", type=int, default=3_000_000, help="first episode's world seed")
-    p.add_argument("--vehicle", default="demo-car", help="vehicle id of the streaming session")
+    p = command("drive", "drive the demo world through a running service; write a GIF, a PNG and a JSON per "
+                "episode (a refused or late tick: the ego follows its last plan and the episode goes on)", _drive)
+    p.add_argument("--url", default="http://127.0.0.1:8000", help="the service's base URL (default: %(default)s)")
+    p.add_argument("--episodes", type=int, default=1, help="episodes to drive, one world seed each "
+                   "(default: %(default)s)")
+    p.add_argument("--seconds", type=float, default=20.0, help="episode length after the history ticks "
+                   "(default: %(default)s)")
+    p.add_argument("--seed", type=int, default=3_000_000, help="first episode's world seed (default: %(default)s, "
+                   "a seed no split of train-demo or eval-demo draws)")
+    p.add_argument("--vehicle", default="demo-car", help="vehicle id of the streaming session (default: %(default)s)")
     p.add_argument("--token", default=None, help="bearer token, if the service wants one (default: none)")
-    p.add_argument("--timeout-ms", type=float, default=5000.0, help="each plan's deadline (a loaded CPU needs slack)")
-    p.add_argument("--out", default="drive-out", metavar="DIR", help="folder for episode-N.gif, .png and .json")
+    p.add_argument("--timeout-ms", type=float, default=5000.0, help="each plan's deadline; a tick refused or "
+                   "answered late is ridden through on the last plan (default: %(default)s, a loaded CPU needs slack)")
+    p.add_argument("--http-timeout-s", type=float, default=30.0, help="the client's timeout for calls without a "
+                   "deadline (model info, ending the session) (default: %(default)s)")
+    p.add_argument("--out", default="drive-out", metavar="DIR", help="folder for episode-N.gif, .png and .json "
+                   "(default: %(default)s)")

@@ -44,6 +44,8 @@ SUBSTEPS = round(FRAME_DT / SIM_DT)
 COMMANDS = ("left", "straight", "right", "unknown")  # the one-hot order of the ego state
 LAT_ACCEL_MAX = 2.0  # m/s^2: the expert's curve speed
 A_MIN, A_MAX = -5.0, 2.0  # expert acceleration bounds
+TRAFFIC_COLORS = [(200, 40, 40), (40, 80, 200), (230, 230, 230), (30, 30, 30), (220, 180, 30), (60, 160, 70),
+                  (150, 150, 160), (120, 60, 150)]  # RGB; the ego is drawn in none of them
 
 
 class Road:
@@ -217,8 +219,7 @@ class World:
             options = [lane + o for o in (-1, 1) if 0 <= lane + o < r.lanes]
             self.route = Route(t_change=float(rng.uniform(1.0, 10.0)), lane=int(rng.choice(options)))
         self.cars: list[Car] = []
-        palette = [(200, 40, 40), (40, 80, 200), (230, 230, 230), (30, 30, 30), (220, 180, 30), (60, 160, 70),
-                   (150, 150, 160), (120, 60, 150)]
+        palette = TRAFFIC_COLORS
         n = int(rng.integers(2, 4 + 2 * r.lanes))
         for _ in range(60):
             if len(self.cars) >= n:
