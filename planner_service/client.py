@@ -8,7 +8,9 @@
 
 Images are keyed `{camera}_{t}` for `plan` (t = 0 oldest) and by camera for `plan_vehicle`; each value is JPEG
 or PNG bytes, a file path, or an RGB uint8 array (encoded here as JPEG). Answers are the server's own
-response models; an error answer raises `PlannerError` with the server's code and message.
+response models; an error answer raises `PlannerError` with the server's code and message. `explain=True` (or
+"layers") asks for the answer's `attention`: the action tokens' attention shares per Euler step, on the state,
+each camera x reference latent frame and the actions themselves (`r.attention.steps[0].cameras["rear_left"]`).
 
 A plan call with `timeout_ms` waits for its answer that long plus `deadline_slack_s` (the way back), not the
 client's general `timeout`: the server answers plan or 503 by the deadline, so a call that hears nothing by then
@@ -64,17 +66,20 @@ class PlannerClient:
 
     # -- planning -------------------------------------------------------------------------------------
     def plan(self, images: Mapping[str, ImageLike], ego_states: Sequence[Mapping], *, seed: int | None = None,
-             timeout_ms: float | None = None, request_id: str | None = None) -> PlanResponse:
+             timeout_ms: float | None = None, request_id: str | None = None,
+             explain: bool | str = False) -> PlanResponse:
         """POST /v1/plan with the whole history (24 images, 4 ego states oldest first)."""
-        body = _fields(ego_states=[dict(s) for s in ego_states], seed=seed, timeout_ms=timeout_ms)
+        body = _fields(ego_states=[dict(s) for s in ego_states], seed=seed, timeout_ms=timeout_ms,
+                       explain=explain or None)
         r = self._post("/v1/plan", body, images, request_id, timeout_ms)
         return PlanResponse.model_validate(r)
 
     def plan_vehicle(self, vehicle_id: str, images: Mapping[str, ImageLike], ego_state: Mapping, timestamp: float,
-                     *, seed: int | None = None, timeout_ms: float | None = None,
-                     request_id: str | None = None) -> VehiclePlanResponse:
+                     *, seed: int | None = None, timeout_ms: float | None = None, request_id: str | None = None,
+                     explain: bool | str = False) -> VehiclePlanResponse:
         """POST /v1/vehicles/{id}/plan with the current frame of each camera."""
-        body = _fields(timestamp=timestamp, ego_state=dict(ego_state), seed=seed, timeout_ms=timeout_ms)
+        body = _fields(timestamp=timestamp, ego_state=dict(ego_state), seed=seed, timeout_ms=timeout_ms,
+                       explain=explain or None)
         r = self._post(f"/v1/vehicles/{vehicle_id}/plan", body, images, request_id, timeout_ms)
         return VehiclePlanResponse.model_validate(r)
 

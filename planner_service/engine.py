@@ -26,6 +26,11 @@ The engine changes no model another engine prepared differently: a model already
 shared as it is; one set up with other options is refused (ConfigError). `release()` gives the model back: the
 last engine to release it sets it back to the plain model (every change undone).
 
+Explain (`generate_explained`, eager only: the compiled and captured units keep no per-layer rows to read): the
+same prefix and the same Euler steps, each step's velocity also handing out every layer's action queries, from
+which `planner_service.explain` computes the attention shares against the cache. The actions are `generate`'s,
+bitwise; `generate` itself is untouched by it.
+
 The abort check (`check(stage)`, raising to stop) is asked before the prefix and before every step; in
 "cuda-graph" prefix and steps are one captured unit and it is asked once, before the unit ("prefix").
 
@@ -42,7 +47,7 @@ from typing import Callable, Mapping, Sequence
 import torch
 from torch import Tensor
 
-from planner_service import kernels
+from planner_service import explain, kernels
 from planner_service.config import ConfigError, PlannerConfig, engine_name
 from planner_service.model.sv_wam import SVWAM, PrefixCache, euler
 
@@ -98,7 +103,13 @@ class Engine:
             self._compiled = (torch.compile(model.encode_prefix, dynamic=False),
                               torch.compile(model.action_velocity, dynamic=False))
         self._graphs: dict[int, tuple[torch.cuda.CUDAGraph, Tensor]] = {}
+        self.groups = explain.key_groups(self.cfg, model.device)  # (prefix_tokens + action_tokens,) key -> group
         self.setup_caches()
+
+    @property
+    def explains(self) -> bool:
+        """Whether `generate_explained` runs here: the eager engine only."""
+        return self.mode == "eager"
 
     def release(self) -> None:
         """Give the model back: the last engine on it sets it back to the plain model (its kernels uninstalled)."""
@@ -170,6 +181,34 @@ class Engine:
         graph, out = self._graphs.get(size) or self._capture(size)
         graph.replay()
         return out[:b].clone()
+
+    @torch.inference_mode()
+    def generate_explained(self, state: Tensor, z_ref: Tensor, noise: Tensor, check: Check | None = None
+                           ) -> tuple[Tensor, Tensor]:
+        """`generate`'s actions (B, A, action_dim) and the action tokens' attention shares (B, steps, layers,
+        groups) of every Euler step (`explain.key_groups`); eager engine only (ConfigError elsewhere)."""
+        if not self.explains:
+            raise ConfigError(f"explain runs on the eager engine; this one is {self.mode!r}")
+        b, m = state.shape[0], self.max_batch_size
+        if b > m:
+            parts = [self.generate_explained(state[i:i + m], z_ref[i:i + m], noise[i:i + m], check)
+                     for i in range(0, b, m)]
+            return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+        self._load(state, z_ref, noise)
+        if check is not None:
+            check("prefix")
+        cache = self.prefix(self.state[:b], self.z_ref[:b], self.cache)
+        count, shares = explain.num_groups(self.cfg), []
+
+        def velocity(a: Tensor, t: float) -> Tensor:
+            queries: list[Tensor] = []
+            v = self.model.action_velocity(cache, a, t, queries)
+            shares.append(explain.layer_shares(queries, cache, self.groups, count))  # (B, layers, groups)
+            return v
+
+        step = None if check is None else (lambda: check("step"))
+        actions = euler(velocity, self.noise[:b], self.schedule, before_step=step)
+        return actions, torch.stack(shares, dim=1)
 
     def _load(self, state: Tensor, z_ref: Tensor, noise: Tensor) -> None:
         b = state.shape[0]

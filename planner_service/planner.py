@@ -15,6 +15,11 @@ synchronize at the end):
   and SE(2);
 - total: the three together (preprocessed input to trajectory; JPEG decode and HTTP are the server's).
 
+A request that asks to `explain` (True, or "layers" for the per-layer shares too) gets its plan's `attention`
+(`planner_service.explain.attention_answer`): where any request of a batch asks, the batch runs the engine's
+`generate_explained` (the same actions; its shares counted in core_gen), else `generate`. Eager engine only
+(`explains`); the others refuse it with a ConfigError.
+
 The planner describes itself for the service: `card()` (name, version, sha256, trained, config summary,
 device, dtype, branches, parameters, engine) and `self_check(tolerance)` (cached path vs the explicit mask
 tensor; a non-eager engine's trajectories vs the eager reference sampler).
@@ -29,12 +34,12 @@ import hashlib
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
 
-from planner_service import kernels
+from planner_service import explain as explanation, kernels
 from planner_service.allocator import retain_freed_memory
 from planner_service.checkpoint import CheckpointInfo, load_checkpoint, read_config
 from planner_service.clock import StageClock
@@ -104,6 +109,7 @@ class Plan:
     navsim: np.ndarray  # (navsim_poses, 3) the first poses: the NAVSIM 4 s trajectory
     seed: int
     timing_ms: dict[str, float]  # vis_enc, core_gen, other, total (of the whole batch)
+    attention: dict | None = None  # the action tokens' attention shares, where the request asked to explain
 
 
 class Planner:
@@ -131,13 +137,14 @@ class Planner:
 
     @torch.inference_mode()
     def plan(self, mosaics, ego_states: np.ndarray, seeds: list[int],
-             abort: Callable[[str], bool] | None = None) -> list[Plan]:
+             abort: Callable[[str], bool] | None = None, explain: Sequence[bool | str] = ()) -> list[Plan]:
         """mosaics uint8 (B, history, view_h, mosaic_w, 3) -- or B requests, each an array (history, ...) or a
         sequence of history frames (view_h, mosaic_w, 3) -- and ego_states (B, history, 8) raw units -> B plans.
 
         abort(stage) is asked before each stage ("vis_enc", "prefix", then "step" before every Euler step; once
         before the captured unit in engine "cuda-graph"); when it answers True the remaining work is dropped and
-        `PlanAborted(stage)` raised (the worker's deadline and cancellation check)."""
+        `PlanAborted(stage)` raised (the worker's deadline and cancellation check). explain: per request, False,
+        True or "layers" (empty: none asks)."""
         def check(stage: str) -> None:
             if abort is not None and abort(stage):
                 raise PlanAborted(stage)
@@ -161,14 +168,27 @@ class Planner:
         z_ref = vae.encode_patches(clip)  # (B, z_dim, ref_latent_frames, h, w)
         del clip  # free the large buffers inside the stage that made them, so their cost is counted there
         clock.mark("vis_enc")
-        a0 = self.engine.generate(state, z_ref, noise, check)  # (B, A, 3) normalized, t = 0
+        shares = None
+        if any(explain):
+            a0, shares = self.engine.generate_explained(state, z_ref, noise, check)  # + (B, steps, layers, groups)
+            shares = shares.cpu()
+        else:
+            a0 = self.engine.generate(state, z_ref, noise, check)  # (B, A, 3) normalized, t = 0
         del z_ref
         clock.mark("core_gen")
         poses = integrate_se2(denormalize_actions(a0.float().cpu(), cfg)).numpy()  # (B, A, 3)
+        attention = [explanation.attention_answer(shares[i], cfg, layers=how == explanation.EXPLAIN_LAYERS)
+                     if how else None for i, how in enumerate(explain)] if shares is not None else []
         clock.mark("other")
         timing = clock.read()
-        return [Plan(poses=poses[i], times=self.times, navsim=poses[i, :cfg.navsim_poses], seed=s, timing_ms=timing)
+        return [Plan(poses=poses[i], times=self.times, navsim=poses[i, :cfg.navsim_poses], seed=s, timing_ms=timing,
+                     attention=attention[i] if attention else None)
                 for i, s in enumerate(seeds)]
+
+    @property
+    def explains(self) -> bool:
+        """Whether plans here can explain (`Engine.explains`: the eager engine)."""
+        return self.engine.explains
 
     def warm_up(self, iters: int = 2, batch_sizes: tuple[int, ...] = (1,)) -> list[float]:
         """Compile or capture every engine graph size, then run full plans on random inputs (allocator, kernel

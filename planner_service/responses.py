@@ -24,8 +24,11 @@ def response_fields(plan, model: dict, rid: str, decode_ms: float, queue_ms: flo
     pose = lambda t, p: {"t": float(t), "x": float(p[0]), "y": float(p[1]), "heading": float(p[2])}  # noqa: E731
     trajectory = [pose(t, p) for t, p in zip(plan.times, plan.poses)]
     timing = {k: plan.timing_ms[k] for k in STAGES}
-    return {
+    out = {
         "request_id": rid, "trajectory": trajectory, "navsim_trajectory": trajectory[:len(plan.navsim)],
         "seed": plan.seed, "timing_ms": {"decode": decode_ms, **timing, "queue": queue_ms, "total": total_ms},
         "model": model,
     }
+    if plan.attention is not None:  # asked for with `explain`
+        out["attention"] = plan.attention
+    return out

@@ -65,6 +65,9 @@ class _Deadline(_Strict):
                                                   description="noise seed; random when absent, returned")
     timeout_ms: Number | None = Field(None, gt=0, allow_inf_nan=False,
                                       description="deadline from arrival; X-Request-Timeout-Ms also works")
+    explain: Annotated[bool, Strict()] | Literal["layers"] = Field(
+        False, description="true: the answer's `attention` (the action tokens' attention shares per Euler step); "
+                           '"layers": each layer\'s shares too')
 
 
 class PlanRequest(_Deadline):
@@ -115,6 +118,24 @@ class ModelInfo(_Strict):
     trained: bool
 
 
+class AttentionShares(_Strict):
+    """Where the action tokens' attention went, averaged over heads and action queries; the shares sum to 1."""
+
+    state: float = Field(description="the state tokens' share")
+    actions: float = Field(description="the action tokens' own share")
+    cameras: dict[str, list[float]] = Field(description="per camera, one share per reference latent frame")
+
+
+class AttentionStep(AttentionShares):
+    """One Euler step's shares, averaged over layers; `layers` (asked with explain "layers") each layer's."""
+
+    layers: list[AttentionShares] | None = None
+
+
+class Attention(_Strict):
+    steps: list[AttentionStep] = Field(description="one entry per Euler step, in order")
+
+
 class PlanResponse(_Strict):
     request_id: str
     trajectory: list[Pose] = Field(description="12 poses at 0.5 s steps")
@@ -122,6 +143,7 @@ class PlanResponse(_Strict):
     seed: int
     timing_ms: Timing
     model: ModelInfo
+    attention: Attention | None = Field(None, description="present when the request set `explain`")
 
 
 class VehiclePlanResponse(PlanResponse):
@@ -251,7 +273,7 @@ class RepositoryModel(BaseModel):
 
 
 class InferOutput(BaseModel):
-    name: Literal["trajectory", "navsim_trajectory", "seed"]
+    name: Literal["trajectory", "navsim_trajectory", "seed", "attention"]
     datatype: Literal["FP32", "INT64"]
     shape: list[int]
     data: list[float] | None = Field(None, description="row-major, flat (JSON outputs)")

@@ -60,7 +60,7 @@ def test_tritonclient_infer_gives_the_v1_plan_trajectory_for_the_same_seed(serve
         assert [(i["name"], i["datatype"], i["shape"]) for i in meta["inputs"]] == [
             ("images", "BYTES", [24]), ("ego_states", "FP32", [4, 8]), ("seed", "INT64", [1])]
         assert [(o["name"], o["shape"]) for o in meta["outputs"]] == [
-            ("trajectory", [12, 3]), ("navsim_trajectory", [8, 3]), ("seed", [1])]
+            ("trajectory", [12, 3]), ("navsim_trajectory", [8, 3]), ("seed", [1]), ("attention", [2, 14])]
         result = client.infer(name, triton_inputs(images, seed=7))
         trajectory = result.as_numpy("trajectory")
         assert trajectory.dtype == np.float32 and trajectory.shape == (12, 3)

@@ -60,7 +60,8 @@ def test_model_config_holds_the_metadata_tensors_in_tritons_types(served, client
         ("images", "TYPE_STRING", [24], False), ("ego_states", "TYPE_FP32", [4, 8], False),
         ("seed", "TYPE_INT64", [1], True)]
     assert [(t["name"], t["data_type"], t["dims"]) for t in config["output"]] == [
-        ("trajectory", "TYPE_FP32", [12, 3]), ("navsim_trajectory", "TYPE_FP32", [8, 3]), ("seed", "TYPE_INT64", [1])]
+        ("trajectory", "TYPE_FP32", [12, 3]), ("navsim_trajectory", "TYPE_FP32", [8, 3]), ("seed", "TYPE_INT64", [1]),
+        ("attention", "TYPE_FP32", [2, 14])]
     with pytest.raises(InferenceServerException, match="unknown model"):
         client.get_model_config("nope")
 

@@ -271,12 +271,17 @@ class SVWAM(nn.Module):
         return cache
 
     @torch.no_grad()
-    def action_velocity(self, cache: PrefixCache, a_t: Tensor, t: float | Tensor) -> Tensor:
-        """Action velocity (B, A, action_dim) for noisy normalized actions a_t at flow time t, prefix from cache."""
+    def action_velocity(self, cache: PrefixCache, a_t: Tensor, t: float | Tensor,
+                        queries: list[Tensor] | None = None) -> Tensor:
+        """Action velocity (B, A, action_dim) for noisy normalized actions a_t at flow time t, prefix from cache.
+        With a list `queries`, each layer's action queries (B, H, A, Dh) are appended to it (`action_queries`, for
+        `planner_service.explain`); the velocity is the same either way."""
         st = self._state()
         e, e0 = self._time(t)
         x = self.embed_suffix(a_t)  # (B, A, D); no rotation for action tokens
         for i, (block, kv) in enumerate(zip(self.dit.blocks, st["text_kv"])):
+            if queries is not None:
+                queries.append(action_queries(block, x, e0))
             x = block(x, e0, None, kv, cache=cache.layer(i, cache.prefix_len))
         return self.sv.action_head(x, e)
 
@@ -414,6 +419,16 @@ class SVWAM(nn.Module):
             return v_a, None
         out = dit.head(x[:, acts.stop:], e_t.view(b, k, -1)[:, :1])  # draw 0's time embedding (B, 1, D)
         return v_a, dit.unpatchify(out, grid)
+
+
+def action_queries(block: nn.Module, x: Tensor, e0: Tensor) -> Tensor:
+    """The self-attention queries (B, H, A, Dh) a block computes for action rows x (B, A, D) at time projection e0,
+    as `dit.Block.forward` computes them (no rotation: action tokens sit at position (0, 0, 0)). Computed apart
+    from the block's own forward, which may run as one kernel call that keeps its queries to itself."""
+    shift, scale = (block.modulation + e0).unbind(2)[:2]  # (B, A|1, D) each
+    h = torch.addcmul(shift, block.norm1(x), 1 + scale)
+    attn = block.self_attn
+    return attn.heads(attn.norm_q(attn.q(h))).to(attn.compute_dtype).transpose(1, 2)
 
 
 @torch.no_grad()

@@ -173,7 +173,7 @@ class PlanIntake:
         seed = req.seed if req.seed is not None else secrets.randbits(31)
         rt.metrics.decode_duration.observe(self.decode_ms / 1e3)
         job = Job(mosaics=mosaics, ego_states=ego, seed=seed, deadline=self.due, ticket=self.ticket,
-                  request_id=self.request.scope["state"]["request_id"])
+                  request_id=self.request.scope["state"]["request_id"], explain=getattr(req, "explain", False))
         rt.worker.submit(job)  # QueueFull / NotReady: refused, nothing entered anywhere
         if on_submit is not None:
             on_submit()

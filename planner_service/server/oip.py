@@ -18,7 +18,9 @@ inputs and outputs by the tensors a request can name, a BYTES tensor's elements 
 
 Outputs: `trajectory` FP32 [12, 3] (x, y, heading per pose, metres and radians, 0.5 s apart), `navsim_trajectory`
 FP32 [8, 3] (the first 8 poses) and `seed` INT64 [1]; the response's `parameters` carry the timing breakdown in
-milliseconds and the checkpoint's identity.
+milliseconds and the checkpoint's identity. `attention` FP32 [num_steps, 2 + cameras * ref_latent_frames], only
+when requested (it makes the plan explain): per Euler step the action tokens' attention shares, /v1's `attention`
+flattened as [state, front_left frame 0, front_left frame 1, ..., rear_left frame F-1, actions].
 
 Both body forms of the protocol: JSON (`data` flat or nested in row-major order; `images` elements are base64
 strings, since images are not UTF-8 text; `command` names are text) and Triton's binary tensor extension (header
@@ -47,7 +49,8 @@ HEADER_LENGTH = "inference-header-content-length"
 DATATYPES = {"FP32": np.dtype("<f4"), "INT64": np.dtype("<i8")}  # the numeric datatypes the planner takes
 EGO_FIELDS = ("command", "velocity", "acceleration")
 INPUTS = ("images", "ego_states", "seed", *EGO_FIELDS)
-OUTPUTS = ("trajectory", "navsim_trajectory", "seed")
+DEFAULT_OUTPUTS = ("trajectory", "navsim_trajectory", "seed")  # answered when a request names none
+OUTPUTS = (*DEFAULT_OUTPUTS, "attention")  # "attention" only when requested: it makes the plan explain
 CONTENT_TYPES = ("", "application/json", "application/octet-stream")
 
 
@@ -117,7 +120,15 @@ def metadata_outputs(cfg) -> list[dict]:
         {"name": "trajectory", "datatype": "FP32", "shape": [cfg.action_tokens, 3]},
         {"name": "navsim_trajectory", "datatype": "FP32", "shape": [cfg.navsim_poses, 3]},
         {"name": "seed", "datatype": "INT64", "shape": [1]},
+        {"name": "attention", "datatype": "FP32",
+         "shape": [cfg.num_steps, 2 + len(cfg.cameras) * cfg.ref_latent_frames]},
     ]
+
+
+def attention_rows(attention: dict) -> list[list[float]]:
+    """/v1's `attention` as the output's rows: per step [state, each camera's frames in order, actions]."""
+    return [[s["state"], *(x for shares in s["cameras"].values() for x in shares), s["actions"]]
+            for s in attention["steps"]]
 
 
 class Parsed:
@@ -218,10 +229,7 @@ def parse_infer(content_type: str, header_length: str | None, body: bytes, cfg) 
         if not 0 <= seed <= MAX_SEED:
             raise InvalidInput(f"seed must be in 0..{MAX_SEED}, got {seed}", field="seed")
     params = req.parameters or InferParameters()
-    request = PlanRequest.model_construct(ego_states=ego, seed=seed,
-                                          timeout_ms=params.timeout / 1e3 if params.timeout else None)
-
-    wanted = req.outputs if req.outputs is not None else [RequestedOutput(name=n) for n in OUTPUTS]
+    wanted = req.outputs if req.outputs is not None else [RequestedOutput(name=n) for n in DEFAULT_OUTPUTS]
     names, binary = [], set()
     for i, o in enumerate(wanted):
         if o.name not in OUTPUTS:
@@ -230,6 +238,8 @@ def parse_infer(content_type: str, header_length: str | None, body: bytes, cfg) 
         per = o.parameters.binary_data if o.parameters else None
         if per if per is not None else bool(params.binary_data_output):
             binary.add(o.name)
+    request = PlanRequest.model_construct(ego_states=ego, seed=seed, explain="attention" in names,
+                                          timeout_ms=params.timeout / 1e3 if params.timeout else None)
     return Parsed(request, images, names, binary, req.id, req.model_name)
 
 
@@ -319,7 +329,9 @@ def infer_response(parsed: Parsed, plan, model: dict, timing_ms: dict) -> tuple[
     """The response body and its headers (Inference-Header-Content-Length when any output is binary)."""
     values = {"trajectory": np.asarray(plan.poses, "<f4"), "navsim_trajectory": np.asarray(plan.navsim, "<f4"),
               "seed": np.asarray([plan.seed], "<i8")}
-    datatypes = {"trajectory": "FP32", "navsim_trajectory": "FP32", "seed": "INT64"}
+    if plan.attention is not None:
+        values["attention"] = np.asarray(attention_rows(plan.attention), "<f4")  # (steps, groups)
+    datatypes = {"trajectory": "FP32", "navsim_trajectory": "FP32", "seed": "INT64", "attention": "FP32"}
     outputs, blobs = [], []
     for name in parsed.outputs:
         v = values[name]

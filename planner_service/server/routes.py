@@ -59,21 +59,23 @@ docs = APIRouter(dependencies=[Depends(require_docs_token)])
 
 # -- /v1 --------------------------------------------------------------------------------------------------
 
-@api.post("/v1/plan", response_model=schemas.PlanResponse, tags=["plan"], responses=_PLAN_ERRORS)
+@api.post("/v1/plan", response_model=schemas.PlanResponse, response_model_exclude_unset=True, tags=["plan"],
+          responses=_PLAN_ERRORS)
 async def plan(request: Request, rt=Depends(get_runtime), rid: str = Depends(request_id),
                timeout_ms: float | None = Depends(header_timeout_ms)):
     """Plan from the full history: 24 images (6 cameras x 4 frames) and 4 ego states."""
     rt.require_serving()
     async with PlanIntake(request, rt, "plan", timeout_ms) as intake:
         req, mosaics = await intake.parse(_parse_history, await intake.read())
+        require_explainable(rt, req)
         ego = np.asarray([s.vector() for s in req.ego_states], np.float32)  # (history, 8)
         plan, queue_ms = await intake.run(req, mosaics, ego)
         return response_fields(plan, rt.model_info, rid, decode_ms=intake.decode_ms, queue_ms=queue_ms,
                                total_ms=intake.elapsed_ms())
 
 
-@api.post("/v1/vehicles/{vehicle_id}/plan", response_model=schemas.VehiclePlanResponse, tags=["plan"],
-          responses={**_PLAN_ERRORS, **_answers(409)})
+@api.post("/v1/vehicles/{vehicle_id}/plan", response_model=schemas.VehiclePlanResponse,
+          response_model_exclude_unset=True, tags=["plan"], responses={**_PLAN_ERRORS, **_answers(409)})
 async def plan_vehicle(request: Request, vehicle_id: str = VEHICLE_ID, rt=Depends(get_runtime),
                        rid: str = Depends(request_id), timeout_ms: float | None = Depends(header_timeout_ms)):
     """Streaming at ~2 Hz: the 6 current images, the current ego state and the frame timestamp; the server
@@ -83,6 +85,7 @@ async def plan_vehicle(request: Request, vehicle_id: str = VEHICLE_ID, rt=Depend
     try:
         async with PlanIntake(request, rt, "stream", timeout_ms) as intake:
             req, frame = await intake.parse(_parse_step, await intake.read())
+            require_explainable(rt, req)
             try:
                 await turn.wait(intake.due - time.monotonic())
             except TimeoutError:
@@ -252,6 +255,7 @@ async def _infer(request: Request, rt, rid: str, timeout_ms: float | None) -> Re
 
     async with PlanIntake(request, rt, "plan", timeout_ms) as intake:
         req, (parsed, mosaics) = await intake.parse(parse, await intake.read())
+        require_explainable(rt, req)
         ego = np.asarray([s.vector() for s in req.ego_states], np.float32)  # (history, 8)
         plan, queue_ms = await intake.run(req, mosaics, ego)
         timing = response_fields(plan, rt.model_info, rid, decode_ms=intake.decode_ms, queue_ms=queue_ms,
@@ -364,6 +368,13 @@ def _parse_step(rt, content_type: str, body: bytes, stop=None):
         return req, decode_camera_set(images, rt.planner.cfg, **decode_args(rt, stop))
     except InputError as exc:
         raise _image_error(exc, exc.camera) from None
+
+
+def require_explainable(rt, req) -> None:
+    """400 where a request asks to explain (`explain`, OIP's `attention` output) and the engine cannot."""
+    if req.explain and not rt.planner.explains:
+        raise MalformedRequest(f"explain needs the eager engine; this server runs engine {rt.planner.engine.mode!r}",
+                               code="explain_unsupported", field="explain")
 
 
 def _image_error(exc: InputError, field: str | None):

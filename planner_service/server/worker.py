@@ -55,6 +55,7 @@ class Job:
     cancelled: bool = False
     stage: str = "queue"  # queue -> vis_enc -> prefix -> step
     request_id: str = ""  # for the log of a failed batch (the access log line carries it too)
+    explain: bool | str = False  # the request's `explain` (Planner.plan)
 
     def wanted(self, now: float) -> bool:
         return not self.cancelled and now < self.deadline
@@ -225,7 +226,7 @@ class InferenceWorker:
         m = self.metrics
         try:
             plans = self.planner.plan([j.mosaics for j in live], np.stack([j.ego_states for j in live]),
-                                      [j.seed for j in live], abort=abort)
+                                      [j.seed for j in live], abort=abort, explain=[j.explain for j in live])
         except PlanAborted as exc:
             self._done(live)
             now = time.monotonic()
