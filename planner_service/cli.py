@@ -21,6 +21,7 @@ from pathlib import Path
 from planner_service.allocator import retain_freed_memory
 from planner_service.config import COMMANDS, DTYPE_ALIASES, DTYPE_NAMES, ENGINES, PRESETS
 from planner_service.demo.cli import add_demo_commands
+from planner_service.mcap.commands import add_mcap_commands
 
 DESCRIPTION = ("The SV-WAM planning service: serve it or plan offline, make, import, strip and check checkpoints, "
                "time the inference paths, and train, evaluate and drive the demo planner.")
@@ -355,6 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the weights and inputs")
 
     add_demo_commands(command)
+    add_mcap_commands(command)
 
     if list(sub.choices) != list(COMMANDS):
         raise RuntimeError(f"the CLI's commands {list(sub.choices)} differ from config.COMMANDS")

@@ -129,3 +129,5 @@ def add_demo_commands(command) -> None:
                    "deadline (model info, ending the session) (default: %(default)s)")
     p.add_argument("--out", default="drive-out", metavar="DIR", help="folder for episode-N.gif, .png and .json "
                    "(default: %(default)s)")
+    p.add_argument("--mcap", default=None, metavar="OUT.mcap", help="also record each episode as MCAP for Foxglove "
+                   "(several episodes: OUT-N.mcap; default: none)")

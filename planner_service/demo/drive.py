@@ -15,7 +15,8 @@ Written to `--out`: `episode-N.gif` (per tick: the six views and a bird's-eye vi
 blue, a held plan of a refused tick in violet, and the expert's path from the same state in green; one palette
 for every frame, so each colour stays the same), `episode-N.png` (one tick of that, full size) and
 `episode-N.json` (per tick: plan, timings or the refusal, collision / off-road), written even when the episode
-ends early. What it does not know: the model; it only speaks HTTP through `planner_service.client`.
+ends early; with `--mcap OUT.mcap` each episode also as MCAP (`planner_service.mcap.record`). What it does
+not know: the model; it only speaks HTTP through `planner_service.client`.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from planner_service.demo.data import relative_pose
 from planner_service.demo.tracker import tracker
 from planner_service.demo.world import (CAR_LENGTH, CAR_WIDTH, FRAME_DT, LANE_WIDTH, REAR_OVERHANG,
                                         SUBSTEPS, TRAFFIC_COLORS, World)
+from planner_service.mcap import open_recorder
 
 log = logging.getLogger(__name__)
 
@@ -227,8 +229,9 @@ def write_episode(out: Path, index: int, panels: list[np.ndarray], summary: dict
 
 
 def drive_episode(client, seed: int, seconds: float, vehicle: str, out: Path, index: int,
-                  history: int = 4, timeout_ms: float | None = None) -> dict:
-    """One episode through the service; the summary (also in episode-N.json) counts refused ticks."""
+                  history: int = 4, timeout_ms: float | None = None, recorder=None) -> dict:
+    """One episode through the service; the summary (also in episode-N.json) counts refused ticks; each tick
+    also into `recorder` (a `planner_service.mcap.record.DriveRecorder`) when one is given."""
     w = World(seed)
     scene = Scene(w.road)
     cams = rig()
@@ -267,6 +270,8 @@ def drive_episode(client, seed: int, seconds: float, vehicle: str, out: Path, in
                 collided |= w.collision()
                 off |= w.off_road()
             ticks.append({**record, "plan": plan.round(3).tolist(), "collision": collided, "off_road": off})
+            if recorder is not None:
+                recorder.tick(w.road, f, images, ego_state_json(f), plan, expert, ticks[-1])
             if collided or off:
                 ended = "collision" if collided else "off_road"
                 break
@@ -293,7 +298,9 @@ def main(args) -> int:
         model = client.model()
         log.info("driving with %s (trained: %s)", model.get("name"), model.get("trained"))
         for i in range(args.episodes):
-            s = drive_episode(client, args.seed + i, args.seconds, args.vehicle, out, i, timeout_ms=args.timeout_ms)
+            with open_recorder(args.mcap, i, args.episodes) as recorder:
+                s = drive_episode(client, args.seed + i, args.seconds, args.vehicle, out, i,
+                                  timeout_ms=args.timeout_ms, recorder=recorder)
             log.info("episode %d: %s", i, s)
             print(json.dumps(s))
     return 0
