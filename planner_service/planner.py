@@ -20,6 +20,11 @@ A request that asks to `explain` (True, or "layers" for the per-layer shares too
 `generate_explained` (the same actions; its shares counted in core_gen), else `generate`. Eager engine only
 (`explains`); the others refuse it with a ConfigError.
 
+A request that asks to `imagine` (a planner over a two-branch model, `from_checkpoint(imagine=True)`) also gets the
+future views the joint masked forward predicts (`planner_service.imagine`: the same seed and steps, the VAE decoder),
+its own plan `future_poses` beside the deployed one, timed as core_gen (the joint pass) and vae_dec (the decode). The
+trajectory stays the deployed path's, so a request answers the same poses whether it imagines or not.
+
 The planner describes itself for the service: `card()` (name, version, sha256, trained, config summary,
 device, dtype, branches, parameters, engine) and `self_check(tolerance)` (cached path vs the explicit mask
 tensor; a non-eager engine's trajectories vs the eager reference sampler).
@@ -39,7 +44,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from planner_service import explain as explanation, kernels
+from planner_service import explain as explanation, imagine as imagination, kernels
 from planner_service.allocator import retain_freed_memory
 from planner_service.checkpoint import CheckpointInfo, load_checkpoint, read_config
 from planner_service.clock import StageClock
@@ -110,6 +115,8 @@ class Plan:
     seed: int
     timing_ms: dict[str, float]  # vis_enc, core_gen, other, total (of the whole batch)
     attention: dict | None = None  # the action tokens' attention shares, where the request asked to explain
+    future: np.ndarray | None = None  # (future_frames, view_h, mosaic_w, 3) uint8 imagined views, where asked
+    future_poses: np.ndarray | None = None  # (action_tokens, 3) the joint path's own plan, where it imagined
 
 
 class Planner:
@@ -128,23 +135,28 @@ class Planner:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "cpu", dtype: str | None = None, *,
-                        engine: str = "eager", max_batch_size: int = 1) -> "Planner":
-        """Load (hash-verified, video branch stripped) onto `device` in `dtype` (either spelling; None: the
-        checkpoint's, widened to float32 where the device has no native kernels for it, `serving_dtype`), with
-        the engine `engine` preallocated for `max_batch_size` requests (`load_model`)."""
-        model, info = load_model(path, device, dtype, prepare=False)  # __init__ prepares
+                        engine: str = "eager", max_batch_size: int = 1, imagine: bool = False) -> "Planner":
+        """Load (hash-verified, video branch stripped unless `imagine`) onto `device` in `dtype` (either spelling;
+        None: the checkpoint's, widened to float32 where the device has no native kernels for it, `serving_dtype`),
+        with the engine `engine` preallocated for `max_batch_size` requests (`load_model`). imagine: both branches
+        (a deploy checkpoint is refused with a ConfigError naming `strip`)."""
+        if imagine:
+            imagination.checkpoint_has_video(path)
+        branches = ("action", "video") if imagine else ("action",)
+        model, info = load_model(path, device, dtype, branches=branches, prepare=False)  # __init__ prepares
         return cls(model, model.cfg, info, engine=engine, max_batch_size=max_batch_size)
 
     @torch.inference_mode()
     def plan(self, mosaics, ego_states: np.ndarray, seeds: list[int],
-             abort: Callable[[str], bool] | None = None, explain: Sequence[bool | str] = ()) -> list[Plan]:
+             abort: Callable[[str], bool] | None = None, explain: Sequence[bool | str] = (),
+             imagine: Sequence[bool] = ()) -> list[Plan]:
         """mosaics uint8 (B, history, view_h, mosaic_w, 3) -- or B requests, each an array (history, ...) or a
         sequence of history frames (view_h, mosaic_w, 3) -- and ego_states (B, history, 8) raw units -> B plans.
 
         abort(stage) is asked before each stage ("vis_enc", "prefix", then "step" before every Euler step; once
         before the captured unit in engine "cuda-graph"); when it answers True the remaining work is dropped and
         `PlanAborted(stage)` raised (the worker's deadline and cancellation check). explain: per request, False,
-        True or "layers" (empty: none asks)."""
+        True or "layers" (empty: none asks); imagine: per request, whether to add the imagined future (`imagines`)."""
         def check(stage: str) -> None:
             if abort is not None and abort(stage):
                 raise PlanAborted(stage)
@@ -174,16 +186,40 @@ class Planner:
             shares = shares.cpu()
         else:
             a0 = self.engine.generate(state, z_ref, noise, check)  # (B, A, 3) normalized, t = 0
-        del z_ref
         clock.mark("core_gen")
+        rows = [i for i, how in enumerate(imagine) if how]
+        if rows:
+            future, future_poses = self._imagine(state[rows], z_ref[rows], [seeds[i] for i in rows], check, clock)
+        del z_ref
         poses = integrate_se2(denormalize_actions(a0.float().cpu(), cfg)).numpy()  # (B, A, 3)
         attention = [explanation.attention_answer(shares[i], cfg, layers=how == explanation.EXPLAIN_LAYERS)
                      if how else None for i, how in enumerate(explain)] if shares is not None else []
         clock.mark("other")
         timing = clock.read()
-        return [Plan(poses=poses[i], times=self.times, navsim=poses[i, :cfg.navsim_poses], seed=s, timing_ms=timing,
-                     attention=attention[i] if attention else None)
-                for i, s in enumerate(seeds)]
+        plans = [Plan(poses=poses[i], times=self.times, navsim=poses[i, :cfg.navsim_poses], seed=s,
+                      timing_ms=timing, attention=attention[i] if attention else None) for i, s in enumerate(seeds)]
+        for j, i in enumerate(rows):
+            plans[i].future, plans[i].future_poses = future[j], future_poses[j]
+        return plans
+
+    def _imagine(self, state, z_ref, seeds, check, clock) -> tuple[np.ndarray, np.ndarray]:
+        """The joint path for these rows: imagined frames (R, future_frames, H, W, 3) uint8 and its poses (R, A, 3);
+        the joint pass counted in core_gen, the decode in vae_dec."""
+        if not self.imagines:
+            raise ConfigError("imagine needs a planner over a two-branch model (from_checkpoint(imagine=True))")
+        check("step")
+        noise_a, noise_z = imagination.joint_noise(self.cfg, seeds, self.device)
+        a0, z_fut = imagination.joint_sample(self.model, state, z_ref, noise_a, noise_z)
+        clock.mark("core_gen")
+        check("step")
+        frames = imagination.decode_future(self.model, z_ref, z_fut)
+        clock.mark("vae_dec")
+        return frames, integrate_se2(denormalize_actions(a0.float().cpu(), self.cfg)).numpy()
+
+    @property
+    def imagines(self) -> bool:
+        """Whether plans here can imagine: the model holds the video branch."""
+        return "video" in self.model.branches
 
     @property
     def explains(self) -> bool:
