@@ -21,6 +21,7 @@ from pathlib import Path
 from planner_service.allocator import retain_freed_memory
 from planner_service.config import COMMANDS, DTYPE_ALIASES, DTYPE_NAMES, ENGINES, PRESETS
 from planner_service.demo.cli import add_demo_commands
+from planner_service.imagine_cli import add_imagine_command
 from planner_service.mcap.commands import add_mcap_commands
 
 DESCRIPTION = ("The SV-WAM planning service: serve it or plan offline, make, import, strip and check checkpoints, "
@@ -357,6 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_demo_commands(command)
     add_mcap_commands(command)
+    add_imagine_command(command)
 
     if list(sub.choices) != list(COMMANDS):
         raise RuntimeError(f"the CLI's commands {list(sub.choices)} differ from config.COMMANDS")
