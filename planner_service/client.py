@@ -11,6 +11,8 @@ or PNG bytes, a file path, or an RGB uint8 array (encoded here as JPEG). Answers
 response models; an error answer raises `PlannerError` with the server's code and message. `explain=True` (or
 "layers") asks for the answer's `attention`: the action tokens' attention shares per Euler step, on the state,
 each camera x reference latent frame and the actions themselves (`r.attention.steps[0].cameras["rear_left"]`).
+`imagine` (a server with the imagine setting and a two-branch checkpoint) also answers the six imagined future views,
+`r.frames["front_3"]` a base64 PNG.
 
 A plan call with `timeout_ms` waits for its answer that long plus `deadline_slack_s` (the way back), not the
 client's general `timeout`: the server answers plan or 503 by the deadline, so a call that hears nothing by then
@@ -31,7 +33,7 @@ from typing import Any
 import httpx
 
 from planner_service.samples import sample_ego_states, sample_images  # noqa: F401  (re-exported for callers)
-from planner_service.schemas import PlanResponse, VehiclePlanResponse
+from planner_service.schemas import ImagineResponse, PlanResponse, VehiclePlanResponse
 
 ImageLike = Any  # bytes | str | Path | numpy uint8 (H, W, 3) RGB
 
@@ -73,6 +75,14 @@ class PlannerClient:
                        explain=explain or None)
         r = self._post("/v1/plan", body, images, request_id, timeout_ms)
         return PlanResponse.model_validate(r)
+
+    def imagine(self, images: Mapping[str, ImageLike], ego_states: Sequence[Mapping], *, seed: int | None = None,
+                timeout_ms: float | None = None, request_id: str | None = None,
+                explain: bool | str = False) -> ImagineResponse:
+        """POST /v1/imagine with /v1/plan's inputs: the plan and the imagined future views (base64 PNG frames)."""
+        body = _fields(ego_states=[dict(s) for s in ego_states], seed=seed, timeout_ms=timeout_ms,
+                       explain=explain or None)
+        return ImagineResponse.model_validate(self._post("/v1/imagine", body, images, request_id, timeout_ms))
 
     def plan_vehicle(self, vehicle_id: str, images: Mapping[str, ImageLike], ego_state: Mapping, timestamp: float,
                      *, seed: int | None = None, timeout_ms: float | None = None, request_id: str | None = None,

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from torch import Tensor
@@ -80,3 +81,15 @@ def views(frames: np.ndarray, cfg: PlannerConfig) -> dict[str, np.ndarray]:
     """A mosaic sequence (T, view_h, mosaic_w, 3) -> {camera: (T, view_h, view_w, 3)}."""
     w = cfg.view_width
     return {cam: frames[..., c * w:(c + 1) * w, :] for c, cam in enumerate(cfg.cameras)}
+
+
+def png_frames(frames: np.ndarray, cfg: PlannerConfig) -> dict[str, bytes]:
+    """Imagined frames (T, view_h, mosaic_w, 3) uint8 RGB -> {`{camera}_{t}`: PNG bytes}, camera-major, t = 0 first."""
+    out = {}
+    for cam, seq in views(frames, cfg).items():
+        for t, view in enumerate(seq):
+            ok, buf = cv2.imencode(".png", np.ascontiguousarray(view[..., ::-1]))
+            if not ok:
+                raise ValueError(f"PNG encoding of {cam}_{t} failed")
+            out[f"{cam}_{t}"] = buf.tobytes()
+    return out

@@ -19,10 +19,14 @@ def model_info(card: dict) -> dict:
             "trained": bool(card["trained"])}
 
 
+def pose_list(times, poses) -> list[dict]:
+    """schemas.Pose fields of (K,) times and (K, 3) poses."""
+    return [{"t": float(t), "x": float(p[0]), "y": float(p[1]), "heading": float(p[2])} for t, p in zip(times, poses)]
+
+
 def response_fields(plan, model: dict, rid: str, decode_ms: float, queue_ms: float, total_ms: float) -> dict:
     """The fields every plan response shares (schemas.PlanResponse), from a planner.Plan."""
-    pose = lambda t, p: {"t": float(t), "x": float(p[0]), "y": float(p[1]), "heading": float(p[2])}  # noqa: E731
-    trajectory = [pose(t, p) for t, p in zip(plan.times, plan.poses)]
+    trajectory = pose_list(plan.times, plan.poses)
     timing = {k: plan.timing_ms[k] for k in STAGES}
     out = {
         "request_id": rid, "trajectory": trajectory, "navsim_trajectory": trajectory[:len(plan.navsim)],

@@ -146,6 +146,22 @@ class PlanResponse(_Strict):
     attention: Attention | None = Field(None, description="present when the request set `explain`")
 
 
+class ImagineTiming(Timing):
+    vae_dec: float = Field(description="the VAE decode of the imagined future latents")
+
+
+class ImagineResponse(PlanResponse):
+    """POST /v1/imagine as JSON: the plan, the joint path's own plan and the imagined views as base64 PNGs. As
+    multipart (Accept: multipart/form-data) the same fields except `frames` in the part `response`, then one PNG part
+    per frame under the same keys."""
+
+    timing_ms: ImagineTiming
+    future_trajectory: list[Pose] = Field(description="the joint path's plan (within the self-check tolerance of "
+                                                      "`trajectory`, the deployed path's)")
+    frames: dict[str, str] | None = Field(None, description="base64 PNG per `{camera}_{t}`, t = 0 the first future "
+                                                            "frame, 0.5 s after the current one")
+
+
 class VehiclePlanResponse(PlanResponse):
     vehicle_id: str
     history_frames: int = Field(description="real frames in the history the plan used")

@@ -116,7 +116,7 @@ class Runtime:
         s = self.settings
         log.info("loading checkpoint %s on %s (engine %s)", path, s.device, s.engine)
         return Planner.from_checkpoint(path, device=s.device, dtype=s.dtype, engine=s.engine,
-                                       max_batch_size=s.max_batch_size)
+                                       max_batch_size=s.max_batch_size, imagine=s.imagine)
 
     def load(self) -> None:
         """Loader thread: load, warm up, self-check, start the worker. Any failure marks the runtime failed."""

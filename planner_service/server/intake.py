@@ -167,13 +167,13 @@ class PlanIntake:
     def elapsed_ms(self) -> float:
         return (time.monotonic() - self.t_arrival) * 1e3
 
-    async def run(self, req, mosaics, ego, on_submit=None):
+    async def run(self, req, mosaics, ego, on_submit=None, imagine: bool = False):
         """Queue the plan and await it until the deadline (or the client's disconnect) -> (Plan, queue_ms)."""
         rt = self.rt
         seed = req.seed if req.seed is not None else secrets.randbits(31)
         rt.metrics.decode_duration.observe(self.decode_ms / 1e3)
         job = Job(mosaics=mosaics, ego_states=ego, seed=seed, deadline=self.due, ticket=self.ticket,
-                  request_id=self.request.scope["state"]["request_id"], explain=getattr(req, "explain", False))
+                  request_id=self.request.scope["state"]["request_id"], explain=getattr(req, "explain", False), imagine=imagine)
         rt.worker.submit(job)  # QueueFull / NotReady: refused, nothing entered anywhere
         if on_submit is not None:
             on_submit()

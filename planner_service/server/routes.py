@@ -11,6 +11,9 @@ vehicle's history only once validated and accepted by the worker's queue (sessio
 
 from __future__ import annotations
 
+import base64
+import json
+import secrets
 import time
 from importlib.resources import files
 
@@ -18,10 +21,12 @@ import numpy as np
 from fastapi import APIRouter, Depends, Path, Request, Response
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse
+from starlette.concurrency import run_in_threadpool
 
 from planner_service import __version__, schemas
+from planner_service.imagine import png_frames
 from planner_service.preprocess import DecodeLimits, InputError, decode_camera_set, decode_frames
-from planner_service.responses import response_fields
+from planner_service.responses import pose_list, response_fields
 from planner_service.server import oip, triton
 from planner_service.server.deps import get_runtime, header_timeout_ms, request_id, require_docs_token, require_token
 from planner_service.server.errors import DeadlineExpired, InvalidInput, MalformedRequest, NotFound
@@ -111,6 +116,44 @@ async def plan_vehicle(request: Request, vehicle_id: str = VEHICLE_ID, rt=Depend
     out.update(vehicle_id=vehicle_id, history_frames=hist.frames, history_padded=hist.padded,
                history_reset=hist.reset)
     return out
+
+
+@api.post("/v1/imagine", response_model=schemas.ImagineResponse, response_model_exclude_unset=True, tags=["plan"],
+          responses={200: {"content": {"multipart/form-data": {}}, "description": "JSON, or multipart when Accept "
+                           "asks multipart/form-data"}, **_PLAN_ERRORS, **_answers(404)})
+async def imagine(request: Request, rt=Depends(get_runtime), rid: str = Depends(request_id),
+                  timeout_ms: float | None = Depends(header_timeout_ms)):
+    """The /v1/plan inputs (and `explain`) -> the plan and the six imagined future views of the two-branch model
+    (the joint masked forward + the VAE decoder), PNG frames as base64 JSON or multipart parts. Served only with
+    the `imagine` setting (off by default) and a two-branch checkpoint; 404 otherwise."""
+    rt.require_serving()
+    if not (rt.settings.imagine and rt.planner.imagines):
+        raise NotFound("POST /v1/imagine is off: it needs the imagine setting (PLANNER_IMAGINE) and a two-branch "
+                       "checkpoint")
+    async with PlanIntake(request, rt, "plan", timeout_ms) as intake:
+        req, mosaics = await intake.parse(_parse_history, await intake.read())
+        require_explainable(rt, req)
+        ego = np.asarray([s.vector() for s in req.ego_states], np.float32)  # (history, 8)
+        plan, queue_ms = await intake.run(req, mosaics, ego, imagine=True)
+        frames = await run_in_threadpool(png_frames, plan.future, rt.planner.cfg)
+        out = response_fields(plan, rt.model_info, rid, decode_ms=intake.decode_ms, queue_ms=queue_ms,
+                              total_ms=intake.elapsed_ms())
+    out["timing_ms"]["vae_dec"] = plan.timing_ms["vae_dec"]
+    out["future_trajectory"] = pose_list(plan.times, plan.future_poses)
+    if "multipart/form-data" in request.headers.get("accept", ""):
+        body, boundary = _multipart(out, frames)
+        return Response(body, media_type=f"multipart/form-data; boundary={boundary}")
+    out["frames"] = {k: base64.b64encode(v).decode() for k, v in frames.items()}
+    return out
+
+
+def _multipart(fields: dict, pngs: dict[str, bytes]) -> tuple[bytes, str]:
+    """A multipart/form-data body: the JSON part `response`, then one image/png part per frame key."""
+    boundary = secrets.token_hex(16)
+    head = f'--{boundary}\r\nContent-Disposition: form-data; name="{{}}"{{}}\r\nContent-Type: {{}}\r\n\r\n'
+    parts = [head.format("response", "", "application/json").encode() + json.dumps(fields).encode()]
+    parts += [head.format(k, f'; filename="{k}.png"', "image/png").encode() + v for k, v in pngs.items()]
+    return b"\r\n".join(parts) + f"\r\n--{boundary}--\r\n".encode(), boundary
 
 
 @api.delete("/v1/vehicles/{vehicle_id}", status_code=204, tags=["plan"], responses=_answers(401, 404, 422))

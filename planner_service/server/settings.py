@@ -32,6 +32,8 @@ class Settings(BaseSettings):
     engine: Literal["eager", "compile", "cuda-graph"] = Field(
         "eager", description="core generation engine; a non-eager one is checked against eager at start-up")
     warmup_iters: int = Field(2, ge=0, description="full plans run before ready (allocator, kernels, caches)")
+    imagine: bool = Field(False, description="serve POST /v1/imagine (a two-branch checkpoint only): each request "
+                                             "costs a full joint pass and a VAE decode")
     self_check_tolerance: float = Field(
         1e-4, gt=0, description="max |cached - masked joint| action velocity at start-up (float32; x100 in 16-bit)")
 

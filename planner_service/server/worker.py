@@ -56,6 +56,7 @@ class Job:
     stage: str = "queue"  # queue -> vis_enc -> prefix -> step
     request_id: str = ""  # for the log of a failed batch (the access log line carries it too)
     explain: bool | str = False  # the request's `explain` (Planner.plan)
+    imagine: bool = False  # POST /v1/imagine: the imagined future too (Planner.plan)
 
     def wanted(self, now: float) -> bool:
         return not self.cancelled and now < self.deadline
@@ -226,7 +227,8 @@ class InferenceWorker:
         m = self.metrics
         try:
             plans = self.planner.plan([j.mosaics for j in live], np.stack([j.ego_states for j in live]),
-                                      [j.seed for j in live], abort=abort, explain=[j.explain for j in live])
+                                      [j.seed for j in live], abort=abort, explain=[j.explain for j in live],
+                                      imagine=[j.imagine for j in live])
         except PlanAborted as exc:
             self._done(live)
             now = time.monotonic()
@@ -244,9 +246,10 @@ class InferenceWorker:
                 job.future.set_exception(exc)
             return
         self._done(live)
-        if self.times is not None:
+        imagined = any(j.imagine for j in live)  # a joint pass and a decode: not a plan's service time
+        if self.times is not None and not imagined:
             self.times.record(("model", len(live)), time.monotonic() - start)
-        if m is not None:
+        if m is not None and not imagined:
             m.batch_size.observe(len(live))
             for stage in ("vis_enc", "core_gen", "other"):
                 m.stage_duration.labels(stage).observe(plans[0].timing_ms[stage] / 1e3)
