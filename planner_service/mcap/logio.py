@@ -150,7 +150,9 @@ class _JsonDecoders:
         return json.loads if message_encoding == "json" else None
 
 
-DECODERS = (ProtobufDecoders(), Ros2Decoders(), _JsonDecoders())
+def decoder_factories() -> list:
+    """Fresh decoder factories for one file (they cache message classes by the file's schema ids)."""
+    return [ProtobufDecoders(), Ros2Decoders(), _JsonDecoders()]
 
 
 def log_topics(path: str | Path) -> dict[str, str]:
@@ -172,7 +174,7 @@ def log_span(path: str | Path) -> tuple[int, int] | None:
 
 def read_messages(path: str | Path, topics: Iterable[str]) -> Iterator[LogMessage]:
     """The messages of `topics`, decoded, in log-time order, one chunk in memory at a time."""
-    topics = list(topics)
+    topics, factories = list(topics), decoder_factories()
     decoders: dict[int, Any] = {}
     with open(path, "rb") as f:
         try:
@@ -191,7 +193,7 @@ def read_messages(path: str | Path, topics: Iterable[str]) -> Iterator[LogMessag
                 raise LogError(_corrupt(path, summary, topics, last, exc)) from exc
             schema, channel, record = item
             if channel.id not in decoders:
-                decoders[channel.id] = _decoder(schema, channel)
+                decoders[channel.id] = _decoder(factories, schema, channel)
             try:
                 message = decoders[channel.id](record.data)
             except Exception as exc:  # noqa: BLE001
@@ -201,8 +203,8 @@ def read_messages(path: str | Path, topics: Iterable[str]) -> Iterator[LogMessag
             yield LogMessage(channel.topic, schema.name if schema else "", record.log_time, message)
 
 
-def _decoder(schema, channel):
-    for factory in DECODERS:
+def _decoder(factories, schema, channel):
+    for factory in factories:
         decode = factory.decoder_for(channel.message_encoding, schema)
         if decode is not None:
             return decode

@@ -54,8 +54,8 @@ def _box(x: float, y: float, heading: float, rgb) -> CubePrimitive:
     """A vehicle box from its rear-axle pose: the centre lies half a length minus the rear overhang ahead."""
     ahead = CAR_LENGTH / 2 - REAR_OVERHANG
     cx, cy = x + ahead * math.cos(heading), y + ahead * math.sin(heading)
-    return CubePrimitive(pose=Pose(position={"x": cx, "y": cy, "z": CAR_HEIGHT / 2}, orientation=yaw_quaternion(heading)),
-                         size={"x": CAR_LENGTH, "y": CAR_WIDTH, "z": CAR_HEIGHT}, color=_color(rgb))
+    pose = Pose(position={"x": cx, "y": cy, "z": CAR_HEIGHT / 2}, orientation=yaw_quaternion(heading))
+    return CubePrimitive(pose=pose, size={"x": CAR_LENGTH, "y": CAR_WIDTH, "z": CAR_HEIGHT}, color=_color(rgb))
 
 
 def road_entity(t_ns: int, road: Road) -> SceneEntity:

@@ -35,7 +35,7 @@ import httpx
 
 from planner_service.client import PlannerClient, PlannerError, PlannerTimeout
 from planner_service.mcap.logio import (LogError, LogMessage, LogWriter, compressed_image, log_entry, log_span,
-                                        log_topics,                                         poses_in_frame, read_messages)
+                                        log_topics, poses_in_frame, read_messages)
 from planner_service.mcap.topics import (DEFAULT_CAMERA_TOPICS, EGO_FRAME, EGO_STATE_SCHEMA, EGO_TOPIC,
                                          EXPLAIN_SCHEMA, EXPLAIN_TOPIC, IMAGE_SCHEMAS, LOG_TOPIC, SKEW_TOLERANCE_S,
                                          STATUS_SCHEMA, STATUS_TOPIC, TICK_S, TIMING_SCHEMA, TIMING_TOPIC,
@@ -165,22 +165,23 @@ def replay(log_path: str | Path, url: str, out: str | Path, *, cameras: Mapping[
     Raises `LogError` for a log it cannot read, after finishing `out` with the plans so far."""
     cameras = dict(cameras or DEFAULT_CAMERA_TOPICS)
     camera_of = {topic: camera for camera, topic in cameras.items()}
-    check_topics(log_path, cameras, ego_topic)
-    span = log_span(log_path)
-    bar = _Progress(round((span[1] - span[0]) / (TICK_S * 1e9)) + 1 if span else None, progress)
     own = client is None
     client = client or PlannerClient(url, token=token, timeout=30.0)
     stats = {"ticks": 0, "planned": 0, "refused": 0, "resets": 0}
     writer = LogWriter(out)
+    bar = _Progress(None, False)
 
     def copy_input(m: LogMessage, t_ns: int) -> None:
         writer.write(m.topic, compressed_image(t_ns, m.topic, bytes(m.message.data)), t_ns)
 
-    messages = read_messages(log_path, [*cameras.values(), ego_topic])
-    if with_inputs:
-        messages = _copy_ego(messages, ego_topic, writer)
     start, first_t = time.perf_counter(), None
     try:
+        check_topics(log_path, cameras, ego_topic)
+        span = log_span(log_path)
+        bar = _Progress(round((span[1] - span[0]) / (TICK_S * 1e9)) + 1 if span else None, progress)
+        messages = read_messages(log_path, [*cameras.values(), ego_topic])
+        if with_inputs:
+            messages = _copy_ego(messages, ego_topic, writer)
         client.end_session(vehicle)
         for tick in group_ticks(messages, camera_of, ego_topic, tolerance_s, copy_input if with_inputs else None):
             first_t = tick.t_ns if first_t is None else first_t
