@@ -25,8 +25,8 @@ from planner_service.mcap.logio import (LogError, LogWriter, compressed_image, d
                                         poses_array, read_messages)
 from planner_service.mcap.record import episode_path, write_vehicle_tick
 from planner_service.mcap.replay import group_ticks, replay
-from planner_service.mcap.topics import (DEFAULT_CAMERA_TOPICS, EGO_STATE_SCHEMA, EGO_TOPIC, LOG_TOPIC,
-                                         STATUS_TOPIC, TRAJECTORY_TOPIC, camera_topic, camera_topics)
+from planner_service.mcap.topics import (DEFAULT_CAMERA_TOPICS, EGO_STATE_SCHEMA, EGO_TOPIC, EXPLAIN_TOPIC,
+                                         LOG_TOPIC, STATUS_TOPIC, TRAJECTORY_TOPIC, camera_topic, camera_topics)
 from planner_service.samples import sample_images
 
 SEED = 3_000_000
@@ -251,3 +251,13 @@ def test_drive_records_one_file_per_episode():
     assert [episode_path("runs/d.mcap", i, 2).name for i in range(2)] == ["d-0.mcap", "d-1.mcap"]
     with open_recorder(None, 0, 1) as recorder:
         assert recorder is None
+
+
+def test_the_attention_shares_are_written_when_the_answer_carries_them(client, tmp_path):
+    path = small_log(tmp_path / "log.mcap", [0.0, 0.5])
+    replay(path, "", tmp_path / "plain.mcap", client=client)
+    assert EXPLAIN_TOPIC not in read_back(tmp_path / "plain.mcap")  # not asked, not sent, not written
+    replay(path, "", tmp_path / "explained.mcap", client=client, explain=True)
+    shares = [m for _, m in read_back(tmp_path / "explained.mcap")[EXPLAIN_TOPIC]]
+    assert len(shares) == 2 and set(shares[0]) == {*CAMERAS, "state", "actions"}
+    assert sum(shares[0].values()) == pytest.approx(1.0, abs=1e-3)
