@@ -29,7 +29,7 @@ class FakeService:
         self.ended += 1
         return True
 
-    def plan_vehicle(self, vehicle, images, ego_state, timestamp, seed=None, timeout_ms=None):
+    def plan_vehicle(self, vehicle, images, ego_state, timestamp, seed=None, timeout_ms=None, explain=False):
         assert len(images) == 6
         tick, self.calls = self.calls, self.calls + 1
         if tick in self.refuse:
@@ -37,7 +37,7 @@ class FakeService:
         v = ego_state["velocity"][0]
         poses = [types.SimpleNamespace(x=v * 0.5 * (i + 1), y=0.0, heading=0.0) for i in range(12)]
         timing = types.SimpleNamespace(model_dump=lambda: {"total": 10.0})
-        return types.SimpleNamespace(trajectory=poses, timing_ms=timing)
+        return types.SimpleNamespace(trajectory=poses, timing_ms=timing, attention=None)
 
 
 @pytest.fixture(scope="module")

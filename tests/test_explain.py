@@ -13,6 +13,7 @@ from planner_service import explain
 from planner_service.client import PlannerClient, PlannerError, sample_ego_states, sample_images
 from planner_service.config import ConfigError, preset
 from planner_service.demo.action_attention import velocity_and_attention
+from planner_service.demo.explain_view import BAR_COLOR, GRID, draw_shares
 from planner_service.engine import Engine
 from planner_service.model.seeded import seeded_model
 from planner_service.model.sv_wam import PrefixCache
@@ -167,3 +168,15 @@ def test_an_engine_that_cannot_explain_answers_400_naming_the_engine(served, ima
             c.plan(images, EGO, seed=7, explain=True)
         assert err.value.status == 400 and err.value.code == "explain_unsupported"
         assert "eager" in err.value.message and "compile" in err.value.message
+
+
+def test_drive_draws_the_largest_share_as_the_longest_bar_under_its_view():
+    cams = {c: [0.02, 0.03] for c in CFG.cameras}
+    cams["rear_left"] = [0.2, 0.3]
+    attention = {"steps": [{"state": 0.1, "actions": 0.1, "cameras": cams}] * 2}
+    panel = np.zeros((360, 1320, 3), np.uint8)  # drive.panel's size: 2 x 3 tiles of 320 x 180, a 360 px BEV
+    draw_shares(panel, attention, 320, 180)
+    lit = {cam: int((panel[(r + 1) * 180 - 2, c * 320:(c + 1) * 320] == BAR_COLOR).all(-1).sum())
+           for r, row in enumerate(GRID) for c, cam in enumerate(row)}
+    assert max(lit, key=lit.get) == "rear_left" and lit["rear_left"] == 320 and lit["front"] < 40
+    assert panel[:, 960:].any()  # the chart on the bird's-eye view

@@ -36,6 +36,7 @@ from planner_service.config import CAMERAS
 from planner_service.demo.cameras import ASPHALT, CURB, GRASS, MARK, SKY_HORIZON, SKY_TOP, VERGE, Scene, \
     jpeg_views, rig
 from planner_service.demo.data import relative_pose
+from planner_service.demo.explain_view import draw_shares
 from planner_service.demo.tracker import tracker
 from planner_service.demo.world import (CAR_LENGTH, CAR_WIDTH, FRAME_DT, LANE_WIDTH, REAR_OVERHANG,
                                         SUBSTEPS, TRAFFIC_COLORS, World)
@@ -247,7 +248,7 @@ def drive_episode(client, seed: int, seconds: float, vehicle: str, out: Path, in
             record = {"t": f.t, "driving": tick >= history - 1, "command": f.command}
             try:
                 resp = client.plan_vehicle(vehicle, images, ego_state_json(f), timestamp=round(f.t, 3),
-                                           seed=seed + tick, timeout_ms=timeout_ms)
+                                           seed=seed + tick, timeout_ms=timeout_ms, explain=True)
             except Exception as exc:  # noqa: BLE001 - refusal() decides which ones a vehicle rides through
                 why = refusal(exc)
                 if why is None:
@@ -255,15 +256,19 @@ def drive_episode(client, seed: int, seconds: float, vehicle: str, out: Path, in
                     raise
                 log.info("tick %d refused (%s): following the last plan", tick, why)
                 plan, record["refused"] = held_plan(last_plan, tick - plan_tick, f.ego), why
+                attention = None
             else:
                 plan = np.array([[p.x, p.y, p.heading] for p in resp.trajectory])
                 last_plan, plan_tick = to_world(plan, f.ego), tick
                 record["timing_ms"] = resp.timing_ms.model_dump()
+                attention = resp.attention
             expert = expert_path(w)
             views = [cv2.cvtColor(cv2.imdecode(np.frombuffer(images[n], np.uint8), cv2.IMREAD_COLOR),
                                   cv2.COLOR_BGR2RGB) for n in names]
             panels.append(panel(views, bird_eye(w, plan if record["driving"] else None, expert,
                                                 record.get("refused")), names))
+            if attention is not None:  # the plan's six camera shares under the views and on the bird's-eye view
+                draw_shares(panels[-1], attention, TILE_W, TILE_H)
             collided = off = False
             for _ in range(SUBSTEPS):
                 w.step(tracker(plan, w.ego.v) if record["driving"] else None)
