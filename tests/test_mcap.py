@@ -5,7 +5,9 @@ written file reads back with the `mcap` reader and decodes with Foxglove's schem
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
@@ -24,6 +26,7 @@ from planner_service.mcap.demo_log import make_demo_log
 from planner_service.mcap.logio import (LogError, LogWriter, compressed_image, decoder_factories, ns,
                                         poses_array, read_messages)
 from planner_service.mcap.record import episode_path, write_vehicle_tick
+from planner_service.mcap.render import render
 from planner_service.mcap.replay import group_ticks, replay
 from planner_service.mcap.topics import (DEFAULT_CAMERA_TOPICS, EGO_STATE_SCHEMA, EGO_TOPIC, EXPLAIN_TOPIC,
                                          LOG_TOPIC, STATUS_TOPIC, TRAJECTORY_TOPIC, camera_topic, camera_topics)
@@ -261,3 +264,27 @@ def test_the_attention_shares_are_written_when_the_answer_carries_them(client, t
     shares = [m for _, m in read_back(tmp_path / "explained.mcap")[EXPLAIN_TOPIC]]
     assert len(shares) == 2 and set(shares[0]) == {*CAMERAS, "state", "actions"}
     assert sum(shares[0].values()) == pytest.approx(1.0, abs=1e-3)
+
+
+def _layout_topics(node) -> set[str]:
+    """Every topic a Foxglove layout's panels name."""
+    if isinstance(node, dict):
+        found = {v for k, v in node.items() if k in ("imageTopic", "topicToRender") and isinstance(v, str)}
+        found |= {k for k in node.get("topics", {})} if isinstance(node.get("topics"), dict) else set()
+        found |= {v["value"].split(".")[0] for v in node.get("paths", []) if isinstance(v, dict)}
+        return found.union(*(_layout_topics(v) for v in node.values()))
+    if isinstance(node, list):
+        return set().union(*(_layout_topics(v) for v in node))
+    return set()
+
+
+def test_the_foxglove_layout_shows_topics_a_recorded_drive_has_and_the_rendering_draws_them(drive, tmp_path):
+    layout = json.loads((Path(__file__).parents[1] / "deploy" / "foxglove-layout.json").read_text())
+    panels = set(layout["configById"])
+    assert sum(p.startswith("Image!") for p in panels) == 6 and "3D!scene" in panels and "Plot!timing" in panels
+    named = _layout_topics(layout["configById"])
+    assert {camera_topic(c) for c in CAMERAS} <= named and "/planner/timing" in named
+    assert named <= set(read_back(drive[0]))
+    png = render(drive[0], tmp_path / "drive.png")
+    img = cv2.imread(str(png))
+    assert img.shape[:2] == (2 * 225 + 420, 3 * 400) and img.std() > 20

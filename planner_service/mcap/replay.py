@@ -172,7 +172,7 @@ def replay(log_path: str | Path, url: str, out: str | Path, *, cameras: Mapping[
     bar = _Progress(None, False)
 
     def copy_input(m: LogMessage, t_ns: int) -> None:
-        writer.write(m.topic, compressed_image(t_ns, m.topic, bytes(m.message.data)), t_ns)
+        writer.write(m.topic, compressed_image(t_ns, camera_of[m.topic], bytes(m.message.data)), t_ns)
 
     start, first_t = time.perf_counter(), None
     try:
