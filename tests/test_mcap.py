@@ -34,6 +34,7 @@ from planner_service.samples import sample_images
 
 SEED = 3_000_000
 EGO = {"command": "straight", "velocity": [8.0, 0.0], "acceleration": [0.0, 0.0]}
+LOGGED_EGO = {**EGO, "frame_id": "base_link"}  # a vehicle's own field beside the service's: not sent
 # The schema each topic of the service's files is written with, and the Foxglove class that decodes it.
 FOXGLOVE = {"foxglove.CompressedImage": CompressedImage, "foxglove.PosesInFrame": PosesInFrame,
             "foxglove.FrameTransform": FrameTransform, "foxglove.SceneUpdate": SceneUpdate, "foxglove.Log": Log}
@@ -65,7 +66,7 @@ def small_log(path, ticks, drop=None, skew_s=0.0, topics=None, chunk_size=1 << 2
     topics = topics or DEFAULT_CAMERA_TOPICS
     with LogWriter(path, chunk_size=chunk_size) as w:
         for k, t in enumerate(ticks):
-            w.write_json(EGO_TOPIC, EGO_STATE_SCHEMA, EGO, ns(t))
+            w.write_json(EGO_TOPIC, EGO_STATE_SCHEMA, LOGGED_EGO, ns(t))
             images = sample_images(96, 54, per_frame=False, seed=k)
             for i, camera in enumerate(CAMERAS):
                 if (drop or {}).get(k) != camera:

@@ -7,11 +7,12 @@ checkpoint by default; `benchmarks.service_plan.running_service`), each round ru
   `planner_service.client` (the streaming API with nothing of MCAP on the client): the rate a client gets;
 - replay: `planner_service.mcap.replay.replay` of the log file, as fast as the service answers (`--rate 0`):
   read, decode, group into ticks, post, write the plans' MCAP.
-Reported per variant: ticks/s (median over rounds) and the service's own rate, 1000 / the median of the
-answers' `timing_ms.total` (arrival to response, measured by the server) over both variants' answers; replay /
-direct and replay / service are the overheads. The service runs as launched (`OMP_NUM_THREADS` as set). One warm-up pass of each variant is left out. The last line printed is one JSON object.
+Reported per variant: ticks/s (median over rounds), the client's own milliseconds per tick (wall time per tick
+less the server's mean `timing_ms.total`, arrival to response, in that pass) and the service's own rate, 1000 /
+the mean answer total over both variants; replay / direct and replay / service are the ratios. The service runs
+as launched (`OMP_NUM_THREADS` as set). One warm-up pass of each variant is left out. The last line printed is one JSON object.
 
-    .venv/bin/python -m benchmarks.experiments.replay_throughput --seconds 20 --rounds 3 \\
+    OMP_NUM_THREADS=1 .venv/bin/python -m benchmarks.experiments.replay_throughput --seconds 20 --rounds 3 \\
         --out benchmarks/results/experiments
 """
 
@@ -82,7 +83,8 @@ def main(argv=None) -> dict:
     camera_of = {t: c for c, t in DEFAULT_CAMERA_TOPICS.items()}
     ticks = list(group_ticks(read_messages(log_path, [*camera_of, EGO_TOPIC]), camera_of))
     assert len(ticks) == n_ticks
-    runs = {"direct": [], "replay": []}
+    runs = {"direct": [], "replay": []}  # per pass: ticks/s and the client's own ms per tick
+    client_ms = {"direct": [], "replay": []}
     totals: dict[str, list[float]] = {"direct": [], "replay": []}  # the answers' timing_ms.total
     with running_service(args, checkpoint) as (client, card):
         for r in range(args.rounds + 1):  # round 0 warms both up
@@ -99,31 +101,39 @@ def main(argv=None) -> dict:
                 if r:
                     runs[variant].append(rate)
                     totals[variant] += answered
-    service_rate = 1000.0 / statistics.median(totals["direct"] + totals["replay"])
+                    client_ms[variant].append(1000.0 / rate - statistics.fmean(answered))
+    all_totals = totals["direct"] + totals["replay"]
+    service_rate = 1000.0 / statistics.fmean(all_totals)
     med = {k: statistics.median(v) for k, v in runs.items()}
+    own = {k: statistics.median(v) for k, v in client_ms.items()}
     payload = {"device": device_name(args.device), "cpu": _cpu(), "checkpoint": checkpoint, "model": card,
                "log_seconds": args.seconds, "ticks": n_ticks, "image_size": "1920x1080", "rounds": args.rounds,
                "ticks_per_s": runs, "median_ticks_per_s": med, "service_rate_ticks_per_s": service_rate,
-               "service_total_ms_median": statistics.median(totals["direct"] + totals["replay"]),
-               "service_total_ms_median_by_variant": {k: statistics.median(v) for k, v in totals.items()},
+               "client_ms_per_tick": client_ms, "median_client_ms_per_tick": own,
+               "service_total_ms_mean": statistics.fmean(all_totals),
+               "service_total_ms_mean_by_variant": {k: statistics.fmean(v) for k, v in totals.items()},
                "replay_over_direct": med["replay"] / med["direct"], "replay_over_service": med["replay"] / service_rate}
-    rows = [["service's own rate (1000 / median timing_ms.total)", f"{service_rate:.2f}", "-", "1.00"],
+    by = payload["service_total_ms_mean_by_variant"]
+    rows = [["the service's own rate (1000 / mean `timing_ms.total`)", f"{service_rate:.2f}", "-", "1.00", "-"],
             ["direct: the ticks posted from memory", f"{med['direct']:.2f}",
-             " ".join(f"{x:.2f}" for x in runs["direct"]), f"{med['direct'] / service_rate:.2f}"],
+             " ".join(f"{x:.2f}" for x in runs["direct"]), f"{med['direct'] / service_rate:.2f}",
+             f"{own['direct']:.1f}"],
             ["replay: the MCAP log through `replay`", f"{med['replay']:.2f}",
-             " ".join(f"{x:.2f}" for x in runs["replay"]), f"{med['replay'] / service_rate:.2f}"]]
+             " ".join(f"{x:.2f}" for x in runs["replay"]), f"{med['replay'] / service_rate:.2f}",
+             f"{own['replay']:.1f}"]]
     md = "\n".join([
         f"# Replay throughput, `{card.get('name')}` on {payload['cpu']}", "",
         f"A {args.seconds:g} s `make-demo-log` log ({n_ticks} ticks of six 1920x1080 JPEGs); {args.rounds} rounds "
         "after one warm-up, each a direct pass and a replay in alternating order, one service process "
-        f"(`planner-service serve`, checkpoint `{checkpoint}`, engine {args.engine}). Ticks per second.", "",
-        md_table(["variant", "ticks/s (median)", "per round", "/ service rate"], rows), "",
+        f"(`planner-service serve`, checkpoint `{checkpoint}`, engine {args.engine}). Ticks per second; the "
+        "client's own ms per tick is the wall time per tick less the server's mean `timing_ms.total` in that pass "
+        "(reading, grouping, writing and the HTTP outside the server's clock).", "",
+        md_table(["variant", "ticks/s (median)", "per round", "/ service rate", "client ms / tick"], rows), "",
         f"Replay / direct: {payload['replay_over_direct']:.3f}; replay / the service's own rate: "
-        f"{payload['replay_over_service']:.3f} (median answer total {payload['service_total_ms_median']:.1f} ms; "
-        f"in the direct passes {payload['service_total_ms_median_by_variant']['direct']:.1f}, in the replays "
-        f"{payload['service_total_ms_median_by_variant']['replay']:.1f}). "
-        "Below 2 ticks/s a replay is slower than the log's real time.", "",
-        "    .venv/bin/python -m benchmarks.experiments.replay_throughput "
+        f"{payload['replay_over_service']:.3f}. The server's mean answer total: {payload['service_total_ms_mean']:.1f} "
+        f"ms ({by['direct']:.1f} in the direct passes, {by['replay']:.1f} in the replays). Below 2 ticks/s a "
+        "replay is slower than the log's real time.", "",
+        "    OMP_NUM_THREADS=1 .venv/bin/python -m benchmarks.experiments.replay_throughput "
         f"--seconds {args.seconds:g} --rounds {args.rounds} --out benchmarks/results/experiments"])
     write_results(result_name("replay-throughput", args.device, card.get("preset"), card.get("dtype")), payload,
                   md, args)

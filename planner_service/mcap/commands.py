@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 
 from planner_service.mcap.topics import EGO_TOPIC, SKEW_TOLERANCE_S
@@ -19,7 +18,6 @@ def _replay(args: argparse.Namespace) -> int:
     from planner_service.mcap.replay import replay
     from planner_service.mcap.topics import camera_topics
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     try:
         summary = replay(args.log, args.url, args.out, cameras=camera_topics(args.camera), ego_topic=args.ego_topic,
                          tolerance_s=args.tolerance_s, seed=args.seed, rate=args.rate,

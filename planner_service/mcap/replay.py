@@ -7,7 +7,8 @@ into ticks as they come (`group_ticks`) and each tick is posted at once to `/v1/
 Ticks (the planner's 2 Hz): a tick opens at the first camera frame at or after its slot on a 0.5 s grid laid from
 the log's first frame (minus the skew tolerance), and holds every camera's first frame within `tolerance_s` of
 that opening frame; frames between slots (a camera faster than 2 Hz) are skipped. The tick's timestamp is its
-opening frame's, and its ego state the latest `/ego/state` message at or before the tick's frames. A frame's
+opening frame's, and its ego state the latest `/ego/state` message at or before the tick's frames (its command,
+velocity and acceleration; other fields a vehicle logs there are not sent). A frame's
 time is its header timestamp when set, else its log time.
 
 Missing and late frames are the service's business, exactly as for a vehicle: a tick without some camera is
@@ -22,7 +23,6 @@ when the log turns out corrupt halfway: the error names the topics, the plans so
 
 from __future__ import annotations
 
-import logging
 import math
 import sys
 import time
@@ -41,7 +41,7 @@ from planner_service.mcap.topics import (DEFAULT_CAMERA_TOPICS, EGO_FRAME, EGO_S
                                          STATUS_SCHEMA, STATUS_TOPIC, TICK_S, TIMING_SCHEMA, TIMING_TOPIC,
                                          TRAJECTORY_TOPIC)
 
-log = logging.getLogger(__name__)
+EGO_FIELDS = tuple(EGO_STATE_SCHEMA["properties"])  # what the service's ego_state takes; a log's other fields stay
 
 
 @dataclass
@@ -75,7 +75,7 @@ def group_ticks(messages: Iterable[LogMessage], camera_of: Mapping[str, str], eg
 
     def close(tick: Tick) -> Tick:
         before = [s for t, s in egos if t <= tick.t_ns + tol]
-        tick.ego_state = before[-1] if before else None
+        tick.ego_state = {k: before[-1][k] for k in EGO_FIELDS if k in before[-1]} if before else None
         return tick
 
     for m in messages:
@@ -174,7 +174,7 @@ def replay(log_path: str | Path, url: str, out: str | Path, *, cameras: Mapping[
     def copy_input(m: LogMessage, t_ns: int) -> None:
         writer.write(m.topic, compressed_image(t_ns, camera_of[m.topic], bytes(m.message.data)), t_ns)
 
-    start, first_t = time.perf_counter(), None
+    start, first_t, last_t = time.perf_counter(), None, 0
     try:
         check_topics(log_path, cameras, ego_topic)
         span = log_span(log_path)
@@ -184,14 +184,14 @@ def replay(log_path: str | Path, url: str, out: str | Path, *, cameras: Mapping[
             messages = _copy_ego(messages, ego_topic, writer)
         client.end_session(vehicle)
         for tick in group_ticks(messages, camera_of, ego_topic, tolerance_s, copy_input if with_inputs else None):
-            first_t = tick.t_ns if first_t is None else first_t
+            first_t, last_t = (tick.t_ns if first_t is None else first_t), tick.t_ns
             if rate > 0:  # real time (or a multiple): wait for the tick's moment on the log's clock
                 time.sleep(max(0.0, start + (tick.t_ns - first_t) / 1e9 / rate - time.perf_counter()))
             _plan_tick(client, writer, tick, vehicle, seed, timeout_ms, explain, stats)
             stats["ticks"] += 1
             bar.update(stats["ticks"], tick.t_ns / 1e9)
     except LogError as exc:
-        writer.write(LOG_TOPIC, log_entry(first_t or 0, "ERROR", str(exc)), first_t or 0)
+        writer.write(LOG_TOPIC, log_entry(last_t, "ERROR", str(exc)), last_t)
         raise
     finally:
         bar.close()
