@@ -2,7 +2,10 @@
 # replica per GPU, the checkpoint from a read-only volume. `kubectl apply -f deploy/rayservice.yaml`; KubeRay
 # creates the `planner-serve-svc` Service on port 8000 (the Serve proxies), which is the endpoint vehicles use.
 # Image: deploy/Dockerfile.ray (the service image plus ray[serve]). The bearer token comes from the Secret
-# `planner-api-token` (key `token`); the checkpoint from the PersistentVolumeClaim `planner-checkpoint`.
+# `planner-api-token` (key `token`), Ray's own cluster token from `planner-ray-auth` (key `auth_token`; e.g.
+# `kubectl create secret generic planner-ray-auth --from-literal=auth_token=$(openssl rand -hex 32)`); the
+# checkpoint from the PersistentVolumeClaim `planner-checkpoint`. Ray's metrics export (8080) wants that token too:
+# give the Prometheus job `authorization: {credentials_file: ...}` with it.
 apiVersion: ray.io/v1
 kind: RayService
 metadata:
@@ -66,6 +69,11 @@ spec:
                 - name: PLANNER_API_TOKEN
                   valueFrom:
                     secretKeyRef: {name: planner-api-token, key: token}
+                - name: RAY_AUTH_MODE          # Ray's own APIs (GCS, raylets, dashboard, metrics) want its token
+                  value: token
+                - name: RAY_AUTH_TOKEN         # one token for every node: from the Secret `planner-ray-auth`
+                  valueFrom:
+                    secretKeyRef: {name: planner-ray-auth, key: auth_token}
               ports:
                 - {name: gcs, containerPort: 6379}
                 - {name: dashboard, containerPort: 8265}

@@ -110,3 +110,16 @@ def test_rayservice_sets_no_field_kuberay_no_longer_reads():
     KubeRay 1.1: a manifest setting them promises an effect that does not happen."""
     spec = yaml.safe_load((ROOT / "deploy" / "rayservice.yaml").read_text())["spec"]
     assert not {"serviceUnhealthySecondThreshold", "deploymentUnhealthySecondThreshold"} & set(spec)
+
+
+def test_rayservice_nodes_share_rays_own_token_from_a_secret():
+    """Every Ray container runs with RAY_AUTH_MODE=token and the one RAY_AUTH_TOKEN of a Secret, so the GCS,
+    raylets, dashboard and metrics export refuse clients without it, and every node can join."""
+    cluster = yaml.safe_load((ROOT / "deploy" / "rayservice.yaml").read_text())["spec"]["rayClusterConfig"]
+    templates = [cluster["headGroupSpec"]["template"], *(g["template"] for g in cluster["workerGroupSpecs"])]
+    for template in templates:
+        for c in template["spec"]["containers"]:
+            env = {e["name"]: e for e in c["env"]}
+            assert env["RAY_AUTH_MODE"]["value"] == "token", c["name"]
+            assert env["RAY_AUTH_TOKEN"]["valueFrom"]["secretKeyRef"] == {"name": "planner-ray-auth",
+                                                                          "key": "auth_token"}, c["name"]

@@ -74,6 +74,19 @@ def listening_sockets(root: int) -> list[tuple[str, int, str]]:
     return found
 
 
+def _gcs_address(root: int) -> str:
+    """host:port of the GCS of `root`'s process tree: the raylet's --gcs-address (the GCS itself takes port 0)."""
+    for pid in _process_tree(root):
+        try:
+            args = open(f"/proc/{pid}/cmdline").read().split("\0")
+        except OSError:
+            continue
+        for a in args:
+            if a.startswith("--gcs-address="):
+                return a.split("=", 1)[1]
+    raise AssertionError("no raylet in the process tree")
+
+
 def _loopback(address: str) -> bool:
     ip = ipaddress.ip_address(address)
     return ip.is_loopback or (ip.version == 6 and ip.ipv4_mapped is not None and ip.ipv4_mapped.is_loopback)
@@ -82,8 +95,8 @@ def _loopback(address: str) -> bool:
 @pytest.mark.slow
 def test_serve_ray_on_loopback_listens_on_loopback_only(ckpt):
     """`planner-service serve --ray --host 127.0.0.1`: every port of the cluster it starts (GCS, raylet, workers,
-    agents, Serve's proxy and replicas) listens on loopback, none on 0.0.0.0 or ::; it plans, and drains on
-    SIGTERM with status 0."""
+    agents, Serve's proxy and replicas) listens on loopback, none on 0.0.0.0 or ::; its GCS refuses a client
+    without the cluster's token; it plans, and drains on SIGTERM with status 0."""
     port = _free_port()
     env = {**os.environ, "PLANNER_WARMUP_ITERS": "1", "PLANNER_DEFAULT_TIMEOUT_MS": "10000"}
     env.pop(binding.SINGLE_NODE_ENV, None)
@@ -111,6 +124,13 @@ def test_serve_ray_on_loopback_listens_on_loopback_only(ckpt):
         assert {"gcs_server", "raylet"} <= names and any(p == port for _, p, _ in sockets), sockets
         exposed = [s for s in sockets if not _loopback(s[0])]
         assert not exposed, f"listening beyond loopback: {exposed}"
+        gcs = _gcs_address(proc.pid)
+        for client_env in ({"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": "not-the-token"},
+                           {"RAY_AUTH_MODE": "disabled", "HOME": "/nonexistent"}):  # a wrong token, or none
+            joined = subprocess.run([sys.executable, "-c", f"import ray; ray.init(address={gcs!r})"],
+                                    env={**os.environ, binding.SINGLE_NODE_ENV: "0", **client_env},
+                                    capture_output=True, text=True, timeout=60)
+            assert joined.returncode != 0 and "AuthenticationError" in joined.stderr, joined.stderr[-2000:]
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(120) == 0
     finally:
@@ -121,8 +141,15 @@ def test_serve_ray_on_loopback_listens_on_loopback_only(ckpt):
 
 def test_local_cluster_options_keep_a_loopback_node_and_leave_a_given_cluster_alone(monkeypatch):
     monkeypatch.delenv(binding.SINGLE_NODE_ENV, raising=False)
+    monkeypatch.delenv(binding.AUTH_MODE_ENV, raising=False)
     binding.prepare("127.0.0.1", address=None)
-    assert os.environ[binding.SINGLE_NODE_ENV] == "0"
+    assert os.environ[binding.SINGLE_NODE_ENV] == "0" and os.environ[binding.AUTH_MODE_ENV] == "token"
+    monkeypatch.setenv(binding.AUTH_MODE_ENV, "disabled")
+    binding.prepare("127.0.0.1", address=None)
+    assert os.environ[binding.AUTH_MODE_ENV] == "disabled"  # the operator's explicit choice stands
+    monkeypatch.delenv(binding.AUTH_MODE_ENV)
+    binding.prepare("127.0.0.1", address="ray://head:10001")
+    assert binding.AUTH_MODE_ENV not in os.environ  # a given cluster has its own mode
     monkeypatch.delenv(binding.SINGLE_NODE_ENV)
     for host in ("0.0.0.0", "10.1.2.3"):
         binding.prepare(host, address=None)

@@ -12,6 +12,7 @@ import socket
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -28,8 +29,8 @@ from ray import serve  # noqa: E402
 
 from planner_service.ray.deploy import (  # noqa: E402
     APP_NAME, PROXY_CALLBACK, PROXY_CALLBACK_ENV, app_builder, build, parse_autoscale, replica_options)
-from planner_service.ray.metrics import merge  # noqa: E402
-from planner_service.ray.router import rendezvous_rank, vehicle_id  # noqa: E402
+from planner_service.ray.metrics import fresh, merge, stale_after_s  # noqa: E402
+from planner_service.ray.router import SessionPlaces, rendezvous_rank, vehicle_id  # noqa: E402
 from planner_service.server.metrics import Metrics
 from planner_service.cli import main
 from planner_service.server.app import create_app
@@ -54,6 +55,32 @@ def test_rendezvous_spreads_vehicles_and_a_lost_replica_moves_only_its_own():
     assert moved and all(owner[v] == "b2" for v in moved)
     assert len(moved) == counts[1]
     assert rendezvous_rank("car-1", replicas) == rendezvous_rank("car-1", list(reversed(replicas)))
+
+
+def test_a_vehicle_stays_with_its_session_and_moves_once_when_its_replica_dies():
+    clock = [0.0]
+    places = SessionPlaces(ttl_s=30.0, max_vehicles=1000, clock=lambda: clock[0])
+    vehicles = [f"car-{i}" for i in range(200)]
+    first = {v: places.place(v, ["a1", "b2"]) for v in vehicles}
+    assert first == {v: rendezvous_rank(v, ["a1", "b2"])[0] for v in vehicles}  # new vehicles: rendezvous
+    clock[0] += 0.5
+    moved = {v: places.place(v, ["b2"]) for v in vehicles}  # a1 died
+    assert set(moved.values()) == {"b2"}
+    for _ in range(3):  # the replacement c3 comes up and outscores b2 for about half: nobody moves back
+        clock[0] += 0.5
+        assert {v: places.place(v, ["b2", "c3"]) for v in vehicles} == moved
+    newcomers = [f"van-{i}" for i in range(200)]
+    assert {places.place(v, ["b2", "c3"]) for v in newcomers} == {"b2", "c3"}  # new vehicles use it
+    clock[0] += 31.0  # idle past the replicas' session ttl: the history is gone, placed afresh
+    assert places.place("car-0", ["b2", "c3"]) == rendezvous_rank("car-0", ["b2", "c3"])[0]
+    assert len(places._places) <= 1000  # bounded: the least recently seen go first
+
+
+def test_another_replicas_series_leave_the_scrape_after_the_stale_time():
+    stale_s = stale_after_s(0.5)
+    others = {"alive": (99.6, b"a 1\n"), "dead": (100.0 - stale_s - 0.1, b"b 1\n")}
+    assert fresh(others, stale_s, now=100.0) == {"alive": b"a 1\n"}
+    assert stale_after_s(5.0) <= 15.0  # the default push: within one 15 s scrape interval
 
 
 def test_vehicle_paths_route_by_vehicle_and_the_rest_do_not():
@@ -301,10 +328,12 @@ def test_metrics_of_every_replica_reach_one_scrape(cluster, settings, images):
 
 
 @pytest.mark.slow
-def test_a_killed_replica_moves_its_vehicles_with_a_reset_and_fails_only_its_inflight(cluster, settings, images):
-    """8 vehicles stream back to back (one request each in flight at any time); one replica's actor is killed. Its
-    in-flight requests (at most one per vehicle) are answered 503 not_ready + Retry-After, every other answer is
-    200, and a vehicle's history restarts exactly when it changed replica."""
+def test_a_killed_replica_moves_its_vehicles_once_and_fails_only_its_inflight(cluster, settings, images):
+    """8 vehicles stream back to back (one request each in flight at any time); one replica's actor is killed and
+    Ray starts a replacement. The victim's in-flight requests (at most one per vehicle) are answered 503 not_ready
+    + Retry-After, every other answer is 200; its vehicles reset once, on the survivor, and stay there when the
+    replacement comes up (which would outscore the survivor for about half of them); its series leave /metrics
+    within the stale time."""
     deploy(settings, replicas=2)
     ids = wait_replicas(2)
     vehicles = spread(ids, 4)
@@ -318,6 +347,11 @@ def test_a_killed_replica_moves_its_vehicles_with_a_reset_and_fails_only_its_inf
             log[v].append((sent, tick(cluster, images, v, t)))
             t += 1
 
+    def victim_series() -> bool:  # in a scrape's answer (a scrape that failed says nothing: True)
+        r = httpx.get(cluster + "/metrics", headers=AUTH, timeout=30)
+        return r.status_code != 200 or f'replica="{victim}"' in r.text
+
+    _wait(victim_series, 30, "the victim's series never reached a scrape")
     with ThreadPoolExecutor(8) as pool:
         streams = [pool.submit(stream, v) for v in vehicles]
         _wait(lambda: all(len(x) >= 2 for x in log.values()), 60, "the vehicles did not start")
@@ -325,6 +359,11 @@ def test_a_killed_replica_moves_its_vehicles_with_a_reset_and_fails_only_its_inf
         ray.kill(ray.get_actor(f"SERVE_REPLICA::{APP_NAME}#planner#{victim}", namespace="serve"), no_restart=True)
         _wait(lambda: all(any(sent > killed + 1 and r.status_code == 200 for sent, r in x) for x in log.values()),
               60, "not every vehicle was served after the kill")
+        _wait(lambda: not victim_series(), stale_after_s(0.5) + 10, "the dead replica's series stayed in /metrics")
+        replacement = wait_replicas(2) - ids
+        up = time.monotonic()
+        _wait(lambda: all(sum(sent > up for sent, _ in x) >= 3 for x in log.values()), 60,
+              "no ticks after the replacement came up")
         stop.set()
         for f in streams:
             f.result()
@@ -332,6 +371,7 @@ def test_a_killed_replica_moves_its_vehicles_with_a_reset_and_fails_only_its_inf
     for v in vehicles:
         last = None  # the replica of the vehicle's last plan
         owner = log[v][0][1].headers["x-planner-replica"]
+        resets = 0
         for sent, r in log[v]:
             if r.status_code != 200:  # the request that was on the dead replica when it died
                 assert owner == victim and sent < killed + 1, (v, r.status_code, r.text)
@@ -342,10 +382,11 @@ def test_a_killed_replica_moves_its_vehicles_with_a_reset_and_fails_only_its_inf
             where, body = r.headers["x-planner-replica"], r.json()
             assert body["history_reset"] == (where != last), (v, where, last, body)
             assert where != victim or sent < killed + 1
+            assert where not in replacement, (v, where)  # nobody moves back onto the replacement
+            resets += body["history_reset"]
             last = where
         assert sum(r.status_code != 200 for _, r in log[v]) <= 1  # one request in flight per vehicle
-        if owner == victim:
-            assert last != victim  # moved on, with a reset (checked above)
+        assert resets == (2 if owner == victim else 1), (v, resets)  # its first tick, and one move at most
     assert 1 <= lost <= 4
     assert (ids - {victim}) <= replicas()
 
@@ -448,6 +489,9 @@ def test_a_stopped_replica_finishes_its_inflight_and_queued_plans(cluster, setti
     assert {r.headers["x-planner-replica"] for r, _ in held} == {rid}
     assert all(r.status_code == 404 for r, _ in answers if "x-planner-replica" not in r.headers)
     assert sum(done > stopping for _, done in held) >= 2 and not replicas()
+    logs = Path(ray._private.worker._global_node.get_logs_dir_path()) / "serve"
+    (replica_log,) = logs.glob(f"replica_{APP_NAME}_planner_{rid}*.log")
+    assert "Traceback" not in replica_log.read_text()  # the drain, the hub's goodbye included, logs none
 
 
 @pytest.mark.slow

@@ -8,6 +8,11 @@ address, and so those listeners, on 127.0.0.1. Ray reads it when it is imported,
 (the CLI calls it before importing deploy.py), and the cluster's processes inherit it. Each Serve replica's
 inter-deployment gRPC server, which Ray binds to `[::]` whatever the node, is moved onto the node's address by
 `bind_replica_grpc_to_node` (the replicas call it first). Imports Ray only inside that function.
+
+Every Ray API of the cluster (GCS, raylets, the dashboard and metrics exports) wants Ray's own bearer token:
+`prepare` sets `RAY_AUTH_MODE=token` for the local cluster unless the environment says otherwise (Ray 2.61's
+default too; 2.52-2.60 left it off), and Ray keeps the token in `~/.ray/auth_token`, made on first use.
+A cluster that is given (`--address`) has its own mode and token, which this process must share.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import ipaddress
 import os
 
 SINGLE_NODE_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"  # "0": single-node, the node address is never rewritten
+AUTH_MODE_ENV = "RAY_AUTH_MODE"  # "token": Ray's own APIs want the cluster's token
 
 
 def is_loopback(host: str) -> bool:
@@ -28,7 +34,10 @@ def is_loopback(host: str) -> bool:
 
 
 def prepare(host: str, address: str | None) -> None:
-    """Before Ray is imported: a local cluster (`address` None) for a loopback `host` stays on loopback."""
+    """Before Ray is imported: a local cluster (`address` None) wants Ray's token, and for a loopback `host` stays
+    on loopback."""
+    if address is None:
+        os.environ.setdefault(AUTH_MODE_ENV, "token")
     if address is None and is_loopback(host):
         os.environ[SINGLE_NODE_ENV] = "0"
 

@@ -19,10 +19,12 @@ import signal
 import threading
 
 from ray import serve
+from ray.serve.config import RequestRouterConfig
 
 from planner_service.ray import binding
-from planner_service.ray.metrics import MetricsHub
+from planner_service.ray.metrics import MetricsHub, stale_after_s
 from planner_service.ray.replica import PlannerReplica
+from planner_service.ray.router import VehicleAffinityRouter
 from planner_service.server.settings import Settings
 
 PROXY_CALLBACK_ENV = "RAY_SERVE_HTTP_PROXY_CALLBACK_IMPORT_PATH"
@@ -41,13 +43,20 @@ def parse_autoscale(text: str) -> tuple[int, int]:
     return int(lo), int(hi)
 
 
+def router_config(settings: Settings) -> RequestRouterConfig:
+    """The vehicle-affinity router, remembering a vehicle's replica as long as the replicas keep its session."""
+    return RequestRouterConfig(request_router_class=VehicleAffinityRouter,
+                               request_router_kwargs={"session_ttl_s": settings.session_ttl_s})
+
+
 def replica_options(settings: Settings, *, replicas: int | None = None, autoscale: tuple[int, int] | None = None,
                     cpus_per_replica: float = 1.0) -> dict:
     """Deployment options of the planner: resources by device, replica count or autoscaling, drain time."""
     actor = {"num_cpus": cpus_per_replica}
     if settings.device.startswith("cuda"):
         actor["num_gpus"] = 1
-    opts = {"ray_actor_options": actor, "graceful_shutdown_timeout_s": settings.drain_timeout_s + 5}
+    opts = {"ray_actor_options": actor, "graceful_shutdown_timeout_s": settings.drain_timeout_s + 5,
+            "request_router_config": router_config(settings)}
     if autoscale is not None:
         lo, hi = autoscale
         opts["autoscaling_config"] = {"min_replicas": lo, "initial_replicas": max(lo, 1), "max_replicas": hi,
@@ -62,7 +71,7 @@ def build(settings: Settings, *, replicas: int | None = None, autoscale: tuple[i
           cpus_per_replica: float = 1.0, metrics_push_s: float = 5.0, **options):
     """The bound application. The replicas get the settings given here (flags and PLANNER_* as resolved now);
     `options` override the planner deployment's options (`autoscaling_config`, `max_ongoing_requests`, ...)."""
-    hub = MetricsHub.bind(stale_s=max(30.0, 6 * metrics_push_s))
+    hub = MetricsHub.bind(stale_s=stale_after_s(metrics_push_s))
     planner = PlannerReplica.options(**{**replica_options(settings, replicas=replicas, autoscale=autoscale,
                                                           cpus_per_replica=cpus_per_replica), **options})
     return planner.bind(settings.model_dump(exclude_unset=True), hub, metrics_push_s)
@@ -73,8 +82,9 @@ def app_builder(args: dict):
     the rest) and optionally `metrics_push_s`; replica counts and resources come from the config's deployments."""
     args = dict(args)
     push_s = float(args.pop("metrics_push_s", 5.0))
-    Settings(**args)  # refuse a bad field here, at deploy time, not in every replica
-    return PlannerReplica.bind(args, MetricsHub.bind(stale_s=max(30.0, 6 * push_s)), push_s)
+    settings = Settings(**args)  # refuse a bad field here, at deploy time, not in every replica
+    planner = PlannerReplica.options(request_router_config=router_config(settings))
+    return planner.bind(args, MetricsHub.bind(stale_s=stale_after_s(push_s)), push_s)
 
 
 def run(settings: Settings, *, replicas: int | None = None, autoscale: tuple[int, int] | None = None,

@@ -18,6 +18,13 @@ from ray import serve
 
 from planner_service.ray import binding
 
+HUB_TIMEOUT_S = 2.0  # a handle call waits for a hub replica; at shutdown there may be none
+
+
+def stale_after_s(push_s: float) -> float:
+    """How old another replica's last push may be and still be served: two missed pushes and a slow one."""
+    return 2.5 * push_s + HUB_TIMEOUT_S
+
 
 def merge(texts: dict[str, bytes]) -> bytes:
     """Prometheus texts by replica -> one text, each sample labelled `replica`, families merged by name."""
@@ -35,6 +42,12 @@ def merge(texts: dict[str, bytes]) -> bytes:
     return generate_latest(registry)
 
 
+def fresh(others: dict[str, tuple[float, bytes]], stale_s: float, now: float) -> dict[str, bytes]:
+    """replica -> (when it pushed, text) -> the texts pushed within `stale_s` of `now`: a dead replica's series
+    leave the very next scrape after that."""
+    return {name: text for name, (pushed, text) in others.items() if now - pushed <= stale_s}
+
+
 class _Families:
     def __init__(self, families):
         self.families = families
@@ -48,18 +61,18 @@ class _Families:
 class MetricsHub:
     """The latest metrics text of every planner replica (one small CPU-less replica per application)."""
 
-    def __init__(self, stale_s: float = 30.0):
+    def __init__(self, stale_s: float = stale_after_s(5.0)):
         binding.bind_replica_grpc_to_node()  # before Serve starts this replica's gRPC server
         self.stale_s = stale_s
         self.texts: dict[str, tuple[float, bytes]] = {}  # replica -> (time.monotonic() of the push, text)
 
-    def exchange(self, replica: str, text: bytes) -> dict[str, bytes]:
-        """Store `replica`'s text; the other live replicas' latest texts."""
+    def exchange(self, replica: str, text: bytes) -> dict[str, tuple[float, bytes]]:
+        """Store `replica`'s text; the other live replicas' latest texts with their age in seconds."""
         now = time.monotonic()
         self.texts[replica] = (now, text)
         for name in [n for n, (t, _) in self.texts.items() if now - t > self.stale_s]:
             del self.texts[name]
-        return {n: text for n, (_, text) in self.texts.items() if n != replica}
+        return {n: (now - t, text) for n, (t, text) in self.texts.items() if n != replica}
 
     def forget(self, replica: str) -> None:
         self.texts.pop(replica, None)

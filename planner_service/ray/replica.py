@@ -19,12 +19,13 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
 
 from ray import serve
 from ray.serve.config import RequestRouterConfig
 
 from planner_service.ray import binding
-from planner_service.ray.metrics import merge
+from planner_service.ray.metrics import HUB_TIMEOUT_S, fresh, merge, stale_after_s
 from planner_service.ray.proxy import REPLICA_HEADER
 from planner_service.ray.router import VehicleAffinityRouter
 from planner_service.server.app import create_app
@@ -33,7 +34,6 @@ from planner_service.server.settings import Settings
 log = logging.getLogger(__name__)
 
 _STARTING = ("loading", "warming")
-HUB_TIMEOUT_S = 2.0  # a handle call waits for a hub replica; at shutdown there may be none
 
 
 class ReplicaApp:
@@ -41,8 +41,8 @@ class ReplicaApp:
 
     def __init__(self, app, name: str, hub=None, push_s: float = 5.0):
         self.app, self.rt, self.name = app, app.state.runtime, name
-        self.hub, self.push_s = hub, push_s
-        self.others: dict[str, bytes] = {}  # the other replicas' latest metrics texts, from the hub
+        self.hub, self.push_s, self.stale_s = hub, push_s, stale_after_s(push_s)
+        self.others: dict[str, tuple[float, bytes]] = {}  # other replica -> (monotonic time of its push, text)
         self._pusher: asyncio.Task | None = None
 
     async def __call__(self, scope, receive, send):
@@ -63,7 +63,7 @@ class ReplicaApp:
                 held["body"] += message.get("body", b"")
                 if message.get("more_body"):
                     return
-                body = await asyncio.to_thread(merge, {self.name: held["body"], **self.others})  # off the loop
+                body = await asyncio.to_thread(merge, {self.name: held["body"], **fresh(self.others, self.stale_s, time.monotonic())})  # off the loop
                 headers = [(k, v) for k, v in held["start"]["headers"] if k.lower() != b"content-length"]
                 await send({**held["start"], "headers": [*headers, (b"content-length", str(len(body)).encode())]})
                 message = {"type": "http.response.body", "body": body}
@@ -90,8 +90,10 @@ class ReplicaApp:
     async def _push_metrics(self) -> None:
         while True:
             try:
-                self.others = await asyncio.wait_for(self.hub.exchange.remote(self.name, self.rt.metrics.render()),
-                                                     HUB_TIMEOUT_S)
+                others = await asyncio.wait_for(self.hub.exchange.remote(self.name, self.rt.metrics.render()),
+                                                HUB_TIMEOUT_S)
+                now = time.monotonic()
+                self.others = {n: (now - age, text) for n, (age, text) in others.items()}
             except Exception:  # noqa: BLE001 - metrics never take the replica down; the next push retries
                 log.warning("metrics push to the hub failed", exc_info=True)
             await asyncio.sleep(self.push_s)
@@ -102,9 +104,10 @@ class ReplicaApp:
         self._pusher.cancel()
         self._pusher = None
         try:
-            await asyncio.wait_for(self.hub.forget.remote(self.name), HUB_TIMEOUT_S)  # the hub may be gone
-        except Exception:  # noqa: BLE001 - the hub drops a silent replica after its stale time anyway
-            log.warning("could not remove this replica's metrics from the hub", exc_info=True)
+            await asyncio.wait_for(self.hub.forget.remote(self.name), HUB_TIMEOUT_S)
+        except Exception as e:  # noqa: BLE001 - the hub is going too (an application delete stops both at once)
+            log.info("the metrics hub did not take this replica's goodbye (%s); its series leave every scrape "
+                     "within %.1f s anyway", type(e).__name__, self.stale_s)
 
 
 @serve.deployment(
@@ -114,7 +117,7 @@ class ReplicaApp:
     health_check_timeout_s=10,
     graceful_shutdown_wait_loop_s=0.5,
     graceful_shutdown_timeout_s=35,  # > drain_timeout_s (30): in-flight and queued plans finish
-    request_router_config=RequestRouterConfig(request_router_class=VehicleAffinityRouter),
+    request_router_config=RequestRouterConfig(request_router_class=VehicleAffinityRouter),  # deploy.py sets its ttl
 )
 @serve.ingress()
 class PlannerReplica:

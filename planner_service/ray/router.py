@@ -1,20 +1,23 @@
-"""Ray Serve request router: a streaming vehicle sticks to one replica, everything else goes to the least loaded.
+"""Ray Serve request router: a streaming vehicle stays with its session's replica, the rest go to the least loaded.
 
 Runs inside Ray Serve's HTTP proxy (and any deployment handle), so it imports neither torch nor the app.
 
-- `/v1/vehicles/{vehicle_id}...` (streaming plans and DELETE): rendezvous hashing. Each live replica scores
-  blake2b(vehicle_id, replica unique id); the vehicle's owner is the highest score. The vehicle stays there while
-  that replica lives; when it dies, is drained or scaled away only its own vehicles move (each to its next best
-  score), and when a replica joins it takes the vehicles it now outscores for (about 1/N of them). A moved vehicle
-  starts a new history on its new replica and that answer says `history_reset: true` (back within
-  `session_max_gap_s` on a replica that still holds its history, it continues that one, the frames in between
-  skipped as lost frames are). Affinity is strict: when the owner is at `max_ongoing_requests` the request waits
-  for a slot there (with backoff) rather than start a second history elsewhere; the replica's own queue limit and
-  deadlines answer overload with 503.
+- `/v1/vehicles/{vehicle_id}...` (streaming plans and DELETE): the replica that holds the vehicle's session
+  first. A vehicle this router has not seen, or not within `session_ttl_s` (the replicas' own idle time after
+  which they forget a session), goes to its rendezvous owner: each live replica scores blake2b(vehicle_id,
+  replica unique id) and the highest wins, so every proxy of a cluster places it alike. After that it stays on
+  that replica while the replica lives, even when one joins that it would now score higher for: a move costs its
+  history. When its replica dies, drains or is scaled away it moves once, to its best live replica, and that
+  answer says `history_reset: true`; the replacement replica that comes up later takes new vehicles, not it.
+  Affinity is strict: when the replica is at `max_ongoing_requests` the request waits for a slot there (with
+  backoff) rather than start a second history elsewhere; the replica's own queue limit and deadlines answer
+  overload with 503.
 - Any other path (`/v1/plan`, `/v2/...`, `/metrics`): the replica with the fewest ongoing requests (Ray's
   queue-length cache, probing replicas whose entry is stale), ties broken at random.
 
-The hash is stable across processes (not Python's salted `hash`), so every proxy of a cluster agrees.
+The hash is stable across processes (not Python's salted `hash`). Where a vehicle lives is each proxy's own
+memory (bounded: the `MAX_VEHICLES` most recent): a vehicle whose ticks reach one proxy (one HTTP endpoint per
+cluster, as the manifests deploy) follows its session; a proxy that restarts places vehicles by rendezvous again.
 The path is read from the proxy's request argument (the pickled ASGI scope Ray sends to the replica).
 """
 
@@ -24,10 +27,13 @@ import hashlib
 import pickle
 import random
 import re
+import time
+from collections import OrderedDict
 
 from ray.serve.request_router import PendingRequest, RequestRouter, RunningReplica
 
 _VEHICLE_PATH = re.compile(r"^/v1/vehicles/([^/]+)")
+MAX_VEHICLES = 100_000  # vehicles whose replica a proxy remembers (about 100 B each)
 
 
 def vehicle_id(path: str) -> str | None:
@@ -55,8 +61,32 @@ def request_path(pending: PendingRequest | None) -> str | None:
     return scope.get("path") if isinstance(scope, dict) else None
 
 
+class SessionPlaces:
+    """vehicle id -> the replica that holds its session, forgotten after `ttl_s` idle; the oldest beyond
+    `max_vehicles` go first."""
+
+    def __init__(self, ttl_s: float = 30.0, max_vehicles: int = MAX_VEHICLES, clock=time.monotonic):
+        self.ttl_s, self.max_vehicles, self.clock = ttl_s, max_vehicles, clock
+        self._places: OrderedDict[str, tuple[str, float]] = OrderedDict()  # least recently used first
+
+    def place(self, vid: str, live: list[str]) -> str:
+        """The replica for `vid` among the `live` replica ids: where its session is, while that one lives and the
+        session is fresh; else its rendezvous owner, remembered."""
+        now = self.clock()
+        held = self._places.pop(vid, None)
+        replica = held[0] if held and held[0] in live and now - held[1] <= self.ttl_s else rendezvous_rank(vid, live)[0]
+        self._places[vid] = (replica, now)
+        while len(self._places) > self.max_vehicles:
+            self._places.popitem(last=False)
+        return replica
+
+
 class VehicleAffinityRouter(RequestRouter):
-    """Streaming vehicles by rendezvous hash over the live replicas; the rest to the least loaded."""
+    """Streaming vehicles to the replica that holds their session (rendezvous hash for new ones); the rest to the
+    least loaded."""
+
+    def initialize_state(self, session_ttl_s: float = 30.0, **kwargs):
+        self.places = SessionPlaces(session_ttl_s)
 
     async def choose_replicas(self, candidate_replicas: list[RunningReplica],
                               pending_request: PendingRequest | None = None) -> list[list[RunningReplica]]:
@@ -69,4 +99,4 @@ class VehicleAffinityRouter(RequestRouter):
         if vid is None:  # one round of all of them: the lowest queue length wins, ties at random
             return [random.sample(candidate_replicas, len(candidate_replicas))]
         by_id = {r.replica_id.unique_id: r for r in candidate_replicas}
-        return [[by_id[rendezvous_rank(vid, list(by_id))[0]]]]
+        return [[by_id[self.places.place(vid, list(by_id))]]]
