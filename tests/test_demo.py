@@ -435,7 +435,7 @@ def test_a_following_scene_adds_one_slower_vehicle_ahead_and_the_expert_brakes_b
 
 
 def test_eval_demo_checks_joint_against_cached_on_two_branches_and_says_so_when_stripped(ckpt, tmp_path):
-    kw = dict(scenes_n=2, episodes=1, seconds=1.0, steps=[2], joint_scenes=1, batch=2)
+    kw = dict(scenes_n=2, episodes=1, seconds=1.0, steps=[2], joint_scenes=1, batch=2, state_only_steps=0)
     full = evaluate(ckpt, **kw)
     assert full["joint_vs_cached"]["within_tolerance"] and "joint_vs_cached_skipped" not in full
     strip_checkpoint(ckpt, tmp_path / "deploy")

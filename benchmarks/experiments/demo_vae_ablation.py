@@ -96,8 +96,8 @@ def main(argv=None) -> dict:
     ch, cw = (int(v) for v in args.crop.split("x"))
     seeds = split_seeds("train", args.train_episodes + args.probe_episodes)
     t0 = time.time()
-    train_data = autoencoder.mosaic_histories(cfg, seeds[:args.train_episodes], list(range(3, 40, 3)))
-    probe_data = autoencoder.mosaic_histories(cfg, seeds[args.train_episodes:], [9, 21, 33])
+    train_data = autoencoder.mosaic_histories(cfg, seeds[:args.train_episodes], list(range(3, 40, 3)), "direct")
+    probe_data = autoencoder.mosaic_histories(cfg, seeds[args.train_episodes:], [9, 21, 33], "direct")  # as recorded
     log.info("rendered %d + %d samples in %.0f s", len(train_data), len(probe_data), time.time() - t0)
     fixed = autoencoder.seeded_vae(cfg)
     result = {"device": device_name("cpu"), "argv": list(argv if argv is not None else sys.argv[1:]),

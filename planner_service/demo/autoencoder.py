@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from planner_service.config import PlannerConfig, torch_dtype
-from planner_service.demo.cameras import Scene, render_mosaic, view_rig
+from planner_service.demo.cameras import Mosaics, Scene
 from planner_service.demo.data import split_seeds, targets
 from planner_service.demo.world import perturbed_episode
 from planner_service.model.seeded import seeded_model
@@ -88,10 +88,12 @@ def seeded_vae(cfg: PlannerConfig) -> WanVAE:
     return vae.eval()
 
 
-def mosaic_histories(cfg: PlannerConfig, seeds: list[int], ticks: list[int]) -> list[dict]:
-    """Mosaic histories (history, H, W, 3) uint8 at `ticks` of the disturbed expert's episodes, with the probe's
-    labels (curvature 10-40 m ahead x 100, lateral offset in the lane, the expert's lateral position at 4 s)."""
-    out, cams, n = [], view_rig(cfg), cfg.history
+def mosaic_histories(cfg: PlannerConfig, seeds: list[int], ticks: list[int], image_path: str = "service"
+                     ) -> list[dict]:
+    """Mosaic histories (history, H, W, 3) uint8 at `ticks` of the disturbed expert's episodes (by `image_path`,
+    `cameras.Mosaics`), with the probe's labels (curvature 10-40 m ahead x 100, lateral offset in the lane, the
+    expert's lateral position at 4 s)."""
+    out, render, n = [], Mosaics(cfg, image_path), cfg.history
     for seed in seeds:
         ep = perturbed_episode(seed, max(ticks) + 1, 12)
         scene = Scene(ep.road)
@@ -99,7 +101,7 @@ def mosaic_histories(cfg: PlannerConfig, seeds: list[int], ticks: list[int]) -> 
         for k in ticks:
             for j in range(k - n + 1, k + 1):
                 if j not in frames:
-                    frames[j] = render_mosaic(ep.frames[j], scene, cams)
+                    frames[j] = render(ep.frames[j], scene)
             f = ep.frames[k]
             lane_c = float(ep.road.lane_offset(ep.road.lane_of(f.d)))
             ahead = float(np.mean(ep.road.curvature_at(f.s + np.arange(10.0, 40.0, 2.0))))
@@ -167,12 +169,12 @@ def load(path: str | Path, cfg: PlannerConfig) -> tuple[PlannerConfig, dict[str,
 
 
 def make(path: str | Path, cfg: PlannerConfig, minutes: float, episodes: int = 60, seed: int = 0,
-         max_steps: int | None = None) -> Path:
+         max_steps: int | None = None, image_path: str = "service") -> Path:
     """Render `episodes` training episodes, train, calibrate the statistics, save to `path` (unless it exists)."""
     path = Path(path)
     if path.exists():
         return path
-    data = mosaic_histories(cfg, split_seeds("train", episodes), list(range(3, 40, 3)))
+    data = mosaic_histories(cfg, split_seeds("train", episodes), list(range(3, 40, 3)), image_path)
     vae, history = train(cfg, data, minutes, seed=seed, max_steps=max_steps)
     mean, std = latent_stats(vae, data[::4])
     return save(vae, mean, std, path, history)

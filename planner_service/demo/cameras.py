@@ -10,6 +10,13 @@ intrinsics are those of the 1920x1080 image after the service's resize-to-cover 
 Camera frame: x right, y down, z along the optical axis; pixel u = cx + f x / z, v = cy + f y / z, with (cx, cy)
 the image centre in continuous pixel coordinates (pixel i covers [i, i + 1)).
 
+Image paths (`Mosaics`): "service", the default everywhere (training data, `eval-demo`), renders each view at the
+rig's 1920x1080, JPEG-encodes it as `drive` sends it and builds the mosaic with the service's own decode, resize
+and crop (`planner_service.preprocess.decode_camera_set`, its default fast decode), so the model is trained and
+evaluated on the pixels a client's request gives it; "direct" renders straight at the view size (about 4.5x
+cheaper, but 3.6 of 255 off on average and 13% of the values more than 8 off the service's pixels:
+benchmarks/results/experiments/demo-image-path-cpu.md), the path the checkpoints before it were trained on.
+
 Rendering: flat ground (grass) below the horizon and sky above; the road as ground quads (asphalt, curbs,
 verges, solid edge lines and dashed lane lines) clipped at the near plane and filled with `cv2.fillPoly`;
 other vehicles as the convex hulls of their boxes, far to near. Output is uint8 RGB.
@@ -23,9 +30,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from planner_service.config import CAMERAS
+from planner_service.config import CAMERAS, require
+from planner_service.demo import IMAGE_PATHS
 from planner_service.demo.world import (CAR_HEIGHT, CAR_LENGTH, CAR_WIDTH, CURB_WIDTH, LANE_WIDTH, REAR_OVERHANG,
                                         VERGE_WIDTH, Frame, Road)
+from planner_service.preprocess import decode_camera_set
 
 SENSOR_W, SENSOR_H = 1920, 1080
 HFOV_DEG = 70.0
@@ -33,6 +42,7 @@ NEAR = 0.3  # metres: the near clipping plane
 BEHIND, AHEAD = 70.0, 110.0  # metres of road drawn around the ego
 STRIP = 2.0  # metres per road quad
 SHIFT = 3  # fillPoly sub-pixel bits
+JPEG_QUALITY = 90  # the rig's (and `drive`'s) JPEG encoding
 
 # name: (x, y, z, yaw deg) in the ego's rear-axle frame (x forward, y left, z up)
 RIG: dict[str, tuple[float, float, float, float]] = {
@@ -226,10 +236,27 @@ def render_mosaic(frame: Frame, scene: Scene, cams: list[Camera], blank: set[str
     return np.concatenate(render_views(frame, scene, cams, blank), axis=1)
 
 
-def jpeg_views(frame: Frame, scene: Scene, cams: list[Camera], quality: int = 90) -> dict[str, bytes]:
+def jpeg_views(frame: Frame, scene: Scene, cams: list[Camera], quality: int = JPEG_QUALITY,
+               blank: set[str] = frozenset()) -> dict[str, bytes]:
     """JPEG bytes per camera (rendered at the cameras' size, e.g. 1920x1080 for the service)."""
     out = {}
-    for cam, img in zip(cams, render_views(frame, scene, cams)):
+    for cam, img in zip(cams, render_views(frame, scene, cams, blank)):
         ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
         out[cam.name] = buf.tobytes()
     return out
+
+
+class Mosaics:
+    """A planner config's mosaic of the world at a frame, by one of `IMAGE_PATHS`: "service" (the rig's
+    1920x1080 JPEGs through the service's decode, resize and crop) or "direct" (rendered at the view size)."""
+
+    def __init__(self, cfg, path: str = "service"):
+        require(path in IMAGE_PATHS, f"image path {path!r} is not one of {IMAGE_PATHS}")
+        self.cfg, self.path = cfg, path
+        self.cams = rig(cameras=cfg.cameras) if path == "service" else view_rig(cfg)
+
+    def __call__(self, frame: Frame, scene: Scene, blank: set[str] = frozenset()) -> np.ndarray:
+        """uint8 (view_h, mosaic_w, 3) RGB, views in the config's camera order; cameras in `blank` black."""
+        if self.path == "direct":
+            return render_mosaic(frame, scene, self.cams, blank)
+        return decode_camera_set(jpeg_views(frame, scene, self.cams, blank=blank), self.cfg)

@@ -10,6 +10,7 @@ import argparse
 import logging
 
 from planner_service.config import PRESETS
+from planner_service.demo import IMAGE_PATHS
 
 PRESET_NAMES = list(PRESETS)
 
@@ -29,7 +30,7 @@ def _train_demo(args: argparse.Namespace) -> int:
                progress_bar=not args.no_progress, vae_minutes=args.vae_minutes, vae_steps=args.vae_steps,
                vae_episodes=args.vae_episodes,
                dagger=args.dagger, dagger_episodes=args.dagger_episodes, dagger_skip=args.dagger_skip,
-               leader_episodes=args.leader_episodes)
+               leader_episodes=args.leader_episodes, image_path=args.image_path)
     print(f"wrote {last}")
     return 0
 
@@ -92,6 +93,10 @@ def add_demo_commands(command) -> None:
                    help="start after the first N DAgger seeds (the roads earlier rounds drove)")
     p.add_argument("--leader-episodes", type=int, default=0,
                    help="add this many following scenes of the expert (a slower vehicle ahead in its lane) to the data")
+    p.add_argument("--image-path", choices=IMAGE_PATHS, default="service",
+                   help="how the data's mosaics are made: service (the rig's 1920x1080 JPEGs through the service's "
+                   "decode, resize and crop, what a client's request gives the model) or direct (rendered at the "
+                   "view size, about 4.5x cheaper; default: %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     p = command("eval-demo", "open- and closed-loop evaluation of a checkpoint in the demo world", _eval_demo)
@@ -109,6 +114,15 @@ def add_demo_commands(command) -> None:
                    "many seconds; the report counts them (default: no limit)")
     p.add_argument("--probe-data", nargs="*", default=None,
                    help="latent dataset folders for the encoder probe (default: no probe)")
+    p.add_argument("--split", choices=("validation", "test"), default="validation",
+                   help="the seeds: validation for every model choice, test once per shipped default (the report "
+                   "names it; default: %(default)s)")
+    p.add_argument("--image-path", choices=IMAGE_PATHS, default="service",
+                   help="service: the rig's 1920x1080 JPEGs through the service's decode, resize and crop; direct: "
+                   "rendered at the view size, as checkpoints before the service path were trained (default: "
+                   "%(default)s)")
+    p.add_argument("--state-only-steps", type=int, default=3000,
+                   help="training steps of the learned state-only baseline (0: left out; default: %(default)s)")
     p.add_argument("--out", default=None, metavar="NAME", help="also write the report to NAME.json and NAME.md, e.g. "
                    "benchmarks/results/demo-eval-cpu-amx-demo-bfloat16 (default: print the summary line only)")
 

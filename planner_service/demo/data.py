@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from planner_service.config import PlannerConfig, require
-from planner_service.demo.cameras import Scene, render_mosaic, view_rig
+from planner_service.demo.cameras import Mosaics, Scene
 from planner_service.demo.world import COMMANDS, Episode, Perturbation, expert_episode, perturbed_episode
 from planner_service.geometry import normalize_actions, normalize_state
 from planner_service.preprocess import reference_clip
@@ -71,13 +71,14 @@ def targets(ep: Episode, k: int, horizon: int = HORIZON) -> tuple[np.ndarray, np
 
 
 def sample_at(ep: Episode, k: int, cfg: PlannerConfig, mosaics: list[np.ndarray] | None = None,
-              with_future: bool = False) -> dict:
-    """The sample at tick k (needs ticks k-history+1 .. k+12); mosaics: the episode's rendered ticks (or None)."""
+              with_future: bool = False, image_path: str = "service") -> dict:
+    """The sample at tick k (needs ticks k-history+1 .. k+12); mosaics: the episode's rendered ticks (or None:
+    rendered here by `image_path`, `cameras.Mosaics`)."""
     n = cfg.history
     if mosaics is None or with_future:
-        scene, cams = Scene(ep.road), view_rig(cfg)
+        scene, render = Scene(ep.road), Mosaics(cfg, image_path)
     if mosaics is None:
-        mosaics = [None] * (k - n + 1) + [render_mosaic(f, scene, cams) for f in ep.frames[k - n + 1:k + 1]]
+        mosaics = [None] * (k - n + 1) + [render(f, scene) for f in ep.frames[k - n + 1:k + 1]]
     poses, actions = targets(ep, k)
     out = {
         "mosaics": np.stack(mosaics[k - n + 1:k + 1]),
@@ -89,7 +90,7 @@ def sample_at(ep: Episode, k: int, cfg: PlannerConfig, mosaics: list[np.ndarray]
         "lateral_offset": float(ep.frames[k].d - ep.road.lane_offset(ep.road.lane_of(ep.frames[k].d))),
     }
     if with_future:
-        out["future"] = np.stack([render_mosaic(f, scene, cams) for f in future_frames(ep, k, cfg.future_frames)])
+        out["future"] = np.stack([render(f, scene) for f in future_frames(ep, k, cfg.future_frames)])
     return out
 
 
@@ -100,24 +101,25 @@ def clip_tensor(frames: np.ndarray) -> torch.Tensor:
 
 def recorded_episode(seed: int, cfg: PlannerConfig, samples_per_episode: int, lane_change_prob: float = 0.5,
                      perturbed_share: float = 0.0, perturbation: Perturbation = Perturbation(),
-                     slow_leader: bool = False) -> tuple:
+                     slow_leader: bool = False, image_path: str = "service") -> tuple:
     """The expert's episode of `seed` (disturbed for a `perturbed_share` of the seeds, drawn per seed; with
-    `slow_leader`, the world's following scene, clean): (Episode, its rendered mosaics, the sample ticks, perturbed)."""
+    `slow_leader`, the world's following scene, clean): (Episode, its mosaics by `image_path`, the sample ticks,
+    perturbed)."""
     n = cfg.history
     perturbed = not slow_leader and bool(np.random.default_rng([seed, 2]).random() < perturbed_share)
     if perturbed:
         ep = perturbed_episode(seed, n - 1 + samples_per_episode, HORIZON, lane_change_prob, perturbation)
     else:
         ep = expert_episode(seed, n - 1 + samples_per_episode + HORIZON, lane_change_prob, slow_leader)
-    scene, cams = Scene(ep.road), view_rig(cfg)
-    mosaics = [render_mosaic(f, scene, cams) for f in ep.frames[:n - 1 + samples_per_episode]]
+    scene, render = Scene(ep.road), Mosaics(cfg, image_path)
+    mosaics = [render(f, scene) for f in ep.frames[:n - 1 + samples_per_episode]]
     return ep, mosaics, list(range(n - 1, n - 1 + samples_per_episode)), perturbed
 
 
 def build_dataset(out: str | Path, vae, cfg: PlannerConfig, seeds: list[int], samples_per_episode: int = 20,
                   video_share: float = 0.25, lane_change_prob: float = 0.5, perturbed_share: float = 0.0,
                   perturbation: Perturbation = Perturbation(), log_every: int = 20, episode_fn=None,
-                  slow_leader: bool = False) -> dict:
+                  slow_leader: bool = False, image_path: str = "service") -> dict:
     """Episodes of the expert for `seeds`, rendered and encoded by the (fixed) `vae`, into `out`/shard-*.pt.
 
     Each episode gives `samples_per_episode` samples at consecutive ticks; a `video_share` of them (every
@@ -126,14 +128,15 @@ def build_dataset(out: str | Path, vae, cfg: PlannerConfig, seeds: list[int], sa
     recovering futures as labels. `episode_fn(seed) -> (Episode, mosaics, ticks, perturbed)` replaces the
     expert as the source of the episodes (a DAgger round: the states a model's plans drive into, with the
     expert's futures as labels; `evaluate.drive_episode`). `slow_leader`: the world's following scene (a slower
-    vehicle ahead in the ego's lane, `World`). Returns the meta dict (also written to meta.json)."""
+    vehicle ahead in the ego's lane, `World`). `image_path`: how the mosaics are made (`cameras.Mosaics`; the
+    service's JPEG path by default). Returns the meta dict (also written to meta.json)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     every = max(1, round(1 / video_share)) if video_share > 0 else 0
     if episode_fn is None:
         def episode_fn(seed):
             return recorded_episode(seed, cfg, samples_per_episode, lane_change_prob, perturbed_share,
-                                    perturbation, slow_leader)
+                                    perturbation, slow_leader, image_path)
     t0, count, n_video, n_perturbed = time.time(), 0, 0, 0
     for si, seed in enumerate(seeds):
         ep, mosaics, ticks, perturbed = episode_fn(seed)
@@ -141,7 +144,7 @@ def build_dataset(out: str | Path, vae, cfg: PlannerConfig, seeds: list[int], sa
         rec = {k: [] for k in ("state", "actions", "z_ref", "z_fut", "has_fut", "command", "seed", "tick")}
         for k in ticks:
             video = every > 0 and (count % every == 0)
-            s = sample_at(ep, k, cfg, mosaics, with_future=video)
+            s = sample_at(ep, k, cfg, mosaics, with_future=video, image_path=image_path)
             frames = np.concatenate([s["mosaics"], s["future"]]) if video else s["mosaics"]
             with torch.inference_mode():
                 z = vae.encode(clip_tensor(frames))[0]  # (z_dim, F, h, w)
@@ -173,6 +176,7 @@ def build_dataset(out: str | Path, vae, cfg: PlannerConfig, seeds: list[int], sa
     meta = {"seeds": [int(s) for s in seeds], "samples": count, "video_samples": n_video,
             "samples_per_episode": samples_per_episode, "lane_change_prob": lane_change_prob,
             "video_share": video_share, "perturbed_share": perturbed_share, "slow_leader": slow_leader,
+            "image_path": image_path,
             "perturbation": dataclasses.asdict(perturbation),
             "perturbed_episodes": n_perturbed, "seconds": round(time.time() - t0, 1)}
     (out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
@@ -224,12 +228,19 @@ class LatentDataset:
                 "z_fut": self.z_fut[idx].float()}
 
 
+# First seed of each range; a range ends where the next begins (the last at 6_000_000).
+SPLITS = {"train": 0, "dagger": 500_000, "follow": 600_000,  # training: expert, DAgger rollouts, following scenes
+          "validation": 1_000_000, "validation_closed": 2_000_000,  # model choices, as often as needed
+          "drive": 3_000_000,  # `planner-service drive`'s default seeds
+          "test": 4_000_000, "test_closed": 5_000_000}  # the reported table, once per shipped default
+SPLIT_ALIASES = {"eval": "validation", "closed": "validation_closed"}  # the names before the test split
+
+
 def split_seeds(split: str, count: int, skip: int = 0) -> list[int]:
-    """Disjoint seed ranges: train from 0, DAgger rollouts from 500_000 and following scenes from 600_000 (training
-    too), held-out evaluation from 1_000_000 and closed loop from 2_000_000 (never used in training); `skip`
-    starts that many seeds into the range."""
-    bases = {"train": 0, "dagger": 500_000, "follow": 600_000, "eval": 1_000_000, "closed": 2_000_000}
-    base = bases[split]
-    end = min([b for b in bases.values() if b > base], default=3_000_000)
+    """`count` seeds of a range of `SPLITS` (open-loop scenes of `validation` / `test`, closed-loop episodes of
+    `validation_closed` / `test_closed`; `eval` and `closed` are the validation ranges' earlier names, the
+    ranges every checkpoint before the test split was chosen on); `skip` starts that many seeds into the range."""
+    base = SPLITS[SPLIT_ALIASES.get(split, split)]
+    end = min([b for b in SPLITS.values() if b > base], default=6_000_000)
     require(skip >= 0 and base + skip + count <= end, f"{split} seeds {skip}..{skip + count} run past its range")
     return list(range(base + skip, base + skip + count))

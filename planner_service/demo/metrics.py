@@ -7,7 +7,15 @@ the encoder probe.
   (a state-only baseline that knows the road's curvature under the car);
 - `aggregate`: rates and means over closed-loop episode records (collision, off-road, lane keeping, progress,
   score);
-- `encoder_probe`: how much of the road a VAE encoder keeps, a linear ridge probe from its latents.
+- `encoder_probe`: how much of the road a VAE encoder keeps, a linear ridge probe from its latents;
+- `driving_metrics`: what ADE hides, per scene in the lane frame (Frenet d of the planned poses): the lateral
+  offset from the lane centre at 4 s under a straight command, the mean-speed error over 4 s, the braking scenes
+  (the expert slows by more than 1.5 m/s within 4 s: their ADE and the overshoot at 4 s), and the commanded lane
+  changes (the expert moves more than 1 m sideways within 6 s: the plan's share that goes more than half that
+  way, and the wrong-way share, more than 0.5 m the other way; where the expert waits, the plan's sideways move);
+- `swap_correlation`: the image-swap test's correlation of planned lateral offsets at 4 s with the other scene's
+  expert path and with this scene's;
+- `wilson`: the 95% interval of a rate.
 
 What it does not know: models and planners (it takes arrays and records), the renderer.
 """
@@ -48,13 +56,100 @@ def pose_metrics(pred: np.ndarray, target: np.ndarray, cfg) -> dict:
     return {"ade_4s": a8, "fde_4s": f8, "ade_6s": a12, "fde_6s": f12}
 
 
-def aggregate(episodes: list[dict], seconds: float) -> dict:
-    """Rates and means over per-episode records."""
+BRAKE_MPS = 1.5  # a braking scene: the expert's speed drops by more than this within 4 s
+LANE_CHANGE_M = 1.0  # a commanded lane change in the open loop: the expert moves this far sideways within 6 s
+WAIT_M = 0.5  # the expert waits: it moves less than this sideways within 6 s under a left/right command
+
+
+def lane_frame_d(road, frame, poses: np.ndarray) -> np.ndarray:
+    """Frenet d (K,) of poses (K, 3) in the rear-axle frame of `frame` (whose road is `road`), metres left."""
+    ex, ey, eh = frame.ego
+    c, s_ = np.cos(eh), np.sin(eh)
+    out, s_guess = [], frame.s
+    for x, y in poses[:, :2]:
+        s_guess, d = road.to_frenet(ex + c * x - s_ * y, ey + s_ * x + c * y, s_guess)
+        out.append(d)
+    return np.array(out)
+
+
+def path_length(poses: np.ndarray) -> float:
+    """Metres along poses (K, 3) from the origin."""
+    return float(np.linalg.norm(np.diff(np.concatenate([[[0.0, 0.0]], poses[:, :2]]), axis=0), axis=1).sum())
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> list[float]:
+    """The 95% Wilson interval [lo, hi] of the rate k / n (n > 0)."""
+    if n == 0:
+        return [0.0, 1.0]
+    p = k / n
+    mid = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [round(float(mid - half), 3), round(float(mid + half), 3)]
+
+
+def driving_metrics(pred: np.ndarray, target: np.ndarray, scenes: list[dict], cfg) -> dict:
+    """What a plan (N, 12, 3) does against the expert's (N, 12, 3) per scene (each with its `road`, `frame`,
+    `command`, the current speed `v`): see the module docstring. Metres and m/s."""
+    n4 = cfg.navsim_poses
+    straight_off, speed_err, brake_ade, brake_over, right, wrong, waits = [], [], [], [], [], [], []
+    for p, g, sc in zip(pred, target, scenes):
+        road, frame = sc["road"], sc["frame"]
+        d_p, d_g = lane_frame_d(road, frame, p), lane_frame_d(road, frame, g)
+        speed_err.append(abs(path_length(p[:n4]) - path_length(g[:n4])) / (n4 * 0.5))
+        if sc["command"] == "straight":
+            lane = road.lane_of(frame.d)
+            straight_off.append(abs(d_p[n4 - 1] - float(road.lane_offset(lane))))
+        v_end = np.linalg.norm(g[n4 - 1, :2] - g[n4 - 2, :2]) / 0.5
+        if frame.v - v_end > BRAKE_MPS:
+            brake_ade.append(float(np.linalg.norm(p[:n4, :2] - g[:n4, :2], axis=1).mean()))
+            brake_over.append(float(p[n4 - 1, 0] - g[n4 - 1, 0]))
+        if sc["command"] in ("left", "right"):
+            sign = 1.0 if sc["command"] == "left" else -1.0
+            moved_g, moved_p = float(np.max(sign * (d_g - frame.d))), sign * (d_p - frame.d)  # towards the command
+            if moved_g > LANE_CHANGE_M:
+                right.append(bool(moved_p.max() > 0.5 * moved_g))
+                wrong.append(bool(moved_p.min() < -0.5))
+            elif abs(d_g[-1] - frame.d) < WAIT_M:
+                waits.append(abs(d_p[-1] - frame.d))
+
+    def mean(x):
+        return float(np.mean(x)) if x else None
+
+    return {"speed_error_4s_mps": mean(speed_err), "straight_lane_offset_4s_m": mean(straight_off),
+            "straight_scenes": len(straight_off), "braking_scenes": len(brake_ade), "braking_ade_4s": mean(brake_ade),
+            "braking_overshoot_4s_m": mean(brake_over), "lane_change_scenes": len(right),
+            "lane_change_right_way": mean(right), "lane_change_wrong_way": mean(wrong),
+            "waiting_scenes": len(waits), "sideways_while_expert_waits_m": mean(waits)}
+
+
+def swap_correlation(swapped: np.ndarray, own_target: np.ndarray, other_target: np.ndarray, n: int) -> dict:
+    """Pearson correlation of the lateral offsets at pose n of plans made on another scene's images
+    (`swapped`, N) with that scene's expert path and with this scene's (N, 12, 3 each)."""
+    y = swapped[:, n - 1, 1]
+
+    def corr(t):
+        return float(np.corrcoef(y, t[:, n - 1, 1])[0, 1]) if len(y) > 2 else None
+
+    return {"with_image_scene": corr(other_target), "with_state_scene": corr(own_target)}
+
+
+def aggregate(episodes: list[dict], seconds: float, expert_completed: dict | None = None) -> dict:
+    """Rates and means over per-episode records; the failure rate with its 95% interval; the commanded lane
+    changes completed over the episodes where the expert completes one (`expert_completed` {seed: bool}; all
+    commanded episodes without it) and the wrong-way rate over the commanded ones."""
     n = len(episodes)
     if n == 0:
         return {"episodes": 0, "seconds": round(seconds, 1), "per_episode": []}
+    failures = sum(e["collision"] or e["off_road"] for e in episodes)
+    commanded = [e for e in episodes if e.get("lane_change_commanded")]
+    counted = [e for e in commanded if expert_completed is None or expert_completed.get(e["seed"])]
     return {
         "episodes": n,
+        "failure_interval_95": wilson(failures, n),
+        "lane_change_episodes": len(counted),
+        "lane_change_completion": (sum(e["lane_change_completed"] for e in counted) / len(counted)
+                                   if counted else None),
+        "wrong_way_rate": sum(e["wrong_way"] for e in commanded) / len(commanded) if commanded else None,
         "collision_rate": sum(e["collision"] for e in episodes) / n,
         "off_road_rate": sum(e["off_road"] for e in episodes) / n,
         "failure_rate": sum(e["collision"] or e["off_road"] for e in episodes) / n,

@@ -311,7 +311,8 @@ def _write_history(out: Path, history: list[dict]) -> None:
             f.write(json.dumps(rec) + "\n")
 
 
-def rollout_episodes(ckpt: str | Path, seconds: float = 20.0, stride: int = 2, records: list | None = None):
+def rollout_episodes(ckpt: str | Path, seconds: float = 20.0, stride: int = 2, records: list | None = None,
+                     image_path: str = "service"):
     """episode_fn for `data.build_dataset`: the closed-loop episode of `ckpt`'s planner on a seed (the eval's
     loop, `closed_loop.drive_episode`), every `stride`-th tick a sample labelled with the clean expert's future
     from the state the plans drove into. Each episode's record (failure, ticks) goes to `records`."""
@@ -319,7 +320,8 @@ def rollout_episodes(ckpt: str | Path, seconds: float = 20.0, stride: int = 2, r
     ticks = round(seconds / FRAME_DT)
 
     def episode_fn(seed: int):
-        record, ep, mosaics = drive_episode("model", seed, runner.cfg, ticks, runner, horizon=HORIZON)
+        record, ep, mosaics = drive_episode("model", seed, runner.cfg, ticks, runner, horizon=HORIZON,
+                                            image_path=image_path)
         if records is not None:
             records.append(record)
         return ep, mosaics, list(range(runner.cfg.history - 1, len(ep.frames), stride)), False
@@ -336,7 +338,7 @@ def _dataset_part(args: tuple) -> dict:
     kwargs = dict(kwargs)
     policy, records = kwargs.pop("policy", None), []
     if policy:
-        kwargs["episode_fn"] = rollout_episodes(policy, records=records)
+        kwargs["episode_fn"] = rollout_episodes(policy, records=records, image_path=kwargs.get("image_path", "service"))
     meta = build_dataset(out, autoencoder.encoder_model(cfg, tc.seed, tc.vae).vae, cfg, seeds, **kwargs)
     if policy:
         (Path(out) / "rollouts.json").write_text(json.dumps({"policy": str(policy), "episodes": records}) + "\n")
@@ -362,27 +364,29 @@ def make_data(out: str | Path, tc: TrainConfig, seeds: list[int], jobs: int = 1,
 def run(out: str | Path, tc: TrainConfig, data: list[str] | None = None, episodes: int = 200,
         samples_per_episode: int = 12, video_share: float = 0.125, perturbed_share: float = 0.0, jobs: int = 1,
         progress_bar: bool = True, vae_minutes: float = 0.0, vae_steps: int | None = None, vae_episodes: int = 60,
-        dagger: str | None = None, dagger_episodes: int = 0, dagger_skip: int = 0, leader_episodes: int = 0) -> Path:
+        dagger: str | None = None, dagger_episodes: int = 0, dagger_skip: int = 0, leader_episodes: int = 0,
+        image_path: str = "service") -> Path:
     """`planner-service train-demo`: with `vae_minutes` > 0 (and no `tc.vae`), first train the demo VAE as an
     autoencoder into out/vae.pt (`autoencoder.make`, on `vae_episodes` rendered episodes); make the latent dataset under out/data (training seeds,
     `jobs` processes) unless `data` names prepared ones; with `dagger` (a checkpoint), add a DAgger round's data
     under out/dagger: that planner's closed-loop rollouts on `dagger_episodes` seeds of their own (after the first
     `dagger_skip`, so a later round can drive new roads), labelled by the expert; with `leader_episodes`, add that
     many of the expert's following scenes (a slower vehicle ahead in its lane, `World(slow_leader=True)`) under
-    out/follow; then train; returns the last checkpoint."""
+    out/follow; every mosaic by `image_path` (`cameras.Mosaics`); then train; returns the last checkpoint."""
     out = Path(out)
     if vae_minutes > 0 and not tc.vae:
         path = autoencoder.make(out / "vae.pt", preset(tc.preset), vae_minutes, episodes=vae_episodes, seed=tc.seed,
-                                 max_steps=vae_steps)
+                                 max_steps=vae_steps, image_path=image_path)
         tc = dataclasses.replace(tc, vae=str(path))
     if not data:
         data = make_data(out / "data", tc, split_seeds("train", episodes), jobs,
                          samples_per_episode=samples_per_episode, video_share=video_share,
-                         perturbed_share=perturbed_share)
+                         perturbed_share=perturbed_share, image_path=image_path)
     if dagger and dagger_episodes > 0:
         data = [*data, *make_data(out / "dagger", tc, split_seeds("dagger", dagger_episodes, dagger_skip), jobs,
-                                  video_share=video_share, policy=dagger)]
+                                  video_share=video_share, policy=dagger, image_path=image_path)]
     if leader_episodes > 0:
         data = [*data, *make_data(out / "follow", tc, split_seeds("follow", leader_episodes), jobs,
-                                  samples_per_episode=samples_per_episode, video_share=video_share, slow_leader=True)]
+                                  samples_per_episode=samples_per_episode, video_share=video_share, slow_leader=True,
+                                  image_path=image_path)]
     return train(tc, data, out, progress_bar=progress_bar)

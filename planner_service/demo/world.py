@@ -43,6 +43,7 @@ FRAME_DT = 0.5  # recording period (2 Hz)
 SUBSTEPS = round(FRAME_DT / SIM_DT)
 COMMANDS = ("left", "straight", "right", "unknown")  # the one-hot order of the ego state
 LAT_ACCEL_MAX = 2.0  # m/s^2: the expert's curve speed
+REF_LEAD_M = 1.0  # under a tracker, the expert's lateral reference stays this close to the ego
 A_MIN, A_MAX = -5.0, 2.0  # expert acceleration bounds
 TRAFFIC_COLORS = [(200, 40, 40), (40, 80, 200), (230, 230, 230), (30, 30, 30), (220, 180, 30), (60, 160, 70),
                   (150, 150, 160), (120, 60, 150)]  # RGB; the ego is drawn in none of them
@@ -299,13 +300,7 @@ class World:
     def expert_controls(self) -> tuple[float, float]:
         """(path curvature, acceleration) of the expert now."""
         r, e = self.road, self.ego
-        cmd_lane = self.route.lane if (self.route.lane is not None and self.t >= self.route.t_change) else None
-        if cmd_lane is not None and cmd_lane != self.ego_lane and self.lane_free(cmd_lane):
-            self.ego_lane = cmd_lane
-            self.lane_change_started = self.t
-        target = float(r.lane_offset(self.ego_lane))
-        step = 1.0 * SIM_DT  # lateral reference moves at 1 m/s: a lane change takes about 3.5 s
-        self.d_ref += float(np.clip(target - self.d_ref, -step, step))
+        target = self._reference()
         # lane keeping: curvature feed-forward of the road plus a critically damped feedback on the lateral
         # error (to d_ref) and the heading error, over a preview length that grows with speed
         _, _, th_road = r.to_world(e.s, 0.0)
@@ -322,6 +317,17 @@ class World:
         gap, v_lead = self.leader(e.s, lo, hi)
         a = idm(e.v, v0, gap, e.v - v_lead)
         return kappa, float(np.clip(a, A_MIN, A_MAX))
+
+    def _reference(self) -> float:
+        """One step of the expert's lane choice and lateral reference; the target lane's offset."""
+        cmd_lane = self.route.lane if (self.route.lane is not None and self.t >= self.route.t_change) else None
+        if cmd_lane is not None and cmd_lane != self.ego_lane and self.lane_free(cmd_lane):
+            self.ego_lane = cmd_lane
+            self.lane_change_started = self.t
+        target = float(self.road.lane_offset(self.ego_lane))
+        step = 1.0 * SIM_DT  # lateral reference moves at 1 m/s: a lane change takes about 3.5 s
+        self.d_ref += float(np.clip(target - self.d_ref, -step, step))
+        return target
 
     # -- dynamics --------------------------------------------------------------------------------------
     def step(self, controls: tuple[float, float] | None = None) -> None:
@@ -343,6 +349,8 @@ class World:
         e.heading = math.atan2(math.sin(th1), math.cos(th1))
         e.v, e.a, e.kappa = v_new, a, kappa
         e.s, e.d = self.road.to_frenet(e.x, e.y, e.s)
+        if controls is not None:
+            self._follow_driver()
         # traffic: IDM in lane, the ego as a possible leader
         for c in self.cars:
             gap, v_lead = self.leader(c.s, c.d - 0.5, c.d + 0.5, exclude=c)
@@ -355,6 +363,18 @@ class World:
             c.s += 0.5 * (c.v + v_new) * SIM_DT
             c.v = v_new
         self.t += SIM_DT
+
+    def _follow_driver(self) -> None:
+        """Under a tracker's controls, the expert's own state goes on as if it drove (its lane choice and lateral
+        reference step as in `expert_controls`) but stays with the ego: the reference at most `REF_LEAD_M` from
+        it, the lane it drives towards the ego's own once the ego is in another lane than the route's target.
+        So the expert's future from here (`expert_future`: labels, the expert's plans) starts where the ego is."""
+        e = self.ego
+        here = int(self.road.lane_of(e.d))
+        if self.ego_lane != here and here != self.route.lane and abs(e.d - self.road.lane_offset(here)) < 0.5:
+            self.ego_lane = here
+        self._reference()
+        self.d_ref = float(np.clip(self.d_ref, e.d - REF_LEAD_M, e.d + REF_LEAD_M))
 
     def frame(self) -> Frame:
         r, e = self.road, self.ego
