@@ -20,6 +20,7 @@ serve: install
 	.venv/bin/planner-service serve
 
 # One pytest worker per core; a test file runs whole on one worker, so its module fixtures (servers, the Ray
-# cluster) start once.
+# cluster) start once. The browser test of /docs wants a headless Chromium (tools/install_browser.sh: Debian's).
 test: install
+	sh tools/install_browser.sh
 	$(PY) -m pytest -q -n auto --dist loadfile
