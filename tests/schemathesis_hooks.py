@@ -31,13 +31,16 @@ def after_load_schema(ctx, schema):
 
 @schemathesis.hook
 def before_call(ctx, case, kwargs):
-    """JSON Schema's `integer` includes 7.0; the contract refuses it for `seed` (a JSON integer, never coerced),
-    as the README says. Send the integer-valued seeds schemathesis draws as integers."""
+    """JSON Schema's `integer` includes 7.0; the contract refuses it for `seed` and OIP's `timeout` (JSON integers,
+    never coerced), as the README says. Send the integer-valued ones schemathesis draws as integers."""
     body = case.body
     if isinstance(body, dict):
         for part in (body, body.get("request")):
             if isinstance(part, dict) and isinstance(part.get("seed"), float) and part["seed"].is_integer():
                 part["seed"] = int(part["seed"])
+        params = body.get("parameters")  # the inference request's `timeout` (microseconds) is an integer alike
+        if isinstance(params, dict) and isinstance(params.get("timeout"), float) and params["timeout"].is_integer():
+            params["timeout"] = int(params["timeout"])
         inputs = body.get("inputs")
         for tensor in inputs if isinstance(inputs, list) else ():  # negative cases may send any JSON there
             if isinstance(tensor, dict) and tensor.get("name") == "seed" and isinstance(tensor.get("data"), list):

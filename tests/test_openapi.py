@@ -13,6 +13,7 @@ import httpx
 import pytest
 from pydantic import SecretStr
 
+from contract_run import run_schemathesis
 from planner_service.config import CAMERAS
 
 TOKEN = "contract-token"
@@ -129,7 +130,7 @@ def test_bearer_scheme_and_the_headers_are_documented(spec):
             names = {p["name"] for p in op.get("parameters", []) if p["in"] == "header"}
             assert ("X-Request-ID" in names) != probe, path
             assert ("X-Request-Timeout-Ms" in names) == (path in ("/v1/plan", "/v1/vehicles/{vehicle_id}/plan",
-                                                                  "/v2/models/{name}/infer",
+                                                                  "/v1/imagine", "/v2/models/{name}/infer",
                                                                   "/v2/models/{name}/versions/{version}/infer")), path
             if not probe:
                 for answer in op["responses"].values():
@@ -161,16 +162,6 @@ def test_schemathesis_finds_no_failure_of_any_check(served, tmp_path):
     negative data, auth, methods, stateful links) against the live service: every operation tested, every case
     answered (no transport error: a refusal before the body is read still reaches the client) and no failure."""
     pytest.importorskip("schemathesis")
-    env = {**os.environ, "SCHEMATHESIS_HOOKS": "schemathesis_hooks",
-           "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
-    cmd = [sys.executable, "-m", "schemathesis.cli", "--config-file", str(TESTS / "schemathesis.toml"), "run",
-           served.url + "/openapi.json", "-H", f"Authorization: Bearer {TOKEN}", "--max-examples", "25",
-           "--no-color", "--seed", "1"]
-    run = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
-    tail = run.stdout[-4000:]
-    assert run.returncode == 0 and "No issues found" in run.stdout, tail
-    operations = re.search(r"Selected: (\d+)/(\d+)\s+Tested: (\d+)", run.stdout)
-    assert operations and operations.group(1) == operations.group(2) == operations.group(3), tail
-    cases = re.search(r"(\d+) generated, (\d+) passed(, \d+ errored)?", run.stdout)
-    assert cases and int(cases.group(1)) > 500 and cases.group(1) == cases.group(2) and not cases.group(3), tail
-    print(cases.group(0), operations.group(0).split()[-1], "operations")
+    cases, operations = run_schemathesis(served.url, TOKEN, tmp_path, 25)
+    assert cases > 500, cases
+    print(cases, "cases,", operations, "operations")

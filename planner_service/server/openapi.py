@@ -23,6 +23,7 @@ from fastapi.openapi.utils import get_openapi
 from planner_service import schemas
 from planner_service.config import CAMERAS
 from planner_service.image_headers import MAX_PIXELS
+from planner_service.server import oip
 
 REQUEST_ID = {"name": "X-Request-ID", "in": "header", "required": False,
               "description": "the request's id, echoed in the response and its `request_id` (default: a UUID)",
@@ -32,7 +33,7 @@ RETRY_AFTER = {"description": "seconds to wait before retrying (overload, admiss
                "schema": {"type": "string", "pattern": "^[0-9]+$"}}
 PROBES = ("/v2/health/live", "/v2/health/ready")
 INFER_ROUTES = ("/v2/models/{name}/infer", "/v2/models/{name}/versions/{version}/infer")
-PLAN_ROUTES = ("/v1/plan", "/v1/vehicles/{vehicle_id}/plan", *INFER_ROUTES)
+PLAN_ROUTES = ("/v1/plan", "/v1/vehicles/{vehicle_id}/plan", "/v1/imagine", *INFER_ROUTES)
 _VALIDATION_SCHEMAS = ("HTTPValidationError", "ValidationError")
 
 
@@ -93,8 +94,9 @@ def build(app, runtime) -> dict:
                     headers["Retry-After"] = RETRY_AFTER
             if not secured:
                 op.get("responses", {}).pop("401", None)
-    doc["paths"]["/v1/plan"]["post"]["requestBody"] = _plan_body(models["PlanRequest"], "PlanRequestJSON",
-                                                                 history_keys, image)
+    for path in ("/v1/plan", "/v1/imagine"):  # the same inputs
+        doc["paths"][path]["post"]["requestBody"] = _plan_body(models["PlanRequest"], "PlanRequestJSON", history_keys,
+                                                               image)
     doc["paths"]["/v1/vehicles/{vehicle_id}/plan"]["post"]["requestBody"] = _plan_body(
         models["VehicleFrame"], "VehicleFrameJSON", cameras, image)
     for path in INFER_ROUTES:
@@ -204,9 +206,9 @@ def _infer_request(keys: list[str], history: int, max_timeout_ms: float, image: 
     seed = tensor("seed", "INT64", [1], {
         "type": "array", "minItems": 1, "maxItems": 1,
         "items": {"type": "integer", "minimum": 0, "maximum": schemas.MAX_SEED}}, "optional; returned")
-    outputs = {"type": "array", "maxItems": 3, "items": {  # at most one request per output
+    outputs = {"type": "array", "maxItems": len(oip.OUTPUTS), "items": {  # at most one request per output
         "type": "object", "required": ["name"], "additionalProperties": False,
-        "properties": {"name": {"enum": ["trajectory", "navsim_trajectory", "seed"]},
+        "properties": {"name": {"enum": list(oip.OUTPUTS)},
                        "parameters": {"type": "object", "additionalProperties": False,
                                       "properties": {"binary_data": {"type": "boolean"}}}}}}
     return {

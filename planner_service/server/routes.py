@@ -119,8 +119,9 @@ async def plan_vehicle(request: Request, vehicle_id: str = VEHICLE_ID, rt=Depend
 
 
 @api.post("/v1/imagine", response_model=schemas.ImagineResponse, response_model_exclude_unset=True, tags=["plan"],
-          responses={200: {"content": {"multipart/form-data": {}}, "description": "JSON, or multipart when Accept "
-                           "asks multipart/form-data"}, **_PLAN_ERRORS, **_answers(404)})
+          responses={200: {"description": "JSON; with Accept: multipart/form-data a multipart answer instead: the "
+                           "part `response` (these fields but `frames`), then one image/png part per `{camera}_{t}`"},
+                     **_PLAN_ERRORS, **_answers(404)})
 async def imagine(request: Request, rt=Depends(get_runtime), rid: str = Depends(request_id),
                   timeout_ms: float | None = Depends(header_timeout_ms)):
     """The /v1/plan inputs (and `explain`) -> the plan and the six imagined future views of the two-branch model
