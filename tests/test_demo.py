@@ -383,12 +383,16 @@ def test_the_expert_drives_the_closed_loop_without_a_failure_and_scores_one():
 
 def test_the_tracker_on_the_experts_own_plans_drives_curves_and_lane_changes_without_a_failure():
     """The closed loop's tracker is not what fails: fed the expert's 12 next poses each tick (seed 0 and 2 change
-    lanes, seed 4 has a curve of radius ~31 m), it keeps the road, the lanes and nearly the expert's progress."""
+    lanes, seed 4 has a curve of radius ~31 m), it keeps the road, the lanes and nearly the expert's progress, and
+    completes the commanded lane changes the expert completes (lane keeping counts no tick for its command alone)."""
     seeds = [0, 2, 4]
     expert = closed_loop("expert", seeds, TINY, seconds=20.0)
-    res = closed_loop("expert_plans", seeds, TINY, seconds=20.0,
+    completed = {e["seed"]: e["lane_change_completed"] for e in expert["per_episode"]}
+    assert completed == {0: True, 2: True, 4: False}
+    res = closed_loop("expert_plans", seeds, TINY, seconds=20.0, expert_completed=completed,
                       expert_progress={e["seed"]: e["progress_m"] for e in expert["per_episode"]})
     assert res["failure_rate"] == 0 and res["lane_keeping"] == 1.0
+    assert res["lane_change_episodes"] == 2 and res["lane_change_completion"] == 1.0 and res["wrong_way_rate"] == 0
     assert all(e["ticks"] == 40 and e["progress"] > 0.85 for e in res["per_episode"])
     w = World(4)
     plan = expert_plan(w)
@@ -447,7 +451,7 @@ def test_eval_demo_checks_joint_against_cached_on_two_branches_and_says_so_when_
 
 
 def test_seed_splits_are_disjoint_and_a_later_dagger_round_can_start_on_new_roads():
-    splits = [set(split_seeds(s, 1000)) for s in ("train", "dagger", "follow", "eval", "closed")]
+    splits = [set(split_seeds(s, 1000)) for s in ("train", "dagger", "follow", "eval", "closed", "test", "test_closed")]
     assert sum(map(len, splits)) == len(set().union(*splits))
     assert split_seeds("dagger", 3, skip=60) == [500_060, 500_061, 500_062]
     assert not set(split_seeds("dagger", 60)) & set(split_seeds("dagger", 60, skip=60))

@@ -13,8 +13,9 @@ the image centre in continuous pixel coordinates (pixel i covers [i, i + 1)).
 Image paths (`Mosaics`): "service", the default everywhere (training data, `eval-demo`), renders each view at the
 rig's 1920x1080, JPEG-encodes it as `drive` sends it and builds the mosaic with the service's own decode, resize
 and crop (`planner_service.preprocess.decode_camera_set`, its default fast decode), so the model is trained and
-evaluated on the pixels a client's request gives it; "direct" renders straight at the view size (about 4.5x
-cheaper, but 3.6 of 255 off on average and 13% of the values more than 8 off the service's pixels:
+evaluated on the pixels a client's request gives it; "direct" renders straight at the view size (about 5x
+cheaper, 14 against 69 ms a six-view mosaic, but 3.4 of 255 off on average and 13% of the values more than 8 off
+the service's pixels; the embedded default's ADE at 4 s is 0.6 m worse on the service's:
 benchmarks/results/experiments/demo-image-path-cpu.md), the path the checkpoints before it were trained on.
 
 Rendering: flat ground (grass) below the horizon and sky above; the road as ground quads (asphalt, curbs,

@@ -120,6 +120,7 @@ def open_loop(runner: ModelRunner, count: int, steps: list[int], batch: int = 8,
               split: str = "validation", state_only=None) -> dict:
     cfg = runner.cfg
     n0 = cfg.num_steps
+    steps = sorted({*steps, n0})  # the default step count is the table's model row
     t0 = time.time()
     items = scenes(count, cfg, image_path=image_path, split=split)
     render_s = time.time() - t0

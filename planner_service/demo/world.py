@@ -5,7 +5,11 @@ Road: a centreline sampled every `DS` metres of arc length from piecewise-consta
 lanes of `LANE_WIDTH`, a curb and a verge either side. Frenet coordinates (s along the centreline, d to the
 left of it) place every vehicle; lane i (0 = rightmost) is centred at `lane_offset(i)`.
 
-Traffic: other vehicles keep their lane and follow their leader with IDM (the ego counts as a leader).
+Traffic: other vehicles follow their leader with IDM (the ego counts as a leader). Some change lanes once, at a
+seeded time, when the target lane is free around them and the ego is not near it (`TRAFFIC_LANE_CHANGE_SHARE`,
+1 m/s sideways); some do not yield (`NON_YIELDING_SHARE`): they brake for the ego only once it is in their path
+(within 0.5 m of their line), not when it is half across, so cutting into an occupied gap ends in a collision. Both
+are drawn from their own generator (`[seed, 5]`), so the rest of a seed's world is unchanged.
 
 Expert: lane keeping (road curvature feed-forward plus lateral and heading error feedback) on a lateral reference that moves towards the target lane's centre at a bounded rate;
 speed from IDM towards min(desired speed, curve speed) behind the leader in the current or target lane; a
@@ -44,6 +48,9 @@ SUBSTEPS = round(FRAME_DT / SIM_DT)
 COMMANDS = ("left", "straight", "right", "unknown")  # the one-hot order of the ego state
 LAT_ACCEL_MAX = 2.0  # m/s^2: the expert's curve speed
 REF_LEAD_M = 1.0  # under a tracker, the expert's lateral reference stays this close to the ego
+TRAFFIC_LANE_CHANGE_SHARE = 0.3  # of the other vehicles, those that change lanes once
+NON_YIELDING_SHARE = 0.3  # of the other vehicles, those that do not brake for an ego cutting in
+TRAFFIC_LATERAL_MPS = 1.0
 A_MIN, A_MAX = -5.0, 2.0  # expert acceleration bounds
 TRAFFIC_COLORS = [(200, 40, 40), (40, 80, 200), (230, 230, 230), (30, 30, 30), (220, 180, 30), (60, 160, 70),
                   (150, 150, 160), (120, 60, 150)]  # RGB; the ego is drawn in none of them
@@ -139,7 +146,8 @@ def random_road(rng: np.random.Generator, length: float = 700.0) -> Road:
 
 @dataclass
 class Car:
-    """Another vehicle: Frenet position of its rear axle, speed, desired speed, lane; stays in its lane."""
+    """Another vehicle: Frenet position of its rear axle, speed, desired speed, lane; whether it yields to an ego
+    cutting in, and the lane change it makes (to `target` from time `change_at`, once there is room)."""
 
     s: float
     lane: int
@@ -147,6 +155,10 @@ class Car:
     v_des: float
     color: tuple[int, int, int]
     d: float = 0.0
+    yields: bool = True
+    target: int | None = None
+    change_at: float = math.inf
+    changing: bool = False
 
 
 @dataclass
@@ -201,7 +213,8 @@ class World:
     """One episode: road, traffic, ego, route. `step(controls=None)` advances one 0.1 s physics step with the
     expert in control, or with the given (curvature, acceleration) of a tracker; `advance` one 2 Hz tick."""
 
-    def __init__(self, seed: int, lane_change_prob: float = 0.5, slow_leader: bool = False):
+    def __init__(self, seed: int, lane_change_prob: float = 0.5, slow_leader: bool = False,
+                 lively_traffic: bool = True):
         rng = np.random.default_rng(seed)
         self.seed = seed
         self.road = random_road(rng)
@@ -245,6 +258,8 @@ class World:
                                      float(r.lane_offset(self.route.lane))))
         if slow_leader:
             self._add_slow_leader(np.random.default_rng([seed, 3]), lane, s0, palette)
+        if lively_traffic:
+            self._traffic_behaviour(np.random.default_rng([seed, 5]))
         self.lane_change_started: float | None = None
         self.route_done = False
 
@@ -258,6 +273,26 @@ class World:
         self.cars = [c for c in self.cars if not (c.lane == lane and abs(c.s - c_s) < 14)]
         self.cars.append(Car(c_s, lane, v, v, palette[int(rng.integers(0, len(palette)))],
                              float(self.road.lane_offset(lane))))
+
+    def _traffic_behaviour(self, rng: np.random.Generator) -> None:
+        """Which vehicles do not yield, and which change lanes when (each vehicle draws the same three numbers)."""
+        for c in self.cars:
+            no_yield, change, when = rng.random(), rng.random(), float(rng.uniform(2.0, 16.0))
+            c.yields = bool(no_yield >= NON_YIELDING_SHARE)
+            options = [c.lane + o for o in (-1, 1) if 0 <= c.lane + o < self.road.lanes]
+            if options and change < TRAFFIC_LANE_CHANGE_SHARE:
+                c.target, c.change_at = options[int(when * 1000) % len(options)], when
+
+    def _room_to_change(self, c: Car) -> bool:
+        """A vehicle's target lane is free 15 m around it, and the ego is neither near that lane within 25 m nor
+        changing into it."""
+        off = float(self.road.lane_offset(c.target))
+        for o in self.cars:
+            if o is not c and abs(o.d - off) < 0.75 * LANE_WIDTH and abs(o.s - c.s) < 15.0:
+                return False
+        e = self.ego
+        near_lane = abs(e.d - off) < LANE_WIDTH or self.ego_lane == c.target
+        return not (near_lane and abs(e.s - c.s) < 25.0)
 
     # -- queries ---------------------------------------------------------------------------------------
     def command(self) -> str:
@@ -275,8 +310,9 @@ class World:
     def lane_free(self, lane: int) -> bool:
         """No vehicle in `lane` from 10 m + 3 s of closing speed behind to 8 m ahead of the ego's bumpers."""
         e = self.ego
+        off = float(self.road.lane_offset(lane))
         for c in self.cars:
-            if c.lane != lane:
+            if abs(c.d - off) >= 0.75 * LANE_WIDTH:  # a vehicle changing lanes is in both
                 continue
             ds = c.s - e.s
             behind = max(10.0, 10.0 + 3.0 * (c.v - e.v))
@@ -354,7 +390,7 @@ class World:
         # traffic: IDM in lane, the ego as a possible leader
         for c in self.cars:
             gap, v_lead = self.leader(c.s, c.d - 0.5, c.d + 0.5, exclude=c)
-            if abs(e.d - c.d) < CAR_WIDTH and e.s > c.s:
+            if abs(e.d - c.d) < (CAR_WIDTH if c.yields else 0.5) and e.s > c.s:
                 g = e.s - c.s - CAR_LENGTH
                 if gap is None or g < gap:
                     gap, v_lead = g, e.v
@@ -362,6 +398,13 @@ class World:
             v_new = max(0.0, c.v + acc * SIM_DT)
             c.s += 0.5 * (c.v + v_new) * SIM_DT
             c.v = v_new
+            if c.target is not None and self.t >= c.change_at:
+                c.changing = c.changing or self._room_to_change(c)
+                if c.changing:
+                    off = float(self.road.lane_offset(c.target))
+                    c.d += float(np.clip(off - c.d, -TRAFFIC_LATERAL_MPS * SIM_DT, TRAFFIC_LATERAL_MPS * SIM_DT))
+                    if abs(c.d - off) < 1e-6:
+                        c.lane, c.target, c.changing = c.target, None, False
         self.t += SIM_DT
 
     def _follow_driver(self) -> None:
