@@ -14,6 +14,7 @@ nav:
   - Scaling out: scaling.md
   - Performance: performance.md
   - The demo world: demo.md
+  - MCAP logs: mcap.md
   - Design: design.md
 markdown_extensions:
   - tables

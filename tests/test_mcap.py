@@ -288,4 +288,4 @@ def test_the_foxglove_layout_shows_topics_a_recorded_drive_has_and_the_rendering
     assert named <= set(read_back(drive[0]))
     png = render(drive[0], tmp_path / "drive.png")
     img = cv2.imread(str(png))
-    assert img.shape[:2] == (2 * 225 + 420, 3 * 400) and img.std() > 20
+    assert img.shape[:2] == (2 * 225 + 420 + 26, 3 * 400) and img.std() > 20

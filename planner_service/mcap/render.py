@@ -26,13 +26,17 @@ TILE_W, TILE_H = 400, 225
 CAMERA_ROWS = (("front_left", "front", "front_right"), ("rear_left", "rear", "rear_right"))
 SCENE_W, SCENE_H, SCALE = 720, 420, 5.0  # the top-down scene: pixels, pixels per metre
 PLOT_W = 3 * TILE_W - SCENE_W
+FOOTER_H = 26
 PLAN_BGR, EXPERT_BGR, TEXT = (255, 140, 60), (60, 230, 60), (235, 235, 235)
 STAGE_BGR = {"total": (255, 255, 255), "decode": (80, 200, 255), "vis_enc": (255, 160, 80), "core_gen": (120, 120, 255),
              "queue": (180, 180, 180)}
 
 
 def _text(img, text, org, scale=0.5, color=TEXT):
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+    """A label on a dark box, readable over any image."""
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    x, y = org
+    cv2.rectangle(img, (x - 3, y - h - 3), (x + w + 3, y + base + 1), (20, 20, 20), -1)
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
 
 
@@ -154,9 +158,18 @@ def _log(data) -> np.ndarray:
     h = SCENE_H - SCENE_H * 3 // 5
     img = np.full((h, PLOT_W, 3), (22, 22, 22), np.uint8)
     _text(img, f"{LOG_TOPIC} (this tick)", (8, 20))
-    for i, entry in enumerate(data["logs"][:5]):
+    lines = []
+    for entry in data["logs"]:
         level = {1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "FATAL"}.get(entry.level, "?")
-        _text(img, f"[{level}] {entry.message}"[:78], (8, 46 + 22 * i), 0.45)
+        words, line = f"[{level}] {entry.message}".split(), ""
+        for word in words:  # wrapped to the panel's width
+            if len(line) + len(word) > 60:
+                lines.append(line)
+                line = "   "
+            line += word + " "
+        lines.append(line)
+    for i, line in enumerate(lines[:6]):
+        _text(img, line, (8, 46 + 22 * i), 0.45)
     return img
 
 
@@ -166,9 +179,10 @@ def render(path: str | Path, out: str | Path, t_s: float | None = None) -> Path:
     t_ns = ns(t_s) if t_s is not None else start + (end - start) // 2 // 500_000_000 * 500_000_000
     data = collect(path, t_ns)
     bottom = np.concatenate([_scene(data), np.concatenate([_plot(data, t_ns), _log(data)], 0)], 1)
-    img = np.concatenate([_cameras(data["latest"]), bottom], 0)
-    _text(img, f"rendered from the decoded MCAP topics of {Path(path).name} at log time {t_ns / 1e9:.1f} s "
-               "(not a Foxglove screenshot)", (8, img.shape[0] - 8), 0.45, (0, 200, 255))
+    footer = np.full((FOOTER_H, bottom.shape[1], 3), (20, 20, 20), np.uint8)
+    _text(footer, f"rendered from the decoded MCAP topics of {Path(path).name} at log time {t_ns / 1e9:.1f} s "
+                  "(not a Foxglove screenshot)", (8, FOOTER_H - 8), 0.45, (0, 200, 255))
+    img = np.concatenate([_cameras(data["latest"]), bottom, footer], 0)
     cv2.imwrite(str(out), img, [cv2.IMWRITE_PNG_COMPRESSION, 9])
     return Path(out)
 
