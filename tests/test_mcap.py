@@ -18,6 +18,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.reader import make_reader
 from mcap_ros2.writer import Writer as Ros2Writer
 
+from planner_service.cli import main as cli_main
 from planner_service.client import PlannerClient
 from planner_service.config import CAMERAS
 from planner_service.demo.drive import drive_episode
@@ -289,3 +290,15 @@ def test_the_foxglove_layout_shows_topics_a_recorded_drive_has_and_the_rendering
     png = render(drive[0], tmp_path / "drive.png")
     img = cv2.imread(str(png))
     assert img.shape[:2] == (2 * 225 + 420 + 26, 3 * 400) and img.std() > 20
+
+
+def test_the_commands_write_a_log_replay_it_and_exit_1_naming_what_is_wrong(served, tmp_path, capsys):
+    log, plans_out = str(tmp_path / "demo.mcap"), str(tmp_path / "plans.mcap")
+    assert cli_main(["make-demo-log", log, "--seconds", "1", "--width", "96", "--height", "54"]) == 0
+    assert json.loads(capsys.readouterr().out) == {"out": log, "ticks": 2}
+    assert cli_main(["replay", log, "--url", served.url, "--out", plans_out, "--seed", "7"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["planned"] == 2 and [m["seed"] for _, m in read_back(plans_out)[STATUS_TOPIC]] == [7, 8]
+    argv = ["replay", log, "--url", served.url, "--out", plans_out, "--camera", "rear=/cam/rear/raw"]
+    assert cli_main(argv) == 1
+    assert "camera rear's topic /cam/rear/raw is not in the log" in capsys.readouterr().err

@@ -13,7 +13,18 @@ import sys
 from planner_service.mcap.topics import EGO_TOPIC, SKEW_TOLERANCE_S
 
 
+def _check_extra() -> None:
+    """A clear exit where the `mcap` extra is not installed, before any work."""
+    try:
+        import mcap  # noqa: F401
+        import mcap_protobuf  # noqa: F401
+        import foxglove_schemas_protobuf  # noqa: F401
+    except ImportError as exc:
+        raise SystemExit(f"{exc.name} is not installed: pip install 'planner-service[mcap]'") from None
+
+
 def _replay(args: argparse.Namespace) -> int:
+    _check_extra()
     from planner_service.mcap.logio import LogError
     from planner_service.mcap.replay import replay
     from planner_service.mcap.topics import camera_topics
@@ -22,7 +33,8 @@ def _replay(args: argparse.Namespace) -> int:
         summary = replay(args.log, args.url, args.out, cameras=camera_topics(args.camera), ego_topic=args.ego_topic,
                          tolerance_s=args.tolerance_s, seed=args.seed, rate=args.rate,
                          with_inputs=args.with_inputs, vehicle=args.vehicle, token=args.token,
-                         timeout_ms=args.timeout_ms, explain=args.explain, progress=not args.no_progress)
+                         timeout_ms=args.timeout_ms, explain=args.explain,
+                         progress=not args.no_progress and sys.stderr.isatty())
     except (LogError, ValueError) as exc:
         print(f"replay: {exc}", file=sys.stderr)
         return 1
@@ -31,6 +43,7 @@ def _replay(args: argparse.Namespace) -> int:
 
 
 def _make_demo_log(args: argparse.Namespace) -> int:
+    _check_extra()
     from planner_service.mcap.demo_log import make_demo_log
 
     ticks = make_demo_log(args.out, args.seconds, args.seed, args.width, args.height)
@@ -61,7 +74,8 @@ def add_mcap_commands(command) -> None:
     p.add_argument("--token", default=None, help="bearer token, if the service wants one (default: none)")
     p.add_argument("--timeout-ms", type=float, default=5000.0,
                    help="each plan's deadline (default: %(default)s; a loaded CPU needs slack)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (there is none unless stderr is a "
+                   "terminal)")
 
     p = command("make-demo-log", "write a demo-world drive as a vehicle would record it (MCAP) to try replay",
                 _make_demo_log)
