@@ -38,7 +38,8 @@ def bird_eye(height: int, paths: list[tuple[str, np.ndarray, tuple[int, int, int
     for i, (name, path, color) in enumerate(paths):
         pts = np.stack([cx - path[:, 1] * BEV_SCALE, cy - path[:, 0] * BEV_SCALE], -1)
         pts = np.concatenate([[[cx, cy]], pts])
-        cv2.polylines(img, [np.round(pts * 8).astype(np.int32)], False, color, 2, cv2.LINE_AA, shift=3)
+        width = 5 if i == 0 else 2  # the first path under the others: two equal plans both show
+        cv2.polylines(img, [np.round(pts * 8).astype(np.int32)], False, color, width, cv2.LINE_AA, shift=3)
         cv2.line(img, (6, 12 + 14 * i), (24, 12 + 14 * i), color, 2)
         _text(img, name, (28, 16 + 14 * i))
     return img
