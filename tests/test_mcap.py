@@ -24,7 +24,7 @@ from planner_service.config import CAMERAS
 from planner_service.demo.drive import drive_episode
 from planner_service.mcap import open_recorder
 from planner_service.mcap.demo_log import make_demo_log
-from planner_service.mcap.logio import (LogError, LogWriter, compressed_image, decoder_factories, ns,
+from planner_service.mcap.logio import (LogError, LogWriter, compressed_image, decoder_factories, log_entry, ns,
                                         poses_array, read_messages)
 from planner_service.mcap.record import episode_path, write_vehicle_tick
 from planner_service.mcap.render import render
@@ -215,6 +215,11 @@ def test_an_unknown_camera_schema_is_refused_naming_the_topic(client, tmp_path):
                client=client)
     out = read_back(tmp_path / "plans.mcap")
     assert list(out) == [LOG_TOPIC] and "/cam/rear/compressed_raw" in out[LOG_TOPIC][0][1].message
+    with LogWriter(path) as w:  # an ego-state topic that is not JSON
+        write_vehicle_tick(w, 0, sample_images(96, 54, per_frame=False), EGO)
+        w.write("/odom", log_entry(0, "INFO", "not an ego state"), 0)
+    with pytest.raises(LogError, match=r"topic /odom holds 'foxglove.Log' in 'protobuf', not a JSON ego state"):
+        replay(path, "", tmp_path / "plans.mcap", ego_topic="/odom", client=client)
 
 
 ROS2_COMPRESSED_IMAGE = """std_msgs/Header header

@@ -10,7 +10,8 @@ checkpoint by default; `benchmarks.service_plan.running_service`), each round ru
 Reported per variant: ticks/s (median over rounds), the client's own milliseconds per tick (wall time per tick
 less the server's mean `timing_ms.total`, arrival to response, in that pass) and the service's own rate, 1000 /
 the mean answer total over both variants; replay / direct and replay / service are the ratios. The service runs
-as launched (`OMP_NUM_THREADS` as set). One warm-up pass of each variant is left out. The last line printed is one JSON object.
+as launched (`OMP_NUM_THREADS` as set). One warm-up pass of each variant is left out. The last line printed is one
+JSON object.
 
     OMP_NUM_THREADS=1 .venv/bin/python -m benchmarks.experiments.replay_throughput --seconds 20 --rounds 3 \\
         --out benchmarks/results/experiments

@@ -155,13 +155,14 @@ def decoder_factories() -> list:
     return [ProtobufDecoders(), Ros2Decoders(), _JsonDecoders()]
 
 
-def log_topics(path: str | Path) -> dict[str, str]:
-    """topic -> schema name of a log's channels (from its summary; empty when it has none)."""
+def log_topics(path: str | Path) -> dict[str, tuple[str, str]]:
+    """topic -> (schema name, message encoding) of a log's channels (from its summary; empty when it has none)."""
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
     if summary is None:
         return {}
-    return {c.topic: (summary.schemas[c.schema_id].name if c.schema_id else "") for c in summary.channels.values()}
+    return {c.topic: (summary.schemas[c.schema_id].name if c.schema_id else "", c.message_encoding)
+            for c in summary.channels.values()}
 
 
 def log_span(path: str | Path) -> tuple[int, int] | None:

@@ -104,19 +104,19 @@ def check_topics(path: str | Path, cameras: Mapping[str, str], ego_topic: str) -
     topics = log_topics(path)
     if not topics:
         return  # no summary (a log cut short): the topics are checked message by message
-    images = sorted(t for t, s in topics.items() if s in IMAGE_SCHEMAS)
+    images = sorted(t for t, (schema, _) in topics.items() if schema in IMAGE_SCHEMAS)
     for camera, topic in cameras.items():
         if topic not in topics:
             raise LogError(f"{path}: camera {camera}'s topic {topic} is not in the log (its image topics: "
                            f"{', '.join(images) or 'none'}; map one with --camera {camera}=/topic)")
-        if topics[topic] not in IMAGE_SCHEMAS:
-            raise LogError(f"{path}: topic {topic} (camera {camera}) has schema {topics[topic]!r}, not one of "
+        if topics[topic][0] not in IMAGE_SCHEMAS:
+            raise LogError(f"{path}: topic {topic} (camera {camera}) has schema {topics[topic][0]!r}, not one of "
                            f"{', '.join(IMAGE_SCHEMAS)}")
     if ego_topic not in topics:
         raise LogError(f"{path}: the ego-state topic {ego_topic} is not in the log (--ego-topic names another)")
-    if topics[ego_topic] != EGO_STATE_SCHEMA["title"]:
-        raise LogError(f"{path}: topic {ego_topic} has schema {topics[ego_topic]!r}, not the JSON schema "
-                       f"{EGO_STATE_SCHEMA['title']!r} (command, velocity, acceleration)")
+    if topics[ego_topic][1] != "json":
+        raise LogError(f"{path}: topic {ego_topic} holds {topics[ego_topic][0]!r} in {topics[ego_topic][1]!r}, not "
+                       "a JSON ego state (command, velocity, acceleration)")
 
 
 class _Progress:
