@@ -169,6 +169,21 @@ def test_camera_skew_within_the_tolerance_makes_one_tick_and_beyond_it_splits_th
     assert summary["planned"] == 3 and summary["refused"] == 0
 
 
+def test_ticks_stream_out_before_the_log_is_read_whole(tmp_path):
+    path = small_log(tmp_path / "log.mcap", [0.0, 0.5, 1.0, 1.5])
+    camera_of = {t: c for c, t in DEFAULT_CAMERA_TOPICS.items()}
+    seen = []
+
+    def counted():
+        for m in read_messages(path, [*camera_of, EGO_TOPIC]):
+            seen.append(m)
+            yield m
+
+    first = next(group_ticks(counted(), camera_of))
+    # tick 0 is out once the next tick's first frame is read: its ego state + 6 frames, the next ego state + 1
+    assert len(first.images) == 6 and len(seen) == 9 < 4 * 7
+
+
 def test_a_faster_camera_log_is_subsampled_to_the_planners_2_hz(tmp_path):
     path = small_log(tmp_path / "fast.mcap", [0.1 * k for k in range(16)])
     assert [t.t_ns for t in _ticks(path, tolerance_s=0.05)] == [ns(0.0), ns(0.5), ns(1.0), ns(1.5)]
