@@ -3,10 +3,7 @@ so), each route's real answers and headers, the bearer scheme, the image parts b
 against the live service with every check finding nothing."""
 
 import json
-import os
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import httpx
@@ -162,6 +159,6 @@ def test_schemathesis_finds_no_failure_of_any_check(served, tmp_path):
     negative data, auth, methods, stateful links) against the live service: every operation tested, every case
     answered (no transport error: a refusal before the body is read still reaches the client) and no failure."""
     pytest.importorskip("schemathesis")
-    cases, operations = run_schemathesis(served.url, TOKEN, tmp_path, 25)
-    assert cases > 500, cases
+    cases, operations, total = run_schemathesis(served.url, TOKEN, tmp_path, 25)
+    assert cases > 500 and operations == total, (cases, operations, total)
     print(cases, "cases,", operations, "operations")
