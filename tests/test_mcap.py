@@ -101,8 +101,10 @@ def demo_log(tmp_path_factory):
 
 def test_a_replayed_drive_recording_gets_the_plans_drive_got(drive, client, tmp_path):
     path, episode = drive
-    summary = replay(path, "", tmp_path / "plans.mcap", seed=SEED, client=client, timeout_ms=10_000)
+    summary = replay(path, "", tmp_path / "plans.mcap", seed=SEED, client=client, timeout_ms=10_000, explain=True)
     assert summary["ticks"] == summary["planned"] == len(episode["ticks"]) == 5
+    shares = [read_back(p)[EXPLAIN_TOPIC] for p in (path, tmp_path / "plans.mcap")]  # drive asks for them too
+    assert len(shares[0]) == 5 and shares[0] == shares[1]
     got, want = plans(tmp_path / "plans.mcap"), plans(path)
     assert sorted(got) == sorted(want) == [ns(t["t"]) for t in episode["ticks"]]  # on the log's clock
     for t in want:
@@ -303,7 +305,7 @@ def _layout_topics(node) -> set[str]:
 def test_the_foxglove_layout_shows_topics_a_recorded_drive_has_and_the_rendering_draws_them(drive, tmp_path):
     layout = json.loads((Path(__file__).parents[1] / "deploy" / "foxglove-layout.json").read_text())
     panels = set(layout["configById"])
-    assert sum(p.startswith("Image!") for p in panels) == 6 and "3D!scene" in panels and "Plot!timing" in panels
+    assert sum(p.startswith("Image!") for p in panels) == 6 and {"3D!scene", "Plot!timing", "Plot!explain"} <= panels
     named = _layout_topics(layout["configById"])
     assert {camera_topic(c) for c in CAMERAS} <= named and "/planner/timing" in named
     assert named <= set(read_back(drive[0]))

@@ -276,7 +276,7 @@ def drive_episode(client, seed: int, seconds: float, vehicle: str, out: Path, in
                 off |= w.off_road()
             ticks.append({**record, "plan": plan.round(3).tolist(), "collision": collided, "off_road": off})
             if recorder is not None:
-                recorder.tick(w.road, f, images, ego_state_json(f), plan, expert, ticks[-1])
+                recorder.tick(w.road, f, images, ego_state_json(f), plan, expert, ticks[-1], attention)
             if collided or off:
                 ended = "collision" if collided else "off_road"
                 break

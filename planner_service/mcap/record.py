@@ -7,7 +7,8 @@ Per 2 Hz tick, at the tick's time on the world's clock (t = 0 at the episode's s
 - `/scene` (`foxglove.SceneUpdate`): the road (edges and lane lines, once, in `world`), the other vehicles as
   boxes (`world`, replaced each tick) and the ego's box (`base_link`);
 - the plan on `/planner/trajectory` and the expert's path from the same state on `/expert/trajectory`
-  (`foxglove.PosesInFrame` in base_link), the timings on `/planner/timing` (JSON, for a plot);
+  (`foxglove.PosesInFrame` in base_link), the timings on `/planner/timing` (JSON, for a plot) and, when the
+  answer carries attention, the camera shares on `/planner/explain` (JSON);
 - `/planner/log` (`foxglove.Log`): each tick's timing or refusal, and the collision and off-road events.
 
 What it does not know: HTTP and the model; `planner_service.demo.drive` hands it each tick's world and answer.
@@ -31,9 +32,9 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from planner_service.demo.world import CAR_HEIGHT, CAR_LENGTH, CAR_WIDTH, LANE_WIDTH, REAR_OVERHANG, Frame, Road
 from planner_service.mcap.logio import (LogWriter, compressed_image, frame_transform, log_entry, ns,
                                         poses_in_frame, stamp, yaw_quaternion)
-from planner_service.mcap.topics import (EGO_FRAME, EGO_STATE_SCHEMA, EGO_TOPIC, EXPERT_TOPIC, LOG_TOPIC,
-                                         SCENE_TOPIC, TF_TOPIC, TIMING_SCHEMA, TIMING_TOPIC, TRAJECTORY_TOPIC,
-                                         WORLD_FRAME, camera_topic)
+from planner_service.mcap.topics import (EGO_FRAME, EGO_STATE_SCHEMA, EGO_TOPIC, EXPERT_TOPIC, EXPLAIN_SCHEMA,
+                                         EXPLAIN_TOPIC, LOG_TOPIC, SCENE_TOPIC, TF_TOPIC, TIMING_SCHEMA, TIMING_TOPIC,
+                                         TRAJECTORY_TOPIC, WORLD_FRAME, camera_topic, explain_shares)
 
 EGO_RGB = (250, 130, 0)
 ROAD_RGB = (240, 240, 235)
@@ -95,9 +96,9 @@ class DriveRecorder:
         self.writer.finish()
 
     def tick(self, road: Road, frame: Frame, images: Mapping[str, bytes], ego_state: Mapping,
-             plan: np.ndarray | None, expert: np.ndarray, record: Mapping) -> None:
+             plan: np.ndarray | None, expert: np.ndarray, record: Mapping, attention=None) -> None:
         """`plan`, `expert`: (K, 3) in the ego frame; `record`: drive's tick record (timing_ms or refused,
-        collision, off_road)."""
+        collision, off_road); `attention`: the answer's, when it sent one."""
         t = ns(round(frame.t, 3))
         w = self.writer
         write_vehicle_tick(w, t, images, ego_state)
@@ -118,6 +119,9 @@ class DriveRecorder:
         if timing is not None:
             w.write(TRAJECTORY_TOPIC, poses_in_frame(t, plan, EGO_FRAME), t)
             w.write_json(TIMING_TOPIC, TIMING_SCHEMA, timing, t)
+            shares = explain_shares(attention)
+            if shares is not None:
+                w.write_json(EXPLAIN_TOPIC, EXPLAIN_SCHEMA, shares, t)
             w.write(LOG_TOPIC, log_entry(t, "INFO", "planned in {total:.1f} ms (decode {decode:.1f}, vis_enc "
                                                     "{vis_enc:.1f}, core_gen {core_gen:.1f}, queue {queue:.1f})"
                                          .format(**timing)), t)

@@ -39,7 +39,7 @@ from planner_service.mcap.logio import (LogError, LogMessage, LogWriter, compres
 from planner_service.mcap.topics import (DEFAULT_CAMERA_TOPICS, EGO_FRAME, EGO_STATE_SCHEMA, EGO_TOPIC,
                                          EXPLAIN_SCHEMA, EXPLAIN_TOPIC, IMAGE_SCHEMAS, LOG_TOPIC, SKEW_TOLERANCE_S,
                                          STATUS_SCHEMA, STATUS_TOPIC, TICK_S, TIMING_SCHEMA, TIMING_TOPIC,
-                                         TRAJECTORY_TOPIC)
+                                         TRAJECTORY_TOPIC, explain_shares)
 
 EGO_FIELDS = tuple(EGO_STATE_SCHEMA["properties"])  # what the service's ego_state takes; a log's other fields stay
 
@@ -142,19 +142,6 @@ class _Progress:
             sys.stderr.write("\n")
 
 
-def explain_shares(resp) -> dict | None:
-    """The answer's attention (when the service sent it) as flat shares for a plot: per camera the sum over its
-    reference latent frames, and the state's and the actions' own, each averaged over the Euler steps."""
-    attention = getattr(resp, "attention", None)
-    if attention is None or not attention.steps:
-        return None
-    steps = attention.steps
-    shares = {c: sum(sum(s.cameras[c]) for s in steps) / len(steps) for c in steps[0].cameras}
-    shares["state"] = sum(s.state for s in steps) / len(steps)
-    shares["actions"] = sum(s.actions for s in steps) / len(steps)
-    return shares
-
-
 def replay(log_path: str | Path, url: str, out: str | Path, *, cameras: Mapping[str, str] | None = None,
            ego_topic: str = EGO_TOPIC, tolerance_s: float = SKEW_TOLERANCE_S, seed: int | None = None,
            rate: float = 0.0, with_inputs: bool = False, vehicle: str = "replay", token: str | None = None,
@@ -219,10 +206,9 @@ def _plan_tick(client, writer: LogWriter, tick: Tick, vehicle: str, seed, timeou
         stats["refused"] += 1
         writer.write(LOG_TOPIC, log_entry(t, "WARNING", f"tick {tick.index}: no ego state logged yet"), t)
         return
-    kwargs = {"explain": True} if explain else {}
     try:
         resp = client.plan_vehicle(vehicle, tick.images, tick.ego_state, timestamp=t / 1e9,
-                                   seed=None if seed is None else seed + tick.index, timeout_ms=timeout_ms, **kwargs)
+                                   seed=None if seed is None else seed + tick.index, timeout_ms=timeout_ms, explain=explain)
     except (PlannerError, PlannerTimeout) as exc:
         stats["refused"] += 1
         missing = sorted(set(DEFAULT_CAMERA_TOPICS) - set(tick.images))
@@ -241,6 +227,6 @@ def _plan_tick(client, writer: LogWriter, tick: Tick, vehicle: str, seed, timeou
         stats["resets"] += 1
         writer.write(LOG_TOPIC, log_entry(t, "INFO", f"tick {tick.index}: the service started the history afresh "
                                                      "(a gap in the log)"), t)
-    shares = explain_shares(resp)
+    shares = explain_shares(getattr(resp, "attention", None))
     if shares is not None:
         writer.write_json(EXPLAIN_TOPIC, EXPLAIN_SCHEMA, shares, t)

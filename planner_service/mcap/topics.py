@@ -93,3 +93,15 @@ EXPLAIN_SCHEMA = {
     "type": "object",
     "properties": {k: {"type": "number"} for k in (*CAMERAS, "state", "actions")},
 }
+
+
+def explain_shares(attention) -> dict | None:
+    """An answer's `attention` (None when it has none) as the flat `/planner/explain` message: per camera its share
+    summed over its reference latent frames, and the state's and the actions' own, each averaged over the steps."""
+    if attention is None or not attention.steps:
+        return None
+    steps = attention.steps
+    shares = {c: sum(sum(s.cameras[c]) for s in steps) / len(steps) for c in steps[0].cameras}
+    shares["state"] = sum(s.state for s in steps) / len(steps)
+    shares["actions"] = sum(s.actions for s in steps) / len(steps)
+    return shares
