@@ -4,7 +4,7 @@ Not a Foxglove screenshot: every pixel comes from the messages `drive --mcap` wr
 reader and decoded with Foxglove's schemas, then drawn with OpenCV. Top: the six `/cam/*/compressed` images at the
 chosen tick. Bottom left, in place of the 3D panel: `/scene` (road lines, traffic and ego boxes) seen from above
 in the ego's frame through `/tf`, with `/planner/trajectory` (blue) and `/expert/trajectory` (green). Bottom right:
-`/planner/timing` over the drive (the plot panel) and the tick's `/planner/log` entries.
+`/planner/timing` over the drive (the plot panel), the tick's `/planner/explain` shares and `/planner/log` entries.
 
     python -m planner_service.mcap.render DRIVE.mcap OUT.png [--t SECONDS]
 """
@@ -19,13 +19,14 @@ import cv2
 import numpy as np
 
 from planner_service.mcap.logio import log_span, log_topics, ns, poses_array, read_messages
-from planner_service.mcap.topics import (DEFAULT_CAMERA_TOPICS, EXPERT_TOPIC, LOG_TOPIC, SCENE_TOPIC, TF_TOPIC,
-                                         TIMING_TOPIC, TRAJECTORY_TOPIC)
+from planner_service.mcap.topics import (DEFAULT_CAMERA_TOPICS, EXPERT_TOPIC, EXPLAIN_TOPIC, LOG_TOPIC, SCENE_TOPIC,
+                                         TF_TOPIC, TIMING_TOPIC, TRAJECTORY_TOPIC)
 
 TILE_W, TILE_H = 400, 225
 CAMERA_ROWS = (("front_left", "front", "front_right"), ("rear_left", "rear", "rear_right"))
 SCENE_W, SCENE_H, SCALE = 720, 420, 5.0  # the top-down scene: pixels, pixels per metre
 PLOT_W = 3 * TILE_W - SCENE_W
+PLOT_H, EXPLAIN_H = 190, 120  # the right column: timing plot, attention bars, then the log
 FOOTER_H = 26
 PLAN_BGR, EXPERT_BGR, TEXT = (255, 140, 60), (60, 230, 60), (235, 235, 235)
 STAGE_BGR = {"total": (255, 255, 255), "decode": (80, 200, 255), "vis_enc": (255, 160, 80), "core_gen": (120, 120, 255),
@@ -131,7 +132,7 @@ def _scene(data) -> np.ndarray:
 
 
 def _plot(data, t_ns: int) -> np.ndarray:
-    h = SCENE_H * 3 // 5
+    h = PLOT_H
     img = np.full((h, PLOT_W, 3), (30, 30, 30), np.uint8)
     series = data["timing"]
     _text(img, f"{TIMING_TOPIC} (ms)", (8, 20))
@@ -154,8 +155,27 @@ def _plot(data, t_ns: int) -> np.ndarray:
     return img
 
 
+def _explain(data) -> np.ndarray:
+    """The tick's `/planner/explain` shares as bars, one per camera."""
+    img = np.full((EXPLAIN_H, PLOT_W, 3), (26, 26, 26), np.uint8)
+    _text(img, f"{EXPLAIN_TOPIC} (this tick)", (8, 20))
+    shares = data["latest"].get(EXPLAIN_TOPIC)
+    if shares is None:
+        _text(img, "no attention in this drive's answers", (8, 50), 0.45)
+        return img
+    names = [c for row in CAMERA_ROWS for c in row]
+    top = max(max(shares[c] for c in names), 1e-9)
+    slot = (PLOT_W - 20) // len(names)
+    for i, camera in enumerate(names):
+        x, height = 10 + i * slot, int((EXPLAIN_H - 62) * shares[camera] / top)
+        cv2.rectangle(img, (x + 8, EXPLAIN_H - 24 - height), (x + slot - 8, EXPLAIN_H - 24), (255, 170, 80), -1)
+        _text(img, f"{shares[camera]:.2f}", (x + 10, EXPLAIN_H - 28 - height), 0.38)
+        _text(img, camera, (x + 4, EXPLAIN_H - 7), 0.36)
+    return img
+
+
 def _log(data) -> np.ndarray:
-    h = SCENE_H - SCENE_H * 3 // 5
+    h = SCENE_H - PLOT_H - EXPLAIN_H
     img = np.full((h, PLOT_W, 3), (22, 22, 22), np.uint8)
     _text(img, f"{LOG_TOPIC} (this tick)", (8, 20))
     lines = []
@@ -178,7 +198,7 @@ def render(path: str | Path, out: str | Path, t_s: float | None = None) -> Path:
     start, end = log_span(path)
     t_ns = ns(t_s) if t_s is not None else start + (end - start) // 2 // 500_000_000 * 500_000_000
     data = collect(path, t_ns)
-    bottom = np.concatenate([_scene(data), np.concatenate([_plot(data, t_ns), _log(data)], 0)], 1)
+    bottom = np.concatenate([_scene(data), np.concatenate([_plot(data, t_ns), _explain(data), _log(data)], 0)], 1)
     footer = np.full((FOOTER_H, bottom.shape[1], 3), (20, 20, 20), np.uint8)
     _text(footer, f"rendered from the decoded MCAP topics of {Path(path).name} at log time {t_ns / 1e9:.1f} s "
                   "(not a Foxglove screenshot)", (8, FOOTER_H - 8), 0.45, (0, 200, 255))
