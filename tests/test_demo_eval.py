@@ -8,6 +8,7 @@ import pytest
 
 from planner_service.config import preset
 from planner_service.demo.cameras import Mosaics, Scene, jpeg_views, rig
+from planner_service.demo.closed_loop import episode_score
 from planner_service.demo.data import SPLITS, ego_state, sample_at, split_seeds
 from planner_service.demo.metrics import aggregate, driving_metrics, swap_correlation, wilson
 from planner_service.demo.state_baseline import StateOnlyPlanner
@@ -82,6 +83,9 @@ def test_lane_change_completion_counts_where_the_expert_completes_and_the_failur
     agg = aggregate(eps, 1.0, expert_completed={1: True, 2: True, 3: False, 4: False})
     assert agg["lane_change_episodes"] == 2 and agg["lane_change_completion"] == 0.5
     assert agg["wrong_way_rate"] == pytest.approx(1 / 3)
+    # the command followed counts only where the expert could follow it: seed 3's change is not held against it
+    scores = [episode_score(e, {1: True, 2: True, 3: False, 4: False}) for e in eps]
+    assert scores == [1.0, pytest.approx(7 / 12), 1.0, 1.0]
     assert wilson(0, 100)[1] == pytest.approx(0.037, abs=1e-3) and wilson(5, 100) == pytest.approx([0.022, 0.112],
                                                                                                     abs=1e-3)
 

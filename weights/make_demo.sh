@@ -1,36 +1,75 @@
 #!/usr/bin/env bash
-# The embedded default `weights/demo`, run by run: `bash weights/make_demo.sh [RUNS]` (about 6 hours on a 2-core
-# CPU). Each run stops on a time budget, so its step count depends on the machine (this CPU's are in
-# benchmarks/results/); each run starts from an earlier one and trains on the data gathered so far; a run with
-# --dagger first adds that checkpoint's own closed-loop rollouts, labelled by the expert, under RUNS/NAME/dagger.
+# The embedded default `weights/demo` in one resumable command: `bash weights/make_demo.sh [RUNS]`.
+#
+# At most 3 hours on a 2-core CPU: the stages' budgets and measured costs add up to about 2 h 55 min there (each
+# stage's wall time goes to RUNS/timings.txt). Every stage that finished is skipped on a rerun (RUNS/done/<stage>),
+# and an interrupted one resumes from what it wrote: the VAE and each data part are skipped once written, and a
+# training stage starts again from its --init. Every mosaic goes through the service's image path (the rig's
+# 1920x1080 JPEGs, the service's decode, resize and crop: `--image-path service`, the default). Model choices use
+# the validation split only; the test split runs once, at the end, on the chosen checkpoint.
+#
+#   p1       the demo VAE as an autoencoder (15 min), the expert's data (160 episodes, half disturbed, about
+#            9 min with 2 jobs), 40 min of training
+#   p2       a DAgger round of p1 (40 rollouts, about 16 min), braking samples drawn 4x as often, 25 min from p1
+#   export   p1 and p2 in bf16 with both branches (the form that is committed: the loader strips the video branch
+#            at start-up; at most 16 MB)
+#   choose   validation evals of both (60 scenes, 24 episodes, the joint-vs-cached check; about 13 min each);
+#            the better by the closed-loop score, proposed only if it beats the current default's validation
+#            score (benchmarks/results/demo-eval-cpu-avx2-demo-float32-validation.json)
+#   test     the chosen one on the test split, once: 200 scenes and 100 closed-loop episodes of 20 s (about
+#            45 min with 2 jobs), the report for benchmarks/results/
 set -euo pipefail
 R=${1:-runs}
-T=".venv/bin/planner-service train-demo"
+PS=".venv/bin/planner-service"
+PY=".venv/bin/python"
+mkdir -p "$R/done"
+export OMP_NUM_THREADS=1
+
+stage() {  # stage NAME COMMAND...: run COMMAND unless NAME finished before; record its wall time
+    local name=$1
+    shift
+    if [[ -e "$R/done/$name" ]]; then
+        echo "skip $name (done)"
+        return
+    fi
+    local t0=$SECONDS
+    "$@"
+    echo "$name $((SECONDS - t0)) s" >>"$R/timings.txt"
+    touch "$R/done/$name"
+}
+
 V="--vae $R/p1/vae.pt --state-dropout 0.25 --draws 8 --steps 100000 --jobs 2 --no-progress"
-D="$R/p1/data/part-0 $R/p1/data/part-1"
-add() { D="$D $R/$1/dagger/part-0 $R/$1/dagger/part-1"; }
+D1="$R/p1/data/part-0 $R/p1/data/part-1"
+EVAL="--threads 1 --jobs 2 --steps 2"
+CURRENT=benchmarks/results/demo-eval-cpu-avx2-demo-float32-validation.json
 
-# the demo VAE trained as an autoencoder (22 min), the expert's data (200 episodes, half disturbed), 2400 s
-$T $R/p1 --vae-minutes 22 --episodes 200 --perturbed-share 0.5 --state-dropout 0.35 --lr 4e-4 --draws 8 \
-    --steps 100000 --time-budget-s 2400 --jobs 2 --no-progress
-# DAgger rounds 1-3 (round 3's model is not kept: its data is)
-$T $R/p2 $V --data $D --init $R/p1/latest --dagger $R/p1/latest --dagger-episodes 80 --lr 3e-4 --time-budget-s 1080; add p2
-$T $R/p3 $V --data $D --init $R/p2/latest --dagger $R/p2/latest --dagger-episodes 80 --lr 2e-4 --time-budget-s 900; add p3
-$T $R/p4 $V --data $D --init $R/p3/latest --dagger $R/p3/latest --dagger-episodes 60 --lr 1.5e-4 --time-budget-s 480; add p4
-# braking samples drawn 4x as often, from p3; round 4; more steps; round 5 (its model is not kept: its data is)
-$T $R/p6 $V --data $D --init $R/p3/latest --brake-weight 3 --lr 5e-5 --time-budget-s 600
-$T $R/p8 $V --data $D --init $R/p6/latest --dagger $R/p6/latest --dagger-episodes 60 --brake-weight 3 --lr 5e-5 \
-    --time-budget-s 900; add p8
-$T $R/p9b $V --data $D --init $R/p8/latest --brake-weight 3 --lr 5e-5 --time-budget-s 900 --threads 1
-$T $R/p10 $V --data $D --init $R/p9b/latest --dagger $R/p9b/latest --dagger-episodes 60 --brake-weight 3 --lr 5e-5 \
-    --time-budget-s 720; add p10
-# the long run, from p9b; round 6 on roads no round drove
-$T $R/p11 $V --data $D --init $R/p9b/latest --brake-weight 3 --lr 1e-4 --time-budget-s 5100
-$T $R/p12 $V --data $D --init $R/p11/latest --dagger $R/p11/latest --dagger-episodes 60 --dagger-skip 60 \
-    --brake-weight 3 --lr 5e-5 --time-budget-s 900
+stage p1 $PS train-demo "$R/p1" --vae-minutes 15 --vae-episodes 60 --episodes 160 --perturbed-share 0.5 \
+    --state-dropout 0.35 --lr 4e-4 --draws 8 --steps 100000 --time-budget-s 2400 --jobs 2 --no-progress
+stage p2 $PS train-demo "$R/p2" $V --data $D1 --init "$R/p1/latest" --dagger "$R/p1/latest" --dagger-episodes 40 \
+    --brake-weight 3 --lr 2e-4 --time-budget-s 1500
+for p in p1 p2; do
+    stage "export-$p" $PY -c "from planner_service.demo.export import export_checkpoint as e; e('$R/$p/latest', '$R/export-$p')"
+    stage "val-$p" $PS eval-demo "$R/export-$p" --split validation --scenes 60 --episodes 24 --joint-scenes 8 $EVAL \
+        --out "$R/val-export-$p"
+done
+stage choose $PY - "$R" "$CURRENT" <<'CHOOSE'
+import json
+import sys
+from pathlib import Path
 
-# both branches (the joint-vs-cached check runs on it), then the deploy form that is committed (strip
-# refuses to overwrite a checkpoint)
-.venv/bin/python -c "from planner_service.demo.export import export_checkpoint as e; e('$R/p12/latest', '$R/export12')"
-.venv/bin/planner-service eval-demo $R/export12 --jobs 2 --out $R/eval-export12
-.venv/bin/planner-service strip $R/export12 $R/demo --dtype bf16   # then: rm -r weights/demo && mv $R/demo weights/demo
+runs, current = Path(sys.argv[1]), json.loads(Path(sys.argv[2]).read_text())
+score = {c: json.loads((runs / f"val-{c}.json").read_text())["closed_loop"]["model"]["score"]
+         for c in ("export-p1", "export-p2")}
+best = max(score, key=score.get)
+size = sum(f.stat().st_size for f in (runs / best).iterdir()) / 2**20
+base = current["closed_loop"]["model"]["score"]
+print(f"validation scores {score}, current default {base:.3f}; best candidate {best}, {size:.1f} MB")
+if size > 16:
+    sys.exit(f"{best} is {size:.1f} MB, over the 16 MB budget")
+(runs / "chosen").write_text(best + ("\n" if score[best] > base else "\nNOT better than the current default\n"))
+CHOOSE
+C=$(head -1 "$R/chosen")
+stage test $PS eval-demo "$R/$C" --split test --scenes 200 --episodes 100 --joint-scenes 8 $EVAL --out "$R/test-$C"
+cat "$R/chosen"
+echo "to ship (only where $R/chosen does not say NOT better): rm -r weights/demo && cp -r $R/$C weights/demo;" \
+    "cp $R/test-$C.json benchmarks/results/demo-eval-cpu-avx2-demo-float32-test.json (and .md)"

@@ -10,7 +10,8 @@ in the lane and within 0.5 m of its centre, within `LANE_CHANGE_S` of the comman
 than 1 m from the start lane's centre away from the target under the command), progress (metres along the road
 over the expert's on the same seed, capped at 1) and a score in the spirit of NAVSIM's PDMS: NC x DAC x (5 EP +
 2 LK + 5 CF) / 12 (no-collision and drivable-area multipliers; ego progress, lane keeping and the command followed,
-CF = 1 without a commanded change, else 1 if the change was completed in time and never the wrong way). The
+CF = 1 without a commanded change or where the expert cannot complete it in time either, else 1 if the change
+was completed in time and never the wrong way; `episode_score`). The
 expert, the expert's plans (its own 12 next poses each tick, through the same tracker: what the loop scores when
 the plan is right), constant velocity (straight, and on the yaw rate's arc) and the learned state-only MLP run
 through the same loop. `drive_episode` also records the states a policy visits with the expert's future from each (a DAgger
@@ -145,10 +146,19 @@ def closed_loop(policy, seeds: list[int], cfg, seconds: float = 20.0, runner: Mo
     for e in episodes:
         ref = (expert_progress or {}).get(e["seed"])
         e["progress"] = min(1.0, e["progress_m"] / ref) if ref else 1.0
-        nc, dac = float(not e["collision"]), float(not e["off_road"])
-        cf = float(not e["lane_change_commanded"] or (e["lane_change_completed"] and not e["wrong_way"]))
-        e["score"] = nc * dac * (5 * e["progress"] + 2 * e["lane_keeping"] + 5 * cf) / 12
+        e["score"] = episode_score(e, expert_completed)
     return aggregate(episodes, time.time() - t0, expert_completed)
+
+
+def episode_score(e: dict, expert_completed: dict | None = None) -> float:
+    """NC x DAC x (5 EP + 2 LK + 5 CF) / 12 of an episode record. CF, the command followed: 1 without a commanded
+    change or where the expert does not complete it in time either (`expert_completed` {seed: bool}), else 1 if
+    the change was completed in time and never the wrong way."""
+    nc, dac = float(not e["collision"]), float(not e["off_road"])
+    expert_could = expert_completed is None or expert_completed.get(e["seed"], True)
+    cf = float(not e["lane_change_commanded"] or not expert_could
+               or (e["lane_change_completed"] and not e["wrong_way"]))
+    return nc * dac * (5 * e["progress"] + 2 * e["lane_keeping"] + 5 * cf) / 12
 
 
 def model_episodes(ckpt: str, seeds: list[int], seconds: float, expert_progress: dict,

@@ -26,7 +26,7 @@ import torch
 from planner_service.checkpoint import verify_checkpoint
 from planner_service.config import require
 from planner_service.demo.cameras import Mosaics, Scene
-from planner_service.demo.closed_loop import closed_loop, model_episodes
+from planner_service.demo.closed_loop import closed_loop, episode_score, model_episodes
 from planner_service.demo.data import split_seeds
 from planner_service.demo.metrics import aggregate, encoder_probe
 from planner_service.demo.open_loop import joint_vs_cached, open_loop, open_loop_perturbed
@@ -110,6 +110,8 @@ def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds:
     if pool is not None:
         per_episode = sorted((e for f in futures for e in f.result()), key=lambda e: e["seed"])
         pool.shutdown()
+        for e in per_episode:  # the workers scored without the expert's lane changes
+            e["score"] = episode_score(e, expert_completed)
         cl["model"] = aggregate(per_episode, time.time() - t0, expert_completed)
     else:
         cl["model"] = closed_loop("model", seeds, cfg, seconds, runner, deadline=deadline, **kw)
