@@ -12,6 +12,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from planner_service.explain import camera_totals
+
 # `drive.panel`'s layout: the views in a 2 x 3 grid, the bird's-eye view at the right
 GRID = (("front_left", "front", "front_right"), ("rear_left", "rear", "rear_right"))
 BAR_COLOR = (255, 210, 60)
@@ -20,18 +22,10 @@ CHART_W, CHART_ROW = 118, 12  # the bird's-eye chart's width and row height
 SHORT = {"front_left": "FL", "front": "F", "front_right": "FR", "rear_right": "RR", "rear": "R", "rear_left": "RL"}
 
 
-def camera_shares(attention) -> dict[str, float]:
-    """{camera: share} from an answer's `attention` (a dict or the client's model), summed over frames, mean over
-    steps."""
-    steps = attention["steps"] if isinstance(attention, dict) else [s.model_dump() for s in attention.steps]
-    cams = steps[0]["cameras"]
-    return {cam: sum(sum(s["cameras"][cam]) for s in steps) / len(steps) for cam in cams}
-
-
 def draw_shares(panel: np.ndarray, attention, tile_w: int, tile_h: int) -> None:
     """In place: under each view tile of `panel` a bar as long as its camera's share (scaled to the largest), and
     on the bird's-eye view (right of the grid) a bar chart with the six values."""
-    shares = camera_shares(attention)
+    shares = camera_totals(attention if isinstance(attention, dict) else attention.model_dump())
     top = max(shares.values()) or 1.0
     for r, row in enumerate(GRID):
         for c, cam in enumerate(row):
