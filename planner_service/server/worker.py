@@ -225,10 +225,10 @@ class InferenceWorker:
             return False
 
         m = self.metrics
+        asks = {k: [getattr(j, k) for j in live] for k in ("explain", "imagine")}  # passed on only when asked
         try:
             plans = self.planner.plan([j.mosaics for j in live], np.stack([j.ego_states for j in live]),
-                                      [j.seed for j in live], abort=abort, explain=[j.explain for j in live],
-                                      imagine=[j.imagine for j in live])
+                                      [j.seed for j in live], abort=abort, **{k: v for k, v in asks.items() if any(v)})
         except PlanAborted as exc:
             self._done(live)
             now = time.monotonic()
