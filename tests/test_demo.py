@@ -331,7 +331,8 @@ def test_train_demo_with_a_trained_vae_serves_its_weights_and_statistics(tmp_pat
     out = tmp_path / "run"
     assert main(["train-demo", str(out), "--preset", "tiny", "--steps", "2", "--episodes", "1",
                  "--samples-per-episode", "2", "--batch", "2", "--draws", "2", "--vae-minutes", "1",
-                 "--vae-steps", "3", "--vae-episodes", "2", "--no-progress"]) == 0
+                 "--vae-steps", "3", "--vae-episodes", "2", "--no-progress",
+                 "--image-path", "direct"]) == 0  # the cheaper render: what is tested here is the VAE's way
     cfg, sd = autoencoder.load(out / "vae.pt", TINY)
     ckpt_cfg = read_config(out / "latest")["planner"]
     assert ckpt_cfg.vae == cfg.vae  # the checkpoint's config carries the trained VAE's statistics
@@ -439,7 +440,8 @@ def test_a_following_scene_adds_one_slower_vehicle_ahead_and_the_expert_brakes_b
 
 
 def test_eval_demo_checks_joint_against_cached_on_two_branches_and_says_so_when_stripped(ckpt, tmp_path):
-    kw = dict(scenes_n=2, episodes=1, seconds=1.0, steps=[2], joint_scenes=1, batch=2, state_only_steps=0)
+    kw = dict(scenes_n=2, episodes=1, seconds=1.0, steps=[2], joint_scenes=1, batch=2, state_only_steps=0,
+              image_path="direct")  # the cheaper render: the two forms are compared, not the image path
     full = evaluate(ckpt, **kw)
     assert full["joint_vs_cached"]["within_tolerance"] and "joint_vs_cached_skipped" not in full
     strip_checkpoint(ckpt, tmp_path / "deploy")

@@ -11,8 +11,9 @@ from planner_service.demo.cameras import Mosaics, Scene, jpeg_views, rig
 from planner_service.demo.closed_loop import episode_score
 from planner_service.demo.data import SPLITS, ego_state, sample_at, split_seeds
 from planner_service.demo.metrics import aggregate, driving_metrics, swap_correlation, wilson
+from planner_service.demo.road import Road
 from planner_service.demo.state_baseline import StateOnlyPlanner
-from planner_service.demo.world import Frame, Road, expert_episode
+from planner_service.demo.world import Frame, expert_episode
 from planner_service.preprocess import decode_camera_set
 from planner_service.server.settings import Settings
 

@@ -1,6 +1,7 @@
 """The demo world: a small seeded driving simulator in which the `demo` preset learns to drive.
 
-- `world`: procedural roads (straight, arcs, S-curves; 2-3 lanes of 3.5 m), traffic with IDM following, an
+- `road`: procedural roads (straight, arcs, S-curves; 2-3 lanes of 3.5 m) and their Frenet coordinates;
+- `world`: the roads with traffic (IDM following, some lane changes, some vehicles that do not yield), an
   expert ego driver (pure pursuit, speed keeping and IDM following, lane changes on a route command when the
   target lane is free), episodes recorded at 2 Hz;
 - `cameras`: the six pinhole cameras of the rig, a numpy/OpenCV renderer at any image size, and the mosaics by

@@ -33,8 +33,8 @@ import numpy as np
 
 from planner_service.config import CAMERAS, require
 from planner_service.demo import IMAGE_PATHS
-from planner_service.demo.world import (CAR_HEIGHT, CAR_LENGTH, CAR_WIDTH, CURB_WIDTH, LANE_WIDTH, REAR_OVERHANG,
-                                        VERGE_WIDTH, Frame, Road)
+from planner_service.demo.road import CURB_WIDTH, LANE_WIDTH, VERGE_WIDTH, Road
+from planner_service.demo.world import CAR_HEIGHT, CAR_LENGTH, CAR_WIDTH, REAR_OVERHANG, Frame
 from planner_service.preprocess import decode_camera_set
 
 SENSOR_W, SENSOR_H = 1920, 1080

@@ -2,7 +2,7 @@
 
 A sample at 2 Hz tick k of an expert episode (`planner_service.demo.world`):
 - `mosaics`: uint8 (history, view_h, mosaic_w, 3) RGB, ticks k-3 .. k (oldest first), views in the config's
-  camera order;
+  camera order, made by `cameras.Mosaics` (by default the service's own mosaic of the rig's 1920x1080 JPEGs);
 - `ego_states`: (history, 8) raw `[c_left, c_straight, c_right, c_unknown, vx, vy, ax, ay]` per tick, each in
   that tick's own rear-axle frame (vy = 0: the car does not slip; ay = v^2 kappa);
 - `poses`: (12, 3) the expert's rear-axle poses at ticks k+1 .. k+12 (0.5 s apart) in tick k's rear-axle frame
