@@ -52,6 +52,34 @@ def test_stopped_work_raises_the_estimate_as_a_lower_bound_and_never_lowers_it()
     assert t.estimate(MODEL, now=NOW) == pytest.approx(1.5)
 
 
+def test_the_bound_widens_the_estimate_by_its_own_recent_errors_and_never_narrows_it():
+    """A shared host that slows every stage by a third between two runs: the estimate (a recent quantile) was
+    wrong by 4/3 once, so the bound is 4/3 of the estimate until that error leaves the window."""
+    t = ServiceTimes(quantile=0.9, error_quantile=0.95, window=10)
+    for i in range(10):
+        t.record(MODEL, 0.3 - 0.01 * (i % 2), NOW)  # right or pessimistic: errors <= 1
+    assert t.bound(MODEL, now=NOW) == pytest.approx(t.estimate(MODEL, now=NOW)) == pytest.approx(0.3)
+    t.record(MODEL, 0.4, NOW)  # the slow spell begins: 0.4 / 0.3
+    assert t.estimate(MODEL, now=NOW) == pytest.approx(0.3)  # 1 of 10 samples: under the q90
+    assert t.bound(MODEL, now=NOW) == pytest.approx(0.4)
+    for _ in range(10):
+        t.record(MODEL, 0.3, NOW)  # the error leaves the window of 10
+    assert t.bound(MODEL, now=NOW) == pytest.approx(0.3)
+    plain = times(model=0.3, n=9)  # the default: no widening
+    plain.record(MODEL, 0.4, NOW)
+    assert plain.bound(MODEL, now=NOW) == plain.estimate(MODEL, now=NOW) == pytest.approx(0.3)
+
+
+def test_a_request_that_fits_the_estimate_but_not_its_bound_is_refused():
+    t = times(model=0.3, n=9, error_quantile=0.9)
+    t.record(MODEL, 0.4, NOW)  # one error of 4/3 in 9 ratios: the q90 of the errors
+    assert t.estimate(MODEL, now=NOW) == pytest.approx(0.3) and t.bound(MODEL, now=NOW) == pytest.approx(0.4)
+    adm = Admission(t)
+    with pytest.raises(DeadlineUnmeetable):
+        adm.admit("stream", NOW + 0.35, NOW)  # 0.3 s would make it; 0.4 s would not
+    assert adm.admit("stream", NOW + 0.45, NOW).deadline == NOW + 0.45
+
+
 # -- the schedule and refusals at arrival ----------------------------------------------------------------------
 
 def test_the_schedule_runs_the_computing_plan_then_ready_requests_earliest_deadline_first():
@@ -205,3 +233,4 @@ def test_after_a_refusing_spell_on_a_stale_intake_figure_the_idle_worker_times_t
     while rt.times.estimate(("intake", "stream")) >= 30.0 and time.monotonic() < deadline:
         time.sleep(0.05)
     assert rt.times.estimate(("intake", "stream")) < 30.0 and rt.times.estimate(MODEL) < 30.0
+

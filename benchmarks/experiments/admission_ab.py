@@ -3,7 +3,7 @@
 What it measures: the soak's overload (benchmarks/soak.py: two vehicles at 2 Hz, one posting /v1/plan with 24
 full-HD JPEGs, one streaming 6, 450 ms deadlines) against a fresh server per run, the sides in turn for --rounds
 rounds: --base REV (`git archive`, as plan_ab.py does) and the working tree at each --quantiles value
-(`admission_quantile`). Per run: requests, refused at arrival, admitted, expired after admission by stage and
+(`admission_quantile`) and --error-quantiles value (`admission_error_quantile`). Per run: requests, refused at arrival, admitted, expired after admission by stage and
 their share of the admitted (goal <= 2%), answered on time (share of all requests), and the stream's served
 model time p50/p90: the machine's speed in that run, which swings on a shared host (hence the alternation).
 
@@ -26,10 +26,12 @@ from benchmarks.load import start_server
 from benchmarks.soak import soak
 
 
-def run_side(root: Path, quantile: float | None, args) -> dict:
+def run_side(root: Path, quantile: float | None, args, error_quantile: float | None = None) -> dict:
     env = {"PLANNER_HEALTH_PORT": "0", "PLANNER_ACCESS_LOG": "false", "PYTHONPATH": str(root)}
     if quantile is not None:
         env["PLANNER_ADMISSION_QUANTILE"] = str(quantile)
+    if error_quantile is not None:
+        env["PLANNER_ADMISSION_ERROR_QUANTILE"] = str(error_quantile)
     proc, url = start_server(args, env=env, cwd=str(root))
     try:
         result = asyncio.run(soak(args, url, proc.pid))
@@ -45,6 +47,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--base", required=True, help="git revision of the base side")
     ap.add_argument("--quantiles", type=float, nargs="+", default=[0.9], help="admission_quantile of the new side")
+    ap.add_argument("--error-quantiles", type=float, nargs="+", default=[None],
+                    help="admission_error_quantile of the new side (default: the tree's default)")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--duration", type=float, default=120.0, help="seconds per run")
     ap.add_argument("--timeout-ms", type=float, default=450.0)
@@ -55,11 +59,13 @@ def main() -> None:
                                    warmup_s=min(60.0, args.duration / 2), rss_every=30.0, timeout_ms=args.timeout_ms,
                                    late_slack_ms=5.0, queue=args.queue, checkpoint=None, dtype=None)
     base_root = checkout(args.base)
-    sides = [(f"base {args.base}", base_root, None)] + [(f"new q={q:g}", ROOT, q) for q in args.quantiles]
+    sides = [(f"base {args.base}", base_root, None, None)] + [
+        (f"new q={q:g}" + ("" if e is None else f" e={e:g}"), ROOT, q, e)
+        for q in args.quantiles for e in args.error_quantiles]
     runs = []
     for r in range(args.rounds):
-        for name, root, q in (sides if r % 2 == 0 else sides[::-1]):
-            row = {"side": name, "round": r, **run_side(root, q, soak_args)}
+        for name, root, q, e in (sides if r % 2 == 0 else sides[::-1]):
+            row = {"side": name, "round": r, **run_side(root, q, soak_args, e)}
             runs.append(row)
             print(json.dumps(row), flush=True)
     payload = {"benchmark": "admission_ab", "machine": device_name("cpu"), "base": args.base,

@@ -5,12 +5,19 @@ endpoint) = arrival to enqueue: body upload, parsing and decode), each with when
 a quantile of the recent ones: those of the last `horizon_s` (without one, the last `min_samples`), so it
 follows the machine within a sample when a neighbour starts or stops using its cores. Work that was stopped at
 its deadline is recorded too (what it had taken by then: a lower bound), so a slowdown shows even when nothing
-finishes.
+finishes. A recent quantile is still wrong when the machine changes speed between two runs (a shared host slows
+every stage by a third for seconds at a time, unannounced), so each key also keeps how wrong it was: the ratio of
+every new sample to the estimate just before it, the last `window` of them. `bound` is the estimate times the
+`error_quantile` of those ratios (at least 1): a figure that the next run stays under as often as the estimate's
+own recent errors say. It is off by default (`error_quantile` None: the bound is the estimate): measured under
+overload on a 2-core host it lost 0.6-3.6% of the admitted at 0.95 against the plain estimate's 2.1-7.6%, but in
+other runs it starved (a handful admitted of 480), so it is a setting to try, not the default
+(benchmarks/results/experiments/admission-ab-cpu-avx2-demo-float32-error-bound.md).
 
 `Admission` holds one `Ticket` per admitted plan request until it is answered, and predicts the one worker's
-schedule (`schedule`): earliest deadline first among the requests whose intake is done, each taking the model
-estimate; the one computing takes what is left of it (`ServiceTimes.remaining`: given how long it has run,
-never 0 while it runs); a request still in intake is ready at its arrival + the intake estimate. Where the
+schedule (`schedule`): earliest deadline first among the requests whose intake is done, each taking the model's
+bound (its estimate unless widened); the one computing takes what is left of it (`ServiceTimes.remaining`: given how long it has run,
+never 0 while it runs); a request still in intake is ready at its arrival + the intake's bound. Where the
 planner computes on the CPU (`shared_cores`), intake decodes on the same cores: the intake still to do is
 counted ahead of every plan, the one computing included. A request arriving with deadline d is admitted when,
 with it, it finishes by d and no admitted request that would have finished in time no longer does. It is
@@ -45,15 +52,19 @@ MODEL = ("model", 1)
 
 class ServiceTimes:
     def __init__(self, window: int = 50, quantile: float = 0.9, horizon_s: float = 10.0, min_samples: int = 3,
-                 clock=time.monotonic):
+                 error_quantile: float | None = None, clock=time.monotonic):
         self.window, self.quantile, self.horizon_s, self.min_samples = window, quantile, horizon_s, min_samples
-        self.clock = clock
+        self.error_quantile, self.clock = error_quantile, clock
         self._samples: dict[tuple, deque] = {}  # key -> deque of (measured at, seconds)
+        self._errors: dict[tuple, deque] = {}  # key -> deque of sample / the estimate just before it
         self._lock = threading.Lock()
 
     def record(self, key: tuple, seconds: float, now: float | None = None) -> None:
         now = self.clock() if now is None else now
+        before = self.estimate(key, now=now)
         with self._lock:
+            if before > 0:
+                self._errors.setdefault(key, deque(maxlen=self.window)).append(seconds / before)
             self._samples.setdefault(key, deque(maxlen=self.window)).append((now, seconds))
 
     def record_at_least(self, key: tuple, seconds: float, now: float | None = None) -> None:
@@ -75,6 +86,16 @@ class ServiceTimes:
         """The quantile of the recent samples of `key` in seconds (0 without samples)."""
         return _quantile(self.recent(key, now), self.quantile if quantile is None else quantile)
 
+    def bound(self, key: tuple, now: float | None = None) -> float:
+        """The estimate widened by its own measured error: times the error_quantile of the recent ratios of a new
+        sample to the estimate before it (never narrower than the estimate; the estimate itself when
+        error_quantile is None)."""
+        if self.error_quantile is None:
+            return self.estimate(key, now=now)
+        with self._lock:
+            errors = list(self._errors.get(key, ()))
+        return self.estimate(key, now=now) * max(1.0, _quantile(errors, self.error_quantile))
+
     def remaining(self, key: tuple, elapsed: float, now: float | None = None) -> float:
         """What is left of a run of `key` that has lasted `elapsed`: the quantile of the recent runs that lasted
         longer, less elapsed. Longer than all of them, it has shown the machine slower than measured: as long
@@ -91,6 +112,7 @@ class ServiceTimes:
     def clear(self) -> None:
         with self._lock:
             self._samples.clear()
+            self._errors.clear()
 
     def snapshot(self) -> dict[str, float]:
         with self._lock:
@@ -120,10 +142,11 @@ def schedule(tickets: list[Ticket], now: float, times: ServiceTimes,
              shared_cores: bool = False) -> dict[int, tuple[float, float]]:
     """The worker's predicted (start, finish) per ticket seq: the computing ones finish after what is left of
     them; then, whenever the worker is free, the earliest deadline among the ready ones runs (the worker's queue
-    order), or the worker waits for the next to become ready. With `shared_cores` (the planner computes on the
-    CPU) intake decodes on the cores the plan computes on, so the intake still to do delays the computing plan
-    and every later one, as if it ran first: work is conserved, and no plan is predicted early."""
-    cost = times.estimate(MODEL, now=now)
+    order), or the worker waits for the next to become ready; each plan takes the model's `bound`. With
+    `shared_cores` (the planner computes on the CPU) intake decodes on the cores the plan computes on, so the
+    intake still to do delays the computing plan and every later one, as if it ran first: work is conserved, and
+    no plan is predicted early."""
+    cost = times.bound(MODEL, now=now)
     out, free, pending, computing, intake_left = {}, now, [], [], 0.0
     for t in tickets:
         if t.finished:
@@ -132,7 +155,7 @@ def schedule(tickets: list[Ticket], now: float, times: ServiceTimes,
             computing.append(t)
             free = max(free, now + times.remaining(MODEL, now - t.started, now=now))
             continue
-        ready = t.ready if t.ready is not None else t.admitted + times.estimate(("intake", t.endpoint), now=now)
+        ready = t.ready if t.ready is not None else t.admitted + times.bound(("intake", t.endpoint), now=now)
         if shared_cores:
             intake_left += max(0.0, ready - now)
             ready = now

@@ -80,7 +80,7 @@ class Runtime:
         self.card: dict | None = None  # the planner's whole model card (GET /v1/model)
         self.startup: dict = {}
         s, m = settings, self.metrics
-        self.times = ServiceTimes(quantile=s.admission_quantile)
+        self.times = ServiceTimes(quantile=s.admission_quantile, error_quantile=s.admission_error_quantile)
         self.admission = Admission(self.times, enabled=s.admission, retry_after_s=s.retry_after_s)
         self.bodies = BodyBudget(s.max_inflight_body_bytes, s.max_inflight_bodies, s.retry_after_s, m)
         self.decode_pool = DecodePool(s.decode_threads, s.decode_backlog_images, s.max_inflight_decoded_bytes)

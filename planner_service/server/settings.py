@@ -75,6 +75,9 @@ class Settings(BaseSettings):
     default_timeout_ms: float = Field(450.0, gt=0, description="deadline when the request names none")
     admission: bool = Field(True, description="refuse at arrival what the measured service times say will be late")
     admission_quantile: float = Field(0.9, gt=0, le=1, description="service-time quantile admission plans with")
+    admission_error_quantile: float | None = Field(None, gt=0, le=1, description="widen the estimate by this "
+                                                   "quantile of its own recent errors (sample / estimate); "
+                                                   "none: the plain estimate")
     response_margin_ms: float = Field(
         15.0, ge=0, description="the server decides plan or 503 this long before a request's deadline: shaping and "
                                 "sending the answer, and the wait before an overloaded event loop sees the request")
