@@ -404,7 +404,7 @@ def test_autoscaling_up_and_down_under_load_answers_no_5xx_and_keeps_sessions(cl
              "upscale_delay_s": 0.5, "downscale_delay_s": 2, "look_back_period_s": 2, "metrics_interval_s": 0.5}
     serve.run(build(settings, metrics_push_s=0.5, autoscale=(1, 2), autoscaling_config=quick), name=APP_NAME,
               route_prefix="/")
-    wait_replicas(1)
+    (first,) = wait_replicas(1)
     vehicles = [f"van-{i}" for i in range(4)]
     log, loaded, streaming = [], threading.Event(), threading.Event()
     loaded.set()
@@ -432,7 +432,10 @@ def test_autoscaling_up_and_down_under_load_answers_no_5xx_and_keeps_sessions(cl
         planners = [pool.submit(planning) for _ in range(3)]
         try:
             _wait(lambda: len(replicas()) == 2, 120, "no scale-up to 2 replicas under load")
-            # the four vans may all hash to the first replica (1 in 8): two more vehicles, one owned by each replica
+            # the vans stay where their sessions are: two more vehicles, one owned by each replica, once the proxy
+            # routes to the added one (a vehicle that arrives before stays on the first, where its history is)
+            _wait(lambda: httpx.get(cluster + "/v1/model", headers=AUTH, timeout=30).headers.get(
+                "x-planner-replica", first) != first, 60, "the proxy never routed to the added replica")
             streams += [pool.submit(stream, v) for v in spread(replicas(), 1)]
             _wait(lambda: len({e[2] for e in log}) == 2, 60, "the added replica got no vehicle")
             loaded.clear()
