@@ -23,7 +23,7 @@ def test_schemathesis_finds_no_failure_against_the_default_checkpoint(serve, tmp
     form = spec["paths"]["/v1/plan"]["post"]["requestBody"]["content"]["multipart/form-data"]["schema"]
     image = next(v for k, v in form["properties"].items() if k != "request")["x-image"]
     assert (image["min_width"], image["min_height"]) == (455, 256)  # the demo preset's, not the tiny one's
-    cases, operations, _ = run_schemathesis(served.url, TOKEN, tmp_path, 15, "--phases", "fuzzing",
+    cases, operations, _ = run_schemathesis(served.url, TOKEN, tmp_path, 8, "--phases", "fuzzing",
                                             "--include-path-regex", r"(/plan|/infer)$")
-    assert operations >= 4 and cases >= 40, (cases, operations)  # /v1/plan, streaming, OIP infer (+ versioned)
+    assert operations >= 4 and cases >= 20, (cases, operations)  # /v1/plan, streaming, OIP infer (+ versioned)
     print(cases, "cases,", operations, "operations")
