@@ -1,4 +1,4 @@
-"""Latency harness: runs all three paths end to end and writes the paper-layout tables (only when asked); its
+"""Latency harness: runs all four paths end to end and writes the paper-layout tables (only when asked); its
 FLOP formulas are exact and its action path is the planner's. No timing is asserted (speed lives in
 benchmarks/)."""
 
@@ -25,9 +25,8 @@ from planner_service.bench.report import PATHS, STAGES
 from planner_service.bench.work import joint_step_flops, prefix_flops, step_bytes, step_flops
 from planner_service.checkpoint import make_demo_checkpoint
 from planner_service.cli import main as cli_main
-from planner_service.config import ConfigError
 from planner_service.clock import StageClock
-from planner_service.config import preset
+from planner_service.config import ConfigError, preset, self_check_tolerance
 from planner_service.model.seeded import seeded_model
 from planner_service.planner import Planner
 
@@ -99,6 +98,22 @@ def test_joint_path_actions_equal_the_deployed_path(model):
     assert float((pipes.outputs["nomask"][0] - deployed).abs().max()) > 1e-3  # the mask matters
 
 
+def test_the_imagine_path_is_the_planners_imagine_and_its_actions_are_the_deployed_ones(model):
+    """What POST /v1/imagine serves: the deployed poses unchanged, the joint path's own plan within the self-check
+    tolerance of them, the imagined views, and the planner's stages with the decode."""
+    planner = Planner(model, CFG, max_batch_size=2)
+    pipes = Pipelines(planner, batch=2)
+    pipes.action()
+    stages = pipes.imagine()
+    assert set(stages) == {"vis_enc", "core_gen", "other", "vae_dec", "total"}
+    tol = self_check_tolerance(planner.dtype_name)
+    for deployed, imagined in zip(pipes.outputs["action"], pipes.outputs["imagine"]):
+        assert torch.equal(torch.as_tensor(imagined.poses), torch.as_tensor(deployed.poses))
+        scale = float(abs(deployed.poses).max())
+        assert float(abs(imagined.future_poses - deployed.poses).max()) <= tol * scale
+        assert imagined.future.shape == (CFG.future_frames, CFG.view_height, CFG.mosaic_width, 3)
+
+
 def test_cuda_graph_engine_is_refused_without_a_cuda_device(tmp_path):
     with pytest.raises(ConfigError, match="cuda-graph"):
         bench_main(["--preset", "tiny", "--dtype", "fp32", "--paths", "action", "--engine", "cuda-graph",
@@ -125,7 +140,7 @@ def test_decode_future_gives_the_future_frames_after_the_reference_clip(model):
 
 
 @pytest.mark.slow
-def test_bench_cli_runs_all_three_paths_and_writes_paper_layout_tables(tmp_path, capsys):
+def test_bench_cli_runs_every_path_and_writes_paper_layout_tables(tmp_path, capsys):
     args = ["bench", "--preset", "tiny", "--device", "cpu", "--dtype", "float32", "--warmup", "0",
             "--samples", "1", "--out", str(tmp_path), "--plot", *SMALL_CEILINGS]
     assert cli_main(args) == 0
@@ -135,7 +150,7 @@ def test_bench_cli_runs_all_three_paths_and_writes_paper_layout_tables(tmp_path,
     assert set(result["paths"]) == set(PATHS)
     for key, res in result["paths"].items():
         stages = res["stages"]
-        assert (stages["vae_dec"] is not None) == (key == "joint")  # decode only on the joint path
+        assert (stages["vae_dec"] is not None) == (key in ("joint", "imagine"))  # decode only where it imagines
         for stage in (*STAGES, "total"):
             if stages[stage] is not None:
                 assert stages[stage]["n"] == 1 and stages[stage]["mean"] > 0
@@ -148,7 +163,8 @@ def test_bench_cli_runs_all_three_paths_and_writes_paper_layout_tables(tmp_path,
     assert core["compute_floor_ms"] == pytest.approx(core["gflop"] * 1e9 / peak * 1e3)
     md = (tmp_path / "cpu-tiny.md").read_text()
     for row in ("| Ours (w/o mask) |", "| Ours |", "| Ours, paper (H20) | 174.7 | 151.4 | 15.5 | 341.6 ± 2.1",
-                "| Action-only (deployed) |", "| Joint action-video |", "~776", "floor / measured"):
+                "| Action-only (deployed) |", "| Joint action-video |", "| Imagine, as served (plan + joint + decode) |",
+                "~776", "floor / measured"):
         assert row in md
     assert (tmp_path / "cpu-tiny.png").stat().st_size > 0
 

@@ -1,7 +1,9 @@
 """`planner-service bench` (and `benchmarks/latency.py`): build or load the model, measure the ceilings, time the
 paths, print the paper-layout tables and, with `--save` or `--out DIR`, write them.
 
-The action path is a `Planner` (the service's class) with the engine `--engine`; `--engines` adds rows for
+The action path is a `Planner` (the service's class) with the engine `--engine`, and the imagine path the same
+planner asked to imagine (POST /v1/imagine's work; the model then holds the video branch, as joint and nomask
+need it, and a checkpoint must be a two-branch one); `--engines` adds rows for
 other engines on the same model, each first checked against the eager reference sampler (the planner's
 start-up self-check) with its set-up (compile or capture) time reported apart. Tables are written after every
 path, so a run cut short keeps what it measured. The last line printed is one JSON object.
@@ -28,6 +30,7 @@ from planner_service.bench.report import DECODE_CHOICE, PAPER, PATHS, markdown, 
 from planner_service.bench.work import cfg_steps, floors, stage_work
 from planner_service.cli import PRESET_NAMES, HelpFormatter, comma_list, device_arg
 from planner_service.config import DTYPE_ALIASES, DTYPE_NAMES, ENGINES, ConfigError, dtype_name, preset
+from planner_service.imagine import checkpoint_has_video
 from planner_service.model.seeded import seeded_model
 from planner_service.planner import Planner, load_model, serving_dtype
 
@@ -35,12 +38,13 @@ log = logging.getLogger(__name__)
 
 RESULTS = Path(__file__).resolve().parents[2] / "benchmarks" / "results"  # where --save writes
 VAE_LAYOUTS = {"contiguous": torch.contiguous_format, "channels_last_3d": torch.channels_last_3d}
+VIDEO_PATHS = {"joint", "nomask", "imagine"}  # the paths that need the video branch
 
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="planner-service bench", formatter_class=HelpFormatter,
-                                description="Latency of the paper's three inference paths, stage by stage, beside "
-                                "the paper's tables and the hardware floor.")
+                                description="Latency of the paper's three inference paths and the served imagine "
+                                "path, stage by stage, beside the paper's tables and the hardware floor.")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--preset", default="wan2.2-ti2v-5b", choices=PRESET_NAMES,
                      help="config preset with seeded random weights")
@@ -112,13 +116,15 @@ def _planner(model, engine: str, batch: int, info, result: dict) -> Planner:
 def run(args: argparse.Namespace) -> dict:
     device = torch.device(args.device)
     paths, extra = args.paths, args.engines or []  # names checked by the parser (comma_list)
-    branches = ("action", "video") if set(paths) & {"joint", "nomask"} else ("action",)
+    branches = ("action", "video") if set(paths) & VIDEO_PATHS else ("action",)
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = True  # fixed shapes: let cuDNN pick the fastest conv algorithms
     setup: dict[str, float] = {}
     t0 = time.perf_counter()
     info = None
     if args.checkpoint:
+        if "video" in branches:
+            checkpoint_has_video(args.checkpoint)  # a deploy checkpoint: refused before any weight is read
         model, info = load_model(args.checkpoint, device, args.dtype, branches)
         weights = f"checkpoint {info.name} ({info.sha256[:12]})"
     else:

@@ -1,4 +1,5 @@
-"""The three inference paths the harness times, on one model and one set of host inputs.
+"""The inference paths the harness times, on one model and one set of host inputs: the paper's three and the
+served imagine path.
 
 1. action-only, deployed ("Ours"): `Planner.plan` itself, the service's code path, and its own stage timings
    (`Plan.timing_ms`, the planner's clock): reference clip -> VAE encode -> the engine (prefix into the
@@ -7,7 +8,11 @@
    joint forward [S, V_ref, A_t, V_fut_t] (future video denoised alongside the actions), SE(2), then the VAE
    decode of the predicted future latents;
 3. w/o mask ("Ours (w/o mask)"): the joint sequence with full attention; future-video decoding excluded, as
-   in the paper.
+   in the paper;
+4. imagine, what `POST /v1/imagine` serves: `Planner.plan(..., imagine=...)` on the same planner (its model holds
+   the video branch, as `Planner.from_checkpoint(imagine=True)` loads it): the deployed plan, then the joint masked
+   pass from the same seeds (`planner_service.imagine`) and the decode of the imagined views, on the planner's own
+   stage clock (core_gen holds the engine's steps and the joint pass, vae_dec the decode).
 Paths 2 and 3 run on the same stage clock as the planner (`planner_service.clock.StageClock`), with the same
 per-seed noise (`engine.seeded_noise`) and state normalization (`geometry.normalize_state`).
 
@@ -45,7 +50,7 @@ def decode_future(model: SVWAM, z_ref: Tensor, z_fut: Tensor) -> Tensor:
 
 
 class Pipelines:
-    """The three paths on one model and one set of host inputs (uint8 mosaics + raw ego states, as the planner
+    """The four paths on one model and one set of host inputs (uint8 mosaics + raw ego states, as the planner
     receives them). Each path returns one run's ms per stage plus 'total'."""
 
     def __init__(self, planner: Planner, batch: int):
@@ -59,6 +64,11 @@ class Pipelines:
     def action(self) -> dict[str, float]:
         plans = self.planner.plan(self.mosaics, self.ego_states, self.seeds)
         self.outputs["action"] = plans
+        return dict(plans[0].timing_ms)
+
+    def imagine(self) -> dict[str, float]:
+        plans = self.planner.plan(self.mosaics, self.ego_states, self.seeds, imagine=[True] * len(self.seeds))
+        self.outputs["imagine"] = plans
         return dict(plans[0].timing_ms)
 
     @torch.inference_mode()

@@ -1,5 +1,6 @@
 """The latency report: the paper's figures (docs/design.md#stage-vocabulary), the measured paths in the layout of the
-paper's H20 and H800 tables, the floor table, the engines table and an optional stacked-bar plot.
+paper's H20 and H800 tables (the served imagine path, which the paper does not time, a row beside the joint one),
+the floor table, the engines table and an optional stacked-bar plot.
 
 What it does not know: how figures were measured; it formats a result dict (see `cli.run`).
 """
@@ -11,10 +12,11 @@ from typing import Any
 
 from planner_service.config import STAGES as PLANNER_STAGES
 
-STAGES = (*PLANNER_STAGES, "vae_dec")  # the planner's stages, and the joint path's future-video decode
+STAGES = (*PLANNER_STAGES, "vae_dec")  # the planner's stages, and the future-video decode (joint, imagine)
 PATHS = {  # name -> (label in the H20 table, label in the H800 table)
     "action": ("Ours", "Action-only (deployed)"),
     "joint": (None, "Joint action-video"),
+    "imagine": (None, "Imagine, as served (plan + joint + decode)"),
     "nomask": ("Ours (w/o mask)", None),
 }
 # docs/design.md#stage-vocabulary: the paper's figures, ms; None where the paper gives none.
@@ -68,22 +70,24 @@ def table_h20(paths: dict[str, dict]) -> str:
 
 
 def table_h800(paths: dict[str, dict]) -> str:
-    """The paper's H800 table layout (action-only vs joint action-video, speedup = joint total / row total)."""
+    """The paper's H800 table layout (action-only vs joint action-video, speedup = joint total / row total), and the
+    imagine row where it ran (the paper has none)."""
     paper = PAPER["h800"]["rows"]
     joint = paths.get("joint", {}).get("stages")
     rows = []
-    for key in ("action", "joint"):
-        label, p = PATHS[key][1], paper[key]
+    for key in ("action", "joint", "imagine"):
+        label, p = PATHS[key][1], paper.get(key)
         s = paths.get(key, {}).get("stages")
         if s:
             speed = f"{joint['total']['mean'] / s['total']['mean']:.2f}x" if joint else "-"
             rows.append([label, _ms(_mean(s["vis_enc"])), _ms(_mean(s["core_gen"])), _ms(_mean(s["vae_dec"])),
                          _ms(_mean(s["other"])), _total(s["total"]), speed])
-        else:
+        elif p:
             rows.append([label, "not run", "", "", "", "", ""])
-        rows.append([f"{label}, paper (H800)", f"~{p['vis_enc']:.0f}", f"~{p['core_gen']:.0f}",
-                     "-" if p["vae_dec"] is None else f"~{p['vae_dec']:.0f}", "-", f"~{p['total']:.0f}",
-                     f"~{p['speedup']:.1f}x"])
+        if p:
+            rows.append([f"{label}, paper (H800)", f"~{p['vis_enc']:.0f}", f"~{p['core_gen']:.0f}",
+                         "-" if p["vae_dec"] is None else f"~{p['vae_dec']:.0f}", "-", f"~{p['total']:.0f}",
+                         f"~{p['speedup']:.1f}x"])
     return md_table(["Inference path", "Input Enc.", "Core Gen.", "VAE Dec.", "Other", "Total (ms)", "Speedup"], rows)
 
 
@@ -124,11 +128,13 @@ def markdown(result: dict) -> str:
         f"timed runs per path, engine {r['engine']}, VAE layout {r['vae_layout']}"
         f"{' with compiled norms' if r['vae_compile_norms'] else ''}; {r['weights']}. "
         "Stage means in ms; total mean ± std. The action-only rows are `Planner.plan`'s own stage timings "
-        "(the service's code path); the joint paths use the model's joint forward on the same clock. "
+        "(the service's code path); the joint paths use the model's joint forward on the same clock; the imagine "
+        "row is `Planner.plan` asked to imagine (POST /v1/imagine's work: its Core Gen. holds the deployed steps and "
+        "the joint masked pass, its VAE Dec. the decode of the imagined views). "
         "Paper rows from docs/design.md#stage-vocabulary.", "",
         "## Trajectory latency (the paper's H20 table layout; future-video decoding excluded)", "",
         table_h20(r["paths"]), "",
-        "## Action-only vs joint action-video (the paper's H800 table layout)", "",
+        "## Action-only vs joint action-video (the paper's H800 table layout), and the served imagine path", "",
         table_h800(r["paths"]), "",
         f"Future-video decode: {r['decode']}.", "",
         f"## Against the hardware, same run: {_ceilings(c, r['dtype'])}", "",

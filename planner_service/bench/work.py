@@ -1,5 +1,6 @@
 """The work model: FLOPs and bytes each stage must do (reference/wan22.md section 4, from the config's dims), and
-the floor of a stage = sum over its parts of max(FLOPs / matmul peak, bytes read / copy bandwidth).
+the floor of a stage = sum over its parts of max(FLOPs / matmul peak, bytes read / copy bandwidth). The imagine
+path's work is the action path's and then the joint path's core generation and decode.
 
 Counts follow the code as implemented (the prefix's last layer computes K/V only; the text K/V are cached per
 prompt; the masked joint forward scores only the key ranges the mask allows). Tests hold the DiT formulas
@@ -134,15 +135,15 @@ def stage_work(model: SVWAM, path: str, batch: int) -> dict[str, list[tuple[floa
     cfg, b, n = model.cfg, batch, cfg_steps(model.cfg)
     vae = vae_flops(cfg, b)
     enc_bytes = (_nbytes(model.vae.encoder) + _nbytes(model.vae.conv1)) * (1 + cfg.history // cfg.vae.temporal_stride)
-    work = {"vis_enc": [(vae["encode"], enc_bytes)], "other": [(0.0, 0.0)]}
-    if path == "action":
+    work = {"vis_enc": [(vae["encode"], enc_bytes)], "other": [(0.0, 0.0)], "core_gen": []}
+    if path in ("action", "imagine"):  # imagine: the deployed plan, then the joint pass
         keys = model.prompt_keys
-        work["core_gen"] = [(b * prefix_flops(cfg, keys), prefix_bytes(model, b))] + [
+        work["core_gen"] += [(b * prefix_flops(cfg, keys), prefix_bytes(model, b))] + [
             (b * step_flops(cfg, keys), step_bytes(model, b))] * n
-    else:
-        work["core_gen"] = [(b * joint_step_flops(cfg, path == "joint", model.prompt_keys),
-                             joint_step_bytes(model))] * n
-    if path == "joint":
+    if path != "action":
+        work["core_gen"] += [(b * joint_step_flops(cfg, path != "nomask", model.prompt_keys),
+                              joint_step_bytes(model))] * n
+    if path in ("joint", "imagine"):
         dec = getattr(model.vae, "decoder", None)
         frames = cfg.ref_latent_frames + cfg.fut_latent_frames
         work["vae_dec"] = [(vae["decode"], (_nbytes(dec) + _nbytes(getattr(model.vae, "conv2", None))) * frames)]
