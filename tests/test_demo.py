@@ -450,6 +450,34 @@ def test_eval_demo_checks_joint_against_cached_on_two_branches_and_says_so_when_
     assert "max pose difference" in markdown(full) and "not run (the checkpoint holds only" in markdown(deploy)
     # the same planner on the same scenes: the stripped checkpoint plans what the full one does
     assert deploy["open_loop"]["methods"] == full["open_loop"]["methods"]
+    # the mean attention shares on straight against lane-change scenes, from the model row's plans: each row sums to 1
+    shares = full["open_loop"]["attention"]
+    assert set(shares) == {"straight", "lane_change"} and sum(a["scenes"] for a in shares.values()) == 2
+    for a in (a for a in shares.values() if a["scenes"]):
+        assert list(a["cameras"]) == list(TINY.cameras)
+        assert a["state"] + sum(a["cameras"].values()) + a["actions"] == pytest.approx(1.0, abs=1e-6)
+    assert deploy["open_loop"]["attention"] == shares and "mean attention shares" in markdown(full)
+
+
+def test_the_runners_attention_shares_are_an_explain_requests_and_leave_its_poses_alone(ckpt):
+    runner = ModelRunner(ckpt)
+    x = runner.cfg.dummy_inputs(batch=2, seed=3)
+    mosaics, ego = x["mosaics"].numpy(), x["ego_states"].numpy()
+    z_ref, n0 = runner.encode(mosaics), runner.cfg.num_steps
+    shares: list = []
+    explained = runner.sample(ego, z_ref, [4, 5], [1, n0], shares)
+    assert all(np.array_equal(explained[n], p) for n, p in runner.sample(ego, z_ref, [4, 5], [1, n0]).items())
+    # the service's explain on the same inputs (its own encode path and engine: equal to float32 rounding)
+    plans = runner.planner.plan(mosaics, ego, [4, 5], explain=[True, True])
+    for i, plan in enumerate(plans):
+        assert np.allclose(plan.poses, explained[n0][i], atol=1e-4)
+        assert len(plan.attention["steps"]) == shares[0].shape[1]
+        for step, want in zip(shares[0][i], plan.attention["steps"]):  # (layers, groups) against the answer's
+            got = step.mean(0).tolist()
+            assert got[0] == pytest.approx(want["state"], abs=1e-5)
+            assert got[-1] == pytest.approx(want["actions"], abs=1e-5)
+            frames = runner.cfg.ref_latent_frames
+            assert got[1:1 + frames] == pytest.approx(want["cameras"][runner.cfg.cameras[0]], abs=1e-5)
 
 
 def test_seed_splits_are_disjoint_and_a_later_dagger_round_can_start_on_new_roads():

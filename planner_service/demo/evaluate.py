@@ -2,8 +2,8 @@
 
 `evaluate` runs, on one split (validation for choices, test once per shipped default) and through one image path
 (the service's JPEG path by default), the open loop (`open_loop`: held-out scenes, the expert and the baselines
-with the driving metrics, the image swap, blanked cameras, the step ablation, disturbed histories, the joint masked
-path against the cached one) and the closed loop (`closed_loop`: the model, the expert, the expert's plans, both
+with the driving metrics, the image swap, blanked cameras, the step ablation, the model's attention shares on
+straight against lane-change scenes, disturbed histories, the joint masked path against the cached one) and the closed loop (`closed_loop`: the model, the expert, the expert's plans, both
 constant-velocity baselines and the learned state-only one over held-out episodes, the model's in worker
 processes if asked), with the renderer's frames per second and optionally the encoder probe
 (`metrics.encoder_probe`); `markdown` writes the report and `main` is the command. Goals: open-loop ADE at 4 s at
@@ -159,6 +159,23 @@ def _pose_table(methods: dict) -> list[str]:
     return lines
 
 
+def _attention_table(attention: dict) -> list[str]:
+    """The model's mean attention shares per command class (`metrics.attention_by_command`), one row per class."""
+    rows = {name: a for name, a in attention.items() if a["scenes"]}
+    if not rows:
+        return []
+    cams = list(next(iter(rows.values()))["cameras"])
+    lines = ["Where the model's plans look (`explain`): the action tokens' mean attention shares over the scenes and "
+             "the Euler steps of the model row's plans, averaged over heads and layers, a camera's summed over its "
+             "reference latent frames; straight scenes against lane-change ones (command left or right), the case for "
+             "the side and rear views:", "",
+             "| scenes | n | state | " + " | ".join(cams) + " | actions |", "|---|---:|" + "---:|" * (len(cams) + 2)]
+    for name, a in rows.items():
+        lines.append(f"| {name.replace('_', ' ')} | {a['scenes']} | {a['state']:.3f} | "
+                     + " | ".join(f"{a['cameras'][c]:.3f}" for c in cams) + f" | {a['actions']:.3f} |")
+    return lines
+
+
 def markdown(res: dict) -> str:
     ol = res["open_loop"]
     m0 = ol["methods"]["expert"]
@@ -183,6 +200,8 @@ def markdown(res: dict) -> str:
         for name in ("model", "side_rear_blanked", "constant_velocity"):
             m = lc[name]
             lines.append(f"| {name} | {m['ade_4s']:.2f} | {m['fde_4s']:.2f} | {m['ade_6s']:.2f} | {m['fde_6s']:.2f} |")
+    if "attention" in ol:  # reports written before the shares were measured have none
+        lines += ["", *_attention_table(ol["attention"])]
     if "open_loop_perturbed" in res:
         op = res["open_loop_perturbed"]
         lines += ["", f"Disturbed histories: the same seeds recorded with the disturbed expert (median |lane offset| "

@@ -15,7 +15,9 @@ the encoder probe.
   way, and the wrong-way share, more than 0.5 m the other way; where the expert waits, the plan's sideways move);
 - `swap_correlation`: the image-swap test's correlation of planned lateral offsets at 4 s with the other scene's
   expert path and with this scene's;
-- `wilson`: the 95% interval of a rate.
+- `wilson`: the 95% interval of a rate;
+- `attention_by_command`: the mean attention shares of the action tokens (`planner_service.explain`) on straight
+  scenes against lane-change ones (command left or right), the paper's case for the side and rear views measured.
 
 What it does not know: models and planners (it takes arrays and records), the renderer.
 """
@@ -28,6 +30,7 @@ import numpy as np
 import torch
 
 from planner_service.demo.data import targets
+from planner_service.explain import share_fields
 from planner_service.demo.world import expert_episode, perturbed_episode
 
 
@@ -120,6 +123,21 @@ def driving_metrics(pred: np.ndarray, target: np.ndarray, scenes: list[dict], cf
             "braking_overshoot_4s_m": mean(brake_over), "lane_change_scenes": len(right),
             "lane_change_right_way": mean(right), "lane_change_wrong_way": mean(wrong),
             "waiting_scenes": len(waits), "sideways_while_expert_waits_m": mean(waits)}
+
+
+def attention_by_command(shares: torch.Tensor, lane_change: list[bool], cfg) -> dict:
+    """shares (N, steps, layers, groups) of N scenes' plans, lane_change (N,) -> per class ("straight", "lane_change")
+    its scene count and the mean over its scenes, Euler steps and layers of the state's share, each camera's (summed
+    over its reference latent frames) and the actions' (each class's shares sum to 1)."""
+    out = {}
+    for name, want in (("straight", False), ("lane_change", True)):
+        rows = shares[[i for i, lc in enumerate(lane_change) if lc == want]]  # (n, steps, layers, groups)
+        out[name] = {"scenes": len(rows)}
+        if len(rows):
+            f = share_fields(rows.double().mean(dim=(0, 1, 2)), cfg)
+            out[name].update(state=f["state"], cameras={cam: sum(v) for cam, v in f["cameras"].items()},
+                             actions=f["actions"])
+    return out
 
 
 def swap_correlation(swapped: np.ndarray, own_target: np.ndarray, other_target: np.ndarray, n: int) -> dict:

@@ -14,6 +14,8 @@ rear-axle frame; `metrics.driving_metrics`: lane offset, speed error, braking an
 - `cameras_blanked`: every view black; `side_rear_blanked` (lane-change scenes, command left/right): all but
   the front view black, the same scenes with all views beside it;
 - the step ablation: 1, 2, 4, 10 Euler steps on the same prefix and noise;
+- `attention`: the model's mean attention shares (`metrics.attention_by_command`: state, each camera, actions) on
+  straight scenes against lane-change ones, from the model row's own plans (`ModelRunner.sample`'s `shares`);
 - disturbed histories (`open_loop_perturbed`): the same held-out seeds recorded with the disturbed expert, the
   clean expert's recovery from there as the truth: where the plan must read the lane offset from the cameras.
 Plus `joint_vs_cached`: the joint masked path (both branches, [S, V_ref, A_t, V_fut_t] under the mask, actions and
@@ -32,7 +34,8 @@ from planner_service.checkpoint import load_checkpoint
 from planner_service.config import CAMERAS, self_check_tolerance
 from planner_service.demo.cameras import Mosaics, Scene
 from planner_service.demo.data import sample_at, split_seeds
-from planner_service.demo.metrics import constant_velocity, driving_metrics, pose_metrics, swap_correlation
+from planner_service.demo.metrics import (attention_by_command, constant_velocity, driving_metrics, pose_metrics,
+                                          swap_correlation)
 from planner_service.demo.runner import ModelRunner
 from planner_service.demo.world import expert_episode, perturbed_episode
 from planner_service.engine import action_noise, seeded_noise
@@ -65,11 +68,12 @@ def scenes(count: int, cfg, rng_seed: int = 0, perturbed: bool = False, image_pa
     return out
 
 
-def _plans(runner: ModelRunner, items: list[dict], ego: np.ndarray, steps: list[int], batch: int
-           ) -> tuple[dict[int, np.ndarray], np.ndarray, np.ndarray]:
+def _plans(runner: ModelRunner, items: list[dict], ego: np.ndarray, steps: list[int], batch: int,
+           shares: list | None = None) -> tuple[dict[int, np.ndarray], np.ndarray, np.ndarray]:
     """({steps: poses (N, 12, 3)} of the scenes' plans, poses (N, 12, 3) with every camera black, poses (N, 12, 3)
     on the next scene's images (the image swap)), batched, each scene's seeded noise; the blanked and swapped plans
-    at the default step count."""
+    at the default step count. With a list `shares`, the default-step plans' attention shares are appended to it
+    (one (b, steps, layers, groups) tensor per batch)."""
     cfg = runner.cfg
     n0 = cfg.num_steps
     blank_z = runner.encode(np.zeros((1, cfg.history, cfg.view_height, cfg.mosaic_width, 3), np.uint8))
@@ -80,7 +84,7 @@ def _plans(runner: ModelRunner, items: list[dict], ego: np.ndarray, steps: list[
         part = items[i:i + batch]
         seeds = [it["seed"] for it in part]
         e = ego[i:i + batch]
-        for n, poses in runner.sample(e, z_all[i:i + batch], seeds, steps).items():
+        for n, poses in runner.sample(e, z_all[i:i + batch], seeds, steps, shares).items():
             preds[n].append(poses)
         blank.append(runner.sample(e, blank_z.expand(len(part), *blank_z.shape[1:]), seeds, [n0])[n0])
         swap.append(runner.sample(e, z_swap[i:i + batch], seeds, [n0])[n0])
@@ -127,7 +131,8 @@ def open_loop(runner: ModelRunner, count: int, steps: list[int], batch: int = 8,
     gt = np.stack([it["sample"]["poses"] for it in items])
     ego = np.stack([it["sample"]["ego_states"] for it in items])
     t1 = time.time()
-    preds, blank, swap = _plans(runner, items, ego, steps, batch)
+    shares: list[torch.Tensor] = []
+    preds, blank, swap = _plans(runner, items, ego, steps, batch, shares)
     lc_full = [i for i, it in enumerate(items) if it["lane_change"]]
     lc_front = [runner.sample(ego[i:i + 1], runner.encode(items[i]["front_only"][None]), [items[i]["seed"]],
                               [n0])[n0][0] for i in lc_full]
@@ -149,6 +154,7 @@ def open_loop(runner: ModelRunner, count: int, steps: list[int], batch: int = 8,
                             runner, state_only),
         "image_swap": swap_correlation(swap, gt, np.roll(gt, -1, 0), cfg.navsim_poses),
         "lane_change": lc,
+        "attention": attention_by_command(torch.cat(shares), [it["lane_change"] for it in items], cfg),
         "step_ablation": {str(n): metrics(preds[n], gt) for n in steps},
         "commands": {c: int(sum(it["sample"]["command"] == c for it in items)) for c in ("left", "straight", "right")},
         "seconds": {"render": round(render_s, 1), "model": round(model_s, 1)},
