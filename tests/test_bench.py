@@ -23,7 +23,7 @@ from planner_service.bench import main as bench_main
 from planner_service.bench.paths import Pipelines, decode_future
 from planner_service.bench.report import PATHS, STAGES
 from planner_service.bench.work import joint_step_flops, prefix_flops, step_bytes, step_flops
-from planner_service.checkpoint import make_demo_checkpoint
+from planner_service.checkpoint import make_demo_checkpoint, strip_checkpoint
 from planner_service.cli import main as cli_main
 from planner_service.clock import StageClock
 from planner_service.config import ConfigError, preset, self_check_tolerance
@@ -112,6 +112,13 @@ def test_the_imagine_path_is_the_planners_imagine_and_its_actions_are_the_deploy
         scale = float(abs(deployed.poses).max())
         assert float(abs(imagined.future_poses - deployed.poses).max()) <= tol * scale
         assert imagined.future.shape == (CFG.future_frames, CFG.view_height, CFG.mosaic_width, 3)
+
+
+def test_a_deploy_checkpoint_is_refused_for_the_paths_that_need_the_video_branch(ckpt, tmp_path):
+    strip_checkpoint(ckpt, tmp_path / "deploy")
+    with pytest.raises(ConfigError, match="strip"):
+        bench_main(["--checkpoint", str(tmp_path / "deploy"), "--paths", "action,imagine", "--warmup", "0",
+                    "--samples", "1", *SMALL_CEILINGS])
 
 
 def test_cuda_graph_engine_is_refused_without_a_cuda_device(tmp_path):
