@@ -142,5 +142,5 @@ def test_the_device_forms_parse(device):
 
 def test_bench_name_lists_parse_to_lists():
     args = bench_cli.parser().parse_args(["--engines", "compile,cuda-graph"])
-    assert args.paths == ["action", "joint", "nomask"] and args.engines == ["compile", "cuda-graph"]
+    assert args.paths == ["action", "joint", "imagine", "nomask"] and args.engines == ["compile", "cuda-graph"]
     assert bench_cli.parser().parse_args(["--paths", "action"]).paths == ["action"]
