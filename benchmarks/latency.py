@@ -1,4 +1,5 @@
-"""Latency of the paper's three inference paths (action-only, joint action-video, w/o mask), stage by stage,
+"""Latency of the paper's three inference paths (action-only, joint action-video, w/o mask) and imagine (what
+POST /v1/imagine serves), stage by stage,
 beside the paper's tables and the hardware floor measured in the same run.
 
 The harness is `planner_service.bench` (so the installed `planner-service bench` runs it from anywhere); see its

@@ -2,7 +2,7 @@
 # The one prepared GPU run: every check and timing that needs a GPU, inside one command's 10 minutes.
 #   0. the wheels from `benchmarks/gpu_prep.sh` installed (pip --no-index) and the harness and service imported;
 #   1. the latency tables: wan2.2-ti2v-5b with seeded random weights, bf16, batch 1, 5 warm-up + 30 samples per
-#      path (the paper's protocol), all three paths; the action path (Planner.plan, the service's code) with the
+#      path (the paper's protocol), the paper's three paths (not imagine: its budget); the action path (Planner.plan, the service's code) with the
 #      engine eager, then again with cuda-graph and compile on the same model, each self-checked against the
 #      eager reference sampler first (their set-up time reported apart);
 #   2. a real service plan: `planner-service serve` with PLANNER_ENGINE=cuda-graph on a 5B bf16 checkpoint whose
@@ -82,7 +82,8 @@ step imports 60 "$PY" -c "import planner_service.server.app, planner_service.ben
 print('torch', torch.__version__, 'device', torch.cuda.get_device_name() if torch.cuda.is_available() else 'cpu')"
 [ "$status" -eq 0 ] || finish
 step latency 240 "$PY" -m benchmarks.latency --preset "$PRESET" --device "$DEVICE" --dtype "$DTYPE" \
-  --warmup "$WARMUP" --samples "$SAMPLES" --engine eager --engines "$ENGINES" --out "$RES" --plot
+  --paths action,joint,nomask --warmup "$WARMUP" --samples "$SAMPLES" --engine eager --engines "$ENGINES" \
+  --out "$RES" --plot
 [ -f "$CKPT/manifest.json" ] || step make-checkpoint 200 "$PY" -m planner_service.cli make-demo \
   --preset "$PRESET" --dtype "$DTYPE" --prompt-tokens "${PROMPT_TOKENS:-32}" "$CKPT"
 step service-plan 150 "$PY" -m benchmarks.service_plan --checkpoint "$CKPT" --device "$DEVICE" --dtype "$DTYPE" \

@@ -347,7 +347,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     # The bench flags are the harness's own parser (`planner-service bench --help`); they pass through untouched,
     # which keeps torch out of this parser.
-    p = command("bench", "latency of the three inference paths beside the paper's tables (--help for flags)",
+    p = command("bench", "latency of the paper's three inference paths and imagine beside the paper's tables "
+                "(--help for flags)",
                 _bench, add_help=False, prefix_chars="+")
     p.add_argument("bench_args", nargs="*", metavar="FLAGS", help="the flags of `planner-service bench --help`")
 

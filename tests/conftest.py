@@ -11,6 +11,17 @@ from planner_service.server.listeners import HealthServer, ServiceServer, bind, 
 from planner_service.server.settings import Settings
 from planner_service.server.transport import uvicorn_config
 
+# The longest files first (seconds each on a 2-core CPU, `pytest --durations=0`, summed per file): `make test`'s
+# `--dist loadfile` hands whole files to the workers in collection order, so a long file collected late runs
+# alone at the end while the other worker idles.
+LONGEST_FIRST = ("test_ray_serve.py", "test_bench.py", "test_fuzz.py", "test_readme.py", "test_demo.py",
+                 "test_ray_binding.py", "test_openapi.py", "test_server_execution.py", "test_server_startup.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file keeps its own order
+
 
 @pytest.fixture(autouse=True)
 def _deterministic():

@@ -112,13 +112,19 @@ def mosaic_histories(cfg: PlannerConfig, seeds: list[int], ticks: list[int], ima
 
 
 def train(cfg: PlannerConfig, data: list[dict], minutes: float, batch: int = 8, crop: tuple[int, int] = (64, 128),
-          lr: float = 1e-3, seed: int = 0, max_steps: int | None = None) -> tuple[WanVAE, list[dict]]:
-    """Train the seeded VAE on random crops (5 frames x crop) of `data`'s mosaic clips for `minutes` (or
-    `max_steps`); returns it in eval mode with the serving norms, and the loss history."""
-    vae = seeded_vae(cfg).train()
+          lr: float = 1e-3, seed: int = 0, max_steps: int | None = None, vae: WanVAE | None = None,
+          decoder_only: bool = False) -> tuple[WanVAE, list[dict]]:
+    """Train the seeded VAE (or `vae`, float32 with its decoder) on random crops (5 frames x crop) of `data`'s
+    mosaic clips for `minutes` (or `max_steps`); returns it in eval mode with the serving norms, and the loss
+    history. decoder_only: the encoder stays as it is (a served checkpoint's), only `conv2` and the decoder learn."""
+    vae = (seeded_vae(cfg) if vae is None else vae).train()
     kernels.install(vae)  # the CPU forms of its convs
     set_norms(vae, norm_for_training)
-    opt = torch.optim.AdamW(vae.parameters(), lr=lr, weight_decay=0.0)
+    params = [p for n, p in vae.named_parameters() if not decoder_only or n.startswith(("decoder.", "conv2."))]
+    vae.requires_grad_(False)
+    for p in params:
+        p.requires_grad_(True)
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.0)
     g = torch.Generator().manual_seed(seed)
     h, w = data[0]["mosaics"].shape[1:3]
     ch, cw = min(crop[0], h - h % 16), min(crop[1], w - w % 16)  # small presets: the whole height
@@ -131,10 +137,12 @@ def train(cfg: PlannerConfig, data: list[dict], minutes: float, batch: int = 8, 
             x = int(torch.randint(0, (m.shape[2] - cw) // 16 + 1, (1,), generator=g)) * 16
             clips.append(reference_clip(np.ascontiguousarray(m[None, :, y:y + ch, x:x + cw]))[0])
         video = torch.stack(clips)  # (B, 3, 1 + T, ch, cw) in [-1, 1]
-        loss = (decode_mu(vae, encode_mu(vae, video)) - video).abs().mean()
+        with torch.set_grad_enabled(not decoder_only):
+            mu = encode_mu(vae, video)
+        loss = (decode_mu(vae, mu) - video).abs().mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(vae.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
         step += 1
         if step % 20 == 0 or step == 1 or step == max_steps:

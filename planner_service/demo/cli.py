@@ -1,4 +1,4 @@
-"""The demo world's commands: `train-demo`, `eval-demo` and `drive` (their flags and handlers).
+"""The demo world's commands: `train-demo`, `fit-video-branch`, `eval-demo` and `drive` (their flags and handlers).
 
 `planner_service.cli` registers them through `add_demo_commands`; the demo modules are imported only when one of
 these commands runs, so the service's own commands never load the demo world.
@@ -32,6 +32,16 @@ def _train_demo(args: argparse.Namespace) -> int:
                dagger=args.dagger, dagger_episodes=args.dagger_episodes, dagger_skip=args.dagger_skip,
                leader_episodes=args.leader_episodes, image_path=args.image_path)
     print(f"wrote {last}")
+    return 0
+
+
+def _fit_video_branch(args: argparse.Namespace) -> int:
+    from planner_service.demo.video_branch import FitConfig, fit
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    fc = FitConfig(decoder_minutes=args.decoder_minutes, decoder_episodes=args.decoder_episodes,
+                   head_minutes=args.head_minutes, head_episodes=args.head_episodes, jobs=args.jobs, seed=args.seed)
+    print(f"wrote {fit(args.ckpt, args.out, fc, args.work)}")
     return 0
 
 
@@ -98,6 +108,20 @@ def add_demo_commands(command) -> None:
                    "decode, resize and crop, what a client's request gives the model) or direct (rendered at the "
                    "view size, about 4.5x cheaper; default: %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    p = command("fit-video-branch", "a deploy checkpoint's video branch (VAE decoder, video head) fitted with its "
+                "action model frozen: a two-branch checkpoint whose plans are bitwise the source's", _fit_video_branch)
+    p.add_argument("ckpt", metavar="CKPT", help="a trained checkpoint (its action branch is kept as it is)")
+    p.add_argument("out", metavar="OUT", help="the two-branch checkpoint to write (must not exist)")
+    p.add_argument("--decoder-minutes", type=float, default=15.0, help="VAE decoder training (default: %(default)s)")
+    p.add_argument("--decoder-episodes", type=int, default=30, help="episodes rendered for the decoder's clips "
+                   "(default: %(default)s)")
+    p.add_argument("--head-minutes", type=float, default=10.0, help="video head training (default: %(default)s)")
+    p.add_argument("--head-episodes", type=int, default=40, help="training episodes whose samples carry future "
+                   "latents (default: %(default)s)")
+    p.add_argument("--jobs", type=int, default=2, help="processes rendering the data (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="the seeded video branch it starts from, and the data order")
+    p.add_argument("--work", default=None, metavar="DIR", help="rendered data, kept for a rerun (default: OUT.work)")
 
     p = command("eval-demo", "open- and closed-loop evaluation of a checkpoint in the demo world", _eval_demo)
     p.add_argument("ckpt", metavar="CKPT", help="checkpoint dir")
