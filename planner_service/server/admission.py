@@ -61,7 +61,7 @@ class ServiceTimes:
 
     def record(self, key: tuple, seconds: float, now: float | None = None) -> None:
         now = self.clock() if now is None else now
-        before = self.estimate(key, now=now)
+        before = self.estimate(key, now=now) if self.error_quantile is not None else 0.0  # errors: for bound only
         with self._lock:
             if before > 0:
                 self._errors.setdefault(key, deque(maxlen=self.window)).append(seconds / before)
