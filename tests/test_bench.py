@@ -250,7 +250,10 @@ def test_the_prepared_gpu_run_passes_every_step_in_its_cpu_dry_run(tmp_path):
         (base / f).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(root / f, base / f)
     env = {**os.environ, "PY": sys.executable, "RES": str(tmp_path / "res"), "ARCHIVE": str(tmp_path / "gpu.tgz"),
-           "DEVICE": "cpu", "PRESET": "tiny", "DTYPE": "float32", "ENGINE": "eager", "ENGINES": "compile",
+           "DEVICE": "cpu", "PRESET": "tiny", "DTYPE": "float32", "ENGINE": "eager",
+           # no extra engine: compiling one costs the CPU tens of seconds, and the extra engines' rows are
+           # test_bench_times_a_checkpoint_it_loads_with_the_compiled_engine_beside_eager's
+           "ENGINES": "eager",
            "SAMPLES": "2", "WARMUP": "1", "ITERS": "2", "PLANS": "10", "PROMPT_TOKENS": "8", "CKPT": str(tmp_path / "ckpt"),
            "VAE_BASE": str(base)}
     proc = subprocess.run(["bash", str(root / "benchmarks" / "latency_gpu.sh")], env=env, capture_output=True,

@@ -51,6 +51,14 @@ def test_plans_are_the_sources_and_the_fitted_one_imagines(fitted):
     assert b[0].future.shape == (src.cfg.future_frames, src.cfg.view_height, src.cfg.mosaic_width, 3)
 
 
+def test_a_rerun_reuses_the_trained_decoder_and_the_rendered_data(fitted):
+    deploy, out = fitted
+    again = fit(deploy, out.with_name("again"), FAST, work=out.with_name(out.name + ".work"))
+    a, b = load_file(out / "model.safetensors"), load_file(again / "model.safetensors")
+    decoder = [k for k in a if k.startswith(("vae.decoder.", "vae.conv2."))]
+    assert decoder and all(a[k].equal(b[k]) for k in decoder)
+
+
 def test_a_changed_action_tensor_is_caught(fitted, tmp_path):
     deploy, out = fitted
     bad = tmp_path / "bad"

@@ -135,20 +135,26 @@ def fit_head(model: SVWAM, data: LatentDataset, fc: FitConfig) -> list[dict]:
 
 def fit(ckpt: str | Path, out: str | Path, fc: FitConfig = FitConfig(), work: str | Path | None = None) -> Path:
     """The two-branch checkpoint `out` (must not exist): `ckpt`'s action branch and a fitted video branch. `work`
-    (default out + ".work") keeps the rendered data, so a rerun skips what was made."""
+    (default out + ".work") keeps the trained decoder and the rendered data, so a rerun skips what was made."""
     ckpt, out = Path(ckpt), Path(out)
     work = Path(work) if work else out.with_name(out.name + ".work")
     work.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(fc.seed)
     model, action, cfg = two_branch_model(ckpt, fc.seed)
     t0 = time.time()
-    seeds = split_seeds("train", fc.decoder_episodes)
-    clips = [h for part in _pool_map(_histories, [(cfg, seeds[i::fc.jobs], fc.decoder_ticks) for i in range(fc.jobs)],
-                                        fc.jobs)
-             for h in part]
-    log.info("decoder data: %d clips, %.0f s", len(clips), time.time() - t0)
-    _, vae_history = autoencoder.train(cfg, clips, fc.decoder_minutes, seed=fc.seed, vae=model.vae,
-                                       decoder_only=True)  # in place
+    decoder = work / "decoder.pt"
+    if decoder.exists():
+        blob = torch.load(decoder, weights_only=True)
+        model.vae.load_state_dict(blob["state_dict"])
+        vae_history = blob["history"]
+    else:
+        seeds = split_seeds("train", fc.decoder_episodes)
+        work_items = [(cfg, seeds[i::fc.jobs], fc.decoder_ticks) for i in range(fc.jobs)]
+        clips = [h for part in _pool_map(_histories, work_items, fc.jobs) for h in part]
+        log.info("decoder data: %d clips, %.0f s", len(clips), time.time() - t0)
+        _, vae_history = autoencoder.train(cfg, clips, fc.decoder_minutes, seed=fc.seed, vae=model.vae,
+                                           decoder_only=True)  # in place
+        autoencoder.save(model.vae, list(cfg.vae.latents_mean), list(cfg.vae.latents_std), decoder, vae_history)
     model.requires_grad_(False)
     train_data = video_data(ckpt, work / "train", cfg, split_seeds("train", fc.head_episodes), fc)
     val_data = video_data(ckpt, work / "validation", cfg, split_seeds("validation", fc.validation_episodes), fc)
