@@ -10,7 +10,7 @@ import httpx
 import numpy as np
 import pytest
 
-from benchmarks.experiments.imagine_quality import frame_scores
+from benchmarks.experiments.imagine_quality import evaluate, frame_scores, markdown
 from planner_service import cli, imagine
 from planner_service.checkpoint import strip_checkpoint
 from planner_service.client import PlannerClient, PlannerError, sample_ego_states, sample_images
@@ -126,3 +126,13 @@ def test_v1_imagine_answers_json_and_multipart_frames_and_explains(serve, images
     assert fields["trajectory"] == plan.model_dump()["trajectory"] and "frames" not in fields
     png = parts[1].split(b"\r\n\r\n", 1)[1].removesuffix(b"\r\n")
     assert png.startswith(b"\x89PNG") and f'name="{cfg.cameras[0]}_0"'.encode() in parts[1]
+
+
+def test_the_quality_report_scores_every_camera_and_future_frame_against_the_baseline(ckpt):
+    r = evaluate(str(ckpt), scenes=1)
+    cfg_cams = r["cameras"]
+    for m in ("psnr", "ssim"):
+        for side in ("imagined", "last_frame"):
+            assert np.array(r["scores"][m][side]).shape == (len(cfg_cams), r["future_frames"])
+    assert r["split"] == "test" and r["machine"] and r["dtype"] == "float32"
+    assert "| camera | imagined | last frame |" in markdown(r)

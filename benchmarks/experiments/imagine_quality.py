@@ -8,9 +8,10 @@ repeats the current frame (the last of the history) for every future frame: a mo
 motion scores about that. Scores are computed per camera view (view_h x view_w RGB, data range 255), averaged over
 the scenes; a higher PSNR / SSIM is better.
 
-    python -m benchmarks.experiments.imagine_quality CKPT --scenes 16 --save --name imagine-quality-cpu-avx2-demo
+    python -m benchmarks.experiments.imagine_quality CKPT --scenes 16 --save --name imagine-quality-cpu-avx2-demo-float32
 
-Needs a trained two-branch checkpoint: the embedded default `weights/demo` is a deploy (action-only) one, refused.
+Needs a two-branch checkpoint: the embedded default `weights/demo` is a deploy (action-only) one, refused;
+`planner-service fit-video-branch weights/demo runs/demo-two-branch` makes its two-branch form (the same plans).
 """
 
 from __future__ import annotations
@@ -23,7 +24,9 @@ import numpy as np
 import torch
 from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
-from benchmarks.common import add_output_flags, md_table, write_results
+from benchmarks.common import add_output_flags, machine_slug, md_table, write_results
+from planner_service.bench.clock import device_name
+from planner_service.checkpoint import read_config
 from planner_service.imagine_cli import demo_scene
 from planner_service.planner import Planner
 
@@ -62,7 +65,10 @@ def evaluate(ckpt: str, scenes: int, device: str = "cpu") -> dict:
         log.info("scene %d/%d (seed %d)", i + 1, scenes, x["seed"])
     info = planner.card()
     means = {m: {k: (v / scenes).tolist() for k, v in d.items()} for m, d in sums.items()}
-    return {"checkpoint": {"path": ckpt, "name": info["name"], "sha256": info["sha256"], "trained": info["trained"]},
+    made = (read_config(ckpt).get("training") or {}).get("video_branch")  # fit-video-branch's record, if any
+    return {"checkpoint": {"path": ckpt, "name": info["name"], "sha256": info["sha256"], "trained": info["trained"],
+                           "video_branch": made},
+            "machine": device_name(device), "machine_slug": machine_slug(device), "dtype": planner.dtype_name,
             "scenes": scenes, "split": "test", "cameras": list(cfg.cameras), "future_frames": cfg.future_frames,
             "frame_dt_s": cfg.action_dt, "num_steps": cfg.num_steps, "scores": means}
 
@@ -71,8 +77,18 @@ def markdown(r: dict) -> str:
     cams, dt = r["cameras"], r["frame_dt_s"]
     lines = ["# Imagined future views against the real future", "",
              f"Checkpoint `{r['checkpoint']['path']}` ({r['checkpoint']['name']}, "
-             f"trained {r['checkpoint']['trained']}), {r['scenes']} scenes of the demo world's {r['split']} split, {r['num_steps']} steps. Mean over the "
-             "scenes; the baseline repeats the current frame.", ""]
+             f"trained {r['checkpoint']['trained']}), {r['scenes']} scenes of the demo world's {r['split']} split "
+             "through the service's image path, "
+             f"{r['num_steps']} steps, computed in {r['dtype']} on {r['machine']} ({r['machine_slug']}). Mean over "
+             "the scenes; the baseline repeats the current frame.", ""]
+    made = r["checkpoint"].get("video_branch")
+    if made:
+        lines += [f"Its video branch was fitted with the action model of `{made['from']['path']}` frozen "
+                  f"(`planner-service fit-video-branch`: the decoder {made['decoder_minutes']} min, the head "
+                  f"{made['head_minutes']} min on {made['train_samples']} training samples; validation video loss "
+                  f"{made['validation_video_loss_seeded_head']} with the seeded head, {made['validation_video_loss']} "
+                  "fitted): the DiT's blocks never learned the future video, so this is a floor for joint "
+                  "training.", ""]
     for m, unit in (("psnr", " (dB)"), ("ssim", "")):
         s = r["scores"][m]
         lines += [f"## {m.upper()}{unit} per camera (mean over the future frames)", ""]
