@@ -144,3 +144,9 @@ def test_bench_name_lists_parse_to_lists():
     args = bench_cli.parser().parse_args(["--engines", "compile,cuda-graph"])
     assert args.paths == ["action", "joint", "imagine", "nomask"] and args.engines == ["compile", "cuda-graph"]
     assert bench_cli.parser().parse_args(["--paths", "action"]).paths == ["action"]
+
+
+def test_eval_demo_refuses_zero_closed_loop_episodes_before_any_work(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli.build_parser().parse_args(["eval-demo", "weights/demo", "--episodes", "0"])
+    assert exit_.value.code == 2 and "--episodes: must be at least 1" in capsys.readouterr().err

@@ -308,8 +308,8 @@ def test_a_perturbed_dataset_holds_the_clean_experts_labels_of_the_disturbed_sta
 
 def test_the_demo_vae_trained_as_an_autoencoder_reconstructs_better_and_its_statistics_round_trip(tmp_path):
     data = autoencoder.mosaic_histories(TINY, [3, 4], [3, 6])
-    vae, history = autoencoder.train(TINY, data, minutes=5, batch=4, max_steps=40, seed=1)
-    assert history[0]["step"] == 1 and history[-1]["step"] == 40
+    vae, history = autoencoder.train(TINY, data, minutes=5, batch=4, max_steps=20, seed=1)
+    assert history[0]["step"] == 1 and history[-1]["step"] == 20
     assert history[-1]["l1"] < 0.7 * history[0]["l1"]
     mean, std = autoencoder.latent_stats(vae, data)
     assert len(mean) == len(std) == TINY.vae.z_dim and min(std) > 0

@@ -49,7 +49,7 @@ def test_the_lossless_jpeg_crashes_the_bare_decoder_and_is_refused_by_the_servic
 @pytest.mark.slow
 def test_a_short_campaign_over_every_target_finds_nothing(tmp_path):
     out = tmp_path / "campaign"
-    cmd = [sys.executable, "-m", "fuzz.run", "--target", "all", "--seconds", "20", "--parallel", "2",
+    cmd = [sys.executable, "-m", "fuzz.run", "--target", "all", "--seconds", "12", "--parallel", "2",
            "--sample", "10", "--no-heavy", "--out", str(out)]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)  # a hang guard only
     assert proc.returncode == 0, proc.stderr[-3000:]

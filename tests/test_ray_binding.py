@@ -125,12 +125,14 @@ def test_serve_ray_on_loopback_listens_on_loopback_only(ckpt):
         exposed = [s for s in sockets if not _loopback(s[0])]
         assert not exposed, f"listening beyond loopback: {exposed}"
         gcs = _gcs_address(proc.pid)
-        for client_env in ({"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": "not-the-token"},
-                           {"RAY_AUTH_MODE": "disabled", "HOME": "/nonexistent"}):  # a wrong token, or none
-            joined = subprocess.run([sys.executable, "-c", f"import ray; ray.init(address={gcs!r})"],
+        clients = [subprocess.Popen([sys.executable, "-c", f"import ray; ray.init(address={gcs!r})"],
                                     env={**os.environ, binding.SINGLE_NODE_ENV: "0", **client_env},
-                                    capture_output=True, text=True, timeout=60)
-            assert joined.returncode != 0 and "AuthenticationError" in joined.stderr, joined.stderr[-2000:]
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                   for client_env in ({"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": "not-the-token"},
+                                      {"RAY_AUTH_MODE": "disabled", "HOME": "/nonexistent"})]  # a wrong token, none
+        for client in clients:  # both at once: each is an interpreter importing Ray
+            _, err = client.communicate(timeout=60)
+            assert client.returncode != 0 and "AuthenticationError" in err, err[-2000:]
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(120) == 0
     finally:

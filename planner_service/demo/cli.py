@@ -15,6 +15,14 @@ from planner_service.demo import IMAGE_PATHS
 PRESET_NAMES = list(PRESETS)
 
 
+def at_least_one(text: str) -> int:
+    """An argparse type: an int >= 1 (the evaluation's closed loop needs an episode to score)."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def _train_demo(args: argparse.Namespace) -> int:
     from planner_service.demo.train import TrainConfig, run
 
@@ -126,7 +134,7 @@ def add_demo_commands(command) -> None:
     p = command("eval-demo", "open- and closed-loop evaluation of a checkpoint in the demo world", _eval_demo)
     p.add_argument("ckpt", metavar="CKPT", help="checkpoint dir")
     p.add_argument("--scenes", type=int, default=300, help="held-out open-loop scenes")
-    p.add_argument("--episodes", type=int, default=50, help="closed-loop episodes")
+    p.add_argument("--episodes", type=at_least_one, default=50, help="closed-loop episodes (at least 1)")
     p.add_argument("--seconds", type=float, default=20.0, help="closed-loop episode length")
     p.add_argument("--joint-scenes", type=int, default=8, help="scenes for the joint-vs-cached comparison")
     p.add_argument("--steps", type=int, nargs="*", default=[1, 2, 4, 10], help="Euler steps of the ablation")
