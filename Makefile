@@ -19,8 +19,10 @@ install: .venv/installed
 serve: install
 	.venv/bin/planner-service serve
 
-# One pytest worker per core; a test file runs whole on one worker, so its module fixtures (servers, the Ray
-# cluster) start once. The browser test of /docs wants a headless Chromium (tools/install_browser.sh: Debian's).
+# One pytest worker per core, each with one torch/OpenMP thread: a worker's own thread pool per core
+# oversubscribes them (measured on 2 cores: 530 s with torch's default threads, 418 s with one). A test file runs
+# whole on one worker, so its module fixtures (servers, the Ray cluster) start once. The browser test of /docs
+# wants a headless Chromium (tools/install_browser.sh: Debian's).
 test: install
 	sh tools/install_browser.sh
-	$(PY) -m pytest -q -n auto --dist loadfile
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -n auto --dist loadfile
