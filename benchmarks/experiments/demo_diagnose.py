@@ -8,9 +8,12 @@ reach next to the flow-matching planner.
 - `heads` (a short run): on `--episodes` train-split episodes of the expert (samples every tick, mosaics by the
   service's path, encoded by the checkpoint's own frozen VAE), kernel ridge regression from (a) the ego-state
   history alone and (b) the state with the reference latents to the 12 normalized actions (the regression head
-  a flow head is compared with, on the same encoder); scored with the learned state-only MLP
+  a flow head is compared with, on the same encoder), and (c) the same ridge from what the flow head itself reads:
+  the action tokens' last hidden states (B, 12, D) after the whole DiT against the cached prefix, at flow time 1
+  with the noise's mean (zeros) as input, so one deterministic pass of the trained encoder and backbone
+  (`flow_features`); scored with the learned state-only MLP
   (`state_baseline.StateOnlyPlanner`), constant velocity with yaw rate and the checkpoint's planner itself on
-  `--scenes` validation scenes (`open_loop.scenes`).
+  `--scenes` validation scenes (`open_loop.scenes`), the planner at 2, 4 and 10 Euler steps (one prefix pass).
 
     OMP_NUM_THREADS=1 python -m benchmarks.experiments.demo_diagnose weights/demo --episodes 40 --scenes 40 \\
         --out benchmarks/results/experiments
@@ -80,17 +83,35 @@ def kernel_ridge(x_tr: torch.Tensor, y_tr: torch.Tensor, x_te: torch.Tensor, rid
     return b @ (a.T @ alpha) + ym
 
 
+@torch.inference_mode()
+def flow_features(runner: ModelRunner, ego_states: np.ndarray, z_ref: torch.Tensor) -> torch.Tensor:
+    """(B, 12 * D) float32: the action tokens' hidden states that the action head reads (its input), after every
+    block against the cached prefix, at t = 1 with zero actions (the noise's mean): what the flow head sees of the
+    scene on its first step, without the noise."""
+    m, cfg, seen = runner.model, runner.cfg, []
+    state = normalize_state(torch.as_tensor(ego_states, dtype=torch.float32), cfg).to(m.device)
+    cache = m.encode_prefix(state, z_ref)
+    hook = m.sv.action_head.register_forward_hook(lambda mod, args, out: seen.append(args[0]))
+    try:
+        m.action_velocity(cache, torch.zeros(len(ego_states), cfg.action_tokens, cfg.action_dim), 1.0)
+    finally:
+        hook.remove()
+    return seen[0].float().flatten(1).cpu()
+
+
 def heads(ckpt: str, episodes: int, scene_count: int, ridge: float) -> dict:
     runner = ModelRunner(ckpt)
     cfg, n0 = runner.cfg, runner.cfg.num_steps
     t0 = time.time()
-    feats_s, feats_z, targets_ = [], [], []
+    feats_s, feats_z, feats_f, targets_ = [], [], [], []
     for seed in split_seeds("train", episodes):
         ep, mosaics, ticks, _ = recorded_episode(seed, cfg, 12)
         for k in ticks:
             s = sample_at(ep, k, cfg, mosaics)
             feats_s.append(normalize_state(s["ego_states"], cfg).flatten())
-            feats_z.append(runner.encode(s["mosaics"][None])[0].flatten().float())
+            z = runner.encode(s["mosaics"][None])
+            feats_z.append(z[0].flatten().float())
+            feats_f.append(flow_features(runner, s["ego_states"][None], z)[0])
             targets_.append(normalize_actions(s["actions"], cfg).flatten())
     data_s = time.time() - t0
     items = scenes(scene_count, cfg)
@@ -98,7 +119,7 @@ def heads(ckpt: str, episodes: int, scene_count: int, ridge: float) -> dict:
     ego = np.stack([it["sample"]["ego_states"] for it in items])
     te_s = torch.stack([normalize_state(e, cfg).flatten() for e in ego])
     te_z = torch.stack([runner.encode(it["sample"]["mosaics"][None])[0].flatten().float() for it in items])
-    tr_s, tr_z, y = torch.stack(feats_s), torch.stack(feats_z), torch.stack(targets_)
+    tr_s, tr_z, tr_f, y = torch.stack(feats_s), torch.stack(feats_z), torch.stack(feats_f), torch.stack(targets_)
 
     def poses(a_norm: torch.Tensor) -> np.ndarray:
         return integrate_se2(denormalize_actions(a_norm.float().view(-1, HORIZON, 3), cfg)).numpy()
@@ -114,8 +135,13 @@ def heads(ckpt: str, episodes: int, scene_count: int, ridge: float) -> dict:
                                                 for e in ego]),
     }
     z = torch.cat([runner.encode(it["sample"]["mosaics"][None]) for it in items])
-    plans["flow_planner"] = np.concatenate([runner.sample(ego[i:i + 8], z[i:i + 8], [it["seed"] for it in items[i:i + 8]],
-                                                          [n0])[n0] for i in range(0, len(items), 8)])
+    te_f = torch.cat([flow_features(runner, ego[i:i + 8], z[i:i + 8]) for i in range(0, len(items), 8)])
+    plans["ridge_flow_features"] = poses(kernel_ridge(tr_f.double(), y.double(), te_f.double(), ridge))
+    steps = sorted({n0, 4, 10})
+    sampled = [runner.sample(ego[i:i + 8], z[i:i + 8], [it["seed"] for it in items[i:i + 8]], steps)
+               for i in range(0, len(items), 8)]
+    for n in steps:
+        plans["flow_planner" if n == n0 else f"flow_planner_{n}_steps"] = np.concatenate([b[n] for b in sampled])
     return {"train_samples": len(y), "train_episodes": episodes, "scenes": len(items), "ridge": ridge,
             "data_seconds": round(data_s, 1),
             "methods": {k: {m: round(v, 3) for m, v in pose_metrics(p, gt, cfg).items()} for k, p in plans.items()}}

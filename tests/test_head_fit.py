@@ -1,0 +1,58 @@
+"""`fit-action-head`: the least-squares refit of the action head's last Linear recovers a linear map exactly, lowers
+the flow loss on the model's own features, keeps every other tensor bitwise, and gives a checkpoint that loads,
+verifies and plans; on the seeded tiny checkpoint with one rendered episode."""
+
+import pytest
+import torch
+
+from planner_service.checkpoint import read_config, verify_checkpoint, write_manifest
+from planner_service.demo.head_fit import HEAD, HeadFitConfig, check_rest, fit, fit_linear
+from planner_service.planner import Planner
+
+FAST = HeadFitConfig(episodes=1, samples_per_episode=3, draws=2, jobs=1)
+
+
+@pytest.fixture(scope="module")
+def refitted(ckpt, tmp_path_factory):
+    return fit(ckpt, tmp_path_factory.mktemp("head") / "refit", FAST)
+
+
+def test_fit_linear_recovers_a_linear_map():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(500, 16, generator=g)
+    w, b = torch.randn(3, 16, generator=g), torch.randn(3, generator=g)
+    weight, bias = fit_linear(x, x @ w.T + b, ridge=0.0)
+    assert torch.allclose(weight, w, atol=1e-4) and torch.allclose(bias, b, atol=1e-4)
+
+
+def test_the_refit_lowers_the_flow_loss_and_is_recorded(refitted, ckpt):
+    record = read_config(refitted)["training"]["head_fit"]
+    assert record["flow_loss_after"] <= record["flow_loss_before"]
+    assert record["feature_rows"] == record["samples"] * FAST.draws * 12 and record["from"]["path"] == str(ckpt)
+    assert read_config(refitted)["branches"] == read_config(ckpt)["branches"]
+
+
+def test_only_the_head_linear_changes_and_the_checkpoint_plans(refitted, ckpt):
+    check_rest(ckpt, refitted)  # raises on any other difference
+    verify_checkpoint(refitted)
+    from safetensors.torch import load_file
+    a, b = load_file(ckpt / "model.safetensors"), load_file(refitted / "model.safetensors")
+    assert not torch.equal(a[HEAD[0]], b[HEAD[0]])
+    planner = Planner.from_checkpoint(refitted)
+    x = planner.cfg.dummy_inputs(batch=1, seed=2)
+    plan = planner.plan(x["mosaics"].numpy(), x["ego_states"].numpy(), [3])[0]
+    assert plan.poses.shape == (12, 3) and torch.isfinite(torch.as_tensor(plan.poses)).all()
+
+
+def test_check_rest_refuses_any_other_change(refitted, ckpt, tmp_path):
+    import shutil
+    from safetensors.torch import load_file, save_file
+    bad = tmp_path / "bad"
+    shutil.copytree(refitted, bad)
+    sd = load_file(bad / "model.safetensors")
+    key = next(k for k in sd if k not in HEAD and sd[k].is_floating_point())
+    sd[key] = sd[key] + 1
+    save_file(sd, bad / "model.safetensors")
+    write_manifest(bad)  # a consistent checkpoint, one tensor changed
+    with pytest.raises(ValueError):
+        check_rest(ckpt, bad)
