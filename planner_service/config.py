@@ -51,7 +51,7 @@ STAGES = ("vis_enc", "core_gen", "other")
 ABORT_POINTS = ("vis_enc", "prefix", "step")  # where Planner.plan asks abort(stage)
 ENGINES = ("eager", "compile", "cuda-graph")  # how the engine runs core generation
 COMMANDS = ("serve", "plan", "strip", "import-wan", "make-demo", "inspect", "verify", "bench", "check-equivalence",
-            "train-demo", "fit-video-branch", "fit-action-head", "eval-demo", "drive", "replay", "make-demo-log", "imagine")
+            "train-demo", "fit-video-branch", "eval-demo", "drive", "replay", "make-demo-log", "imagine")
 WAN_TIME_SCALE = 1000.0  # flow time t in [0, 1] -> the DiT's timestep input WAN_TIME_SCALE * t
 EQUIVALENCE_TOLERANCE = 1e-5  # float32 max abs diff: cached path == action-only == masked joint forward
 SELF_CHECK_TOLERANCE = 1e-4  # start-up self-check, relative, float32 weights

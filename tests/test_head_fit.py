@@ -1,4 +1,4 @@
-"""`fit-action-head`: the least-squares refit of the action head's last Linear recovers a linear map exactly, lowers
+"""The action head refit experiment (benchmarks/experiments/demo_head_refit.py): the least-squares refit of the action head's last Linear recovers a linear map exactly, lowers
 the flow loss on the model's own features, keeps every other tensor bitwise, and gives a checkpoint that loads,
 verifies and plans; on the seeded tiny checkpoint with one rendered episode."""
 
@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from planner_service.checkpoint import read_config, verify_checkpoint, write_manifest
-from planner_service.demo.head_fit import HEAD, HeadFitConfig, check_rest, fit, fit_linear
+from benchmarks.experiments.demo_head_refit import HEAD, HeadFitConfig, check_rest, fit, fit_linear
 from planner_service.planner import Planner
 
 FAST = HeadFitConfig(episodes=1, samples_per_episode=3, draws=2, jobs=1)
@@ -23,6 +23,26 @@ def test_fit_linear_recovers_a_linear_map():
     w, b = torch.randn(3, 16, generator=g), torch.randn(3, generator=g)
     weight, bias = fit_linear(x, x @ w.T + b, ridge=0.0)
     assert torch.allclose(weight, w, atol=1e-4) and torch.allclose(bias, b, atol=1e-4)
+
+
+def test_weighted_fit_linear_equals_repeating_the_weighted_rows():
+    g = torch.Generator().manual_seed(1)
+    x, y = torch.randn(200, 8, generator=g), torch.randn(200, 3, generator=g)
+    w = torch.ones(200)
+    w[:50] = 4.0
+    weighted = fit_linear(x, y, 0.0, w)
+    repeated = fit_linear(torch.cat([x, *[x[:50]] * 3]), torch.cat([y, *[y[:50]] * 3]), 0.0)
+    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(weighted, repeated))
+
+
+def test_a_blend_of_zero_writes_the_trained_layer_back(ckpt, tmp_path):
+    from dataclasses import replace
+    out = fit(ckpt, tmp_path / "same", replace(FAST, blend=0.0), work=tmp_path / "work")
+    from safetensors.torch import load_file
+    a, b = load_file(ckpt / "model.safetensors"), load_file(out / "model.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in HEAD)
+    record = read_config(out)["training"]["head_fit"]
+    assert record["flow_loss_after"] == record["flow_loss_before"]
 
 
 def test_the_refit_lowers_the_flow_loss_and_is_recorded(refitted, ckpt):

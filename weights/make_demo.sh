@@ -9,13 +9,10 @@
 # the validation split only; the test split runs once, at the end, on the chosen checkpoint.
 #
 #   p1       the demo VAE as an autoencoder (15 min), the expert's data (160 episodes, half disturbed, about
-#            9 min with 2 jobs), 35 min of training
-#   p2       a DAgger round of p1 (40 rollouts, about 16 min), braking samples drawn 4x as often, 20 min from p1
+#            9 min with 2 jobs), 40 min of training
+#   p2       a DAgger round of p1 (40 rollouts, about 16 min), braking samples drawn 4x as often, 25 min from p1
 #   export   p1 and p2 in bf16 with both branches (the form that is committed: the loader strips the video branch
 #            at start-up; at most 16 MB)
-#   head     each export's action head output layer refitted by least squares on the frozen model's features
-#            (`fit-action-head`, 60 episodes, about 5 min each): the flow loss's minimum over that layer, which
-#            SGD does not reach (on the previous default: validation ADE at 4 s 2.11 -> 1.24 m)
 #   choose   validation evals of both (60 scenes, 24 episodes, the joint-vs-cached check; about 13 min each);
 #            the better by the closed-loop score, proposed only if it beats the current default's validation
 #            score (benchmarks/results/demo-eval-cpu-avx2-demo-float32-validation.json)
@@ -47,14 +44,13 @@ EVAL="--threads 1 --jobs 2 --steps 2"
 CURRENT=benchmarks/results/demo-eval-cpu-avx2-demo-float32-validation.json
 
 stage p1 $PS train-demo "$R/p1" --vae-minutes 15 --vae-episodes 60 --episodes 160 --perturbed-share 0.5 \
-    --state-dropout 0.35 --lr 4e-4 --draws 8 --steps 100000 --time-budget-s 2100 --jobs 2 --no-progress
+    --state-dropout 0.35 --lr 4e-4 --draws 8 --steps 100000 --time-budget-s 2400 --jobs 2 --no-progress
 stage p2 $PS train-demo "$R/p2" $V --data $D1 --init "$R/p1/latest" --dagger "$R/p1/latest" --dagger-episodes 40 \
-    --brake-weight 3 --lr 2e-4 --time-budget-s 1200
+    --brake-weight 3 --lr 2e-4 --time-budget-s 1500
 for p in p1 p2; do
     stage "export-$p" $PY -c "from planner_service.demo.export import export_checkpoint as e; e('$R/$p/latest', '$R/export-$p')"
-    stage "head-$p" $PS fit-action-head "$R/export-$p" "$R/head-$p" --episodes 60 --jobs 2
-    stage "val-$p" $PS eval-demo "$R/head-$p" --split validation --scenes 60 --episodes 24 --joint-scenes 8 $EVAL \
-        --out "$R/val-head-$p"
+    stage "val-$p" $PS eval-demo "$R/export-$p" --split validation --scenes 60 --episodes 24 --joint-scenes 8 $EVAL \
+        --out "$R/val-export-$p"
 done
 stage choose $PY - "$R" "$CURRENT" <<'CHOOSE'
 import json
@@ -63,7 +59,7 @@ from pathlib import Path
 
 runs, current = Path(sys.argv[1]), json.loads(Path(sys.argv[2]).read_text())
 score = {c: json.loads((runs / f"val-{c}.json").read_text())["closed_loop"]["model"]["score"]
-         for c in ("head-p1", "head-p2")}
+         for c in ("export-p1", "export-p2")}
 best = max(score, key=score.get)
 size = sum(f.stat().st_size for f in (runs / best).iterdir()) / 2**20
 base = current["closed_loop"]["model"]["score"]

@@ -15,7 +15,7 @@ reach next to the flow-matching planner.
   (`state_baseline.StateOnlyPlanner`), constant velocity with yaw rate and the checkpoint's planner itself on
   `--scenes` validation scenes (`open_loop.scenes`), the planner at 2, 4 and 10 Euler steps (one prefix pass).
 
-    OMP_NUM_THREADS=1 python -m benchmarks.experiments.demo_diagnose weights/demo --episodes 40 --scenes 40 \\
+    OMP_NUM_THREADS=1 python -m benchmarks.experiments.demo_diagnose weights/demo --episodes 150 --scenes 60 \\
         --out benchmarks/results/experiments
 """
 

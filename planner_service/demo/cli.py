@@ -1,4 +1,4 @@
-"""The demo world's commands: `train-demo`, `fit-video-branch`, `fit-action-head`, `eval-demo` and `drive` (their flags and handlers).
+"""The demo world's commands: `train-demo`, `fit-video-branch`, `eval-demo` and `drive` (their flags and handlers).
 
 `planner_service.cli` registers them through `add_demo_commands`; the demo modules are imported only when one of
 these commands runs, so the service's own commands never load the demo world.
@@ -40,16 +40,6 @@ def _train_demo(args: argparse.Namespace) -> int:
                dagger=args.dagger, dagger_episodes=args.dagger_episodes, dagger_skip=args.dagger_skip,
                leader_episodes=args.leader_episodes, image_path=args.image_path)
     print(f"wrote {last}")
-    return 0
-
-
-def _fit_action_head(args: argparse.Namespace) -> int:
-    from planner_service.demo.head_fit import HeadFitConfig, fit
-
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    hc = HeadFitConfig(episodes=args.episodes, perturbed_share=args.perturbed_share, draws=args.draws,
-                       ridge=args.ridge, jobs=args.jobs, seed=args.seed)
-    print(f"wrote {fit(args.ckpt, args.out, hc, args.work)}")
     return 0
 
 
@@ -139,21 +129,6 @@ def add_demo_commands(command) -> None:
                    "latents (default: %(default)s)")
     p.add_argument("--jobs", type=int, default=2, help="processes rendering the data (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="the seeded video branch it starts from, and the data order")
-    p.add_argument("--work", default=None, metavar="DIR", help="rendered data, kept for a rerun (default: OUT.work)")
-
-    p = command("fit-action-head", "a trained checkpoint's action head output layer refitted by least squares on the "
-                "frozen model's own features (the flow loss's minimum over that layer)", _fit_action_head)
-    p.add_argument("ckpt", metavar="CKPT", help="a trained checkpoint (every other tensor is kept as it is)")
-    p.add_argument("out", metavar="OUT", help="the checkpoint to write (must not exist)")
-    p.add_argument("--episodes", type=at_least_one, default=60, help="train-split expert episodes, 12 samples each "
-                   "(default: %(default)s)")
-    p.add_argument("--perturbed-share", type=float, default=0.5, help="share of them recorded with the disturbed "
-                   "expert (default: %(default)s)")
-    p.add_argument("--draws", type=at_least_one, default=8, help="noisy action sets per sample (default: %(default)s)")
-    p.add_argument("--ridge", type=float, default=1e-3, help="ridge, relative to the Gram matrix's mean diagonal "
-                   "(default: %(default)s)")
-    p.add_argument("--jobs", type=int, default=2, help="processes rendering the data (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="the noise draws (default: %(default)s)")
     p.add_argument("--work", default=None, metavar="DIR", help="rendered data, kept for a rerun (default: OUT.work)")
 
     p = command("eval-demo", "open- and closed-loop evaluation of a checkpoint in the demo world", _eval_demo)

@@ -70,7 +70,7 @@ def _video_part(args: tuple) -> dict:
     return build_dataset(out, encoder, cfg, seeds, samples_per_episode=per_episode, video_share=1.0, log_every=5)
 
 
-def _pool_map(fn, work: list, jobs: int) -> list:
+def pool_map(fn, work: list, jobs: int) -> list:
     if jobs <= 1 or len(work) <= 1:
         return [fn(w) for w in work]
     with multiprocessing.get_context("spawn").Pool(min(jobs, len(work))) as pool:
@@ -81,7 +81,7 @@ def video_data(ckpt: str | Path, out: Path, cfg: PlannerConfig, seeds: list[int]
     parts = [out / f"part-{i}" for i in range(max(1, fc.jobs))]
     todo = [(str(ckpt), str(p), cfg, seeds[i::len(parts)], fc.samples_per_episode) for i, p in enumerate(parts)
             if not (p / "meta.json").exists()]
-    _pool_map(_video_part, todo, fc.jobs)
+    pool_map(_video_part, todo, fc.jobs)
     return LatentDataset([str(p) for p in parts])
 
 
@@ -150,7 +150,7 @@ def fit(ckpt: str | Path, out: str | Path, fc: FitConfig = FitConfig(), work: st
     else:
         seeds = split_seeds("train", fc.decoder_episodes)
         work_items = [(cfg, seeds[i::fc.jobs], fc.decoder_ticks) for i in range(fc.jobs)]
-        clips = [h for part in _pool_map(_histories, work_items, fc.jobs) for h in part]
+        clips = [h for part in pool_map(_histories, work_items, fc.jobs) for h in part]
         log.info("decoder data: %d clips, %.0f s", len(clips), time.time() - t0)
         _, vae_history = autoencoder.train(cfg, clips, fc.decoder_minutes, seed=fc.seed, vae=model.vae,
                                            decoder_only=True)  # in place
