@@ -45,6 +45,15 @@ def test_a_blend_of_zero_writes_the_trained_layer_back(ckpt, tmp_path):
     assert record["flow_loss_after"] == record["flow_loss_before"]
 
 
+def test_rows_not_asked_for_keep_the_trained_layer(ckpt, refitted, tmp_path):
+    from dataclasses import replace
+    from safetensors.torch import load_file
+    out = fit(ckpt, tmp_path / "dx", replace(FAST, rows="0"), work=tmp_path / "work")
+    a, b, full = (load_file(p / "model.safetensors") for p in (ckpt, out, refitted))
+    for k in HEAD:
+        assert torch.equal(b[k][1:], a[k][1:]) and torch.equal(b[k][:1], full[k][:1])
+
+
 def test_the_refit_lowers_the_flow_loss_and_is_recorded(refitted, ckpt):
     record = read_config(refitted)["training"]["head_fit"]
     assert record["flow_loss_after"] <= record["flow_loss_before"]

@@ -17,8 +17,8 @@ the refit halves the open-loop error and drives worse in closed loop, so the rec
    the sampler's shift) through the whole frozen model on the cached path (float32): the head Linear's input
    (B, A, D) and the flow target eps - A_0;
 3. fit: [features, 1] -> target by ridge (float64, `ridge` relative to the Gram matrix's mean diagonal), each
-   braking sample weighted 1 + `brake_weight`; the layer written is (1 - blend) trained + blend refit, and every
-   other tensor is copied bitwise (`check_rest`). The flow loss of the old and the written layer on those
+   braking sample weighted 1 + `brake_weight`; the layer written is (1 - blend) trained + blend refit in the
+   output `rows` asked for (the trained rows elsewhere), and every other tensor is copied bitwise (`check_rest`). The flow loss of the old and the written layer on those
    features goes to config.json's `training.head_fit`.
 
     OMP_NUM_THREADS=1 python -m benchmarks.experiments.demo_head_refit weights/demo runs/demo-head --episodes 60
@@ -55,6 +55,7 @@ class HeadFitConfig:
     dagger_episodes: int = 0  # the checkpoint's own closed-loop rollouts, labelled by the expert
     brake_weight: float = 0.0  # braking samples weigh 1 + this (the recipe's DAgger stage draws them 4x: 3)
     blend: float = 1.0  # the layer written: (1 - blend) trained + blend refit
+    rows: str = "012"  # the outputs refitted (0 dx, 1 dy, 2 dpsi); the others keep the trained layer's rows
     draws: int = 8  # noisy action sets per sample
     ridge: float = 1e-3
     batch: int = 16
@@ -149,7 +150,9 @@ def fit(ckpt: str | Path, out: str | Path, hc: HeadFitConfig = HeadFitConfig(), 
     x, y, w = head_features(model, data, hc)
     old_w, old_b = (t.detach().float() for t in (model.sv.action_head.head.weight, model.sv.action_head.head.bias))
     weight, bias = fit_linear(x, y, hc.ridge, w)
+    keep = torch.tensor([str(i) not in hc.rows for i in range(len(old_b))])  # (3,) rows left as trained
     weight, bias = torch.lerp(old_w, weight, hc.blend), torch.lerp(old_b, bias, hc.blend)
+    weight[keep], bias[keep] = old_w[keep], old_b[keep]
     before, after = flow_mse(x, y, old_w, old_b, w), flow_mse(x, y, weight, bias, w)
     log.info("action head flow loss on %d feature rows: %.4f -> %.4f", len(x), before, after)
     raw = read_config(ckpt)
