@@ -1,6 +1,7 @@
-"""The action head refit experiment (benchmarks/experiments/demo_head_refit.py): the least-squares refit of the action head's last Linear recovers a linear map exactly, lowers
-the flow loss on the model's own features, keeps every other tensor bitwise, and gives a checkpoint that loads,
-verifies and plans; on the seeded tiny checkpoint with one rendered episode."""
+"""The action head refit experiment (benchmarks/experiments/demo_head_refit.py): the least-squares refit of the
+action head's last Linear recovers a linear map exactly, weighs rows as repeating them would, lowers the flow loss
+on the model's own features, keeps every other tensor (and every row not asked for) bitwise, and gives a
+checkpoint that loads, verifies and plans; on the seeded tiny checkpoint with one rendered episode."""
 
 import pytest
 import torch

@@ -18,8 +18,9 @@ the refit halves the open-loop error and drives worse in closed loop, so the rec
    (B, A, D) and the flow target eps - A_0;
 3. fit: [features, 1] -> target by ridge (float64, `ridge` relative to the Gram matrix's mean diagonal), each
    braking sample weighted 1 + `brake_weight`; the layer written is (1 - blend) trained + blend refit in the
-   output `rows` asked for (the trained rows elsewhere), and every other tensor is copied bitwise (`check_rest`). The flow loss of the old and the written layer on those
-   features goes to config.json's `training.head_fit`.
+   output `rows` asked for (the trained rows elsewhere), and every other tensor is copied bitwise
+   (`check_rest`). The flow loss of the old and the written layer on those features goes to config.json's
+   `training.head_fit`.
 
     OMP_NUM_THREADS=1 python -m benchmarks.experiments.demo_head_refit weights/demo runs/demo-head --episodes 60
     planner-service eval-demo runs/demo-head --split validation --scenes 60 --episodes 24 --steps 2 --out runs/val-head
