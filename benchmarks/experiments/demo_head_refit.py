@@ -40,7 +40,7 @@ import torch
 from planner_service.checkpoint import load_checkpoint, read_config, read_state_dict, save_checkpoint
 from planner_service.demo.data import LatentDataset, build_dataset, split_seeds
 from planner_service.demo.train import braking, flow_times, rollout_episodes
-from planner_service.demo.video_branch import pool_map
+from planner_service.demo.video_branch import check_unchanged, pool_map
 from planner_service.planner import load_model
 
 log = logging.getLogger(__name__)
@@ -168,19 +168,14 @@ def fit(ckpt: str | Path, out: str | Path, hc: HeadFitConfig = HeadFitConfig(), 
     save_checkpoint(sd, info.config, out, branches, trained=bool(raw.get("trained")), dtype=info.config.dtype,
                     name=raw.get("name"), version=f"{raw.get('version', '1')}+head",
                     training={**(raw.get("training") or {}), "head_fit": record})
-    check_rest(ckpt, out)
+    check_unchanged(ckpt, out, branches, changed=HEAD)
     (work / "fit.json").write_text(json.dumps(record, indent=2) + "\n")
     return out
 
 
 def check_rest(source: str | Path, fitted: str | Path) -> None:
     """ValueError unless every tensor of `fitted` but the head's last Linear equals `source`'s, bitwise."""
-    branches = tuple(read_config(source).get("branches") or ("action",))
-    a, _ = read_state_dict(source, branches, "cpu")
-    b, _ = read_state_dict(fitted, branches, "cpu")
-    diff = [k for k in a if k not in HEAD and (k not in b or a[k].dtype != b[k].dtype or not torch.equal(a[k], b[k]))]
-    if diff or set(a) != set(b):
-        raise ValueError(f"{fitted} differs from {source} beyond the action head's Linear: {diff[:3]}")
+    check_unchanged(source, fitted, tuple(read_config(source).get("branches") or ("action",)), changed=HEAD)
 
 
 def main() -> int:

@@ -182,8 +182,17 @@ def fit(ckpt: str | Path, out: str | Path, fc: FitConfig = FitConfig(), work: st
 
 def check_action_branch(source: str | Path, fitted: str | Path, verify: bool = True) -> None:
     """ValueError unless every action-branch tensor of `fitted` equals `source`'s, bitwise, in its stored dtype."""
-    a, _ = read_state_dict(source, ("action",), "cpu")
-    b, _ = read_state_dict(fitted, ("action",), "cpu", verify=verify)
-    diff = [k for k in a if k not in b or a[k].dtype != b[k].dtype or not torch.equal(a[k], b[k])]
+    check_unchanged(source, fitted, ("action",), verify=verify)
+
+
+def check_unchanged(source: str | Path, fitted: str | Path, branches: tuple[str, ...], changed: tuple[str, ...] = (),
+                    verify: bool = True) -> None:
+    """ValueError unless `fitted` holds the same `branches` keys as `source` and every tensor but those named in
+    `changed` equals `source`'s, bitwise, in its stored dtype."""
+    a, _ = read_state_dict(source, branches, "cpu")
+    b, _ = read_state_dict(fitted, branches, "cpu", verify=verify)
+    diff = [k for k in a if k not in changed
+            and (k not in b or a[k].dtype != b[k].dtype or not torch.equal(a[k], b[k]))]
     if diff or set(b) != set(a):
-        raise ValueError(f"{fitted}'s action branch differs from {source}'s: {diff[:3]}")
+        beyond = f" beyond {', '.join(changed)}" if changed else ""
+        raise ValueError(f"{fitted}'s {' and '.join(branches)} branch differs from {source}'s{beyond}: {diff[:3]}")
