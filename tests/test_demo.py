@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from planner_service.bench.clock import cpu_model
 from planner_service.checkpoint import (WEIGHTS_DIR, default_checkpoint_dir, read_config, read_state_dict,
                                         strip_checkpoint, verify_checkpoint)
 from planner_service.cli import main
@@ -20,11 +21,11 @@ from planner_service.demo.cameras import Scene, rig, render_views, view_rig
 from planner_service.demo.closed_loop import closed_loop, drive_episode, expert_plan
 from planner_service.demo.data import LatentDataset, build_dataset, relative_pose, sample_at, split_seeds, targets
 from planner_service.demo.evaluate import evaluate, markdown
-from planner_service.demo.export import export_checkpoint
+from planner_service.demo.export import export_checkpoint, training_start
 from planner_service.demo.runner import ModelRunner
 from planner_service.demo.tracker import tracker
-from planner_service.demo.train import (AY, TrainConfig, braking, drop_lateral_state, epoch_order, flow_loss,
-                                        flow_times, make_optimizer, rollout_episodes, training_model)
+from planner_service.demo.train import (AY, TrainConfig, braking, demo_config, drop_lateral_state, epoch_order,
+                                        flow_loss, flow_times, make_optimizer, rollout_episodes, training_model)
 from planner_service.demo.world import Frame, World, expert_episode, expert_future, perturbed_episode
 from planner_service.geometry import denormalize_actions, integrate_se2, normalize_actions, normalize_state
 from planner_service.planner import Planner, serving_dtype
@@ -232,6 +233,18 @@ def test_a_train_demo_checkpoint_loads_strips_and_serves(tmp_path, capsys):
     s = sample_at(ep, 3, TINY)
     plan = planner.plan(s["mosaics"][None], s["ego_states"][None], [0])[0]
     assert plan.poses.shape == (12, 3) and np.isfinite(plan.poses).all()
+    # and the deploy form is a training start again: its action tensors exactly, its encoder and statistics
+    init, vae = training_start(tmp_path / "deploy", tmp_path / "start")
+    served = read_state_dict(tmp_path / "deploy", ("action",), "cpu", dtype=torch.float32)[0]
+    started = read_state_dict(init, ("action", "video"), "cpu")[0]
+    assert all(started[k].equal(v) for k, v in served.items()) and set(started) > set(served)
+    tc = TrainConfig(preset="tiny", vae=str(vae))
+    assert demo_config(tc) == verify_checkpoint(tmp_path / "deploy").config
+    encoder = training_model(tc, demo_config(tc)).vae.state_dict()
+    assert all(encoder[k.removeprefix("vae.")].equal(v) for k, v in served.items() if k.startswith("vae."))
+    assert main(["train-demo", str(tmp_path / "continued"), "--preset", "tiny", "--steps", "1", "--vae", str(vae),
+                 "--init", str(init), "--data", str(out / "data" / "part-0"), "--batch", "2", "--draws", "2",
+                 "--video-every", "0", "--no-progress"]) == 0
 
 
 def test_the_tracker_follows_a_straight_plan():
@@ -448,6 +461,9 @@ def test_eval_demo_checks_joint_against_cached_on_two_branches_and_says_so_when_
     deploy = evaluate(tmp_path / "deploy", **kw)
     assert "joint_vs_cached" not in deploy and "action branch" in deploy["joint_vs_cached_skipped"]
     assert "max pose difference" in markdown(full) and "not run (the checkpoint holds only" in markdown(deploy)
+    machine = full["machine"]  # every figure names its CPU and the kernels torch runs there
+    assert machine["cpu"] == cpu_model() and machine["capability"] == torch.backends.cpu.get_cpu_capability()
+    assert f"{machine['cpu']} ({machine['capability']})" in markdown(full)
     # the same planner on the same scenes: the stripped checkpoint plans what the full one does
     assert deploy["open_loop"]["methods"] == full["open_loop"]["methods"]
     # the mean attention shares on straight against lane-change scenes, from the model row's plans: each row sums to 1

@@ -3,10 +3,11 @@
 `evaluate` runs, on one split (validation for choices, test once per shipped default) and through one image path
 (the service's JPEG path by default), the open loop (`open_loop`: held-out scenes, the expert and the baselines
 with the driving metrics, the image swap, blanked cameras, the step ablation, the model's attention shares on
-straight against lane-change scenes, disturbed histories, the joint masked path against the cached one) and the closed loop (`closed_loop`: the model, the expert, the expert's plans, both
-constant-velocity baselines and the learned state-only one over held-out episodes, the model's in worker
-processes if asked), with the renderer's frames per second and optionally the encoder probe
-(`metrics.encoder_probe`); `markdown` writes the report and `main` is the command. Goals: open-loop ADE at 4 s at
+straight against lane-change scenes, disturbed histories, the joint masked path against the cached one) and the
+closed loop (`closed_loop`: the model, the expert, the expert's plans, both constant-velocity baselines and the
+learned state-only one over held-out episodes, the model's in worker processes if asked), with the machine, the
+renderer's frames per second and optionally the encoder probe (`metrics.encoder_probe`); `markdown` writes the
+report and `main` is the command. Goals: open-loop ADE at 4 s at
 most 0.8x constant velocity with yaw rate's, blanked cameras worse, commanded lane changes completed in at least
 80% of the episodes where the expert completes one, wrong way at most 5%, closed-loop failures at most 5%.
 """
@@ -16,13 +17,13 @@ from __future__ import annotations
 import json
 import logging
 import multiprocessing
-import platform
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import torch
 
+from planner_service.bench.clock import cpu_model
 from planner_service.checkpoint import verify_checkpoint
 from planner_service.config import require
 from planner_service.demo.cameras import Mosaics, Scene
@@ -86,8 +87,8 @@ def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds:
     out = {"checkpoint": {"path": str(ckpt), "name": info.name, "sha256": info.sha256, "trained": info.trained,
                           "dtype": runner.planner.dtype_name},
            "split": split, "image_path": image_path,
-           "machine": {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
-                       "jobs": jobs}}
+           "machine": {"cpu": cpu_model(), "capability": torch.backends.cpu.get_cpu_capability(),
+                       "threads": torch.get_num_threads(), "jobs": jobs}}
     if state_only is not None:
         out["state_only"] = {"train_samples": state_only.samples, "train_mse": round(state_only.train_loss, 4),
                              "steps": state_only_steps}
@@ -181,7 +182,8 @@ def markdown(res: dict) -> str:
     m0 = ol["methods"]["expert"]
     lines = [f"# Demo world evaluation: `{res['checkpoint']['name']}` on the {res['split']} split", "",
              f"Checkpoint sha256 `{res['checkpoint']['sha256'][:16]}...` (trained: {res['checkpoint']['trained']}, "
-             f"{res['checkpoint']['dtype']}), CPU, {res['machine']['threads']} threads; images through the "
+             f"{res['checkpoint']['dtype']}), {res['machine']['cpu']} ({res['machine'].get('capability', 'CPU')}), "
+             f"{res['machine']['threads']} threads, {res['machine']['jobs']} jobs; images through the "
              f"{res['image_path']} path; renderer {res['renderer_six_view_fps']} six-view frames/s.", "",
              f"## Open loop: {ol['scenes']} {res['split']} scenes (seeds {ol['seeds'][0]}..{ol['seeds'][1]}), "
              f"commands {ol['commands']}", "",

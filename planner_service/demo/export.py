@@ -22,3 +22,21 @@ def export_checkpoint(src: str | Path, dst: str | Path, dtype: str = "bfloat16",
     save_checkpoint(sd, info.config, dst, branches, trained=info.trained, dtype=dtype, name=info.name,
                     version=info.version, training=info_cfg.get("training"))
     return Path(dst)
+
+
+def training_start(src: str | Path, dst: str | Path, seed: int = 0) -> tuple[Path, Path]:
+    """A deploy checkpoint (action branch only) as a training run's start: dst/init, a float32 two-branch
+    checkpoint (its action branch widened exactly, the seeded video branch of `seed`), and dst/vae.pt, its VAE with
+    the latent statistics it was trained on (`autoencoder.save`), so `train-demo --vae dst/vae.pt --init dst/init`
+    encodes new data with the served encoder and continues from the served weights."""
+    from planner_service.demo import autoencoder
+    from planner_service.demo.video_branch import two_branch_model
+
+    dst = Path(dst)
+    model, _, cfg = two_branch_model(src, seed)
+    raw = read_config(src)
+    save_checkpoint(model.state_dict(), cfg, dst / "init", ("action", "video"), trained=bool(raw.get("trained")),
+                    name=raw.get("name"), version=str(raw.get("version", "1")), training=raw.get("training"))
+    autoencoder.save(model.vae, list(cfg.vae.latents_mean), list(cfg.vae.latents_std), dst / "vae.pt",
+                     history=[{"from": str(src)}])
+    return dst / "init", dst / "vae.pt"
