@@ -454,8 +454,10 @@ def test_a_following_scene_adds_one_slower_vehicle_ahead_and_the_expert_brakes_b
 
 def test_eval_demo_checks_joint_against_cached_on_two_branches_and_says_so_when_stripped(ckpt, tmp_path):
     kw = dict(scenes_n=2, episodes=1, seconds=1.0, steps=[2], joint_scenes=1, batch=2, state_only_steps=0,
-              image_path="direct")  # the cheaper render: the two forms are compared, not the image path
+              image_path="direct", episode_skip=3)  # the cheaper render: the two forms are compared, not the path
     full = evaluate(ckpt, **kw)
+    seed = split_seeds("validation_closed", 1, 3)[0]  # the closed loop starts 3 seeds into the range, as asked
+    assert full["closed_loop_seeds"] == [seed, seed] and full["closed_loop"]["model"]["per_episode"][0]["seed"] == seed
     assert full["joint_vs_cached"]["within_tolerance"] and "joint_vs_cached_skipped" not in full
     strip_checkpoint(ckpt, tmp_path / "deploy")
     deploy = evaluate(tmp_path / "deploy", **kw)

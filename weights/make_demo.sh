@@ -1,23 +1,29 @@
 #!/usr/bin/env bash
-# The embedded default `weights/demo` in one resumable command: `bash weights/make_demo.sh [RUNS]`.
+# The next embedded default `weights/demo` in one resumable command: `bash weights/make_demo.sh [RUNS]`.
 #
-# At most 3 hours on a 2-core CPU: the stages' budgets and measured costs add up to about 2 h 55 min there (each
-# stage's wall time goes to RUNS/timings.txt). Every stage that finished is skipped on a rerun (RUNS/done/<stage>),
-# and an interrupted one resumes from what it wrote: the VAE and each data part are skipped once written, and a
-# training stage starts again from its --init. Every mosaic goes through the service's image path (the rig's
-# 1920x1080 JPEGs, the service's decode, resize and crop: `--image-path service`, the default). Model choices use
-# the validation split only; the test split runs once, at the end, on the chosen checkpoint.
+# It continues the current default through the service's image path (every mosaic is the rig's 1920x1080 JPEGs
+# through the service's decode, resize and crop: `--image-path service`, the default), because 3 hours of a 2-core
+# CPU do not train one from scratch that drives: the from-scratch recipe this replaced (a VAE, 40 min of training,
+# a DAgger round of 25 min: `git log -p weights/make_demo.sh`) failed 100% and 96% of its validation episodes
+# (benchmarks/results/experiments/demo-eval-cpu-avx512-demo-bfloat16-validation-scratch-p1.md and -p2.md), and the
+# current default's own line took about 6 hours (docs/demo.md#how-the-runs-got-here). About 1 h 15 min on a 2-core
+# AVX-512 CPU, under 2 h on AVX2. Every stage that finished is skipped on a rerun (RUNS/done/<stage>; wall times in
+# RUNS/timings.txt); an interrupted training stage starts again from the start. Model choices use the validation
+# split only; the test split runs once, on a candidate that beats the current default on validation.
 #
-#   p1       the demo VAE as an autoencoder (15 min), the expert's data (160 episodes, half disturbed, about
-#            9 min with 2 jobs), 40 min of training
-#   p2       a DAgger round of p1 (40 rollouts, about 16 min), braking samples drawn 4x as often, 25 min from p1
-#   export   p1 and p2 in bf16 with both branches (the form that is committed: the loader strips the video branch
-#            at start-up; at most 16 MB)
-#   choose   validation evals of both (60 scenes, 24 episodes, the joint-vs-cached check; about 13 min each);
-#            the better by the closed-loop score, proposed only if it beats the current default's validation
-#            score (benchmarks/results/demo-eval-cpu-avx2-demo-float32-validation.json)
-#   test     the chosen one on the test split, once: 200 scenes and 100 closed-loop episodes of 20 s (about
-#            45 min with 2 jobs), the report for benchmarks/results/
+#   start    the current default as a training start (`export.training_start`): its action branch in float32 with
+#            a seeded video head, and its VAE with the latent statistics it was trained on (the served encoder)
+#   next     120 new expert episodes (half disturbed) and a DAgger round of the default on 40 roads no earlier
+#            round drove, all through the service's image path; braking samples drawn 4x as often; 25 min at
+#            lr 5e-5 with its EMA, no video loss (the video head is a seeded one, so the action blocks train alone)
+#   export   the two-branch form in bf16, for the joint-vs-cached check
+#   val      its validation report (60 scenes, 24 closed-loop episodes of 20 s, the joint-vs-cached check)
+#   closed-* the choice's evals, of it and of the current default on this machine: 100 closed-loop validation
+#            episodes past the first 50, which every earlier default was chosen on (a 95% interval of about
+#            +-9 points, against +-19 at 24 episodes)
+#   choose   it, only if its closed-loop score beats the current default's there
+#   deploy   its deploy form (the action branch, what is committed: 12.3 MB, inside the binary budget)
+#   test     the deploy form on the test split, once: 200 scenes and 100 closed-loop episodes of 20 s
 set -euo pipefail
 R=${1:-runs}
 PS=".venv/bin/planner-service"
@@ -38,38 +44,35 @@ stage() {  # stage NAME COMMAND...: run COMMAND unless NAME finished before; rec
     touch "$R/done/$name"
 }
 
-V="--vae $R/p1/vae.pt --state-dropout 0.25 --draws 8 --steps 100000 --jobs 2 --no-progress"
-D1="$R/p1/data/part-0 $R/p1/data/part-1"
-EVAL="--threads 1 --jobs 2 --steps 2"
-CURRENT=benchmarks/results/demo-eval-cpu-avx2-demo-float32-validation.json
+EVAL="--split validation --threads 1 --jobs 2 --steps 2"
+CLOSED="$EVAL --scenes 8 --episodes 100 --episode-skip 50 --joint-scenes 0 --state-only-steps 0"
 
-stage p1 $PS train-demo "$R/p1" --vae-minutes 15 --vae-episodes 60 --episodes 160 --perturbed-share 0.5 \
-    --state-dropout 0.35 --lr 4e-4 --draws 8 --steps 100000 --time-budget-s 2400 --jobs 2 --no-progress
-stage p2 $PS train-demo "$R/p2" $V --data $D1 --init "$R/p1/latest" --dagger "$R/p1/latest" --dagger-episodes 40 \
-    --brake-weight 3 --lr 2e-4 --time-budget-s 1500
-for p in p1 p2; do
-    stage "export-$p" $PY -c "from planner_service.demo.export import export_checkpoint as e; e('$R/$p/latest', '$R/export-$p')"
-    stage "val-$p" $PS eval-demo "$R/export-$p" --split validation --scenes 60 --episodes 24 --joint-scenes 8 $EVAL \
-        --out "$R/val-export-$p"
-done
-stage choose $PY - "$R" "$CURRENT" <<'CHOOSE'
+stage start $PY -c "from planner_service.demo.export import training_start as t; t('weights/demo', '$R/start')"
+stage next $PS train-demo "$R/next" --vae "$R/start/vae.pt" --init "$R/start/init" --dagger "$R/start/init" \
+    --dagger-episodes 40 --dagger-skip 120 --episodes 120 --perturbed-share 0.5 --state-dropout 0.25 \
+    --brake-weight 3 --lr 5e-5 --draws 8 --steps 100000 --time-budget-s 1500 --video-every 0 --jobs 2 --no-progress
+stage export $PY -c "from planner_service.demo.export import export_checkpoint as e; e('$R/next/latest', '$R/export')"
+stage val $PS eval-demo "$R/export" $EVAL --scenes 60 --episodes 24 --joint-scenes 8 --out "$R/val"
+stage closed-next $PS eval-demo "$R/export" $CLOSED --out "$R/closed-next"
+stage closed-default $PS eval-demo weights/demo $CLOSED --out "$R/closed-default"
+stage choose $PY - "$R" <<'CHOOSE'
 import json
 import sys
 from pathlib import Path
 
-runs, current = Path(sys.argv[1]), json.loads(Path(sys.argv[2]).read_text())
-score = {c: json.loads((runs / f"val-{c}.json").read_text())["closed_loop"]["model"]["score"]
-         for c in ("export-p1", "export-p2")}
-best = max(score, key=score.get)
-size = sum(f.stat().st_size for f in (runs / best).iterdir()) / 2**20
-base = current["closed_loop"]["model"]["score"]
-print(f"validation scores {score}, current default {base:.3f}; best candidate {best}, {size:.1f} MB")
-if size > 16:
-    sys.exit(f"{best} is {size:.1f} MB, over the 16 MB budget")
-(runs / "chosen").write_text(best + ("\n" if score[best] > base else "\nNOT better than the current default\n"))
+runs = Path(sys.argv[1])
+score = {c: json.loads((runs / f"closed-{c}.json").read_text())["closed_loop"]["model"]["score"]
+         for c in ("next", "default")}
+better = score["next"] > score["default"]
+print(f"validation closed-loop scores {score}: " + ("next is better" if better else "next is NOT better"))
+(runs / "chosen").write_text("next\n" if better else "NOT better than the current default\n")
 CHOOSE
-C=$(head -1 "$R/chosen")
-stage test $PS eval-demo "$R/$C" --split test --scenes 200 --episodes 100 --joint-scenes 8 $EVAL --out "$R/test-$C"
-cat "$R/chosen"
-echo "to ship (only where $R/chosen does not say NOT better): rm -r weights/demo && cp -r $R/$C weights/demo;" \
-    "cp $R/test-$C.json benchmarks/results/demo-eval-cpu-avx2-demo-float32-test.json (and .md)"
+if grep -q "NOT better" "$R/chosen"; then
+    echo "the candidate does not beat the current default on validation: nothing to ship, the test split unseen"
+    exit 0
+fi
+stage deploy $PS strip "$R/export" "$R/deploy"
+stage test $PS eval-demo "$R/deploy" --split test --scenes 200 --episodes 100 --threads 1 --jobs 2 --steps 2 \
+    --out "$R/test"
+echo "to ship: rm -r weights/demo && cp -r $R/deploy weights/demo;" \
+    "cp $R/test.{json,md} to benchmarks/results/demo-eval-<machine>-demo-<dtype>-test.{json,md}"

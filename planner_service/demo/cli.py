@@ -135,6 +135,9 @@ def add_demo_commands(command) -> None:
     p.add_argument("ckpt", metavar="CKPT", help="checkpoint dir")
     p.add_argument("--scenes", type=int, default=300, help="held-out open-loop scenes")
     p.add_argument("--episodes", type=at_least_one, default=50, help="closed-loop episodes (at least 1)")
+    p.add_argument("--episode-skip", type=int, default=0, metavar="N",
+                   help="start the closed loop N seeds into the split's range, e.g. past the episodes an earlier "
+                        "default was chosen on (default: %(default)s)")
     p.add_argument("--seconds", type=float, default=20.0, help="closed-loop episode length")
     p.add_argument("--joint-scenes", type=int, default=8, help="scenes for the joint-vs-cached comparison")
     p.add_argument("--steps", type=int, nargs="*", default=[1, 2, 4, 10], help="Euler steps of the ablation")

@@ -55,14 +55,15 @@ def renderer_fps(cfg, frames: int = 40, image_path: str = "service") -> float:
 def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds: float = 20.0,
              steps: list[int] = (1, 2, 4, 10), joint_scenes: int = 8, batch: int = 8,
              probe_data: list[str] | None = None, jobs: int = 1, time_limit_s: float | None = None,
-             split: str = "validation", image_path: str = "service", state_only_steps: int = 3000) -> dict:
+             split: str = "validation", image_path: str = "service", state_only_steps: int = 3000,
+             episode_skip: int = 0) -> dict:
     """Everything, on `split` ("validation": open-loop scenes and closed-loop episodes of the validation ranges,
     for every model choice; "test": the test ranges, once per shipped default), images by `image_path`
     (`cameras.Mosaics`). With jobs > 1 the model's closed-loop episodes run in `jobs` worker processes (one thread
     each) while this process runs the baselines and the open loop. With `time_limit_s` the model's closed loop
     starts no episode after that many seconds; the report says how many episodes ran (seeds in order, each
-    worker taking every jobs-th). The learned state-only baseline is trained first (`state_only_steps` steps,
-    0: left out)."""
+    worker taking every jobs-th), from `episode_skip` seeds into the split's closed-loop range. The learned
+    state-only baseline is trained first (`state_only_steps` steps, 0: left out)."""
     require(split in ("validation", "test"), f"split {split!r} is not validation or test")
     info = verify_checkpoint(ckpt)
     t0 = time.time()
@@ -70,7 +71,7 @@ def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds:
     runner = ModelRunner(ckpt)
     cfg = runner.cfg
     state_only = StateOnlyPlanner(cfg, steps=state_only_steps) if state_only_steps else None
-    seeds = split_seeds(f"{split}_closed", episodes)
+    seeds = split_seeds(f"{split}_closed", episodes, episode_skip)
     expert = closed_loop("expert", seeds, cfg, seconds, runner)
     expert_progress = {e["seed"]: e["progress_m"] for e in expert["per_episode"]}
     expert_completed = {e["seed"]: e["lane_change_completed"] for e in expert["per_episode"]}
@@ -123,6 +124,7 @@ def evaluate(ckpt: str | Path, scenes_n: int = 300, episodes: int = 50, seconds:
                 cl[name] = aggregate([e for e in cl[name]["per_episode"] if e["seed"] in done], cl[name]["seconds"],
                                      expert_completed)
     out["closed_loop_episodes_planned"] = len(seeds)
+    out["closed_loop_seeds"] = [seeds[0], seeds[-1]]
     log.info("closed loop: model failures %.0f%% (waited %.0f s after the open loop)",
              100 * cl["model"]["failure_rate"], time.time() - t1)
     out["closed_loop"] = cl
@@ -224,9 +226,10 @@ def markdown(res: dict) -> str:
         lines += ["", f"Joint masked path vs the stripped cached path: not run ({res['joint_vs_cached_skipped']})."]
     cl = res["closed_loop"]
     planned = res.get("closed_loop_episodes_planned", cl["model"]["episodes"])
+    first, last = res["closed_loop_seeds"]
     ran = "" if planned == cl["model"]["episodes"] else f" (of {planned} planned: the time limit stopped the rest)"
     lines += ["", f"## Closed loop: {cl['model']['episodes']} {res['split']} episodes{ran} of "
-                  f"{res['closed_loop_seconds']:g} s at 2 Hz", "",
+                  f"{res['closed_loop_seconds']:g} s at 2 Hz (seeds {first}..{last})", "",
               "| driver | collision | off-road | collision or off-road (95% interval) | lane change completed "
               "| wrong way | lane keeping | progress | score |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, m in cl.items():
@@ -259,7 +262,8 @@ def main(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     res = evaluate(args.ckpt, args.scenes, args.episodes, args.seconds, args.steps, args.joint_scenes, args.batch,
-                   args.probe_data, args.jobs, args.time_limit_s, args.split, args.image_path, args.state_only_steps)
+                   args.probe_data, args.jobs, args.time_limit_s, args.split, args.image_path, args.state_only_steps,
+                   args.episode_skip)
     text = json.dumps(res, indent=2)
     if args.out:
         out = Path(args.out)
