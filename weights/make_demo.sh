@@ -6,10 +6,11 @@
 # CPU do not train one from scratch that drives: the from-scratch recipe this replaced (a VAE, 40 min of training,
 # a DAgger round of 25 min: `git log -p weights/make_demo.sh`) failed 100% and 96% of its validation episodes
 # (benchmarks/results/experiments/demo-eval-cpu-avx512-demo-bfloat16-validation-scratch-p1.md and -p2.md), and the
-# current default's own line took about 6 hours (docs/demo.md#how-the-runs-got-here). About 1 h 15 min on a 2-core
-# AVX-512 CPU, under 2 h on AVX2. Every stage that finished is skipped on a rerun (RUNS/done/<stage>; wall times in
-# RUNS/timings.txt); an interrupted training stage starts again from the start. Model choices use the validation
-# split only; the test split runs once, on a candidate that beats the current default on validation.
+# current default's own line took about 6 hours (docs/demo.md#how-the-runs-got-here). Measured on a 2-core AVX-512
+# CPU: next 34 min, val 5 min, closed-* 12-16 min each; test not yet timed, AVX2 hosts not timed. Every stage
+# that finished is skipped on a rerun (RUNS/done/<stage>; wall times in RUNS/timings.txt); an interrupted training
+# stage starts again from the start. Model choices use the validation split only; the test split runs once, on a
+# candidate that beats the current default on validation.
 #
 #   start    the current default as a training start (`export.training_start`): its action branch in float32 with
 #            a seeded video head, and its VAE with the latent statistics it was trained on (the served encoder)

@@ -184,7 +184,7 @@ def markdown(res: dict) -> str:
     m0 = ol["methods"]["expert"]
     lines = [f"# Demo world evaluation: `{res['checkpoint']['name']}` on the {res['split']} split", "",
              f"Checkpoint sha256 `{res['checkpoint']['sha256'][:16]}...` (trained: {res['checkpoint']['trained']}, "
-             f"{res['checkpoint']['dtype']}), {res['machine']['cpu']} ({res['machine'].get('capability', 'CPU')}), "
+             f"{res['checkpoint']['dtype']}), {res['machine']['cpu']} ({res['machine']['capability']}), "
              f"{res['machine']['threads']} threads, {res['machine']['jobs']} jobs; images through the "
              f"{res['image_path']} path; renderer {res['renderer_six_view_fps']} six-view frames/s.", "",
              f"## Open loop: {ol['scenes']} {res['split']} scenes (seeds {ol['seeds'][0]}..{ol['seeds'][1]}), "
