@@ -128,6 +128,23 @@ def test_a_plan_computing_past_its_estimate_still_counts_as_work_ahead():
     assert a.admit("stream", NOW + 0.435, NOW)
 
 
+def test_a_plan_finishing_while_an_arrival_is_decided_is_not_an_error(monkeypatch):
+    """The worker marks a ticket finished without the admission lock: the two predictions of one decision (without
+    and with the arrival) must still see the same tickets (it once answered 500: KeyError in the second)."""
+    a = Admission(times(model=0.2, intake={"stream": 0.02}))
+    running = a.admit("stream", NOW + 0.435, NOW - 0.1)
+    running.ready, running.started = NOW - 0.09, NOW - 0.08
+    first_schedule = Admission._schedule
+
+    def worker_finishes_meanwhile(self, tickets, now):
+        out = first_schedule(self, tickets, now)
+        running.finished = True  # between the prediction without the arrival and the one with it
+        return out
+
+    monkeypatch.setattr(Admission, "_schedule", worker_finishes_meanwhile)
+    assert a.admit("stream", NOW + 0.435, NOW)
+
+
 def test_without_samples_or_switched_off_admission_admits():
     assert Admission(ServiceTimes()).admit("plan", NOW + 0.01, NOW)
     assert Admission(times(model=5.0), enabled=False).admit("plan", NOW + 0.01, NOW)

@@ -43,7 +43,7 @@ import math
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from planner_service.server.errors import DeadlineUnmeetable
 
@@ -242,7 +242,8 @@ class Admission:
     def _refusal(self, ticket: Ticket, now: float) -> DeadlineUnmeetable | None:
         if not self.enabled:
             return None
-        tickets = list(self._tickets.values())
+        # copies: the worker sets started/finished without this lock, and both predictions must see one state
+        tickets = [replace(t) for t in self._tickets.values()]
         before, after = self._schedule(tickets, now), self._schedule(tickets + [ticket], now)
         start, finish = after[ticket.seq]
         if finish > ticket.deadline:
