@@ -17,7 +17,8 @@ from planner_service.model import dit
 from planner_service.model.seeded import seeded_model
 from planner_service.planner import Planner
 
-needs_kernel = pytest.mark.skipif(not build.available(), reason="not an AVX2 CPU, or no C compiler")
+needs_kernel = pytest.mark.skipif(not build.available(),
+                                  reason="torch's CPU capability is not AVX2 (kernels for AVX2-only hosts), or no cc")
 
 
 def kernel_layer(n_in: int, n_out: int) -> KernelLinear:
