@@ -52,17 +52,18 @@ stage() {  # stage NAME COMMAND...: run COMMAND unless NAME finished before; rec
 
 EVAL="--split validation --threads 1 --jobs 2 --steps 2"
 CLOSED="$EVAL --scenes 8 --episodes 100 --episode-skip 50 --joint-scenes 0 --state-only-steps 0"
+# both rounds: the served encoder, 40 DAgger roads, braking samples 4x, no video loss; each its own time budget
+TRAIN=(--vae "$R/start/vae.pt" --dagger-episodes 40 --state-dropout 0.25 --brake-weight 3 --lr 5e-5 --draws 8
+    --steps 100000 --video-every 0 --jobs 2 --no-progress)
 
 stage start $PY -c "from planner_service.demo.export import training_start as t; t('$START', '$R/start')"
-stage next $PS train-demo "$R/next" --vae "$R/start/vae.pt" --init "$R/start/init" --dagger "$R/start/init" \
-    --dagger-episodes 40 --dagger-skip 120 --episodes 120 --perturbed-share 0.5 --state-dropout 0.25 \
-    --brake-weight 3 --lr 5e-5 --draws 8 --steps 100000 --time-budget-s 1500 --video-every 0 --jobs 2 --no-progress
+stage next $PS train-demo "$R/next" "${TRAIN[@]}" --init "$R/start/init" --dagger "$R/start/init" \
+    --dagger-skip 120 --episodes 120 --perturbed-share 0.5 --time-budget-s 1500
 stage export $PY -c "from planner_service.demo.export import export_checkpoint as e; e('$R/next/latest', '$R/export')"
 stage val $PS eval-demo "$R/export" $EVAL --scenes 60 --episodes 24 --joint-scenes 8 --out "$R/val"
-stage next2 $PS train-demo "$R/next2" --vae "$R/start/vae.pt" --init "$R/next/latest" --dagger "$R/next/latest" \
+stage next2 $PS train-demo "$R/next2" "${TRAIN[@]}" --init "$R/next/latest" --dagger "$R/next/latest" \
     --data "$R/next/data/part-0" "$R/next/data/part-1" "$R/next/dagger/part-0" "$R/next/dagger/part-1" \
-    --dagger-episodes 40 --dagger-skip 160 --state-dropout 0.25 --brake-weight 3 --lr 5e-5 --draws 8 \
-    --steps 100000 --time-budget-s 1200 --video-every 0 --jobs 2 --no-progress
+    --dagger-skip 160 --time-budget-s 1200
 stage export2 $PY -c "from planner_service.demo.export import export_checkpoint as e; e('$R/next2/latest', '$R/export2')"
 stage val2 $PS eval-demo "$R/export2" $EVAL --scenes 60 --episodes 24 --joint-scenes 8 --out "$R/val2"
 stage closed-next $PS eval-demo "$R/export" $CLOSED --out "$R/closed-next"

@@ -7,9 +7,9 @@ straight against lane-change scenes, disturbed histories, the joint masked path 
 closed loop (`closed_loop`: the model, the expert, the expert's plans, both constant-velocity baselines and the
 learned state-only one over held-out episodes, the model's in worker processes if asked), with the machine, the
 renderer's frames per second and optionally the encoder probe (`metrics.encoder_probe`); `markdown` writes the
-report and `main` is the command. Goals: open-loop ADE at 4 s at
-most 0.8x constant velocity with yaw rate's, blanked cameras worse, commanded lane changes completed in at least
-80% of the episodes where the expert completes one, wrong way at most 5%, closed-loop failures at most 5%.
+report and `main` is the command. Goals: open-loop ADE at 4 s at most 0.8x constant velocity with yaw rate's,
+blanked cameras worse, commanded lane changes completed in at least 80% of the episodes where the expert completes
+one, wrong way at most 5%, closed-loop failures at most 5%.
 """
 
 from __future__ import annotations
