@@ -16,9 +16,10 @@ import pytest
 from planner_service.client import sample_ego_states, sample_images
 
 pytest.importorskip("ray")  # the ray extra (in dev)
-from planner_service.ray import binding  # noqa: E402
+from planner_service.ray import binding, deploy  # noqa: E402
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+FIXTURES = os.path.join(REPO, "tests", "fixtures")
 
 
 def _free_port() -> int:
@@ -96,9 +97,12 @@ def _loopback(address: str) -> bool:
 def test_serve_ray_on_loopback_listens_on_loopback_only(ckpt):
     """`planner-service serve --ray --host 127.0.0.1`: every port of the cluster it starts (GCS, raylet, workers,
     agents, Serve's proxy and replicas) listens on loopback, none on 0.0.0.0 or ::; its GCS refuses a client
-    without the cluster's token; it plans, and drains on SIGTERM with status 0."""
+    without the cluster's token; it plans, and drains on SIGTERM with status 0. Its proxy starts as slowly as on a
+    busy host (fixtures/slow_proxy.py: 20 s, past Ray's default allowance of 15 s, which failed serve.start)."""
     port = _free_port()
-    env = {**os.environ, "PLANNER_WARMUP_ITERS": "1", "PLANNER_DEFAULT_TIMEOUT_MS": "10000"}
+    env = {**os.environ, "PLANNER_WARMUP_ITERS": "1", "PLANNER_DEFAULT_TIMEOUT_MS": "10000",
+           deploy.PROXY_CALLBACK_ENV: "slow_proxy:middlewares",
+           "PYTHONPATH": os.pathsep.join(filter(None, [FIXTURES, os.environ.get("PYTHONPATH")]))}
     env.pop(binding.SINGLE_NODE_ENV, None)
     proc = subprocess.Popen([sys.executable, "-m", "planner_service.cli", "serve", "--ray", "--host", "127.0.0.1",
                              "--port", str(port), "--checkpoint", str(ckpt)], env=env, cwd=REPO,

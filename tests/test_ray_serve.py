@@ -28,7 +28,7 @@ ray = pytest.importorskip("ray")  # the ray extra (in dev)
 from ray import serve  # noqa: E402
 
 from planner_service.ray.deploy import (  # noqa: E402
-    APP_NAME, PROXY_CALLBACK, PROXY_CALLBACK_ENV, app_builder, build, parse_autoscale, replica_options)
+    APP_NAME, app_builder, build, local_cluster_env, parse_autoscale, replica_options)
 from planner_service.ray.metrics import fresh, merge, stale_after_s  # noqa: E402
 from planner_service.ray.router import SessionPlaces, rendezvous_rank, vehicle_id  # noqa: E402
 from planner_service.server.metrics import Metrics
@@ -136,6 +136,15 @@ def test_serve_config_and_rayservice_manifest_deploy_this_application():
     assert any(v["mountPath"] == "/checkpoint" for v in workers["volumeMounts"])
 
 
+def test_the_ray_image_gives_its_nodes_what_a_local_cluster_gets():
+    """deploy/Dockerfile.ray's environment (read by `ray start` on every node) has the proxy middleware and the
+    proxy's start-up allowance that `serve --ray` sets for its local cluster."""
+    text = Path(REPO, "deploy", "Dockerfile.ray").read_text().replace("\\\n", " ")
+    env = dict(word.split("=", 1) for line in text.splitlines() if line.startswith("ENV ")
+               for word in line.split()[1:])
+    assert local_cluster_env().items() <= env.items()
+
+
 def test_cli_scale_flags_need_ray(capsys):
     assert main(["serve", "--replicas", "2"]) == 2
     assert "--replicas: only with --ray" in capsys.readouterr().err
@@ -155,7 +164,7 @@ def cluster():
     """A local Ray cluster with Serve's proxy on a free port; afterwards the process is as before (Ray leaves a
     SIGTERM handler and a few environment variables behind)."""
     env, handlers = dict(os.environ), {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
-    os.environ[PROXY_CALLBACK_ENV] = PROXY_CALLBACK  # read by the proxy the cluster starts
+    os.environ.update(local_cluster_env())  # read by the proxy and controller the cluster starts
     ray.init(num_cpus=8, include_dashboard=False, log_to_driver=False)
     port = _free_port()
     serve.start(http_options={"host": "127.0.0.1", "port": port})

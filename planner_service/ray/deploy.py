@@ -5,7 +5,8 @@ The application is two deployments: `planner` (replica.py: the service's app, on
 `cpus_per_replica` CPU share where there is none) and `metrics_hub` (metrics.py: one CPU-less replica). The HTTP
 entry is Ray Serve's proxy on `settings.host:port`, route prefix `/`, with the service's proxy middleware
 (proxy.py; Ray reads it from `RAY_SERVE_HTTP_PROXY_CALLBACK_IMPORT_PATH` when its proxy starts, so it must be in the
-environment where the cluster starts: `run` sets it for the local cluster it starts). Replica counts are fixed
+environment where the cluster starts: `run` sets it, with the proxy's start-up allowance, for the local cluster it
+starts: `local_cluster_env`). Replica counts are fixed
 (`replicas`) or autoscaled on ongoing requests per replica (`autoscale=(min, max)`,
 `target_ongoing_requests`); a config file's deployment options override the code's. A local cluster listens on
 the service's host when that is loopback, never on every interface (binding.py); one that cannot is refused.
@@ -29,10 +30,20 @@ from planner_service.server.settings import Settings
 
 PROXY_CALLBACK_ENV = "RAY_SERVE_HTTP_PROXY_CALLBACK_IMPORT_PATH"
 PROXY_CALLBACK = "planner_service.ray.proxy:middlewares"
+PROXY_READY_ENV = "RAY_SERVE_PROXY_READY_CHECK_TIMEOUT_S"
+# Ray gives a new proxy three readiness checks of 5 s, then kills it, and serve.start fails with it: on a busy 2-core
+# host a proxy took longer than that to start (it is a fresh interpreter importing Ray). 30 s a check.
+PROXY_READY_TIMEOUT_S = 30
 APP_NAME = "planner"
 TARGET_ONGOING_REQUESTS = 2  # per replica: one computing, one queued (about a GPU's worth at 2 Hz vehicles)
 
 log = logging.getLogger(__name__)
+
+
+def local_cluster_env() -> dict[str, str]:
+    """What a local cluster's processes must find in the environment they inherit from ray.init's: the proxy's
+    middleware and its start-up allowance."""
+    return {PROXY_CALLBACK_ENV: PROXY_CALLBACK, PROXY_READY_ENV: str(PROXY_READY_TIMEOUT_S)}
 
 
 def parse_autoscale(text: str) -> tuple[int, int]:
@@ -95,7 +106,8 @@ def run(settings: Settings, *, replicas: int | None = None, autoscale: tuple[int
 
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if address is None:
-        os.environ.setdefault(PROXY_CALLBACK_ENV, PROXY_CALLBACK)  # read by the proxy this cluster starts
+        for name, value in local_cluster_env().items():  # read by the proxy and controller this cluster starts
+            os.environ.setdefault(name, value)
         binding.prepare(settings.host, address)  # for the cluster's processes (this one read it at import)
     ray.init(**binding.init_options(settings.host, address))
     node = ray.util.get_node_ip_address()
