@@ -6,10 +6,10 @@ The application is two deployments: `planner` (replica.py: the service's app, on
 entry is Ray Serve's proxy on `settings.host:port`, route prefix `/`, with the service's proxy middleware
 (proxy.py; Ray reads it from `RAY_SERVE_HTTP_PROXY_CALLBACK_IMPORT_PATH` when its proxy starts, so it must be in the
 environment where the cluster starts: `run` sets it, with the proxy's start-up allowance, for the local cluster it
-starts: `local_cluster_env`). Replica counts are fixed
-(`replicas`) or autoscaled on ongoing requests per replica (`autoscale=(min, max)`,
-`target_ongoing_requests`); a config file's deployment options override the code's. A local cluster listens on
-the service's host when that is loopback, never on every interface (binding.py); one that cannot is refused.
+starts, `local_cluster_env`). Replica counts are fixed (`replicas`) or autoscaled on ongoing requests per replica
+(`autoscale=(min, max)`, `target_ongoing_requests`); a config file's deployment options override the code's. A
+local cluster listens on the service's host when that is loopback, never on every interface (binding.py); one that
+cannot is refused.
 """
 
 from __future__ import annotations
