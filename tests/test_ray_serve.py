@@ -201,6 +201,19 @@ def replicas() -> set[str]:
             if a["name"].startswith(prefix)}
 
 
+def replica_actor(rid: str):
+    return ray.get_actor(f"SERVE_REPLICA::{APP_NAME}#planner#{rid}", namespace="serve")
+
+
+def wait_holding(actor, n: int, timeout: float = 60) -> None:
+    """Until the replica `actor` holds `n` requests at once (computing, or in the app's queue): Ray's own count,
+    polled tightly, since a fast host may hold them only for a moment."""
+    deadline = time.monotonic() + timeout
+    while ray.get(actor.get_num_ongoing_requests.remote(), timeout=30) < n:
+        assert time.monotonic() < deadline, f"the replica never held {n} requests"
+        time.sleep(0.005)
+
+
 def wait_replicas(n: int, timeout: float = 120) -> set[str]:
     deadline = time.monotonic() + timeout
     while True:
@@ -364,8 +377,12 @@ def test_a_killed_replica_moves_its_vehicles_once_and_fails_only_its_inflight(cl
     with ThreadPoolExecutor(8) as pool:
         streams = [pool.submit(stream, v) for v in vehicles]
         _wait(lambda: all(len(x) >= 2 for x in log.values()), 60, "the vehicles did not start")
+        # Killed while it holds plans: between two ticks a busy client can leave it idle, and a request that has
+        # not reached a replica is retried by Ray's router elsewhere (nothing would be lost, nothing tested).
+        actor = replica_actor(victim)
+        wait_holding(actor, 2)
         killed = time.monotonic()
-        ray.kill(ray.get_actor(f"SERVE_REPLICA::{APP_NAME}#planner#{victim}", namespace="serve"), no_restart=True)
+        ray.kill(actor, no_restart=True)
         _wait(lambda: all(any(sent > killed + 1 and r.status_code == 200 for sent, r in x) for x in log.values()),
               60, "not every vehicle was served after the kill")
         _wait(lambda: not victim_series(), stale_after_s(0.5) + 10, "the dead replica's series stayed in /metrics")
@@ -488,9 +505,10 @@ def test_a_stopped_replica_finishes_its_inflight_and_queued_plans(cluster, setti
         r = plan(cluster, images, seed)
         return r, time.monotonic()
 
+    actor = replica_actor(rid)
     with ThreadPoolExecutor(12) as pool:
         futures = [pool.submit(timed, s) for s in range(12)]
-        time.sleep(0.3)  # most are at the replica by now: one computing, others queued
+        wait_holding(actor, 3)  # one computing, more queued
         stopping = time.monotonic()
         serve.delete(APP_NAME)  # returns once the replica has stopped
         answers = [f.result() for f in futures]

@@ -109,13 +109,11 @@ def test_full_queue_refuses_with_retry_after_and_stop_drains_every_queued_job(pl
     with pytest.raises(QueueFull) as e:
         w.submit(job(inputs, 4))
     assert e.value.headers == {"Retry-After": "3"} and e.value.status == 503
-    stopper = threading.Thread(target=w.stop, args=(20,))
-    stopper.start()
-    time.sleep(0.05)
+    assert not w.stop(0)  # draining: the gated job and the queue are not done in no time
     with pytest.raises(NotReady):
         w.submit(job(inputs, 5))  # draining: no new work
     gated.gate.set()
-    stopper.join(20)
+    assert w.stop(20)
     assert [f.result(0)[0].seed for f in [first, *queued]] == [1, 2, 3]
     assert gated.batches == [[1], [2], [3]]
 
