@@ -353,13 +353,13 @@ def test_metrics_of_every_replica_reach_one_scrape(cluster, settings, images):
 def test_a_killed_replica_moves_its_vehicles_once_and_fails_only_its_inflight(cluster, settings, images):
     """8 vehicles stream back to back (one request each in flight at any time); one replica's actor is killed and
     Ray starts a replacement. The victim's in-flight requests (at most one per vehicle) are answered 503 not_ready
-    + Retry-After, every other answer is 200; its vehicles reset once, on the survivor, and stay there when the
-    replacement comes up (which would outscore the survivor for about half of them); its series leave /metrics
-    within the stale time."""
+    + Retry-After (or 503 deadline where Ray re-sent one to the survivor), every other answer is 200; its vehicles
+    reset once, on the survivor, and stay there when the replacement comes up (which would outscore the survivor
+    for about half of them); its series leave /metrics within the stale time."""
     deploy(settings, replicas=2)
     ids = wait_replicas(2)
     vehicles = spread(ids, 4)
-    victim = sorted(ids)[0]
+    victim, survivor = sorted(ids)
     log, stop = {v: [] for v in vehicles}, threading.Event()
 
     def stream(v):
@@ -401,8 +401,12 @@ def test_a_killed_replica_moves_its_vehicles_once_and_fails_only_its_inflight(cl
         for sent, r in log[v]:
             if r.status_code != 200:  # the request that was on the dead replica when it died
                 assert owner == victim and sent < killed + 1, (v, r.status_code, r.text)
-                assert r.status_code == 503 and r.json()["error"]["code"] == "not_ready"
-                assert r.headers["retry-after"] == "1"
+                assert r.status_code == 503, r.text
+                code, where = r.json()["error"]["code"], r.headers.get("x-planner-replica")
+                # the proxy's answer; or Ray re-sent it to the survivor after the victim had read its body, and
+                # the survivor, waiting for a body that never comes, refuses it at its deadline
+                assert (code, where) in {("not_ready", None), ("deadline", survivor)}, (code, where)
+                assert code == "deadline" or r.headers["retry-after"] == "1"
                 lost += 1
                 continue
             where, body = r.headers["x-planner-replica"], r.json()
@@ -414,7 +418,7 @@ def test_a_killed_replica_moves_its_vehicles_once_and_fails_only_its_inflight(cl
         assert sum(r.status_code != 200 for _, r in log[v]) <= 1  # one request in flight per vehicle
         assert resets == (2 if owner == victim else 1), (v, resets)  # its first tick, and one move at most
     assert 1 <= lost <= 4
-    assert (ids - {victim}) <= replicas()
+    assert survivor in replicas()
 
 
 @pytest.mark.slow
