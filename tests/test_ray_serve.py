@@ -194,15 +194,17 @@ def deploy(settings, **kw):
     serve.run(build(settings, metrics_push_s=0.5, **kw), name=APP_NAME, route_prefix="/")
 
 
+REPLICA_ACTOR = f"SERVE_REPLICA::{APP_NAME}#planner#"  # + a replica's unique id: its actor's name
+
+
 def replicas() -> set[str]:
     """The unique ids of the planner replica actors alive now."""
-    prefix = f"SERVE_REPLICA::{APP_NAME}#planner#"
-    return {a["name"][len(prefix):] for a in ray.util.list_named_actors(all_namespaces=True)
-            if a["name"].startswith(prefix)}
+    return {a["name"][len(REPLICA_ACTOR):] for a in ray.util.list_named_actors(all_namespaces=True)
+            if a["name"].startswith(REPLICA_ACTOR)}
 
 
 def replica_actor(rid: str):
-    return ray.get_actor(f"SERVE_REPLICA::{APP_NAME}#planner#{rid}", namespace="serve")
+    return ray.get_actor(REPLICA_ACTOR + rid, namespace="serve")
 
 
 def wait_holding(actor, n: int, timeout: float = 60) -> None:
